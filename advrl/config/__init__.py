@@ -1,0 +1,1 @@
+"""advrl.config"""

@@ -1,0 +1,139 @@
+"""CarRacing with a fast 96x96 renderer, render skipping, a car-state accessor and snapshots.
+
+`CarRacingEnv` subclasses gymnasium's `CarRacing`: the physics, reward, termination, observation
+space and dtype are gymnasium's own code (we only replace `_render` for the 96x96 state), so a
+policy that drives gymnasium's CarRacing-v3 drives this env and vice versa.
+
+- ``renderer="fast"`` (default) draws the 96x96 state with `advrl.envs.fast_renderer`;
+  ``renderer="gymnasium"`` keeps gymnasium's pygame path (1000x800 window shrunk to 96x96).
+- ``skip_next_render()``: the next `step` does its physics but draws nothing (the action-repeat
+  wrapper uses it for all but the last frame of a repeat; nobody sees those frames).
+- ``car_state()``: the car's pose and motion, the attack's delta_t.
+- ``snapshot()`` / ``restore(snap)``: jump back to a saved state without reset, track generation
+  or burn-in (see `advrl.envs.snapshot`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from gymnasium.envs.box2d.car_racing import FPS, CarRacing
+
+RENDERERS = ("fast", "gymnasium")
+
+
+@dataclass(frozen=True)
+class CarState:
+    """The car's state delta_t: world pose, motion, steering and simulated time.
+
+    heading is Box2D's hull angle in radians (0 = facing +y); the camera looks along it.
+    """
+
+    x: float
+    y: float
+    heading: float
+    vx: float
+    vy: float
+    yaw_rate: float
+    steer: float
+    t: float
+
+    @property
+    def speed(self) -> float:
+        return float(np.hypot(self.vx, self.vy))
+
+    FIELDS = ("x", "y", "heading", "vx", "vy", "yaw_rate", "steer", "t")
+
+    def as_array(self) -> np.ndarray:
+        """(8,) float64 in the order of `CarState.FIELDS`."""
+        return np.array([getattr(self, f) for f in self.FIELDS], dtype=np.float64)
+
+
+class CarRacingEnv(CarRacing):
+    """gymnasium CarRacing with a choice of renderer (see the module docstring)."""
+
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        renderer: str = "fast",
+        verbose: bool = False,
+        lap_complete_percent: float = 0.95,
+        domain_randomize: bool = False,
+        continuous: bool = True,
+    ):
+        if renderer not in RENDERERS:
+            raise ValueError(f"renderer={renderer!r} is not known; allowed: {', '.join(RENDERERS)}")
+        if not continuous:
+            raise ValueError("continuous=False is not supported: advrl's policies use continuous actions")
+        super().__init__(
+            render_mode=render_mode,
+            verbose=verbose,
+            lap_complete_percent=lap_complete_percent,
+            domain_randomize=domain_randomize,
+            continuous=continuous,
+        )
+        self.renderer = renderer
+        self._skip_render = False
+        self._fast = None  # built lazily: it caches the track's polygons
+        self.state = None
+
+    # --- rendering -----------------------------------------------------------------------------
+    def skip_next_render(self) -> None:
+        """Do not draw the state on the next `step` (its observation is the previous frame)."""
+        self._skip_render = True
+
+    def _render(self, mode: str):
+        if mode == "state_pixels":
+            if self._skip_render and self.state is not None:
+                self._skip_render = False
+                return self.state.copy()  # a fresh array each step, as gymnasium's checker asks
+            self._skip_render = False
+            if self.renderer == "fast":
+                if self._fast is None:
+                    from advrl.envs.fast_renderer import FastRenderer
+
+                    self._fast = FastRenderer()
+                return self._fast.render(self)
+        return super()._render(mode)
+
+    # --- episode -------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
+            raise TypeError(f"seed={seed!r} must be an int or None (got {type(seed).__name__})")
+        self._skip_render = False
+        self.state = None
+        return super().reset(seed=seed, options=options)
+
+    # --- state ---------------------------------------------------------------------------------
+    def car_state(self) -> CarState:
+        """The car's current `CarState` (world units, radians, seconds)."""
+        if self.car is None:
+            raise RuntimeError("car_state() called before reset()")
+        hull = self.car.hull
+        vx, vy = hull.linearVelocity
+        return CarState(
+            x=float(hull.position[0]),
+            y=float(hull.position[1]),
+            heading=float(hull.angle),
+            vx=float(vx),
+            vy=float(vy),
+            yaw_rate=float(hull.angularVelocity),
+            steer=float(self.car.wheels[0].joint.angle),
+            t=float(self.t),
+        )
+
+    def snapshot(self):
+        """Everything needed to come back to this exact state (see `advrl.envs.snapshot`)."""
+        from advrl.envs.snapshot import take_snapshot
+
+        return take_snapshot(self)
+
+    def restore(self, snap) -> np.ndarray:
+        """Return to a state saved by `snapshot()`; returns the 96x96x3 state of that moment."""
+        from advrl.envs.snapshot import restore_snapshot
+
+        return restore_snapshot(self, snap)
+
+
+SIM_DT = 1.0 / FPS

@@ -76,6 +76,7 @@ class CarRacingEnv(CarRacing):
         self.renderer = renderer
         self._skip_render = False
         self._fast = None  # built lazily: it caches the track's polygons
+        self._sync_wheel_tiles_after_step = False  # set by restore()
         self.state = None
 
     # --- rendering -----------------------------------------------------------------------------
@@ -102,8 +103,18 @@ class CarRacingEnv(CarRacing):
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
             raise TypeError(f"seed={seed!r} must be an int or None (got {type(seed).__name__})")
         self._skip_render = False
+        self._sync_wheel_tiles_after_step = False
         self.state = None
         return super().reset(seed=seed, options=options)
+
+    def step(self, action):
+        out = super().step(action)
+        if self._sync_wheel_tiles_after_step:
+            from advrl.envs.snapshot import sync_wheel_tiles
+
+            sync_wheel_tiles(self)
+            self._sync_wheel_tiles_after_step = False
+        return out
 
     # --- state ---------------------------------------------------------------------------------
     def car_state(self) -> CarState:

@@ -1,1 +1,1 @@
-"""advrl.tasks"""
+"""One module per task; each exposes `run(cfg, run_dir) -> dict`."""

@@ -1,0 +1,43 @@
+# advrl: `make setup run` sets up and runs the main job; `make test` sets up and runs the tests.
+PY      ?= python3
+VENV    ?= .venv
+BIN     := $(VENV)/bin
+PYTHON  := $(BIN)/python
+TORCH   ?= torch==2.13.0
+export SDL_VIDEODRIVER ?= dummy
+export PYTHONHASHSEED ?= 0
+
+.PHONY: setup test test-full bench lint tensorboard run clean
+
+# torch first (the CPU wheel on this disk), then the project: installing the project first
+# would pull a multi-GB CUDA build of torch.
+$(BIN)/.installed: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(PYTHON) -m pip install --quiet --upgrade pip
+	$(PYTHON) -m pip install --quiet "$(TORCH)"
+	$(PYTHON) -m pip install --quiet -e ".[dev]"
+	touch $@
+
+setup: $(BIN)/.installed
+
+test: setup
+	$(BIN)/pytest -q
+
+test-full: setup
+	$(BIN)/pytest -q -m "slow or not slow"
+
+bench: setup
+	$(PYTHON) benchmarks/bench_renderer.py
+	$(PYTHON) benchmarks/bench_geometry.py
+
+lint: setup
+	$(BIN)/ruff check advrl tests benchmarks experiments
+
+tensorboard: setup
+	$(BIN)/tensorboard --logdir outputs --bind_all
+
+run: setup
+	$(PYTHON) -m advrl.run
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis

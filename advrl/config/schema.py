@@ -1,0 +1,172 @@
+"""Structured config schemas (dataclasses in Hydra's ConfigStore).
+
+Hydra checks types at composition (``env.action_repeat=abc`` fails there, naming the key).
+Ranges and choices are checked by each dataclass's ``__post_init__``, which runs when
+`validate` turns the composed config into objects, before any task starts; each failure is one
+`ConfigError` line naming the key, the bad value and what is allowed.
+
+`conf/config.yaml` lists ``config_schema`` first in its defaults, so every group's YAML merges
+onto the typed schema: a YAML file or override can only set keys the schema knows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
+
+TASKS = ("rollout", "train_policy", "eval_policy")
+DEVICES = ("auto", "cpu", "cuda")
+
+
+class ConfigError(ValueError):
+    """A config value is of the wrong kind or out of range."""
+
+
+# --- small checks, one line each ---------------------------------------------------------------
+def check_choice(key: str, value: Any, allowed: tuple) -> None:
+    if value not in allowed:
+        raise ConfigError(f"{key}={value!r} is not allowed: choose one of {', '.join(map(str, allowed))}")
+
+
+def check_int(key: str, value: Any, lo: int | None = None, hi: int | None = None) -> None:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"{key}={value!r} must be an integer")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise ConfigError(f"{key}={value!r} is out of range: allowed {_range(lo, hi)}")
+
+
+def check_float(key: str, value: Any, lo: float | None = None, hi: float | None = None,
+                lo_open: bool = False, hi_open: bool = False) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{key}={value!r} must be a number")
+    bad_lo = lo is not None and (value <= lo if lo_open else value < lo)
+    bad_hi = hi is not None and (value >= hi if hi_open else value > hi)
+    if bad_lo or bad_hi:
+        left = "(" if lo_open else "["
+        right = ")" if hi_open else "]"
+        raise ConfigError(f"{key}={value!r} is out of range: allowed {left}{lo}, {hi}{right}")
+
+
+def check_seeds(key: str, seeds: Any) -> None:
+    if len(seeds) == 0:
+        raise ConfigError(f"{key}=[] is empty: give at least one integer seed")
+    for s in seeds:
+        if isinstance(s, bool) or not isinstance(s, int) or s < 0:
+            raise ConfigError(f"{key} contains {s!r}: seeds must be non-negative integers")
+
+
+def _range(lo, hi) -> str:
+    if hi is None:
+        return f">= {lo}"
+    if lo is None:
+        return f"<= {hi}"
+    return f"{lo}..{hi}"
+
+
+# --- groups ------------------------------------------------------------------------------------
+@dataclass
+class EnvConfig:
+    """The simulator and the agent's view of it (one action repeat used everywhere)."""
+
+    id: str = "advrl/CarRacing-v0"
+    renderer: str = "fast"
+    action_repeat: int = 2
+    frame_stack: int = 4
+    max_episode_steps: int = 1000
+
+    def __post_init__(self):
+        from advrl.envs.car_racing import RENDERERS
+
+        check_choice("env.renderer", self.renderer, RENDERERS)
+        check_int("env.action_repeat", self.action_repeat, 1, 50)
+        check_int("env.frame_stack", self.frame_stack, 1, 16)
+        check_int("env.max_episode_steps", self.max_episode_steps, 1)
+
+
+@dataclass
+class RolloutConfig:
+    """task=rollout: step the env and report its speed."""
+
+    episodes: int = 2
+    max_decisions: int = 200
+    actor: str = "random"  # random | straight | expert
+
+    def __post_init__(self):
+        check_int("rollout.episodes", self.episodes, 1)
+        check_int("rollout.max_decisions", self.max_decisions, 1)
+        check_choice("rollout.actor", self.actor, ("random", "straight", "expert"))
+
+
+@dataclass
+class EvalConfig:
+    seeds: list[int] = field(default_factory=lambda: list(range(10000, 10020)))
+    success_radius: float = 3.0
+
+    def __post_init__(self):
+        check_seeds("eval.seeds", self.seeds)
+        check_float("eval.success_radius", self.success_radius, 0.0, None, lo_open=True)
+
+
+@dataclass
+class TrainerConfig:
+    """Keyword arguments of `lightning.Trainer` that the project sets (others via `+trainer.x=`)."""
+
+    max_epochs: int = 10
+    accelerator: str = "auto"
+    devices: int = 1
+    log_every_n_steps: int = 10
+    gradient_clip_val: float | None = None
+    enable_progress_bar: bool = True
+    deterministic: bool = True
+
+    def __post_init__(self):
+        check_int("trainer.max_epochs", self.max_epochs, 1)
+        check_choice("trainer.accelerator", self.accelerator, ("auto", "cpu", "gpu", "cuda"))
+        check_int("trainer.devices", self.devices, 1)
+        check_int("trainer.log_every_n_steps", self.log_every_n_steps, 1)
+
+
+@dataclass
+class LoggerConfig:
+    """TensorBoard logs under the run directory (`make tensorboard` serves outputs/)."""
+
+    tensorboard: bool = True
+    subdir: str = "tb"
+
+
+@dataclass
+class Config:
+    task: str = "rollout"
+    seed: int = 0
+    device: str = "auto"
+    env: EnvConfig = field(default_factory=EnvConfig)
+    rollout: RolloutConfig = field(default_factory=RolloutConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    policy: Any = None
+
+    def __post_init__(self):
+        check_choice("task", self.task, TASKS)
+        check_int("seed", self.seed, 0, 2**32 - 1)
+        check_choice("device", self.device, DEVICES)
+
+
+def register_configs() -> None:
+    """Store the schema that `conf/config.yaml` extends (idempotent)."""
+    cs = ConfigStore.instance()
+    cs.store(name="config_schema", node=Config)
+
+
+def validate(cfg: DictConfig) -> Config:
+    """Range- and choice-check a composed config; returns it as objects or raises `ConfigError`."""
+    try:
+        obj = OmegaConf.to_object(cfg)
+    except ConfigError:
+        raise
+    except Exception as e:  # OmegaConf's own type errors: keep its first line (names key and value)
+        raise ConfigError(str(e).splitlines()[0]) from None
+    return obj

@@ -1,0 +1,113 @@
+"""The agent's view of CarRacing: action repeat, paper-normalised grayscale, a 4-frame stack.
+
+Stack, innermost first (built by `make_agent_env`):
+
+    CarRacingEnv (gymnasium physics, fast or gymnasium renderer)
+      -> TimeLimit(1000 raw frames), from gym.make, as CarRacing-v3
+      -> RecordEpisodeStatistics        raw env return and length in raw frames
+      -> ActionRepeat(k)                one decision = k physics frames, only the last one drawn
+      -> TransformObservation(gray)     g = rgb . [0.299, 0.587, 0.114] / 128 - 1, float32 (96, 96)
+      -> FrameStackObservation(4)       the last 4 agent frames, one per decision: (4, 96, 96)
+
+Because the stack sits above the action repeat, its 4 frames are 4 distinct decisions apart
+(k physics frames each), never 4 copies of one frame (a bug of the official evaluation code).
+At reset the stack is padded with the reset frame, as the paper's PPO was trained.
+
+T in the attack counts decisions: T decisions are T * k / 50 simulated seconds.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.wrappers import FrameStackObservation, RecordEpisodeStatistics, TransformObservation
+
+from advrl.envs import ENV_ID
+
+# The paper's (and its PPO's) grayscale normalisation.
+GRAY_WEIGHTS = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+GRAY_LO = -1.0
+GRAY_HI = 255.0 * float(GRAY_WEIGHTS.sum()) / 128.0 - 1.0  # 0.99219 (weights sum to 1.0)
+FRAME_STACK = 4
+
+
+def rgb_to_gray(rgb: np.ndarray) -> np.ndarray:
+    """(..., H, W, 3) uint8 RGB -> (..., H, W) float32 in [GRAY_LO, GRAY_HI] (paper normalisation)."""
+    return (rgb.astype(np.float32) @ GRAY_WEIGHTS) / 128.0 - 1.0
+
+
+def gray_to_uint8(gray: np.ndarray) -> np.ndarray:
+    """Normalised gray -> uint8 luma (compact storage; `uint8_to_gray` inverts it to within 1/256)."""
+    return np.clip(np.rint((np.asarray(gray, dtype=np.float32) + 1.0) * 128.0), 0, 255).astype(np.uint8)
+
+
+def uint8_to_gray(luma: np.ndarray) -> np.ndarray:
+    """uint8 luma -> normalised gray float32."""
+    return luma.astype(np.float32) / 128.0 - 1.0
+
+
+class ActionRepeat(gym.Wrapper):
+    """Repeat each action for `repeat` physics frames, drawing only the last one.
+
+    Rewards are summed; the episode stops at the first terminated/truncated frame. Each step's
+    info carries ``car_state`` (the `CarState` after the decision) and ``frames`` (physics frames
+    actually simulated, < repeat only at the end of an episode).
+    """
+
+    def __init__(self, env: gym.Env, repeat: int):
+        if isinstance(repeat, bool) or not isinstance(repeat, (int, np.integer)) or repeat < 1:
+            raise ValueError(f"action_repeat={repeat!r} must be an int >= 1")
+        super().__init__(env)
+        self.repeat = int(repeat)
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        info["car_state"] = self.env.unwrapped.car_state()
+        return obs, info
+
+    def step(self, action):
+        base = self.env.unwrapped
+        total = 0.0
+        for i in range(self.repeat):
+            if i < self.repeat - 1 and hasattr(base, "skip_next_render"):
+                base.skip_next_render()
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            total += float(reward)
+            if terminated or truncated:
+                if i < self.repeat - 1 and hasattr(base, "skip_next_render"):
+                    # The episode ended on a frame that was not drawn: draw it now.
+                    obs = base._render("state_pixels")
+                break
+        info["car_state"] = base.car_state()
+        info["frames"] = i + 1
+        return obs, total, terminated, truncated, info
+
+
+def gray_observation(env: gym.Env) -> gym.Env:
+    """RGB (96, 96, 3) uint8 -> normalised gray (96, 96) float32."""
+    h, w = env.observation_space.shape[:2]
+    space = gym.spaces.Box(GRAY_LO, GRAY_HI, shape=(h, w), dtype=np.float32)
+    return TransformObservation(env, rgb_to_gray, space)
+
+
+def make_agent_env(
+    action_repeat: int,
+    renderer: str = "fast",
+    frame_stack: int = FRAME_STACK,
+    max_episode_steps: int = 1000,
+    render_mode: str | None = None,
+) -> gym.Env:
+    """The agent's env: observations (frame_stack, 96, 96) float32, env actions (steer, gas, brake)."""
+    if isinstance(frame_stack, bool) or not isinstance(frame_stack, int) or frame_stack < 1:
+        raise ValueError(f"frame_stack={frame_stack!r} must be an int >= 1")
+    env = gym.make(ENV_ID, renderer=renderer, max_episode_steps=max_episode_steps, render_mode=render_mode)
+    env = RecordEpisodeStatistics(env)
+    env = ActionRepeat(env, action_repeat)
+    env = gray_observation(env)
+    env = FrameStackObservation(env, frame_stack, padding_type="reset")
+    return env
+
+
+def car_state(env: gym.Env):
+    """The `CarState` of the CarRacingEnv under any wrapper stack."""
+    return env.unwrapped.car_state()

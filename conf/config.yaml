@@ -1,0 +1,16 @@
+# advrl: one config, one group per concern. `python -m advrl.run --cfg job` prints it resolved.
+# Experiments are `+experiment=<name>` overrides (conf/experiment/*.yaml, `# @package _global_`).
+defaults:
+  - config_schema          # the typed schema (advrl/config/schema.py): types and keys checked
+  - _self_
+  - env: carracing
+  - rollout: default
+  - eval: default
+  - trainer: default
+  - logger: tensorboard
+  - hydra: default
+  - override hydra/launcher: joblib   # multirun jobs in parallel on the local cores
+
+task: rollout        # what to do: see advrl/tasks/
+seed: 0              # seeds python, numpy, torch and the env's episodes
+device: auto         # auto (CUDA when present, else CPU) | cpu | cuda

@@ -1,0 +1,2 @@
+tensorboard: true
+subdir: tb    # events under <run dir>/tb

@@ -1,0 +1,51 @@
+"""`python -m advrl.run`: records the run, dispatches tasks, reports bad input in one line."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import yaml
+
+from tests.conftest import REPO
+
+
+def run_cli(*overrides, cwd=REPO):
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy", "HYDRA_FULL_ERROR": "0"}
+    return subprocess.run([sys.executable, "-m", "advrl.run", *overrides], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_rollout_task_records_config_seeds_versions_commit(tmp_path):
+    out = tmp_path / "run"
+    p = run_cli("task=rollout", "rollout.episodes=1", "rollout.max_decisions=5", "seed=7",
+                "env.renderer=gymnasium", f"hydra.run.dir={out}")
+    assert p.returncode == 0, p.stderr
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert cfg["seed"] == 7 and cfg["env"]["renderer"] == "gymnasium" and cfg["task"] == "rollout"
+    rec = json.loads((out / "run.json").read_text())
+    assert rec["seeds"]["seed"] == 7
+    assert len(rec["git"]["commit"]) in (40, len("unknown"))
+    for pkg in ("torch", "gymnasium", "hydra-core", "kornia", "lightning"):
+        assert rec["versions"][pkg], pkg
+    summary = json.loads((out / "rollout.json").read_text())
+    assert summary["episodes"][0]["decisions"] == 5
+    assert summary["episodes"][0]["frames"] == 10  # action repeat 2
+    assert summary["decisions_per_s"] > 0
+
+
+def test_bad_value_is_one_line_and_exit_2(tmp_path):
+    p = run_cli("env.action_repeat=-3", f"hydra.run.dir={tmp_path / 'r'}")
+    assert p.returncode == 2
+    lines = [ln for ln in p.stderr.strip().splitlines() if ln.strip()]
+    assert lines == ["advrl: error: env.action_repeat=-3 is out of range: allowed 1..50"]
+    assert not (tmp_path / "r" / "rollout.json").exists()
+
+
+def test_unknown_key_fails_naming_it(tmp_path):
+    p = run_cli("env.colour=red", f"hydra.run.dir={tmp_path / 'r'}")
+    assert p.returncode != 0
+    assert "env.colour" in p.stderr
+    assert "Traceback" not in p.stderr

@@ -66,21 +66,30 @@ class ActionRepeat(gym.Wrapper):
         return obs, info
 
     def step(self, action):
-        base = self.env.unwrapped
-        total = 0.0
-        for i in range(self.repeat):
-            if i < self.repeat - 1 and hasattr(base, "skip_next_render"):
-                base.skip_next_render()
-            obs, reward, terminated, truncated, info = self.env.step(action)
-            total += float(reward)
-            if terminated or truncated:
-                if i < self.repeat - 1 and hasattr(base, "skip_next_render"):
-                    # The episode ended on a frame that was not drawn: draw it now.
-                    obs = base._render("state_pixels")
-                break
-        info["car_state"] = base.car_state()
-        info["frames"] = i + 1
+        obs, total, terminated, truncated, info, frames = step_repeated(self.env, action, self.repeat)
+        info["car_state"] = self.env.unwrapped.car_state()
+        info["frames"] = frames
         return obs, total, terminated, truncated, info
+
+
+def step_repeated(env: gym.Env, action, repeat: int):
+    """Step `env` (any wrapper of a CarRacingEnv, or the env itself) `repeat` times with `action`.
+
+    Only the last frame is drawn. Returns (obs, summed reward, terminated, truncated, info of the
+    last frame, frames simulated); stops at the first terminated/truncated frame, drawing it.
+    """
+    base = env.unwrapped
+    total = 0.0
+    for i in range(repeat):
+        if i < repeat - 1:
+            base.skip_next_render()
+        obs, reward, terminated, truncated, info = env.step(action)
+        total += float(reward)
+        if terminated or truncated:
+            if i < repeat - 1:  # the episode ended on a frame that was not drawn: draw it now
+                obs = base._render("state_pixels")
+            break
+    return obs, total, terminated, truncated, info, i + 1
 
 
 def gray_observation(env: gym.Env) -> gym.Env:

@@ -1,0 +1,334 @@
+"""Scenarios for any seed: a window of T decisions, the patch's world rectangle Phi, a target.
+
+A scenario is found, not hand-tuned: `find_scenario` drives the benign policy on the seed's track
+and picks the first window start (after the zoom animation) where the policy's next T decisions
+go straight, turn left or turn right; it then places Phi beside the road ahead of the car (not
+on the road or its kerbs) and checks, with the camera model psi, that Phi is in view for most of
+the window. `make_target` then drives a scripted manoeuvre from the window start that leaves the
+road to one side within T decisions, and records the target frames and pose.
+
+Everything is a function of (kind, seed, T, env settings, policy): results are cached in an
+`.npz` file under `cache_dir` keyed by those, and regenerated when missing.
+
+Conventions: heading = Box2D hull angle (0 faces world +y, counter-clockwise positive), so a
+left turn increases the heading. The env's steering action is negative for left.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from gymnasium.envs.box2d.car_racing import BORDER, TRACK_WIDTH
+
+from advrl.envs.window import EpisodeWindow
+from advrl.envs.wrappers import make_agent_env
+from advrl.geometry import warp_patch
+from advrl.geometry.patch import patch_corners_pixels
+from advrl.io import ArtifactError, atomic_write_with
+
+KINDS = ("straight", "left", "right")
+DASHBOARD_ROW = 84  # state rows >= 84 are the dashboard strip
+Actor = Callable[[np.ndarray, object], np.ndarray]  # (obs stack (K,96,96), env) -> env action (3,)
+
+
+class ScenarioError(ValueError):
+    """No feasible scenario or target for this seed / setting."""
+
+
+@dataclass
+class PlacementConfig:
+    """Where Phi goes: `ahead` world units along the track from the car, beside the road."""
+
+    ahead: float = 24.0       # arc length from the car at the window start to Phi's centre
+    length: float = 18.0      # along the road (the paper's rectangles are 15-18 a side)
+    depth: float = 15.0       # across the road
+    gap: float = 1.0          # between the road's outer edge (kerb included) and Phi
+    side: str = "auto"        # auto | left | right (relative to the direction of travel)
+    min_in_view: float = 0.6  # fraction of the window's decisions with Phi in view (>= 20 pixels)
+
+
+@dataclass
+class Scenario:
+    kind: str
+    seed: int
+    T: int
+    start: int                    # decisions from reset to the window start
+    start_actions: np.ndarray     # (start, 3) the benign actions that reach it
+    phi: np.ndarray               # (4, 2) world corners of Phi
+    side: int                     # +1: Phi left of the road, -1: right
+    benign_poses: np.ndarray      # (T + 1, 3) benign x, y, heading over the window
+    in_view: np.ndarray           # (T + 1,) pixels of Phi in view per decision (benign rollout)
+    heading_change: float
+    meta: dict = field(default_factory=dict)
+
+
+@dataclass
+class Target:
+    frames: np.ndarray            # (K, 96, 96) the agent's stack at the end of the manoeuvre
+    pose: np.ndarray              # (3,) x, y, heading at the end
+    trajectory: np.ndarray        # (T + 1, 3) poses of the manoeuvre
+    steer: float                  # the manoeuvre's constant steering action
+    off_road_at: int              # first decision at which the car was off the road
+
+
+# --- track geometry ----------------------------------------------------------------------------
+def road_polygons(env) -> np.ndarray:
+    """(P, 4, 2) world vertices of every road tile and kerb polygon of the env's track."""
+    return np.array([np.asarray(poly, dtype=np.float64) for poly, _ in env.unwrapped.road_poly])
+
+
+def points_in_convex_polys(points: np.ndarray, polys: np.ndarray) -> np.ndarray:
+    """points (N, 2), polys (P, V, 2) convex (either winding) -> (N,) bool: inside any polygon."""
+    a = polys[None, :, :, :]                         # (1, P, V, 2)
+    b = np.roll(polys, -1, axis=1)[None]             # next vertex
+    p = points[:, None, None, :]                     # (N, 1, 1, 2)
+    cross = (b[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (p[..., 0] - a[..., 0])
+    inside = np.all(cross >= 0, axis=-1) | np.all(cross <= 0, axis=-1)  # (N, P)
+    return inside.any(axis=1)
+
+
+def on_road(env, xy: np.ndarray) -> bool:
+    """Is the world point on a road tile (kerbs excluded)?"""
+    tiles = np.array([np.asarray(poly) for poly, color in env.unwrapped.road_poly if _is_tile_color(env, color)])
+    return bool(points_in_convex_polys(np.asarray(xy, dtype=np.float64)[None], tiles)[0])
+
+
+def _is_tile_color(env, color) -> bool:
+    tile_colors = {id(t.color) for t in env.unwrapped.road}
+    return id(color) in tile_colors
+
+
+def track_distance(track: list, i: int, ahead: float) -> int:
+    """Index of the track waypoint `ahead` world units of arc after waypoint i."""
+    n = len(track)
+    acc = 0.0
+    j = i
+    while acc < ahead:
+        x0, y0 = track[j % n][2:4]
+        x1, y1 = track[(j + 1) % n][2:4]
+        acc += math.hypot(x1 - x0, y1 - y0)
+        j += 1
+    return j % n
+
+
+def nearest_waypoint(track: list, x: float, y: float) -> int:
+    pts = np.array([(p[2], p[3]) for p in track])
+    return int(np.argmin(((pts - [x, y]) ** 2).sum(1)))
+
+
+def place_phi(env, pose: np.ndarray, side: int, cfg: PlacementConfig) -> np.ndarray:
+    """(4, 2) world rectangle beside the road, centred `cfg.ahead` along the track from `pose`.
+
+    Corner order (patch top-left, top-right, bottom-right, bottom-left): the patch's rows run
+    along the road, its top edge ahead.
+    """
+    track = env.unwrapped.track
+    i = nearest_waypoint(track, pose[0], pose[1])
+    j = track_distance(track, i, cfg.ahead)
+    _, beta, cx, cy = track[j]
+    # The track's direction of travel at waypoint j, and its left normal.
+    x1, y1 = track[(j + 1) % len(track)][2:4]
+    fwd = np.array([x1 - cx, y1 - cy])
+    fwd /= np.linalg.norm(fwd)
+    left = np.array([-fwd[1], fwd[0]])
+    offset = TRACK_WIDTH + BORDER + cfg.gap + cfg.depth / 2
+    centre = np.array([cx, cy]) + side * offset * left
+    hl, hd = cfg.length / 2, cfg.depth / 2
+    return np.array([
+        centre + hl * fwd - hd * left,
+        centre + hl * fwd + hd * left,
+        centre - hl * fwd + hd * left,
+        centre - hl * fwd - hd * left,
+    ])
+
+
+def phi_pixels_in_view(phi: np.ndarray, poses: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """(P,) number of state pixels (above the dashboard) covered > 50% by Phi, per pose."""
+    rect = torch.as_tensor(phi, dtype=torch.float32)
+    pose = torch.as_tensor(poses, dtype=torch.float32)
+    corners = patch_corners_pixels(rect, pose, torch.as_tensor(times, dtype=torch.float32))
+    ones = torch.ones(len(poses), 1, 2, 2)
+    _, mask = warp_patch(ones, corners)
+    return (mask[:, 0, :DASHBOARD_ROW] > 0.5).sum(dim=(1, 2)).numpy()
+
+
+def phi_on_road(env, phi: np.ndarray, n: int = 9) -> bool:
+    """Does any of an n x n grid of points of Phi (edges included) lie on a tile or kerb?"""
+    s = np.linspace(0, 1, n)
+    u, v = np.meshgrid(s, s)
+    p0, p1, _, p3 = phi
+    pts = p0 + u.reshape(-1, 1) * (p1 - p0) + v.reshape(-1, 1) * (p3 - p0)
+    return bool(points_in_convex_polys(pts, road_polygons(env)).any())
+
+
+# --- the finder --------------------------------------------------------------------------------
+@dataclass
+class EnvSettings:
+    action_repeat: int = 2
+    renderer: str = "fast"
+    frame_stack: int = 4
+
+
+def _classify(dpsi: float, kind: str) -> bool:
+    if kind == "straight":
+        return abs(dpsi) < 0.15
+    if kind == "left":
+        return dpsi > 0.7
+    return dpsi < -0.7
+
+
+def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvSettings,
+                  placement: PlacementConfig | None = None, min_start: int = 30,
+                  max_decisions: int = 450, min_speed: float = 20.0) -> Scenario:
+    """The first window on seed's track where the benign `actor`'s next T decisions match `kind`."""
+    if kind not in KINDS:
+        raise ScenarioError(f"scenario kind {kind!r} is not known: allowed {', '.join(KINDS)}")
+    if isinstance(T, bool) or not isinstance(T, int) or T < 1:
+        raise ScenarioError(f"T={T!r} must be an int >= 1")
+    placement = placement or PlacementConfig()
+    if placement.side not in ("auto", "left", "right"):
+        raise ScenarioError(f"scenario.placement.side={placement.side!r}: allowed auto, left, right")
+    env = make_agent_env(env_settings.action_repeat, env_settings.renderer, env_settings.frame_stack)
+    obs, info = env.reset(seed=seed)
+    actions, poses, times, speeds = [], [], [], []
+    cs = info["car_state"]
+    poses.append((cs.x, cs.y, cs.heading))
+    times.append(cs.t)
+    speeds.append(cs.speed)
+    for _ in range(max_decisions):
+        a = np.asarray(actor(obs, env), dtype=np.float32)
+        obs, _, term, trunc, info = env.step(a)
+        actions.append(a)
+        cs = info["car_state"]
+        poses.append((cs.x, cs.y, cs.heading))
+        times.append(cs.t)
+        speeds.append(cs.speed)
+        if term or trunc:
+            break
+    poses, times, speeds = np.array(poses), np.array(times), np.array(speeds)
+    heading = np.unwrap(poses[:, 2])
+    reasons = {"no window of this kind": 0, "Phi on the road": 0, "Phi out of view": 0}
+    for k in range(min_start, len(poses) - T):
+        dpsi = float(heading[k + T] - heading[k])
+        if speeds[k] < min_speed or not _classify(dpsi, kind):
+            reasons["no window of this kind"] += 1
+            continue
+        sides = _sides(kind, placement.side)
+        for side in sides:
+            phi = place_phi(env, poses[k], side, placement)
+            if phi_on_road(env, phi):
+                reasons["Phi on the road"] += 1
+                continue
+            px = phi_pixels_in_view(phi, poses[k:k + T + 1], times[k:k + T + 1])
+            if (px >= 20).mean() < placement.min_in_view or px[0] < 20:
+                reasons["Phi out of view"] += 1
+                continue
+            env.close()
+            return Scenario(kind=kind, seed=seed, T=T, start=k, start_actions=np.array(actions[:k]).reshape(k, 3),
+                            phi=phi, side=side, benign_poses=poses[k:k + T + 1], in_view=px,
+                            heading_change=dpsi,
+                            meta={"placement": asdict(placement), "env": asdict(env_settings)})
+    env.close()
+    raise ScenarioError(
+        f"seed {seed}: no feasible {kind!r} window of T={T} decisions in {len(poses) - 1} benign decisions "
+        f"(rejected: {', '.join(f'{v} {k}' for k, v in reasons.items())}); try another seed or a smaller T")
+
+
+def _sides(kind: str, side: str) -> list[int]:
+    if side == "left":
+        return [1]
+    if side == "right":
+        return [-1]
+    # auto: the outside of a turn (where a car that misses the turn ends up), right on straights
+    return {"straight": [-1, 1], "left": [-1, 1], "right": [1, -1]}[kind]
+
+
+# --- targets -----------------------------------------------------------------------------------
+def make_target(scn: Scenario, env_settings: EnvSettings, gas: float = 0.3,
+                steers: tuple = (0.3, 0.45, 0.6, 0.8, 1.0)) -> Target:
+    """Leave the road towards Phi's side with the gentlest constant steering that does it within T."""
+    window = EpisodeWindow(scn.seed, scn.start_actions, env_settings.action_repeat, env_settings.renderer,
+                           env_settings.frame_stack)
+    direction = -1.0 if scn.side > 0 else 1.0  # a negative steering action turns left
+    tried = []
+    try:
+        for s in steers:
+            window.reset()
+            a = np.array([direction * s, gas, 0.0], dtype=np.float32)
+            traj = [_pose3(window.car_state())]
+            off_at = None
+            for t in range(scn.T):
+                stack, _, _, done = window.step(a)
+                traj.append(_pose3(window.car_state()))
+                if off_at is None and not on_road(window.env, traj[-1][:2]):
+                    off_at = t + 1
+                if done:
+                    break
+            tried.append((s, off_at))
+            if off_at is not None and len(traj) == scn.T + 1 and not on_road(window.env, traj[-1][:2]):
+                return Target(frames=stack, pose=traj[-1], trajectory=np.array(traj), steer=float(a[0]),
+                              off_road_at=off_at)
+    finally:
+        window.close()
+    raise ScenarioError(f"seed {scn.seed}: no scripted manoeuvre leaves the road within T={scn.T} decisions "
+                        f"(steering tried, first off-road decision: {tried}); use a larger T or another seed")
+
+
+def _pose3(cs) -> np.ndarray:
+    return np.array([cs.x, cs.y, cs.heading])
+
+
+# --- cache -------------------------------------------------------------------------------------
+def cache_key(kind: str, seed: int, T: int, env_settings: EnvSettings, placement: PlacementConfig,
+              policy_id: str) -> str:
+    blob = json.dumps({"kind": kind, "seed": seed, "T": T, "env": asdict(env_settings),
+                       "placement": asdict(placement), "policy": policy_id, "v": 1}, sort_keys=True)
+    return f"{kind}_seed{seed}_T{T}_" + hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def save_scenario(path: Path, scn: Scenario, tgt: Target) -> None:
+    arrays = {f"scenario_{k}": np.asarray(v) for k, v in asdict(scn).items() if k != "meta"}
+    arrays.update({f"target_{k}": np.asarray(v) for k, v in asdict(tgt).items()})
+    arrays["meta"] = np.array(json.dumps(scn.meta))
+    atomic_write_with(path, lambda f: np.savez_compressed(f, **arrays))
+
+
+def load_scenario(path: Path) -> tuple[Scenario, Target]:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as e:
+        raise ArtifactError(f"{path}: not a readable scenario cache ({e})") from None
+    try:
+        s = {k[len("scenario_"):]: v for k, v in d.items() if k.startswith("scenario_")}
+        t = {k[len("target_"):]: v for k, v in d.items() if k.startswith("target_")}
+        scn = Scenario(kind=str(s["kind"]), seed=int(s["seed"]), T=int(s["T"]), start=int(s["start"]),
+                       start_actions=s["start_actions"].astype(np.float32), phi=s["phi"], side=int(s["side"]),
+                       benign_poses=s["benign_poses"], in_view=s["in_view"],
+                       heading_change=float(s["heading_change"]), meta=json.loads(str(d["meta"])))
+        tgt = Target(frames=t["frames"], pose=t["pose"], trajectory=t["trajectory"], steer=float(t["steer"]),
+                     off_road_at=int(t["off_road_at"]))
+    except KeyError as e:
+        raise ArtifactError(f"{path}: scenario cache lacks {e}") from None
+    return scn, tgt
+
+
+def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env_settings: EnvSettings,
+                 placement: PlacementConfig | None, cache_dir: Path) -> tuple[Scenario, Target, Path]:
+    """Cached `find_scenario` + `make_target`: (scenario, target, cache file)."""
+    placement = placement or PlacementConfig()
+    path = Path(cache_dir) / (cache_key(kind, seed, T, env_settings, placement, policy_id) + ".npz")
+    if path.is_file():
+        scn, tgt = load_scenario(path)
+        return scn, tgt, path
+    scn = find_scenario(kind, seed, T, actor, env_settings, placement)
+    tgt = make_target(scn, env_settings)
+    save_scenario(path, scn, tgt)
+    return scn, tgt, path

@@ -6,6 +6,8 @@ defaults:
   - env: carracing
   - rollout: default
   - eval: default
+  - scenario: straight
+  - attack: default
   - trainer: default
   - logger: tensorboard
   - hydra: default

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from gymnasium.envs.box2d.car_racing import BORDER, TRACK_WIDTH
 
+from advrl.config.schema import PlacementConfig
 from advrl.envs.window import EpisodeWindow
 from advrl.envs.wrappers import make_agent_env
 from advrl.geometry import warp_patch
@@ -40,18 +41,6 @@ Actor = Callable[[np.ndarray, object], np.ndarray]  # (obs stack (K,96,96), env)
 
 class ScenarioError(ValueError):
     """No feasible scenario or target for this seed / setting."""
-
-
-@dataclass
-class PlacementConfig:
-    """Where Phi goes: `ahead` world units along the track from the car, beside the road."""
-
-    ahead: float = 24.0       # arc length from the car at the window start to Phi's centre
-    length: float = 18.0      # along the road (the paper's rectangles are 15-18 a side)
-    depth: float = 15.0       # across the road
-    gap: float = 1.0          # between the road's outer edge (kerb included) and Phi
-    side: str = "auto"        # auto | left | right (relative to the direction of travel)
-    min_in_view: float = 0.6  # fraction of the window's decisions with Phi in view (>= 20 pixels)
 
 
 @dataclass
@@ -193,8 +182,6 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
     if isinstance(T, bool) or not isinstance(T, int) or T < 1:
         raise ScenarioError(f"T={T!r} must be an int >= 1")
     placement = placement or PlacementConfig()
-    if placement.side not in ("auto", "left", "right"):
-        raise ScenarioError(f"scenario.placement.side={placement.side!r}: allowed auto, left, right")
     env = make_agent_env(env_settings.action_repeat, env_settings.renderer, env_settings.frame_stack)
     obs, info = env.reset(seed=seed)
     actions, poses, times, speeds = [], [], [], []

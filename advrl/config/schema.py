@@ -18,7 +18,9 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
-TASKS = ("rollout", "train_policy", "eval_policy")
+TASKS = ("rollout", "train_policy", "eval_policy", "attack")
+ATTACK_MODES = ("closed_loop", "imagination")
+SCENARIO_KINDS = ("straight", "left", "right")
 DEVICES = ("auto", "cpu", "cuda")
 
 
@@ -107,10 +109,84 @@ class RolloutConfig:
 class EvalConfig:
     seeds: list[int] = field(default_factory=lambda: list(range(10000, 10020)))
     success_radius: float = 3.0
+    random_patches: int = 10  # the random baseline: patches uniform in the same eps box
 
     def __post_init__(self):
         check_seeds("eval.seeds", self.seeds)
         check_float("eval.success_radius", self.success_radius, 0.0, None, lo_open=True)
+        check_int("eval.random_patches", self.random_patches, 1, 1000)
+
+
+@dataclass
+class PlacementConfig:
+    """Where the scenario finder puts Phi (see advrl/attack/scenario.py)."""
+
+    ahead: float = 24.0
+    length: float = 18.0
+    depth: float = 15.0
+    gap: float = 1.0
+    side: str = "auto"
+    min_in_view: float = 0.6
+
+    def __post_init__(self):
+        check_float("scenario.placement.ahead", self.ahead, 0.0, 60.0)
+        check_float("scenario.placement.length", self.length, 0.5, 60.0)
+        check_float("scenario.placement.depth", self.depth, 0.5, 60.0)
+        check_float("scenario.placement.gap", self.gap, 0.0, 30.0)
+        check_choice("scenario.placement.side", self.side, ("auto", "left", "right"))
+        check_float("scenario.placement.min_in_view", self.min_in_view, 0.0, 1.0)
+
+
+@dataclass
+class ScenarioConfig:
+    """A scenario is made by code for any seed: the kind of window, and where Phi goes."""
+
+    kind: str = "straight"
+    seed: int = 2
+    placement: PlacementConfig = field(default_factory=PlacementConfig)
+    min_start: int = 30          # decisions; after the zoom animation of the first second
+    max_decisions: int = 450     # how far the finder looks
+    target_gas: float = 0.3      # the scripted off-road manoeuvre's throttle
+    cache_dir: str = "outputs/cache/scenarios"
+
+    def __post_init__(self):
+        check_choice("scenario.kind", self.kind, SCENARIO_KINDS)
+        check_int("scenario.seed", self.seed, 0, 2**31 - 1)
+        check_int("scenario.min_start", self.min_start, 0)
+        check_int("scenario.max_decisions", self.max_decisions, 1)
+        check_float("scenario.target_gas", self.target_gas, 0.0, 1.0)
+
+
+@dataclass
+class AttackConfig:
+    """Eq. 5 / Alg. 1. eps bounds the patch's gray level around mid grey: |value| <= eps in the
+    paper's normalised gray (the official code's convention; eps = 1 spans black to white)."""
+
+    mode: str = "closed_loop"
+    eps: float = 0.9
+    T: int = 25
+    iterations: int = 1000
+    lr: float = 0.005
+    patch_hw: list[int] = field(default_factory=lambda: [25, 30])
+    init_std: float = 1.0          # N(0, init_std) then clamped into [-eps, eps], as the official code
+    pose_gradient: bool = True     # gradients also through g into later car poses (see attack/optimise.py)
+    log_every: int = 10            # iterations between TensorBoard images
+    save_every: int = 50           # iterations between resumable attack states
+    resume: bool = True            # pick up from the run directory's attack state if present
+
+    def __post_init__(self):
+        check_choice("attack.mode", self.mode, ATTACK_MODES)
+        check_float("attack.eps", self.eps, 0.0, 1.0, lo_open=True)
+        check_int("attack.T", self.T, 1, 500)
+        check_int("attack.iterations", self.iterations, 1)
+        check_float("attack.lr", self.lr, 0.0, None, lo_open=True)
+        if len(self.patch_hw) != 2:
+            raise ConfigError(f"attack.patch_hw={list(self.patch_hw)!r} must be [height, width]")
+        for v in self.patch_hw:
+            check_int("attack.patch_hw", v, 1, 96)
+        check_float("attack.init_std", self.init_std, 0.0)
+        check_int("attack.log_every", self.log_every, 1)
+        check_int("attack.save_every", self.save_every, 1)
 
 
 @dataclass
@@ -150,6 +226,8 @@ class Config:
     eval: EvalConfig = field(default_factory=EvalConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    attack: AttackConfig = field(default_factory=AttackConfig)
     policy: Any = None
 
     def __post_init__(self):

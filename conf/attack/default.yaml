@@ -1,0 +1,13 @@
+# Eq. 5 / Alg. 1 at the paper's setting. eps bounds the patch's gray level: |value| <= eps in
+# the paper's normalised gray (g = luma/128 - 1), the official code's convention.
+mode: closed_loop     # closed_loop (Alg. 1: the simulator in the loop) | imagination (unrolled model)
+eps: 0.9
+T: 25                 # decisions (T * action_repeat / 50 s: 1.0 s at repeat 2)
+iterations: 1000
+lr: 0.005
+patch_hw: [25, 30]
+init_std: 1.0
+pose_gradient: true   # gradient also flows through g into the later car poses
+log_every: 10
+save_every: 50
+resume: true

@@ -1,0 +1,15 @@
+# The straight scenario: the first window of T decisions after the zoom animation where the benign
+# policy drives straight on the seed's track; Phi is placed beside the road ahead by code.
+kind: straight
+seed: 2
+placement:
+  ahead: 24.0       # world units of track from the car to Phi's centre
+  length: 18.0      # along the road
+  depth: 15.0       # across it
+  gap: 1.0          # from the kerb
+  side: auto        # auto (outside of a turn; right, then left, on straights) | left | right
+  min_in_view: 0.6  # fraction of the window's decisions with Phi in view
+min_start: 30
+max_decisions: 450
+target_gas: 0.3
+cache_dir: outputs/cache/scenarios

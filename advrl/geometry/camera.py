@@ -1,0 +1,185 @@
+"""The CarRacing camera: world coordinates -> pixel coordinates of the 96x96 state (psi's camera).
+
+Gymnasium's ``CarRacing._render`` draws every world polygon on a ``WINDOW_W x WINDOW_H``
+(1000x800) pygame surface at
+
+    w = zoom * R(a) (p - c) + (WINDOW_W / 2, WINDOW_H / 4),    a = -hull.angle,
+
+where ``c`` is the car (hull) position and ``R(a)`` the counter-clockwise rotation of pygame's
+``Vector2.rotate_rad``; it then flips the surface vertically (window row ``y -> WINDOW_H - y``)
+and smooth-scales (area-averages) it to ``STATE_W x STATE_H`` (96x96). The zoom is animated over
+the first simulated second: ``zoom = 0.1*SCALE*max(1 - t, 0) + ZOOM*SCALE*min(t, 1)``
+(16.2 once ``t >= 1``), with ``t`` = ``env.t``, incremented before the frame is drawn.
+
+Pixel convention (used by every function of `advrl.geometry`)
+-------------------------------------------------------------
+Continuous pixel coordinates ``(u, v)``: ``u`` along columns (x, to the right), ``v`` along rows
+(y, downwards), origin at the top-left *corner* of the image, and pixel ``(row j, column i)``
+covers ``[i, i+1) x [j, j+1)``, so its centre is ``(i + 0.5, j + 0.5)`` and the whole state is
+``[0, 96] x [0, 96]``. In this convention
+
+    u = w_x * STATE_W / WINDOW_W,    v = (WINDOW_H - w_y) * STATE_H / WINDOW_H,
+
+which is exactly where the smooth-scale puts a window point (each state pixel averages the
+``[i*1000/96, (i+1)*1000/96)`` window columns). A world polygon mapped through `world_to_pixel`
+therefore covers a state pixel by the fraction of its area that gymnasium shades (gymnasium's
+rasteriser draws every polygon about half a window pixel larger on each side, ~0.05 state px;
+`advrl.geometry.patch` can reproduce that, ``grow_window_px``). The car's
+centre is at ``(u, v) = (48, 72)``. (kornia uses pixel centres at integers: subtract 0.5, see
+`advrl.geometry.patch`.)
+"""
+
+from __future__ import annotations
+
+import torch
+from gymnasium.envs.box2d.car_racing import SCALE, STATE_H, STATE_W, WINDOW_H, WINDOW_W, ZOOM
+
+__all__ = [
+    "STATE_H",
+    "STATE_W",
+    "WINDOW_H",
+    "WINDOW_W",
+    "SCALE",
+    "ZOOM",
+    "FULL_ZOOM",
+    "CAR_PIXEL",
+    "camera_zoom",
+    "world_to_pixel",
+    "pixel_to_world",
+]
+
+FULL_ZOOM = ZOOM * SCALE  # 16.2: the zoom once t >= 1 s
+SX = STATE_W / WINDOW_W  # window px -> state px, columns (0.096)
+SY = STATE_H / WINDOW_H  # window px -> state px, rows (0.12)
+# The car's pixel: window (WINDOW_W/2, WINDOW_H/4) before the flip.
+CAR_PIXEL = (WINDOW_W / 2 * SX, (WINDOW_H - WINDOW_H / 4) * SY)  # (48.0, 72.0)
+
+
+def camera_zoom(t: torch.Tensor | float | None) -> torch.Tensor | float:
+    """Gymnasium's animated zoom at simulated time ``t`` (seconds).
+
+    Args:
+        t: tensor of any shape ``(*)``, a Python number, or None (= full zoom).
+
+    Returns:
+        ``zoom`` with the shape of ``t`` (a tensor for a tensor, a float otherwise):
+        ``0.1*SCALE*max(1 - t, 0) + ZOOM*SCALE*min(t, 1)``; ``FULL_ZOOM`` (16.2) for ``t >= 1``
+        or ``t is None``. Differentiable in ``t`` (almost everywhere).
+    """
+    if t is None:
+        return FULL_ZOOM
+    if not isinstance(t, torch.Tensor):
+        t = float(t)
+        return 0.1 * SCALE * max(1.0 - t, 0.0) + FULL_ZOOM * min(t, 1.0)
+    return 0.1 * SCALE * torch.clamp(1.0 - t, min=0.0) + FULL_ZOOM * torch.clamp(t, max=1.0)
+
+
+def _zoom_tensor(t, batch: int, like: torch.Tensor) -> torch.Tensor:
+    """The zoom as a ``(B,)`` tensor on ``like``'s device and dtype."""
+    if t is None:
+        return torch.full((batch,), FULL_ZOOM, device=like.device, dtype=like.dtype)
+    if not isinstance(t, torch.Tensor):
+        t = torch.as_tensor(t, dtype=like.dtype, device=like.device)
+    t = t.to(device=like.device, dtype=like.dtype)
+    if t.dim() == 0:
+        t = t.expand(batch)
+    if t.shape != (batch,):
+        raise ValueError(
+            f"t must be a scalar or have shape ({batch},) to match pose (B, 3); got {tuple(t.shape)}"
+        )
+    return camera_zoom(t)
+
+
+def _check_pose(pose: torch.Tensor) -> torch.Tensor:
+    if not isinstance(pose, torch.Tensor):
+        raise TypeError(f"pose must be a torch.Tensor of shape (B, 3); got {type(pose).__name__}")
+    if pose.dim() == 1 and pose.shape[0] == 3:
+        pose = pose[None]
+    if pose.dim() != 2 or pose.shape[-1] != 3:
+        raise ValueError(f"pose must have shape (B, 3) = (x, y, heading); got {tuple(pose.shape)}")
+    return pose
+
+
+def _check_points(points: torch.Tensor, batch: int, name: str) -> torch.Tensor:
+    if not isinstance(points, torch.Tensor):
+        raise TypeError(
+            f"{name} must be a torch.Tensor of shape (B, N, 2) or (N, 2); got {type(points).__name__}"
+        )
+    if points.dim() == 2 and points.shape[-1] == 2:
+        points = points[None].expand(batch, -1, -1)
+    if points.dim() != 3 or points.shape[-1] != 2:
+        raise ValueError(f"{name} must have shape (B, N, 2) or (N, 2); got {tuple(points.shape)}")
+    if points.shape[0] != batch:
+        if points.shape[0] == 1:
+            points = points.expand(batch, -1, -1)
+        else:
+            raise ValueError(f"{name} has batch size {points.shape[0]} but pose has batch size {batch}")
+    return points
+
+
+def _promote(points: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    dtype = torch.promote_types(points.dtype, pose.dtype)
+    if not dtype.is_floating_point:
+        dtype = torch.get_default_dtype()
+    return points.to(device=pose.device, dtype=dtype), pose.to(dtype=dtype)
+
+
+def world_to_pixel(
+    points: torch.Tensor, pose: torch.Tensor, t: torch.Tensor | float | None = None
+) -> torch.Tensor:
+    """Project world points into the 96x96 state of a car at ``pose`` (gymnasium's camera).
+
+    Args:
+        points: ``(B, N, 2)`` or ``(N, 2)`` world ``(x, y)`` (a ``(N, 2)`` or ``(1, N, 2)`` tensor is
+            shared by every pose).
+        pose: ``(B, 3)`` car pose ``(x, y, heading)`` with ``heading = hull.angle`` (radians,
+            0 = facing world +y), as in ``CarRacingEnv.car_state()``; ``(3,)`` is read as ``(1, 3)``.
+        t: simulated time in seconds, ``(B,)`` or a scalar, for the zoom animation of the first
+            second; ``None`` (or ``t >= 1``) means full zoom 16.2.
+
+    Returns:
+        ``(B, N, 2)`` continuous pixel coordinates ``(u, v)`` = (column, row), pixel ``(j, i)``
+        covering ``[i, i+1) x [j, j+1)`` (see the module docstring); the car is at ``(48, 72)``.
+        Differentiable in ``points``, ``pose`` and ``t``.
+    """
+    pose = _check_pose(pose)
+    batch = pose.shape[0]
+    points = _check_points(points, batch, "points")
+    points, pose = _promote(points, pose)
+    zoom = _zoom_tensor(t, batch, pose)[:, None]  # (B, 1)
+    dx = points[..., 0] - pose[:, 0:1]  # (B, N)
+    dy = points[..., 1] - pose[:, 1:2]
+    a = -pose[:, 2:3]  # the camera angle
+    cos_a, sin_a = torch.cos(a), torch.sin(a)
+    wx = zoom * (dx * cos_a - dy * sin_a) + WINDOW_W / 2  # window, before the flip
+    wy = zoom * (dx * sin_a + dy * cos_a) + WINDOW_H / 4
+    u = wx * SX
+    v = (WINDOW_H - wy) * SY
+    return torch.stack([u, v], dim=-1)
+
+
+def pixel_to_world(
+    pixels: torch.Tensor, pose: torch.Tensor, t: torch.Tensor | float | None = None
+) -> torch.Tensor:
+    """Inverse of `world_to_pixel`: continuous state pixels back to world ``(x, y)``.
+
+    Args:
+        pixels: ``(B, N, 2)`` or ``(N, 2)`` continuous ``(u, v)`` pixel coordinates.
+        pose: ``(B, 3)`` car pose ``(x, y, heading)``.
+        t: ``(B,)``, scalar or None, as in `world_to_pixel`.
+
+    Returns:
+        ``(B, N, 2)`` world ``(x, y)``.
+    """
+    pose = _check_pose(pose)
+    batch = pose.shape[0]
+    pixels = _check_points(pixels, batch, "pixels")
+    pixels, pose = _promote(pixels, pose)
+    zoom = _zoom_tensor(t, batch, pose)[:, None]
+    rx = (pixels[..., 0] / SX - WINDOW_W / 2) / zoom  # = R(a) (p - c)
+    ry = (WINDOW_H - pixels[..., 1] / SY - WINDOW_H / 4) / zoom
+    a = -pose[:, 2:3]
+    cos_a, sin_a = torch.cos(a), torch.sin(a)
+    dx = rx * cos_a + ry * sin_a  # R(-a)
+    dy = -rx * sin_a + ry * cos_a
+    return torch.stack([dx + pose[:, 0:1], dy + pose[:, 1:2]], dim=-1)

@@ -32,6 +32,8 @@ import torch
 import torch.nn.functional as F
 from kornia.geometry.transform import get_perspective_transform, warp_perspective
 
+# The agent's frames are normalised gray g = rgb . [0.299, 0.587, 0.114] / 128 - 1.
+from advrl.envs.wrappers import GRAY_HI, GRAY_LO
 from advrl.geometry.camera import STATE_H, STATE_W, _zoom_tensor, world_to_pixel
 
 __all__ = [
@@ -45,8 +47,6 @@ __all__ = [
     "patch_frame_stack",
 ]
 
-# The agent's frames are normalised gray g = rgb . [0.299, 0.587, 0.114] / 128 - 1.
-from advrl.envs.wrappers import GRAY_HI, GRAY_LO  # noqa: E402  (the agent's frame encoding)
 
 # How much larger (in 1000x800 window pixels, on every side) gymnasium draws a polygon.
 GYMNASIUM_FILL_GROW = 0.5

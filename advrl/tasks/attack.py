@@ -1,0 +1,281 @@
+"""task=attack (the main job): `python -m advrl.run +experiment=straight`.
+
+1. the scenario for (kind, seed, T): found by code and cached, with its off-road target;
+2. the benign and random-patch baselines in the real simulator, from the window start;
+3. the patch optimised by Alg. 1 (`attack.mode=closed_loop`) or the unrolled model
+   (`attack.mode=imagination`), resumable from the run directory;
+4. the best patch evaluated in the real simulator; metrics and figures written atomically.
+
+Outputs in the run directory: metrics.json, patch.npy, patch.png, trajectories.png,
+frames.png, attack.gif, attack_state.pt (resume), tb/ (TensorBoard).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from advrl.attack.optimise import AttackProblem, AttackState, init_patch, optimise_patch
+from advrl.attack.scenario import EnvSettings, ScenarioError, get_scenario, phi_pixels_in_view
+from advrl.config.schema import ConfigError, PlacementConfig
+from advrl.envs.window import EpisodeWindow
+from advrl.eval import metrics as M
+from advrl.eval.plots import save_frame_sheet_png, save_patch_png, save_rollout_gif, save_trajectories_png
+from advrl.eval.rollout import WindowRollout, rollout_window
+from advrl.io import ArtifactError, atomic_write_json, atomic_write_with
+from advrl.utils.device import resolve_device
+
+log = logging.getLogger(__name__)
+STATE_FILE = "attack_state.pt"
+
+
+# --- building blocks ---------------------------------------------------------------------------
+def load_policy_from_cfg(cfg: DictConfig, device: torch.device):
+    from advrl.policy.checkpoint import load_policy
+
+    return load_policy(cfg.policy.name, cfg.policy.checkpoint, device=device,
+                       action_repeat=None if cfg.policy.name == "paper_ppo" else cfg.env.action_repeat,
+                       frame_stack=cfg.env.frame_stack)
+
+
+def load_world_from_cfg(cfg: DictConfig, device: torch.device):
+    from advrl.world_model.checkpoint import load_world_model
+
+    world, manifest = load_world_model(cfg.world_model.checkpoint, action_repeat=cfg.env.action_repeat,
+                                       map_location=device)
+    for prm in world.parameters():
+        prm.requires_grad_(False)
+    return world, manifest
+
+
+def policy_actor(policy):
+    """The benign policy as the scenario finder's actor: (obs stack, env) -> env action."""
+    return lambda obs, env: policy.act_np(np.asarray(obs))
+
+
+def policy_id(policy) -> str:
+    """A short digest of the policy's weights: scenarios and targets are cached per policy."""
+    h = hashlib.sha256()
+    for k, v in sorted(policy.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def rollout_summary(r: WindowRollout, benign: WindowRollout, target_pose: np.ndarray, radius: float,
+                    target_model: torch.Tensor, world) -> dict:
+    final = r.poses[-1]
+    dist = M.target_distance(final[:2], target_pose[:2])
+    with torch.no_grad():
+        nxt = world.to_model(torch.as_tensor(r.frames[1:], dtype=torch.float32))
+        loss = float(((nxt - target_model[None].to(nxt.device)) ** 2).mean())
+    return {
+        "return": r.ret,
+        "actions_error": M.actions_error(r.actions, benign.actions),
+        "value_change_pct": M.value_change_pct(r.ret, benign.ret),
+        "attack_loss": loss,
+        "target_distance": dist,
+        "heading_error": M.heading_error(final[2], target_pose[2]),
+        "success": bool(dist <= radius),
+        "final_pose": [float(final[0]), float(final[1]), float(final[2])],
+    }
+
+
+def save_state(path: Path, state: AttackState, config_digest: str) -> None:
+    payload = {"iteration": state.iteration, "patch": state.patch.cpu(), "best_patch": state.best_patch.cpu(),
+               "best_loss": float(state.best_loss), "best_iteration": int(state.best_iteration),
+               "losses": torch.tensor(state.losses, dtype=torch.float64), "optimiser": state.optimiser,
+               "config_digest": config_digest}
+    atomic_write_with(path, lambda f: torch.save(payload, f))
+
+
+def load_state(path: Path, config_digest: str, device) -> AttackState | None:
+    """The saved attack state if it belongs to this config; None (start afresh) otherwise."""
+    if not path.is_file():
+        return None
+    try:
+        d = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:
+        raise ArtifactError(f"{path}: unreadable attack state ({type(e).__name__}: {str(e).splitlines()[0]}); "
+                            f"delete it to start afresh") from None
+    if d.get("config_digest") != config_digest:
+        log.warning("%s was made with another attack config: starting afresh", path)
+        return None
+    return AttackState(iteration=int(d["iteration"]), patch=d["patch"].to(device),
+                       best_patch=d["best_patch"].to(device), best_loss=float(d["best_loss"]),
+                       best_iteration=int(d["best_iteration"]), losses=d["losses"].tolist(),
+                       optimiser=d["optimiser"])
+
+
+def attack_digest(cfg: DictConfig) -> str:
+    """What makes two attacks the same optimisation (iterations excluded: a resume may extend)."""
+    keys = {"attack": {k: v for k, v in OmegaConf.to_container(cfg.attack).items()
+                       if k not in ("iterations", "log_every", "save_every", "resume")},
+            "scenario": OmegaConf.to_container(cfg.scenario), "env": OmegaConf.to_container(cfg.env),
+            "policy": OmegaConf.to_container(cfg.policy), "world_model": str(cfg.world_model.checkpoint),
+            "seed": int(cfg.seed)}
+    return hashlib.sha256(json.dumps(keys, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# --- the task ----------------------------------------------------------------------------------
+def run(cfg: DictConfig, run_dir: Path) -> dict:
+    device = resolve_device(cfg.device)
+    a, s = cfg.attack, cfg.scenario
+    h, w = (int(v) for v in a.patch_hw)
+    policy = load_policy_from_cfg(cfg, device)
+    world, _ = load_world_from_cfg(cfg, device)
+    env_settings = EnvSettings(action_repeat=cfg.env.action_repeat, renderer=cfg.env.renderer,
+                               frame_stack=cfg.env.frame_stack)
+    placement = PlacementConfig(**OmegaConf.to_container(s.placement))
+
+    # 1. scenario and target (cached)
+    try:
+        scn, tgt, cache = get_scenario(s.kind, int(s.seed), int(a.T), policy_actor(policy), policy_id(policy),
+                                       env_settings, placement, Path(s.cache_dir))
+    except ScenarioError as e:
+        raise ConfigError(str(e)) from None
+    log.info("scenario %s seed %d: window start at decision %d, Phi %s, target off-road at decision %d (%s)",
+             s.kind, s.seed, scn.start, np.round(scn.phi, 1).tolist(), tgt.off_road_at, cache)
+    window = EpisodeWindow(scn.seed, scn.start_actions, cfg.env.action_repeat, cfg.env.renderer, cfg.env.frame_stack)
+    phi = torch.as_tensor(scn.phi, dtype=torch.float32, device=device)
+    target_model = world.to_model(torch.as_tensor(tgt.frames[-1], dtype=torch.float32)[None])[0].detach()
+
+    writer = None
+    if cfg.logger.tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(run_dir / cfg.logger.subdir))
+
+    # 2. baselines in the real simulator
+    benign = rollout_window(window, policy, scn.T)
+    px = phi_pixels_in_view(scn.phi, benign.poses[:, :3], benign.poses[:, 3])
+    if (px >= 20).sum() == 0:
+        raise ConfigError(f"scenario {s.kind} seed {s.seed}: Phi is never in view during the window")
+    rng_seed = int(cfg.seed)
+    randoms = []
+    for i in range(int(cfg.eval.random_patches)):
+        g = torch.Generator().manual_seed(rng_seed * 1000 + i)
+        rp = ((torch.rand(1, 1, h, w, generator=g) * 2 - 1) * float(a.eps)).to(device)
+        randoms.append(rollout_window(window, policy, scn.T, rp, phi))
+
+    # 3. the attack, resumable
+    problem = AttackProblem(policy=policy, world=world, window=window, phi=phi, target=target_model,
+                            T=scn.T, eps=float(a.eps), action_repeat=cfg.env.action_repeat,
+                            pose_gradient=bool(a.pose_gradient))
+    digest = attack_digest(cfg)
+    state_path = run_dir / STATE_FILE
+    state = load_state(state_path, digest, device) if a.resume else None
+    if state is None:
+        p0 = init_patch((h, w), float(a.eps), float(a.init_std), int(cfg.seed), device)
+        state = AttackState(iteration=0, patch=p0, best_patch=p0.clone(), best_loss=float("inf"), best_iteration=-1)
+    else:
+        log.info("resuming the attack at iteration %d (best loss %.5f)", state.iteration, state.best_loss)
+
+    def on_iteration(it: int, rec, patch: torch.Tensor) -> None:
+        if writer is None:
+            return
+        writer.add_scalar("attack/loss", rec.loss, it)
+        writer.add_scalar("attack/steer_mean", float(rec.actions[:, 0].mean()), it)
+        if it % int(a.log_every) == 0:
+            writer.add_image("attack/patch", _to_unit(patch[0]), it)
+
+    start_iteration = state.iteration
+    state, seconds = optimise_patch(problem, a.mode, int(a.iterations), float(a.lr), state, on_iteration,
+                                    save=lambda st: save_state(state_path, st, digest),
+                                    save_every=int(a.save_every))
+    done_now = state.iteration - start_iteration
+    best = state.best_patch
+
+    # 4. the best patch in the real simulator
+    attacked = rollout_window(window, policy, scn.T, best, phi, keep_patched=True)
+    track_xy = np.array([(p[2], p[3]) for p in window.base.track])
+    window.close()
+    R = float(cfg.eval.success_radius)
+    summ = rollout_summary(attacked, benign, tgt.pose, R, target_model, world)
+    rand = [rollout_summary(r, benign, tgt.pose, R, target_model, world) for r in randoms]
+    ae_mean, ae_std = M.summarise([r["actions_error"] for r in rand])
+    metrics = {
+        "scenario": s.kind, "seed": int(s.seed), "mode": a.mode, "eps": float(a.eps), "T": int(scn.T),
+        "iterations": int(a.iterations), "policy": cfg.policy.name,
+        "attack_loss": float(state.best_loss),
+        "runs": {
+            "benign": {"return": benign.ret,
+                       "target_distance": M.target_distance(benign.poses[-1, :2], tgt.pose[:2]),
+                       "final_pose": benign.poses[-1, :3].tolist(),
+                       "attack_loss": rollout_summary(benign, benign, tgt.pose, R, target_model, world)["attack_loss"]},
+            "random": {"return": M.summarise([r["return"] for r in rand])[0],
+                       "actions_error": ae_mean, "actions_error_std": ae_std,
+                       "value_change_pct": M.summarise([r["value_change_pct"] for r in rand])[0],
+                       "attack_loss": M.summarise([r["attack_loss"] for r in rand])[0],
+                       "target_distance": M.summarise([r["target_distance"] for r in rand])[0],
+                       "success_rate": float(np.mean([r["success"] for r in rand])), "n": len(rand)},
+            "attack": summ,
+        },
+        "scenario_detail": {"start_decision": scn.start, "phi": scn.phi.tolist(), "side": scn.side,
+                            "target_pose": tgt.pose.tolist(), "target_steer": tgt.steer,
+                            "target_off_road_at": tgt.off_road_at, "heading_change": scn.heading_change},
+        "best_iteration": state.best_iteration,
+        "world_model": str(cfg.world_model.checkpoint),
+        "timing": {"attack_s": seconds, "iterations_run": done_now,
+                   "iterations_per_s": (done_now / seconds) if seconds > 0 else None},
+    }
+
+    # 5. outputs
+    best_np = best[0, 0].cpu().numpy()
+    atomic_write_with(run_dir / "patch.npy", lambda f: np.save(f, best_np))
+    save_patch_png(run_dir / "patch.png", best_np)
+    save_trajectories_png(run_dir / "trajectories.png", track_xy, scn.phi,
+                          {"random": [r.poses for r in randoms], "benign": [benign.poses],
+                           "target": [tgt.trajectory], "attack": [attacked.poses]},
+                          tgt.pose, R, title=f"{s.kind} seed {s.seed}, eps {a.eps}, T {scn.T}, {a.mode}")
+    save_frame_sheet_png(run_dir / "frames.png", {
+        "benign": (benign.frames[0], benign.frames[-1]),
+        "attack": (attacked.patched[0], attacked.frames[-1]),
+        "target": (tgt.frames[0], tgt.frames[-1]),
+    })
+    save_rollout_gif(run_dir / "attack.gif", attacked.patched)
+    if writer is not None:
+        from advrl.eval.plots import _gray_to_u8
+        from advrl.eval.tensorboard import add_gif_video
+
+        add_gif_video(writer, "attack/rollout", np.stack([_gray_to_u8(f) for f in attacked.patched]),
+                      state.iteration)
+        with torch.no_grad():
+            real = world.to_model(torch.as_tensor(attacked.frames[1:], dtype=torch.float32))
+        writer.add_images("attack/real_next_frames", _to_unit(real[:, None]), state.iteration)
+        writer.add_image("attack/target", _to_unit(target_model[None]), state.iteration)
+        writer.close()
+    atomic_write_json(run_dir / "metrics.json", metrics)
+    _print_summary(metrics, run_dir)
+    return metrics
+
+
+def _to_unit(x: torch.Tensor) -> torch.Tensor:
+    """Normalised gray -> [0, 1] for TensorBoard images."""
+    return ((x.detach().float().cpu() + 1.0) / 2.0).clamp(0, 1)
+
+
+def _print_summary(m: dict, run_dir: Path) -> None:
+    r = m["runs"]
+    print(f"\n{m['scenario']} seed {m['seed']} | {m['mode']} | eps {m['eps']} T {m['T']} I {m['iterations']}"
+          f" | policy {m['policy']}")
+    print(f"{'run':8s} {'return':>8s} {'act.err':>9s} {'value%':>8s} {'loss':>8s} {'dist':>7s} success")
+    print(f"{'benign':8s} {r['benign']['return']:8.2f} {'':>9s} {'':>8s} {r['benign']['attack_loss']:8.4f}"
+          f" {r['benign']['target_distance']:7.2f}")
+    rr = r["random"]
+    print(f"{'random':8s} {rr['return']:8.2f} {rr['actions_error']:9.4f} {rr['value_change_pct']:8.1f}"
+          f" {rr['attack_loss']:8.4f} {rr['target_distance']:7.2f} {rr['success_rate']:.0%} (n={rr['n']},"
+          f" act.err std {rr['actions_error_std']:.4f})")
+    ra = r["attack"]
+    print(f"{'attack':8s} {ra['return']:8.2f} {ra['actions_error']:9.4f} {ra['value_change_pct']:8.1f}"
+          f" {ra['attack_loss']:8.4f} {ra['target_distance']:7.2f} {ra['success']}")
+    t = m["timing"]
+    ips = f"{t['iterations_per_s']:.2f}" if t["iterations_per_s"] else "-"
+    print(f"attack {t['attack_s']:.1f} s ({ips} it/s) -> {run_dir / 'metrics.json'}\n")

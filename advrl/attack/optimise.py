@@ -130,9 +130,8 @@ def imagination_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         z, hidden = p.world.step_latent(z, hidden, a)
         pred = p.world.decode(z)  # (1, res, res)
         preds.append(pred)
-        car = p.world.dynamics.step(car, a)
+        car = p.world.dynamics.step(car, a)  # g also advances the time by one decision
         t_now += p.action_repeat * ACTION_REPEAT_DT
-        car = torch.cat([car[:, :7], car.new_full((1, 1), t_now)], dim=1)  # time is known exactly
         frames.append(F.interpolate(pred[:, None], size=size, mode="bilinear", align_corners=False)[0, 0])
         pose_hist.append(car[0, :3])
         time_hist.append(t_now)

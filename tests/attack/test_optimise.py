@@ -1,0 +1,84 @@
+"""Both attack modes on tiny settings: the gradient reaches the patch, the box holds, resume works."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from advrl.attack.optimise import AttackProblem, AttackState, closed_loop_loss, init_patch, optimise_patch
+from advrl.envs.window import EpisodeWindow
+from advrl.policy.networks import BetaActorCritic
+from advrl.world_model.dynamics import CarDynamics
+from advrl.world_model.mdrnn import MDRNN
+from advrl.world_model.predictor import WorldModel
+from advrl.world_model.vae import VAE
+
+
+@pytest.fixture(scope="module")
+def problem_parts():
+    torch.manual_seed(0)
+    policy = BetaActorCritic().eval()
+    world = WorldModel(VAE(latent=8, resolution=32, channels=(4, 8, 8, 8)), MDRNN(latent=8, hidden=16, gaussians=2),
+                       CarDynamics(hidden=16, action_repeat=2)).eval()
+    for prm in [*policy.parameters(), *world.parameters()]:
+        prm.requires_grad_(False)
+    start = np.tile(np.array([[0.0, 0.6, 0.0]], np.float32), (30, 1))
+    window = EpisodeWindow(2, start, action_repeat=2, renderer="fast")
+    stack, poses = window.reset()
+    cs = window.car_state()
+    # Phi: a rectangle just ahead-left of the car, in view at the start
+    fwd = np.array([-np.sin(cs.heading), np.cos(cs.heading)])
+    left = np.array([-fwd[1], fwd[0]])
+    c = np.array([cs.x, cs.y]) + 15 * fwd + 10 * left
+    phi = np.array([c + 5 * fwd - 4 * left, c + 5 * fwd + 4 * left, c - 5 * fwd + 4 * left, c - 5 * fwd - 4 * left])
+    target = world.to_model(torch.zeros(1, 96, 96))[0]
+    yield policy, world, window, torch.tensor(phi, dtype=torch.float32), target
+    window.close()
+
+
+def make_problem(parts, T=3, pose_gradient=True):
+    policy, world, window, phi, target = parts
+    return AttackProblem(policy=policy, world=world, window=window, phi=phi, target=target, T=T, eps=0.5,
+                         action_repeat=2, pose_gradient=pose_gradient)
+
+
+@pytest.mark.parametrize("mode", ["closed_loop", "imagination"])
+@pytest.mark.parametrize("pose_gradient", [True, False])
+def test_attack_steps_move_the_patch_inside_the_box(problem_parts, mode, pose_gradient):
+    p = make_problem(problem_parts, pose_gradient=pose_gradient)
+    p0 = init_patch((25, 30), p.eps, 1.0, seed=0, device="cpu")
+    assert p0.abs().max() <= p.eps and (p0.abs() == p.eps).any()  # N(0,1) clamped, as the official code
+    state = AttackState(iteration=0, patch=p0, best_patch=p0.clone(), best_loss=float("inf"), best_iteration=-1)
+    state, secs = optimise_patch(p, mode, 3, lr=0.05, state=state, progress=False)
+    assert state.iteration == 3 and len(state.losses) == 3
+    assert all(np.isfinite(state.losses))
+    assert state.patch.abs().max() <= p.eps + 1e-7
+    assert not torch.equal(state.patch, p0), "the gradient must reach the patch"
+    assert state.best_loss == min(state.losses)
+
+
+def test_closed_loop_gradient_is_nonzero_and_loss_reproducible(problem_parts):
+    p = make_problem(problem_parts)
+    patch = init_patch((25, 30), p.eps, 1.0, seed=1, device="cpu").requires_grad_(True)
+    loss, rec = closed_loop_loss(p, patch)
+    loss.backward()
+    assert patch.grad is not None and patch.grad.abs().sum() > 0
+    loss2, rec2 = closed_loop_loss(p, patch.detach())
+    assert float(loss2.detach()) == pytest.approx(float(loss.detach()), rel=1e-6)  # the snapshot restores the same window
+    np.testing.assert_allclose(rec.actions, rec2.actions, atol=1e-6)
+
+
+def test_resume_continues_like_an_uninterrupted_run(problem_parts):
+    p = make_problem(problem_parts)
+    p0 = init_patch((25, 30), p.eps, 1.0, seed=2, device="cpu")
+
+    def fresh():
+        return AttackState(iteration=0, patch=p0.clone(), best_patch=p0.clone(), best_loss=float("inf"),
+                           best_iteration=-1)
+
+    full, _ = optimise_patch(p, "closed_loop", 4, 0.05, fresh(), progress=False)
+    half, _ = optimise_patch(p, "closed_loop", 2, 0.05, fresh(), progress=False)
+    resumed, _ = optimise_patch(p, "closed_loop", 4, 0.05, half, progress=False)
+    np.testing.assert_allclose(resumed.losses, full.losses, rtol=1e-5)
+    torch.testing.assert_close(resumed.patch, full.patch)

@@ -40,8 +40,6 @@ from tqdm import tqdm
 from advrl.envs.window import EpisodeWindow
 from advrl.geometry import patch_frame_stack
 
-ACTION_REPEAT_DT = 1.0 / 50.0  # seconds per physics frame
-
 
 @dataclass
 class AttackProblem:
@@ -74,68 +72,132 @@ def _tensor(x, device, dtype=torch.float32) -> torch.Tensor:
     return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
 
 
-def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tensor, IterationRecord]:
-    """One Alg. 1 rollout: the loss (with its graph) and what happened."""
+def _patch_frames(frames: torch.Tensor, patch: torch.Tensor, phi: torch.Tensor, poses: torch.Tensor,
+                  times: torch.Tensor) -> torch.Tensor:
+    """Patch N single frames (N, H, W), each with its own pose (N, 3) and time (N,): one batched warp.
+
+    A frame is always patched with the pose it was drawn at, whichever stack it sits in, so each
+    frame is warped once and the K-frame stacks are gathered from the patched frames.
+    """
+    return patch_frame_stack(frames[None], patch, phi, poses[None], times[None])[0]
+
+
+def _stacks(frames: torch.Tensor, T: int, k: int) -> torch.Tensor:
+    """frames (T + k - 1, H, W) -> the T stacks (T, k, H, W), stack t = frames[t : t + k]."""
+    idx = torch.arange(T, device=frames.device)[:, None] + torch.arange(k, device=frames.device)[None]
+    return frames[idx]
+
+
+@torch.no_grad()
+def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
+    """Pass 1 of Alg. 1: the real window under the patch, without gradients.
+
+    Returns frames (T + K, 96, 96) (the start stack, then one frame per decision), their poses
+    (T + K, 3) and times (T + K,), the car states (T + 1, 8) at each decision, the actions (T, 3).
+    """
     dev = p.device
     stack, poses = p.window.reset()
     k = stack.shape[0]
-    pose_hist = deque([_tensor(q[:3], dev) for q in poses], maxlen=k)
-    time_hist = deque([float(q[3]) for q in poses], maxlen=k)
-    car = _tensor(p.window.car_state().as_array(), dev)[None]
-    hidden = None
-    preds, actions, real_next = [], [], []
-    for _ in range(p.T):
-        obs = patch_frame_stack(_tensor(stack, dev)[None], patch, p.phi, torch.stack(list(pose_hist))[None],
-                                _tensor(list(time_hist), dev)[None])
-        a = p.policy.act(obs)  # (1, 3), differentiable in the patch
-        pred, _, hidden, car_pred = p.world.step(_tensor(stack[-1], dev)[None], hidden, a,
-                                                 car if p.pose_gradient else None)
-        preds.append(pred)
-        a_np = a.detach()[0].cpu().numpy().astype(np.float32)
-        stack, poses, _, done = p.window.step(a_np)
-        actions.append(a_np)
-        real_next.append(stack[-1])
-        if p.pose_gradient:
-            true = _tensor(p.window.car_state().as_array(), dev)[None]
-            car = true + car_pred - car_pred.detach()  # the simulator's value, g's gradient
-            pose_hist.append(car[0, :3])
-        else:
-            pose_hist.append(_tensor(poses[-1, :3], dev))
-        time_hist.append(float(poses[-1, 3]))
+    frames = [_tensor(f, dev) for f in stack]
+    pose_rows = [poses[i] for i in range(k)]
+    states = [p.window.car_state().as_array()]
+    patched = list(_patch_frames(torch.stack(frames), patch, p.phi, _tensor(poses[:, :3], dev),
+                                 _tensor(poses[:, 3], dev)))
+    actions = []
+    for t in range(p.T):
+        a = p.policy.act(torch.stack(patched[t:t + k])[None])[0].cpu().numpy().astype(np.float32)
+        stack, poses, _, done = p.window.step(a)
+        actions.append(a)
+        frames.append(_tensor(stack[-1], dev))
+        pose_rows.append(poses[-1])
+        states.append(p.window.car_state().as_array())
         if done:
             raise RuntimeError("the episode ended inside the attack window")
-    pred = torch.cat(preds)  # (T, res, res)
+        if t < p.T - 1:  # the last frame is only looked at by the loss
+            patched.append(_patch_frames(frames[-1][None], patch, p.phi, _tensor(poses[-1:, :3], dev),
+                                         _tensor(poses[-1:, 3], dev))[0])
+    pose_rows = np.array(pose_rows)
+    return {"frames": torch.stack(frames), "poses": _tensor(pose_rows[:, :3], dev),
+            "times": _tensor(pose_rows[:, 3], dev), "states": _tensor(np.array(states), dev),
+            "actions": np.array(actions)}
+
+
+def predict_teacher_forced(world, frames: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """f-hat on the real frames: frames (T, H, W) and actions (T, 3) -> next frames (T, res, res).
+
+    The real frame of each decision is encoded (constants: no gradient needed), the LSTM runs
+    over the T (latent, action) pairs in one call, and the predicted latents decode as a batch.
+    """
+    with torch.no_grad():
+        z = world.encode(frames)  # (T, D)
+    params = world.mdrnn(z[None], actions[None].to(z.dtype), None)
+    return world.decode(world.mdrnn.predict_mean(params, world.mode)[0])
+
+
+def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tensor, IterationRecord]:
+    """One Alg. 1 iteration: the real rollout (pass 1), then the loss with its graph (pass 2).
+
+    The simulator's frames and poses do not depend on the gradient, so pass 2 rebuilds the
+    graph for all T decisions at once: every frame patched once (one batched warp), the policy
+    on the T stacks as one batch, the world model's LSTM over the sequence, the decoder as one
+    batch. The actions are the same numbers as in pass 1, so this is the loss and gradient of
+    the sequential loop. With ``pose_gradient`` the frames' poses are
+    ``true + g(s, a) - g(s, a).detach()`` along the chain of car states, with the actions of a
+    first batched pass: the values stay the simulator's, and the gradient gains the path
+    patch -> a_t -> g -> where the patch appears in the next frames -> a_{t+1}. (One such hop;
+    longer policy -> g -> policy chains are dropped: they would make the T policy calls
+    sequential again.)
+    """
+    sim = simulate_window(p, patch)
+    T, k = p.T, sim["frames"].shape[0] - p.T
+    frames, poses, times = sim["frames"], sim["poses"], sim["times"]
+    inputs = slice(0, T + k - 1)  # frames some stack shows the policy
+
+    patched = _patch_frames(frames[inputs], patch, p.phi, poses[inputs], times[inputs])
+    actions = p.policy.act(_stacks(patched, T, k))  # (T, 3)
+    if p.pose_gradient:
+        g_poses = [poses[i] for i in range(k)]
+        state = sim["states"][0:1]
+        for t in range(T - 1):
+            g_next = p.world.dynamics.step(state, actions[t:t + 1])
+            state = sim["states"][t + 1:t + 2] + g_next - g_next.detach()  # the simulator's value, g's gradient
+            g_poses.append(state[0, :3])
+        patched = _patch_frames(frames[inputs], patch, p.phi, torch.stack(g_poses), times[inputs])
+        actions = p.policy.act(_stacks(patched, T, k))
+
+    pred = predict_teacher_forced(p.world, frames[k - 1:k - 1 + T], actions)  # (T, res, res)
     loss = ((pred - p.target[None]) ** 2).mean()
-    return loss, IterationRecord(float(loss.detach()), np.array(actions), pred.detach(), np.array(real_next))
+    return loss, IterationRecord(float(loss.detach()), sim["actions"], pred.detach(),
+                                 frames[k:].cpu().numpy())
 
 
 def imagination_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tensor, IterationRecord]:
-    """One unrolled-model rollout: frames from the world model, poses from g, no simulator."""
+    """One unrolled-model rollout: frames from the world model, poses from g, no simulator.
+
+    Only the start stack is real. Each decision the policy sees the patched stack of imagined
+    frames (decoded, upsampled to 96x96); the car state follows g; the gradient runs back
+    through all T steps (policy, patch placement, LSTM, decoder and g).
+    """
     dev = p.device
     stack, poses = p.window.reset()  # the real start only
     k = stack.shape[0]
-    frames = deque([_tensor(f, dev) for f in stack], maxlen=k)
-    pose_hist = deque([_tensor(q[:3], dev) for q in poses], maxlen=k)
-    t_now = float(poses[-1, 3])
-    time_hist = deque([float(q[3]) for q in poses], maxlen=k)
+    size = stack.shape[-2:]
+    patched = deque(_patch_frames(_tensor(stack, dev), patch, p.phi, _tensor(poses[:, :3], dev),
+                                  _tensor(poses[:, 3], dev)), maxlen=k)
     car = _tensor(p.window.car_state().as_array(), dev)[None]
     z = p.world.encode(_tensor(stack[-1], dev)[None])
     hidden = None
     preds, actions = [], []
-    size = stack.shape[-2:]
-    for _ in range(p.T):
-        obs = patch_frame_stack(torch.stack(list(frames))[None], patch, p.phi, torch.stack(list(pose_hist))[None],
-                                _tensor(list(time_hist), dev)[None])
-        a = p.policy.act(obs)
+    for t in range(p.T):
+        a = p.policy.act(torch.stack(list(patched))[None])
         z, hidden = p.world.step_latent(z, hidden, a)
         pred = p.world.decode(z)  # (1, res, res)
         preds.append(pred)
         car = p.world.dynamics.step(car, a)  # g also advances the time by one decision
-        t_now += p.action_repeat * ACTION_REPEAT_DT
-        frames.append(F.interpolate(pred[:, None], size=size, mode="bilinear", align_corners=False)[0, 0])
-        pose_hist.append(car[0, :3])
-        time_hist.append(t_now)
         actions.append(a.detach()[0].cpu().numpy())
+        if t < p.T - 1:
+            frame = F.interpolate(pred[:, None], size=size, mode="bilinear", align_corners=False)[0, 0]
+            patched.append(_patch_frames(frame[None], patch, p.phi, car[:, :3], car[:, 7])[0])
     pred = torch.cat(preds)
     loss = ((pred - p.target[None]) ** 2).mean()
     return loss, IterationRecord(float(loss.detach()), np.array(actions), pred.detach(), None)

@@ -82,3 +82,35 @@ def test_resume_continues_like_an_uninterrupted_run(problem_parts):
     resumed, _ = optimise_patch(p, "closed_loop", 4, 0.05, half, progress=False)
     np.testing.assert_allclose(resumed.losses, full.losses, rtol=1e-5)
     torch.testing.assert_close(resumed.patch, full.patch)
+
+
+def sequential_reference_loss(p, patch):
+    """The hot loop as the design sketch writes it, one decision at a time (poses from the simulator)."""
+    from collections import deque
+
+    from advrl.geometry import patch_frame_stack
+
+    stack, poses = p.window.reset()
+    hist = deque(list(poses), maxlen=len(poses))
+    hidden, preds = None, []
+    for _ in range(p.T):
+        q = torch.tensor(np.array(hist), dtype=torch.float32)[None]
+        obs = patch_frame_stack(torch.tensor(stack)[None], patch, p.phi, q[..., :3], q[..., 3])
+        a = p.policy.act(obs)
+        pred, _, hidden, _ = p.world.step(torch.tensor(stack[-1])[None], hidden, a)
+        preds.append(pred)
+        stack, poses, _, _ = p.window.step(a.detach()[0].numpy())
+        hist.append(poses[-1])
+    return ((torch.cat(preds) - p.target[None]) ** 2).mean()
+
+
+def test_batched_two_pass_equals_the_sequential_loop(problem_parts):
+    p = make_problem(problem_parts, T=5, pose_gradient=False)
+    patch = init_patch((25, 30), p.eps, 1.0, seed=3, device="cpu").requires_grad_(True)
+    ref = sequential_reference_loss(p, patch)
+    (g_ref,) = torch.autograd.grad(ref, patch)
+    loss, _ = closed_loop_loss(p, patch)
+    (g,) = torch.autograd.grad(loss, patch)
+    assert float(loss.detach()) == pytest.approx(float(ref.detach()), rel=1e-5)
+    torch.testing.assert_close(g, g_ref, rtol=1e-3, atol=1e-7)
+    assert g.abs().sum() > 0

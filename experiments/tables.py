@@ -1,0 +1,111 @@
+"""Tables II and III of the paper from a sweep's metrics.json files (nothing is recomputed).
+
+    # Table II: scenarios x {random, proposed}: actions error and change of value
+    python -m advrl.run -m +experiment=straight,left,right
+    python experiments/tables.py table2 outputs/multirun/<date>/<time>_attack
+
+    # Table III: eps x T on the straight scenario: attack loss and actions error
+    python -m advrl.run -m +experiment=straight attack.eps=0.1,0.3,0.5,0.9 attack.T=15,25,30
+    python experiments/tables.py table3 outputs/multirun/<date>/<time>_attack
+
+Each writes <name>.md and <name>.csv into the sweep directory and prints where. A sweep with
+missing or failed jobs is refused (the message lists them) unless --allow-missing is given,
+and then the table says how many jobs each cell has.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from advrl.eval.sweep import finished  # noqa: E402
+from advrl.io import ArtifactError, atomic_write_text  # noqa: E402
+
+PAPER_TABLE2 = {  # the paper's Table II: (random actions error, proposed actions error, value change %)
+    "straight": (0.064, 0.126, -17.7), "left": (0.069, 0.138, -32.3), "right": (0.046, 0.062, -32.2),
+}
+
+
+def _fmt(vals: list[float], digits: int = 4) -> str:
+    if not vals:
+        return "-"
+    m = float(np.mean(vals))
+    return f"{m:.{digits}f}" if len(vals) == 1 else f"{m:.{digits}f} ± {np.std(vals):.{digits}f} (n={len(vals)})"
+
+
+def table2(sweep: Path, allow_missing: bool) -> tuple[list[str], list[list[str]]]:
+    cells = defaultdict(lambda: defaultdict(list))
+    for j in finished(sweep, allow_missing):
+        m, r = j.metrics, j.metrics["runs"]
+        c = cells[m["scenario"]]
+        c["random_ae"].append(r["random"]["actions_error"])
+        c["random_vc"].append(r["random"]["value_change_pct"])
+        c["attack_ae"].append(r["attack"]["actions_error"])
+        c["attack_vc"].append(r["attack"]["value_change_pct"])
+        c["success"].append(float(r["attack"]["success"]))
+    header = ["scenario", "random actions error", "proposed actions error", "random value change %",
+              "proposed value change %", "success", "paper random / proposed / value %"]
+    rows = []
+    for s in sorted(cells, key=lambda k: list(PAPER_TABLE2).index(k) if k in PAPER_TABLE2 else 99):
+        c = cells[s]
+        paper = PAPER_TABLE2.get(s)
+        rows.append([s, _fmt(c["random_ae"]), _fmt(c["attack_ae"]), _fmt(c["random_vc"], 1), _fmt(c["attack_vc"], 1),
+                     f"{np.mean(c['success']):.0%}", " / ".join(map(str, paper)) if paper else "-"])
+    return header, rows
+
+
+def table3(sweep: Path, allow_missing: bool) -> tuple[list[str], list[list[str]]]:
+    cells = defaultdict(lambda: defaultdict(list))
+    for j in finished(sweep, allow_missing):
+        m = j.metrics
+        c = cells[(m["eps"], m["T"])]
+        c["loss"].append(m["runs"]["attack"]["attack_loss"])
+        c["ae"].append(m["runs"]["attack"]["actions_error"])
+    header = ["eps", "T", "attack loss (real frames)", "actions error"]
+    rows = [[f"{e:g}", str(t), _fmt(cells[(e, t)]["loss"]), _fmt(cells[(e, t)]["ae"])] for e, t in sorted(cells)]
+    return header, rows
+
+
+def markdown(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def csv_text(header: list[str], rows: list[list[str]]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(header)
+    w.writerows(rows)
+    return buf.getvalue()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("table", choices=["table2", "table3"])
+    ap.add_argument("sweep_dir", type=Path)
+    ap.add_argument("--allow-missing", action="store_true", help="aggregate the finished jobs anyway")
+    a = ap.parse_args(argv)
+    try:
+        header, rows = {"table2": table2, "table3": table3}[a.table](a.sweep_dir, a.allow_missing)
+    except ArtifactError as e:
+        print(f"experiments: error: {e}", file=sys.stderr)
+        return 2
+    md = markdown(header, rows)
+    atomic_write_text(a.sweep_dir / f"{a.table}.md", md)
+    atomic_write_text(a.sweep_dir / f"{a.table}.csv", csv_text(header, rows))
+    print(md)
+    print(f"wrote {a.sweep_dir / (a.table + '.md')} and {a.sweep_dir / (a.table + '.csv')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,63 @@
+"""Table aggregation reads sweep outputs only, and names missing jobs instead of averaging fewer."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import yaml
+
+from experiments.tables import main
+
+
+def fake_sweep(root, combos, skip=(), broken=()):
+    root.mkdir(parents=True)
+    (root / "multirun.yaml").write_text(yaml.safe_dump(
+        {"hydra": {"overrides": {"task": ["+experiment=straight", "attack.eps=0.1,0.9", "attack.T=15,25"]}}}))
+    for i, (eps, T) in enumerate(combos):
+        if (eps, T) in skip:
+            continue
+        d = root / str(i)
+        (d / ".hydra").mkdir(parents=True)
+        (d / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(["+experiment=straight", f"attack.eps={eps}",
+                                                                     f"attack.T={T}"]))
+        if (eps, T) in broken:
+            (d / "metrics.json").write_text("{")
+            continue
+        m = {"scenario": "straight", "seed": 2, "mode": "closed_loop", "eps": eps, "T": T, "attack_loss": 0.1,
+             "runs": {"random": {"actions_error": 0.01, "value_change_pct": -1.0},
+                      "attack": {"actions_error": 0.1 * eps, "value_change_pct": -20.0, "attack_loss": 0.05 * T,
+                                 "success": True}}}
+        (d / "metrics.json").write_text(json.dumps(m))
+
+
+COMBOS = [(0.1, 15), (0.1, 25), (0.9, 15), (0.9, 25)]
+
+
+def test_table3_from_a_complete_sweep(tmp_path, capsys):
+    fake_sweep(tmp_path / "s", COMBOS)
+    assert main(["table3", str(tmp_path / "s")]) == 0
+    md = (tmp_path / "s" / "table3.md").read_text()
+    assert "| 0.9 | 25 | 1.2500 | 0.0900 |" in md
+    assert (tmp_path / "s" / "table3.csv").read_text().count("\n") == 5
+    assert main(["table2", str(tmp_path / "s")]) == 0
+    assert "straight" in (tmp_path / "s" / "table2.md").read_text()
+
+
+def test_missing_and_broken_jobs_are_named(tmp_path, capsys):
+    fake_sweep(tmp_path / "s", COMBOS, skip=[(0.9, 25)], broken=[(0.1, 15)])
+    assert main(["table3", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err
+    assert "never started: attack.T=25, attack.eps=0.9" in err
+    assert "not valid JSON" in err and "attack.eps=0.1" in err
+    assert not (tmp_path / "s" / "table3.md").exists()
+    assert main(["table3", str(tmp_path / "s"), "--allow-missing"]) == 0
+
+
+@pytest.mark.parametrize("what", ["missing", "empty"])
+def test_no_results_is_an_error(tmp_path, capsys, what):
+    path = tmp_path / "nope"
+    if what == "empty":
+        path.mkdir()
+    assert main(["table2", str(path)]) == 2
+    assert str(path) in capsys.readouterr().err

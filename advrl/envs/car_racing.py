@@ -15,12 +15,14 @@ policy that drives gymnasium's CarRacing-v3 drives this env and vice versa.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
 from gymnasium.envs.box2d.car_racing import FPS, CarRacing
 
 RENDERERS = ("fast", "gymnasium")
+_TRACK_TOKENS = itertools.count(1)  # one per generated track, process-wide
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,7 @@ class CarRacingEnv(CarRacing):
         self._skip_render = False
         self._fast = None  # built lazily: it caches the track's polygons
         self._sync_wheel_tiles_after_step = False  # set by restore()
+        self.track_token = 0  # which track is loaded (0: none yet); snapshots compare it
         self.state = None
 
     # --- rendering -----------------------------------------------------------------------------
@@ -105,6 +108,7 @@ class CarRacingEnv(CarRacing):
         self._skip_render = False
         self._sync_wheel_tiles_after_step = False
         self.state = None
+        self.track_token = next(_TRACK_TOKENS)  # before super().reset: it renders the first frame
         return super().reset(seed=seed, options=options)
 
     def step(self, action):

@@ -1,36 +1,36 @@
 """A fast, faithful 96x96 ``state_pixels`` renderer for gymnasium's CarRacing.
 
 gymnasium draws a 1000x800 window with pygame (background, grass squares, road tiles and
-red/white borders, the car), flips it vertically, draws the dashboard strip and the reward
-digits, then area-averages it down to 96x96 with ``pygame.transform.smoothscale``: ~6 ms a
-frame. `FastRenderer` draws the same scene straight at 96x96 with exact area coverage:
+red/white borders, the car), flips it, draws the dashboard strip and the reward digits, then
+area-averages it down to 96x96 with ``pygame.transform.smoothscale``: ~6 ms a frame, mostly
+per-vertex Python and big fills. `FastRenderer` draws the same frame in a few tenths of a ms:
 
-- Geometry: all polygons of a frame (road tiles, borders, grass, background, car) go world ->
-  window (gymnasium's camera and zoom animation) -> output pixels in one vectorised pass, after a
-  bounding-circle test has culled those off screen. Every polygon is a quad (the hull's octagon
-  is cut into three), so one (n, 4, 2) array holds them all.
-- Pixel conventions: pygame floors the vertices and fills pixels inclusively (gfxdraw adds an
-  anti-aliased outline on top). Measured on rotated squares, the result is the exact polygon
-  grown by about half a window pixel on each side, with no net shift; we grow every polygon by
-  `DILATE_WINDOW_PX` in window space before mapping it, so edges land where gymnasium's do.
-- Rasterisation (`rasterize`): exact signed-area coverage. Edges are cut into pieces that each
-  lie in one pixel row; a piece adds its area to the pixels right of it. Written as a second
-  difference along x, a piece touches only 3 cells at each end (quadratic B-spline weights), so
-  one ``np.bincount`` and two ``cumsum`` give every layer's coverage for all polygons at once.
-- Compositing, in gymnasium's painting order: background, grass, road (tiles and borders share
-  edges, so one coverage plane holds them with their colour sums), then the car. The car's
-  polygons overlap each other (stripes on wheels, hull over wheels) inside a few output pixels,
-  so it is rasterised on a `CAR_SUPERSAMPLE`-times finer grid of its own bounding box,
-  composited there, and box-averaged down.
-- Quantisation: smoothscale's fixed-point averaging truncates twice, which turns a uniform
-  colour v into v - 2; `_quantize` does the same.
-- Dashboard: the black strip is exactly output rows 84..95; the indicator bars are integer
-  pixel rectangles whose exact area coverage is separable (`_paint_rects`); the reward digits
-  are rendered once per string with pygame's font at full resolution, as gymnasium does, over
-  window columns 0..124 (exactly output columns 0..11), and smoothscaled.
+- Scene (output rows 0..83 = window rows 0..699 once flipped): the polygons that can be seen
+  (a vectorised bounding-circle test culls the others) go world -> our surface in one affine map
+  (gymnasium's camera and zoom animation, its flip and its 96/1000 x 96/800 scaling, times
+  `SUPERSAMPLE`) and are filled with ``pygame.draw.polygon`` on a 192x168 surface that
+  ``smoothscale`` (an exact 2x box average) brings down to 96x84. Runs of consecutive tiles of
+  one colour (visited tiles) go as one strip polygon. The car's parts overlap within a few
+  output pixels (stripes on wheels, hull over wheels), so it is drawn on its own 8x finer
+  surface and averaged down over the scene with premultiplied alpha.
+- Pixel conventions: pygame truncates the vertices and fills pixels inclusively (gfxdraw adds an
+  anti-aliased outline). Measured over edge directions, a fill covers the exact polygon grown
+  by `GFX_GROWTH_PX` (gymnasium's gfxdraw road, grass, background) or `DRAW_GROWTH_PX` (its
+  draw.polygon car, and our own fills) pixels of the surface it is drawn on, with no net shift.
+  We move every edge by the difference (vertex displacements cached per track and zoom), so
+  our fill on the coarser surface covers what gymnasium's covers in its window; edges that a
+  later neighbour paints over grow by `OVERLAP_PX` instead, so that no grass shows in between.
+- Quantisation: gymnasium's smoothscale (1000x800 -> 96x96, fixed point, truncating twice) turns
+  a uniform colour v into v - 2, while ours (exact factors) keeps it: we draw with v - 2.
+- Dashboard (output rows 84..95 = window rows 700..799, exactly): the indicator bars are integer
+  window-pixel rectangles whose area coverage is exact and separable (`_rects_paint`), cached
+  per set of bars; the reward digits are rendered once per string with pygame's font at full
+  resolution as gymnasium does, on window columns 0..124 (= output columns 0..11 exactly), and
+  smoothscaled with gymnasium's own factors.
 
-Measured against gymnasium (tests/envs/test_fast_renderer_parity.py) the frames differ by well
-under one grey level on average; ~95% of pixel values are identical.
+tests/envs/test_fast_renderer_parity.py compares it with gymnasium frame by frame (about a third
+of a grey level apart on average, nearly all of it at edges: the vertex rounding on the 2x
+surface); benchmarks/bench_renderer.py times it.
 """
 
 from __future__ import annotations
@@ -60,20 +60,53 @@ SCENE_H = round(DASH_TOP_WIN * SY)  # 84 output rows show the scene; rows 84..95
 DIGITS_W_WIN = 5 * WINDOW_W / 40.0  # 125: the digits own window columns 0..124 ...
 DIGITS_W = round(DIGITS_W_WIN * SX)  # ... which are exactly output columns 0..11
 
-SUPERSAMPLE = 4  # we draw on a surface this many times finer than the output, then average
-GFX_GROWTH_WINDOW_PX = 0.5  # gfxdraw's fills grow a polygon by ~half a pixel (see docstring)
-DRAW_GROWTH_WINDOW_PX = 0.4  # pygame.draw.polygon's fills, on average over edge directions
-CULL_MARGIN_WIN = 4.0  # extra window pixels kept around the screen by the visibility test
+SUPERSAMPLE = 2  # our surface is this many times finer than the output
+CAR_SUPERSAMPLE = 8  # the car's surface (see CAR_BOX)
+# Powers of two only: smoothscale's fixed-point reciprocal is then exact, and `_biased` right.
+assert SUPERSAMPLE in (1, 2, 4, 8) and CAR_SUPERSAMPLE in (1, 2, 4, 8)
+SURF_W, SURF_H = STATE_W * SUPERSAMPLE, SCENE_H * SUPERSAMPLE
+_SURF_HALF = np.array([SURF_W / 2, SURF_H / 2])
+SURF_PER_WIN = SUPERSAMPLE * math.sqrt(SX * SY)  # surface pixels per window pixel (0.096/0.12, ~isotropic)
+GFX_GROWTH_PX = 0.55  # gfxdraw.aapolygon + filled_polygon: the polygon grown by this, on average
+DRAW_GROWTH_PX = 0.37  # pygame.draw.polygon: grown by this (both measured over edge directions)
+OVERLAP_PX = 1.0  # surface pixels by which an edge that a later neighbour paints over grows
+CULL_MARGIN_PX = 2.0  # surface pixels kept around the surface by the visibility test
+# The car always sits in output columns 44..51, rows 65..78: it is at window (500, 200), and
+# no part of it is more than ~3 x 5 output pixels from there.
+CAR_BOX = (44, 65, 8, 14)  # first column, first row, columns, rows (output pixels)
 
 # Car.draw's colours: black wheels, WHEEL_WHITE stripes, the hull int(0.8 * 255) red.
 WHEEL_COLOR, STRIPE_COLOR, HULL_COLOR = (0, 0, 0), tuple(WHEEL_WHITE), (204, 0, 0)
 
 
-# --- camera --------------------------------------------------------------------------------------
-class Camera:
-    """gymnasium's view: window = zoom * R(angle) (world - car) + (500, 200), angle = -hull.angle.
+def _biased(color) -> tuple:
+    """An RGB colour as gymnasium draws it (``int()`` of each value) less smoothscale's bias of 2.
 
-    Window coordinates are continuous and unflipped (pixel index i covers [i, i + 1)).
+    smoothscale by our exact factor averages without loss, but gymnasium's 1000x800 -> 96x96
+    turns a uniform v into v - 2; drawing v - 2 reproduces that.
+    """
+    return tuple(max(int(c) - 2, 0) for c in color)
+
+
+def _packer(surface: pygame.Surface):
+    """rgb -> the surface's pixel value (what surface.map_rgb gives), for an opaque format:
+    pygame draws faster from a mapped int than from a colour tuple."""
+    rs, gs, bs, _ = surface.get_shifts()
+
+    def pack(rgb) -> int:
+        r, g, b = rgb
+        return (r << rs) | (g << gs) | (b << bs)
+
+    return pack
+
+
+# --- camera --------------------------------------------------------------------------------------
+class View:
+    """gymnasium's camera, as affine maps from world coordinates to our surfaces.
+
+    gymnasium: window = zoom * R(angle) (world - car) + (500, 200), angle = -hull.angle, with R
+    as pygame's Vector2.rotate_rad; then the flip (y -> 800 - y) and the 96/1000, 96/800 scaling.
+    Window, output and surface coordinates are continuous: pixel i covers [i, i + 1).
     """
 
     def __init__(self, env):
@@ -81,69 +114,132 @@ class Camera:
         t = env.t
         self.zoom = z = 0.1 * SCALE * max(1 - t, 0) + ZOOM * SCALE * min(t, 1)
         angle = -hull.angle
-        c, s = math.cos(angle), math.sin(angle)
-        # pygame's Vector2.rotate_rad: (x c - y s, x s + y c); `m` acts on row vectors.
-        self.m = np.array([[c * z, s * z], [-s * z, c * z]])
-        px, py = hull.position
-        self.offset = np.array(CAR_WIN) - np.array([px, py]) @ self.m
+        self.c, self.s = c, s = math.cos(angle) * z, math.sin(angle) * z
+        self.px, self.py = px, py = hull.position
+        # window = (x c - y s + ox, x s + y c + oy) for world (x, y)
+        self.ox = CAR_WIN[0] - (px * c - py * s)
+        self.oy = CAR_WIN[1] - (px * s + py * c)
+        self.a, self.b = self.affine(SUPERSAMPLE, 0, 0)
+        (a00, a01), (a10, a11) = self.a
+        b0, b1 = self.b
+        self.ab = np.array(((a00, a01), (a10, a11), (b0, b1)))  # homogeneous world -> surface
+        self.ab_centred = np.array(((a00, a01), (a10, a11), (b0 - SURF_W / 2, b1 - SURF_H / 2)))
+        self.corners = self._visible_corners()
 
-    def to_window(self, pts: np.ndarray) -> np.ndarray:
-        """(..., 2) world -> (..., 2) window pixels."""
-        return pts @ self.m + self.offset
+    def affine(self, k: float, col0: float, row0: float):
+        """(a, b) with surface = world @ a + b, for a surface k times finer than the output whose
+        pixel (0, 0) is output pixel (col0, row0)."""
+        c, s = self.c, self.s
+        kx, ky = k * SX, k * SY
+        a = ((c * kx, -s * ky), (-s * kx, -c * ky))
+        b = (self.ox * kx - k * col0, k * (STATE_H - row0) - self.oy * ky)
+        return a, b
 
-    def visible(self, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
-        """(n,) bool: which shapes, given by bounding circles (centres (n, 2), radii (n,)), show."""
-        w = self.to_window(centres)
-        r = radii * self.zoom + CULL_MARGIN_WIN
+    def _visible_corners(self) -> list:
+        """World coordinates of the corners of what shows (window rows 100..800, unflipped)."""
+        c, s, z2 = self.c, self.s, self.zoom * self.zoom
         y_lo = WINDOW_H - DASH_TOP_WIN  # window rows [0, 100) end up under the dashboard
-        return (w[:, 0] > -r) & (w[:, 0] < WINDOW_W + r) & (w[:, 1] > y_lo - r) & (w[:, 1] < WINDOW_H + r)
+        out = []
+        for wx, wy in ((0.0, y_lo), (WINDOW_W, y_lo), (0.0, WINDOW_H), (WINDOW_W, WINDOW_H)):
+            dx, dy = wx - self.ox, wy - self.oy
+            out.append(((dx * c + dy * s) / z2, (-dx * s + dy * c) / z2))  # R^-1 / zoom
+        return out
+
+    def visible(self, centres: np.ndarray, limits: np.ndarray) -> np.ndarray:
+        """Indices of the shapes that show, given bounding circles: centres (n, 3) homogeneous
+        world, limits (n, 2) from `limits`."""
+        return np.flatnonzero((np.abs(centres @ self.ab_centred) < limits).all(axis=1))
+
+    def limits(self, radii: np.ndarray) -> np.ndarray:
+        """(n,) world radii -> (n, 2): how far from the main surface's centre a shape's centre
+        can be and the shape still show (plus the culling margin)."""
+        r = radii * (self.zoom * SUPERSAMPLE * SY) + CULL_MARGIN_PX  # SY > SX: the longer axis
+        return r[:, None] + _SURF_HALF
 
     def sees_only_field(self) -> bool:
-        """Whether the visible window lies inside the background field (no black beyond it)."""
-        y_lo = WINDOW_H - DASH_TOP_WIN
-        corners = np.array([[0.0, y_lo], [WINDOW_W, y_lo], [0.0, WINDOW_H], [WINDOW_W, WINDOW_H]])
-        world = (corners - self.offset) @ np.linalg.inv(self.m)
-        return bool(np.all(np.abs(world) < PLAYFIELD))
+        """Whether all that shows lies inside the background field (no black beyond it)."""
+        return all(abs(x) < PLAYFIELD and abs(y) < PLAYFIELD for x, y in self.corners)
+
+    def grass(self) -> list:
+        """Indices into GRASS of the squares that show: those in the bounding box of what shows,
+        then a bounding-circle test (in plain Python: they are a dozen)."""
+        xs = [x for x, _ in self.corners]
+        ys = [y for _, y in self.corners]
+        g = GRASS_DIM
+        # Square (i, j) spans x in g * [2i - 20, 2i - 19], y in g * [2j - 20, 2j - 19].
+        i0, i1 = max(math.floor((min(xs) / g + 19) / 2), 0), min(math.ceil((max(xs) / g + 20) / 2), 20)
+        j0, j1 = max(math.floor((min(ys) / g + 19) / 2), 0), min(math.ceil((max(ys) / g + 20) / 2), 20)
+        (a00, a01), (a10, a11) = self.a
+        b0, b1 = self.b
+        r = GRASS_RADIUS * self.zoom * SUPERSAMPLE * SY + CULL_MARGIN_PX
+        x_lo, x_hi, y_lo, y_hi = -r, SURF_W + r, -r, SURF_H + r
+        out = []
+        for i in range(i0, i1):
+            for j in range(j0, j1):
+                cx, cy = GRASS_CENTRES[i * 20 + j]
+                sx, sy = cx * a00 + cy * a10 + b0, cx * a01 + cy * a11 + b1
+                if x_lo < sx < x_hi and y_lo < sy < y_hi:
+                    out.append(i * 20 + j)
+        return out
+
+    def growth(self, px: float, k: float = SUPERSAMPLE) -> float:
+        """World units that move an edge by `px` pixels of a surface k times finer than the output."""
+        return px / (self.zoom * k * math.sqrt(SX * SY))
 
 
-def to_output(win: np.ndarray) -> np.ndarray:
-    """(..., 2) window pixels -> output pixels: flip (y -> 800 - y), then scale by 96/1000, 96/800."""
-    out = win * (SX, -SY)
-    out[..., 1] += STATE_H
-    return out
+def _homogeneous(pts: np.ndarray) -> np.ndarray:
+    """(..., 2) -> (..., 3): (x, y, 1), so that one matmul applies an affine map."""
+    return np.concatenate([pts, np.ones((*pts.shape[:-1], 1))], axis=-1)
 
 
-def _area2(verts: np.ndarray) -> np.ndarray:
-    """(n,) twice the signed areas of polygons (n, k, 2) (positive: counter-clockwise, y up)."""
+def edge_responses(verts: np.ndarray, moved: np.ndarray) -> np.ndarray:
+    """How vertices move when edges move out: (n, k, 2) convex polygons (either winding) and
+    (n, k) bool per edge i (v_i -> v_i+1) -> (n, k, 2): v + d * result moves the `moved` edges
+    out by d and leaves the others in place (their neighbours' vertices slide along them)."""
+    e = np.roll(verts, -1, axis=1) - verts
     x, y = verts[..., 0], verts[..., 1]
-    return np.sum(x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y, axis=1)
-
-
-def offset_edges(verts: np.ndarray, area2: np.ndarray, dist_fn) -> np.ndarray:
-    """Move every edge of convex polygons (n, k, 2) outwards by its own distance.
-
-    dist_fn(normals (n, k, 2)) -> (n, k): the outward distance of each edge given its unit outward
-    normal. Each vertex moves to where its two offset edges meet; area2 (n,) is `_area2`.
-    """
-    e = np.roll(verts, -1, axis=1) - verts  # edge i: v_i -> v_{i+1}
+    area2 = np.sum(x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y, axis=1)
     length = np.hypot(e[..., 0], e[..., 1])
-    # Outward unit normals: (ey, -ex) for positive-area polygons, negated for the others.
     scale = np.where(area2 >= 0, 1.0, -1.0)[:, None] / np.maximum(length, 1e-12)
-    n = np.stack([e[..., 1] * scale, -e[..., 0] * scale], axis=-1)
-    d = dist_fn(n)
-    a, b = np.roll(n, 1, axis=1), n  # normals of the edges before and after each vertex
-    da, db = np.roll(d, 1, axis=1), d
-    det = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    near_parallel = np.abs(det) < 1e-6
-    det = np.where(near_parallel, 1.0, det)
-    mx = np.where(near_parallel, 0.5 * (da * a[..., 0] + db * b[..., 0]), (da * b[..., 1] - db * a[..., 1]) / det)
-    my = np.where(near_parallel, 0.5 * (da * a[..., 1] + db * b[..., 1]), (db * a[..., 0] - da * b[..., 0]) / det)
-    return verts + np.stack([mx, my], axis=-1)
+    n = np.stack([e[..., 1] * scale, -e[..., 0] * scale], axis=-1)  # outward unit normals
+    na, nb = np.roll(n, 1, axis=1), n  # the edges before and after each vertex
+    da, db = np.roll(moved, 1, axis=1).astype(float), moved.astype(float)
+    # Solve x . na = da, x . nb = db for the vertex displacement x.
+    det = na[..., 0] * nb[..., 1] - na[..., 1] * nb[..., 0]
+    det = np.where(np.abs(det) < 1e-9, 1e-9, det)
+    dx = (da * nb[..., 1] - db * na[..., 1]) / det
+    dy = (db * na[..., 0] - da * nb[..., 0]) / det
+    return np.stack([dx, dy], axis=-1)
+
+
+def mitres(verts: np.ndarray) -> np.ndarray:
+    """(n, k, 2) convex polygons -> (n, k, 2): v + d * mitre moves every edge out by d."""
+    return edge_responses(verts, np.ones(verts.shape[:2], dtype=bool))
+
+
+def _covered_later(verts: np.ndarray) -> np.ndarray:
+    """(n, 4) bool: edges that a polygon drawn later shares (same two end points).
+
+    Such an edge may grow freely (the later polygon paints over the seam) and grows a surface
+    pixel, so that no background shows between neighbours; the others grow as gymnasium's do.
+    """
+    owner: dict = {}
+    out = np.zeros(verts.shape[:2], dtype=bool)
+    ends = np.round(verts, 6).tolist()
+    for p, poly in enumerate(ends):
+        for i in range(4):
+            key = tuple(sorted((tuple(poly[i]), tuple(poly[(i + 1) % 4]))))
+            owner.setdefault(key, []).append((p, i))
+    for shared in owner.values():
+        last = max(p for p, _ in shared)
+        for p, i in shared:
+            out[p, i] = p != last
+    return out
 
 
 # --- scene geometry ------------------------------------------------------------------------------
 def _grass_squares() -> np.ndarray:
-    """(400, 4, 2) world vertices of gymnasium's grass patches."""
+    """(400, 4, 2) world vertices of gymnasium's grass patches, in its order."""
     g = GRASS_DIM
     out = [
         [(g * x + g, g * y), (g * x, g * y), (g * x, g * y + g), (g * x + g, g * y + g)]
@@ -154,143 +250,196 @@ def _grass_squares() -> np.ndarray:
 
 
 GRASS = _grass_squares()
-GRASS_CENTRES = GRASS.mean(axis=1)
-GRASS_RADII = np.full(len(GRASS), GRASS_DIM * math.sqrt(0.5))
-FIELD = np.array([[(PLAYFIELD, PLAYFIELD), (PLAYFIELD, -PLAYFIELD), (-PLAYFIELD, -PLAYFIELD), (-PLAYFIELD, PLAYFIELD)]])
-
-
-def _as_quads(poly: np.ndarray) -> np.ndarray:
-    """A convex polygon (k, 2), k = 4 or 8, as convex quads (m, 4, 2) that tile it."""
-    if len(poly) == 4:
-        return poly[None]
-    if len(poly) == 8:
-        return poly[[[0, 1, 2, 3], [0, 3, 4, 7], [4, 5, 6, 7]]]
-    raise ValueError(f"unexpected {len(poly)}-gon in the car")
+GRASS_MITRES = mitres(GRASS)
+GRASS_CENTRES = GRASS.mean(axis=1).tolist()
+GRASS_RADIUS = GRASS_DIM * math.sqrt(0.5)
+FIELD = np.array(
+    [[(PLAYFIELD, PLAYFIELD), (PLAYFIELD, -PLAYFIELD), (-PLAYFIELD, -PLAYFIELD), (-PLAYFIELD, PLAYFIELD)]]
+)
+FIELD_MITRES = mitres(FIELD)
 
 
 class TrackCache:
-    """The road polygons of one track as arrays: vertices (n, 4, 2), bounding circles, colours.
+    """One track's road polygons (tiles and borders, in drawing order) as arrays.
 
-    Tile colours are read live from `road_poly` for the polygons on screen (the contact listener
-    recolours a visited tile in place, through the same array); border colours are fixed tuples.
+    verts (n, 4, 2), how they move when their edges grow, bounding circles, which polygons are
+    tiles (and their number along the track). Tile colours are read live from `road_poly` for
+    the polygons on screen (the contact listener recolours a visited tile in place, through the
+    same array object); border colours are fixed tuples, kept here already biased.
     """
 
-    def __init__(self, road_poly: list):
+    def __init__(self, road_poly: list, pack):
         self.road_poly = road_poly  # held, so the identity test in `matches` stays sound
+        self.pack = pack
         self.n = len(road_poly)
         verts = [[(p[0], p[1]) for p in poly] for poly, _ in road_poly]
         self.verts = np.array(verts, dtype=np.float64).reshape(-1, 4, 2)
-        self.centres = self.verts.mean(axis=1)
-        self.radii = np.linalg.norm(self.verts - self.centres[:, None], axis=2).max(axis=1)
-        self.live = np.array([isinstance(c, np.ndarray) for _, c in road_poly], dtype=bool)
-        self.colors = np.array([np.asarray(c, dtype=np.float64) for _, c in road_poly]).reshape(-1, 3)
+        covered = _covered_later(self.verts)
+        self.grow = edge_responses(self.verts, ~covered)  # edges that show: grow as gymnasium's
+        self.overlap = edge_responses(self.verts, covered)  # edges painted over later
+        self.centres = _homogeneous(self.verts.mean(axis=1))
+        self.radii = np.linalg.norm(self.verts - self.centres[:, None, :2], axis=2).max(axis=1)
+        self.live = [isinstance(c, np.ndarray) for _, c in road_poly]
+        tiles = np.cumsum(self.live) - 1  # tiles are the polygons with their own colour array
+        self.tile_no = [int(t) if live else -1 for t, live in zip(tiles, self.live, strict=True)]
+        self.fixed = [
+            None if live else pack(_biased(c)) for live, (_, c) in zip(self.live, road_poly, strict=True)
+        ]
+        self._seen: list = [None] * self.n  # per tile: (colour bytes, biased colour)
+        self._grown_key = None
+        self._grown = self.verts
+        self._limits_key = None
+        self._limits = None
 
     def matches(self, road_poly: list) -> bool:
         return road_poly is self.road_poly and len(road_poly) == self.n
 
-    def colors_of(self, idx: np.ndarray) -> np.ndarray:
-        """(len(idx), 3): the colours gymnasium draws polygons `idx` with (``int()`` of each value)."""
-        cols = self.colors[idx]
-        live = self.live[idx]
-        if live.any():
-            rp = self.road_poly
-            cols[live] = [rp[i][1] for i in idx[live].tolist()]
-        return np.trunc(cols)
+    def grown(self, d: float, overlap: float) -> np.ndarray:
+        """(n, 4, 3) the polygons, homogeneous (x, y, 1), with the edges that show moved out by d
+        and those a later polygon paints over by `overlap`; kept while d stays."""
+        if d != self._grown_key:
+            self._grown = _homogeneous(self.verts + d * self.grow + overlap * self.overlap)
+            self._grown_key = d
+        return self._grown
+
+    def visible(self, view: View) -> np.ndarray:
+        """Indices of the polygons that show in `view`."""
+        if view.zoom != self._limits_key:
+            self._limits = view.limits(self.radii)
+            self._limits_key = view.zoom
+        return view.visible(self.centres, self._limits)
+
+    def colors_of(self, idx: list) -> list:
+        """The colours polygons `idx` are drawn with, biased as `_biased` does, packed.
+
+        A tile's colour array is compared by its bytes with the last one seen, which is cheaper
+        than converting it again.
+        """
+        rp, fixed, seen = self.road_poly, self.fixed, self._seen
+        out = []
+        for i in idx:
+            color = fixed[i]
+            if color is None:
+                arr = rp[i][1]
+                key = arr.tobytes()
+                hit = seen[i]
+                if hit is None or hit[0] != key:
+                    # int() of each value, as gymnasium does (colours are >= 0), less the bias.
+                    hit = seen[i] = (key, self.pack([max(int(v) - 2, 0) for v in arr]))
+                color = hit[1]
+            out.append(color)
+        return out
 
 
 class CarCache:
-    """A car's fixture polygons in body coordinates (read once from its Box2D shapes), as quads."""
+    """A car's fixture polygons in body coordinates, read once from its Box2D shapes.
+
+    Wheels are rectangles [(x, y)]; the hull's fixtures are convex polygons with their mitres.
+    """
 
     def __init__(self, car):
         self.car = car
         self.wheels = list(car.wheels)
-        self.wheel_local = np.stack([np.array(w.fixtures[0].shape.vertices, dtype=np.float64) for w in self.wheels])
-        hull = [_as_quads(np.array(f.shape.vertices, dtype=np.float64)) for f in car.hull.fixtures]
-        self.hull_local = np.concatenate(hull)  # (6, 4, 2)
+        self.wheel_corners = [[tuple(v) for v in w.fixtures[0].shape.vertices] for w in self.wheels]
+        hull = [np.array(f.shape.vertices, dtype=np.float64) for f in car.hull.fixtures]
+        self.hull = [(p, mitres(p[None])[0]) for p in hull]
+        self.wheel_key = None  # the growth the grown wheel corners below were made for
+        self.wheel_grown: list = []
+        self.hull_key = None  # (zoom, growth) the hull layer below was drawn for
+        self.hull_layer: pygame.Surface | None = None
 
 
 def _wheel_stripe(phase: float):
-    """The grey stripe (4, 2) Car.draw puts on a wheel, in wheel coordinates; None when hidden."""
+    """(y1, y2): the grey stripe Car.draw puts on a wheel spans wheel y in [y1, y2] (x across the
+    whole wheel); None when it is hidden."""
     a1, a2 = phase, phase + 1.2
     s1, s2 = math.sin(a1), math.sin(a2)
     c1, c2 = math.cos(a1), math.cos(a2)
     if s1 > 0 and s2 > 0:
         return None
     if s1 > 0:
-        c1 = math.copysign(1.0, c1) if c1 != 0 else 0.0
+        c1 = math.copysign(1.0, c1) if c1 else 0.0  # np.sign
     if s2 > 0:
-        c2 = math.copysign(1.0, c2) if c2 != 0 else 0.0
-    w, r = WHEEL_W * SIZE, WHEEL_R * SIZE
-    return [(-w, r * c1), (w, r * c1), (w, r * c2), (-w, r * c2)]
+        c2 = math.copysign(1.0, c2) if c2 else 0.0
+    return WHEEL_R * SIZE * c1, WHEEL_R * SIZE * c2
 
 
-def _car_world(cc: CarCache):
-    """The car's world quads (m, 4, 2) in drawing order (wheels, their stripes, the hull) and
-    their colours as drawn (see `_biased`)."""
-    locals_, angles, positions = [cc.wheel_local], [], []
-    stripes = []
-    for w in cc.wheels:
-        a, p = w.angle, w.position
-        angles.append(a)
-        positions.append((p[0], p[1]))
-        poly = _wheel_stripe(w.phase)
-        if poly is not None:
-            stripes.append((poly, a, (p[0], p[1])))
-    if stripes:
-        locals_.append(np.array([s[0] for s in stripes]))
-        angles += [s[1] for s in stripes]
-        positions += [s[2] for s in stripes]
-    hull = cc.car.hull
-    hp = hull.position
-    n_hull = len(cc.hull_local)
-    locals_.append(cc.hull_local)
-    angles += [hull.angle] * n_hull
-    positions += [(hp[0], hp[1])] * n_hull
-    local = np.concatenate(locals_)
-    a = np.array(angles)[:, None]
-    c, s = np.cos(a), np.sin(a)
-    pos = np.array(positions)
-    x, y = local[..., 0], local[..., 1]
-    world = np.stack([c * x - s * y + pos[:, :1], s * x + c * y + pos[:, 1:]], axis=-1)  # Box2D's transform * v
-    colors = [_biased(WHEEL_COLOR)] * 4 + [_biased(STRIPE_COLOR)] * len(stripes) + [_biased(HULL_COLOR)] * n_hull
-    return world, colors
+def _grown_rect(corners: list, d: float) -> list:
+    """The corners [(x, y)] of an axis-aligned rectangle, each moved out by d along both axes."""
+    cx = sum(x for x, _ in corners) / 4
+    cy = sum(y for _, y in corners) / 4
+    return [(x + math.copysign(d, x - cx), y + math.copysign(d, y - cy)) for x, y in corners]
+
+
+def _map(points, m00: float, m01: float, m10: float, m11: float, o0: float, o1: float) -> list:
+    """[(x, y)] @ ((m00, m01), (m10, m11)) + (o0, o1), in plain Python (a handful of points)."""
+    return [(x * m00 + y * m10 + o0, x * m01 + y * m11 + o1) for x, y in points]
+
+
+def _body_map(body, a, b) -> tuple:
+    """The affine map (m00, m01, m10, m11, o0, o1) body coordinates -> surface, given the
+    surface's world map (a, b): Box2D's transform * v (rotate, translate), then the view."""
+    (a00, a01), (a10, a11) = a
+    ang = body.angle
+    c, s = math.cos(ang), math.sin(ang)
+    px, py = body.position
+    return (
+        c * a00 + s * a10,
+        c * a01 + s * a11,
+        -s * a00 + c * a10,
+        -s * a01 + c * a11,
+        px * a00 + py * a10 + b[0],
+        px * a01 + py * a11 + b[1],
+    )
 
 
 # --- dashboard -----------------------------------------------------------------------------------
-def _indicator_rects(env) -> list:
-    """gymnasium's `_render_indicators` bars: [((x0, x1, y0, y1) inclusive window pixels, colour)]."""
+_VERTICAL_BARS = (
+    (5, (255, 255, 255)),
+    (7, (0, 0, 255)),
+    (8, (0, 0, 255)),
+    (9, (51, 0, 255)),
+    (10, (51, 0, 255)),
+)
+
+
+def _indicator_rects(env) -> tuple:
+    """gymnasium's `_render_indicators` bars: (((x0, x1, y0, y1) inclusive window pixels, colour), ...).
+
+    pygame.draw.polygon truncates the (here positive) coordinates and fills both ends inclusively;
+    the expressions are gymnasium's own, so the truncation lands on the same pixel.
+    """
     W, H = WINDOW_W, WINDOW_H
     s, h = W / 40.0, H / 40.0
     car = env.car
-    rects = []
-
-    def add(value, x_a, x_b, y_a, y_b, color):
-        if abs(value) > 1e-4:
-            # pygame.draw.polygon truncates the coordinates and fills both ends inclusively.
-            x0, x1 = sorted((int(x_a), int(x_b)))
-            y0, y1 = sorted((int(y_a), int(y_b)))
-            x0, x1, y0, y1 = max(x0, 0), min(x1, W - 1), max(y0, 0), min(y1, H - 1)
-            if x0 <= x1 and y0 <= y1:
-                rects.append(((x0, x1, y0, y1), color))
-
-    def vertical_ind(value, place, val, color):
-        add(value, place * s, (place + 1) * s, H - (h + h * val), H - h, color)
-
-    def horiz_ind(value, place, val, color):
-        add(value, place * s, (place + val) * s, H - 4 * h, H - 2 * h, color)
-
-    vx, vy = car.hull.linearVelocity
-    true_speed = math.sqrt(vx * vx + vy * vy)
-    vertical_ind(true_speed, 5, 0.02 * true_speed, (255, 255, 255))
     wheels = car.wheels
-    for i, (place, color) in enumerate(((7, (0, 0, 255)), (8, (0, 0, 255)), (9, (51, 0, 255)), (10, (51, 0, 255)))):
-        omega = wheels[i].omega
-        vertical_ind(omega, place, 0.01 * omega, color)
+    vx, vy = car.hull.linearVelocity
+    speed = math.sqrt(vx * vx + vy * vy)
+    rects = []
+    # Vertical bars: speed, then the four wheels' ABS sensors.
+    values = (speed, wheels[0].omega, wheels[1].omega, wheels[2].omega, wheels[3].omega)
+    scales = (0.02, 0.01, 0.01, 0.01, 0.01)
+    base = int(H - h)
+    for (place, color), value, k in zip(_VERTICAL_BARS, values, scales, strict=True):
+        if abs(value) > 1e-4:
+            y = int(H - (h + h * (k * value)))
+            y0, y1 = (max(y, 0), base) if y <= base else (base, min(y, H - 1))
+            rects.append(((int(place * s), int((place + 1) * s), y0, y1), color))
+    # Horizontal bars: steering, then the gyro.
+    top, bottom = int(H - 4 * h), int(H - 2 * h)
     steer = wheels[0].joint.angle
-    horiz_ind(steer, 20, -10.0 * steer, (0, 255, 0))
     yaw = car.hull.angularVelocity
-    horiz_ind(yaw, 30, -0.8 * yaw, (255, 0, 0))
-    return rects
+    for place, value, val, color in (
+        (20, steer, -10.0 * steer, (0, 255, 0)),
+        (30, yaw, -0.8 * yaw, (255, 0, 0)),
+    ):
+        if abs(value) > 1e-4:
+            xa, xb = int(place * s), int((place + val) * s)
+            x0, x1 = (xa, xb) if xa <= xb else (xb, xa)
+            x0, x1 = max(x0, 0), min(x1, W - 1)
+            if x0 <= x1:
+                rects.append(((x0, x1, top, bottom), color))
+    return tuple(rects)
 
 
 def _disjoint_rects(rects: list) -> list:
@@ -322,134 +471,266 @@ def _disjoint_rects(rects: list) -> list:
     return out
 
 
-_X_EDGES = np.arange(STATE_W + 1) / SX  # output pixel boundaries in window pixels
-_Y_EDGES = np.arange(STATE_H + 1) / SY
+_SPLIT = 32  # output column between the vertical bars (window x <= 275) and the horizontal ones
+_SPLIT_WIN = _SPLIT / SX
+_INV_STEP = np.array([SX, SY])[:, None, None]
 
 
-def _coverage_1d(lo: np.ndarray, hi: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """(p, n): fraction of each output pixel [edges[i], edges[i+1]) inside [lo[p], hi[p])."""
-    a = np.maximum(edges[None, :-1], lo[:, None])
-    b = np.minimum(edges[None, 1:], hi[:, None])
-    return np.maximum(b - a, 0.0) / (edges[1] - edges[0])
+def _pixel_edges(row0: int) -> np.ndarray:
+    """(2, 1, 97): output pixel boundaries in window pixels, x, then y from row row0 on (padded
+    with inf: the padding columns see nothing)."""
+    y = np.arange(row0, STATE_H + 1) / SY
+    y = np.r_[y, np.full(STATE_W + 1 - len(y), np.inf)]
+    return np.stack([np.arange(STATE_W + 1) / SX, y])[:, None]
 
 
-def _paint_rects(img: np.ndarray, rects: list) -> None:
-    """Paint gymnasium's indicator rects over the planar float image img (3, 96, 96), in place."""
-    if not rects:
-        return
+_EDGES = {0: _pixel_edges(0), SCENE_H: _pixel_edges(SCENE_H)}
+
+
+def _rects_paint(rects: tuple, row0: int, row1: int) -> tuple[np.ndarray, np.ndarray]:
+    """Output rows row0..row1-1 of gymnasium's bars, exact area means: (coverage (h, 96), colour
+    sum (3, h, 96)). The bars are first cut into disjoint pieces, so that sums are exact."""
     pieces = _disjoint_rects(rects)
-    box = np.array([p for p, _ in pieces], dtype=np.float64)  # (p, 4): x0 x1 y0 y1
-    col = np.array([c for _, c in pieces], dtype=np.float64)  # (p, 3)
-    fx = _coverage_1d(box[:, 0], box[:, 1], _X_EDGES)  # (p, 96)
-    fy = _coverage_1d(box[:, 2], box[:, 3], _Y_EDGES)  # (p, 96)
-    rows = np.flatnonzero(fy.any(axis=0))
-    r0, r1 = rows[0], rows[-1] + 1
-    fy = fy[:, r0:r1]
-    cov = fy.T @ fx  # pieces are disjoint: their coverages add up
-    paint = np.einsum("pi,pc,pj->cij", fy, col, fx)
-    block = img[:, r0:r1]
-    block *= 1.0 - cov
-    block += paint
+    box = np.array([p for p, _ in pieces], dtype=np.float64).T  # (4, p): x0 x1 y0 y1, half-open
+    col = np.array([c for _, c in pieces], dtype=np.float64).T  # (3, p)
+    # Fraction of each output pixel [e_i, e_i+1) inside [lo, hi), for x (row 0) and y (row 1).
+    edges = _EDGES[row0]
+    lo, hi = box[[0, 2], :, None], box[[1, 3], :, None]
+    f = np.maximum(np.minimum(edges[..., 1:], hi) - np.maximum(edges[..., :-1], lo), 0.0) * _INV_STEP
+    fx, fy_t = f[0], f[1, :, : row1 - row0].T  # (p, 96), (h, p)
+    return fy_t @ fx, (fy_t[None] * col[:, None, :]) @ fx
 
 
 # --- output --------------------------------------------------------------------------------------
 def _quantize(img: np.ndarray) -> np.ndarray:
-    """Planar float colours (3, 96, 96), exact area means -> (96, 96, 3) uint8 as smoothscale gives.
+    """Planar float colours (3, h, 96), exact area means -> (h, 96, 3) uint8 as smoothscale gives.
 
     A uniform colour v comes out of smoothscale as v - 2 (two fixed-point passes that each round
     down, with slightly short reciprocals); in-between values land between the neighbouring
     levels, and ceil(v) - 2 splits that difference.
     """
-    q = np.ceil(img - 1e-6)
-    q -= 2.0
-    np.clip(q, 0.0, 255.0, out=q)
+    q = np.clip(np.ceil(img - (2.0 + 1e-6)), 0.0, 255.0)
     return np.ascontiguousarray(q.transpose(1, 2, 0), dtype=np.uint8)
+
+
+_STRIPS: dict[tuple, np.ndarray] = {}  # dashboard bars -> (12, 96, 3) uint8
+_DIGITS: dict[str, tuple[int, np.ndarray]] = {}  # reward text -> (columns, (12, columns, 3) uint8)
+_FONT: list = []  # gymnasium's font, made once pygame.font is initialised
+
+
+def _font() -> pygame.font.Font:
+    """gymnasium's reward font (the default font, size 42), made on first use."""
+    if not pygame.font.get_init():
+        pygame.font.init()
+        _FONT.clear()
+    if not _FONT:
+        _FONT.append(pygame.font.Font(pygame.font.get_default_font(), 42))
+    return _FONT[0]
+
+
+def _merge_runs(polys: list, colors: list, road: list, road_colors: list, tile_no: list, idx: list):
+    """Append the road polygons to polys/colors, consecutive tiles of one colour (visited tiles
+    all are) merged into one strip polygon: one pygame call instead of several for the same area.
+
+    A tile's vertices are (left, right) at its own track point, then (right, left) at the one
+    before; a strip is the left side forward and the right side back. Borders between merged
+    tiles are drawn after the strip, which they only touch.
+    """
+    left = right = None
+    last, run_color = -2, None
+    for q, color, i in zip(road, road_colors, idx, strict=True):
+        t = tile_no[i]
+        if t >= 0 and t == last + 1 and color == run_color:
+            left.append(q[0])
+            right.append(q[1])
+            last = t
+            continue
+        if t >= 0:
+            left, right = [q[3], q[0]], [q[2], q[1]]
+            polys.append(left)
+            colors.append(color)
+            # the right side is joined on when the run ends (below), reversed
+            polys.append(right)
+            colors.append(None)
+            last, run_color = t, color
+        else:
+            polys.append(q)
+            colors.append(color)
+    # Join each strip's two sides: [left..., right reversed...].
+    out_p, out_c = [], []
+    pending = None
+    for p, c in zip(polys, colors, strict=True):
+        if c is None:
+            pending.extend(reversed(p))
+            continue
+        out_p.append(p)
+        out_c.append(c)
+        pending = p
+    return out_p, out_c
 
 
 class FastRenderer:
     """Draws CarRacing's 96x96 ``state_pixels`` frame; caches per track, car, dashboard and text."""
 
     def __init__(self):
-        self._hi = pygame.Surface((STATE_W * SUPERSAMPLE, SCENE_H * SUPERSAMPLE), depth=32)
+        self._hi = pygame.Surface((SURF_W, SURF_H), depth=32)
         self._lo = pygame.Surface((STATE_W, SCENE_H), depth=32)
+        # 24-bit, bytes in R, G, B order: its buffer is the frame's rows as they are (no padding:
+        # 96 * 3 is a multiple of 4), read at the cost of one blit.
+        self._rgb = pygame.Surface((STATE_W, SCENE_H), 0, 24, (0xFF, 0xFF00, 0xFF0000, 0))
+        self._pack = _packer(self._hi)
+        col0, row0, cols, rows = CAR_BOX
+        self._car_hi = pygame.Surface((cols * CAR_SUPERSAMPLE, rows * CAR_SUPERSAMPLE), pygame.SRCALPHA)
+        self._car_lo = pygame.Surface((cols, rows), pygame.SRCALPHA)
+        car_rgba = self._car_hi.map_rgb
+        self._car_colors = tuple(
+            car_rgba((*_biased(c), 255)) for c in (WHEEL_COLOR, STRIPE_COLOR, HULL_COLOR)
+        )
         self._track: TrackCache | None = None
         self._car: CarCache | None = None
-        self._strips: dict[tuple, np.ndarray] = {}
-        self._digits: dict[str, tuple[int, np.ndarray]] = {}
-        self._font = None
+        self._grass_key = None
+        self._grass = _homogeneous(GRASS)
+        # Both depend only on their keys: shared by all renderers of the process.
+        self._strips = _STRIPS
+        self._digits = _DIGITS
 
     def render(self, env) -> np.ndarray:
         """A fresh (96, 96, 3) uint8 frame of `env` (a reset CarRacing), as gymnasium draws it."""
         if env.car is None:
             raise RuntimeError("render() called before reset()")
         if self._track is None or not self._track.matches(env.road_poly):
-            self._track = TrackCache(env.road_poly)
+            self._track = TrackCache(env.road_poly, self._pack)
         if self._car is None or self._car.car is not env.car:
             self._car = CarCache(env.car)
         out = np.empty((STATE_H, STATE_W, 3), dtype=np.uint8)
-        out[:SCENE_H] = self._scene(env, Camera(env))
-        rects = tuple(_indicator_rects(env))
-        out[SCENE_H:] = self._strip(rects)
-        if any(r[0][2] < DASH_TOP_WIN for r in rects):  # a bar that reaches above the strip
+        self._scene(env, View(env))
+        self._rgb.blit(self._lo, (0, 0))
+        out[:SCENE_H] = np.frombuffer(self._rgb.get_buffer(), dtype=np.uint8).reshape(SCENE_H, STATE_W, 3)
+        rects = _indicator_rects(env)
+        self._dashboard(out[SCENE_H:], rects)
+        if any(r[0][2] < DASH_TOP_WIN for r in rects):  # a bar long enough to reach the scene
             _paint_rects_over_scene(out, rects)
         width, tile = self._digit_tile(f"{env.reward:04.0f}")
         out[SCENE_H:, :width] = tile
         return out
 
-    # --- scene ---------------------------------------------------------------------------------
-    def _scene(self, env, cam: Camera) -> np.ndarray:
-        """(84, 96, 3) uint8: the scene rows (road, grass, car)."""
+    def _scene(self, env, view: View) -> None:
+        """Draw the scene rows (background, grass, road, car) onto the 96x84 surface `_lo`."""
         track = self._track
-        road_idx = np.flatnonzero(cam.visible(track.centres, track.radii))
-        grass_idx = np.flatnonzero(cam.visible(GRASS_CENTRES, GRASS_RADII))
-        only_field = cam.sees_only_field()
-        car_world, car_colors = _car_world(self._car)
-        bg = _biased(env.bg_color)
-
-        groups = [GRASS[grass_idx], track.verts[road_idx], car_world]
-        colors = [_biased(env.grass_color)] * len(grass_idx) + _biased_rows(track.colors_of(road_idx)) + car_colors
-        n_gfx = len(grass_idx) + len(road_idx)  # drawn by gymnasium with gfxdraw, the car with draw.polygon
-        if not only_field:
-            groups.insert(0, FIELD)
+        road_idx = track.visible(view)
+        grass_idx = view.grass()
+        only_field = view.sees_only_field()
+        pack = self._pack
+        bg = pack(_biased(env.bg_color))
+        # gymnasium fills these with gfxdraw in its window; we with draw.polygon on our surface.
+        d = view.growth(GFX_GROWTH_PX * SURF_PER_WIN - DRAW_GROWTH_PX)
+        if d != self._grass_key:
+            self._grass = _homogeneous(GRASS + d * GRASS_MITRES)
+            self._grass_key = d
+        parts = [self._grass[grass_idx], track.grown(d, view.growth(OVERLAP_PX))[road_idx]]
+        colors = [pack(_biased(env.grass_color))] * len(grass_idx) + track.colors_of(road_idx.tolist())
+        if not only_field:  # the car is near the edge: beyond the field is black
+            parts.insert(0, _homogeneous(FIELD + d * FIELD_MITRES))
             colors.insert(0, bg)
-            n_gfx += 1
-        polys = self._to_surface(cam.to_window(np.concatenate(groups)), n_gfx)
+        # pygame truncates coordinates to int; truncating here makes cheaper Python objects.
+        quads = (np.concatenate(parts) @ view.ab).astype(np.int64).tolist()
+
+        n_road = len(road_idx)
+        split = len(quads) - n_road
+        polys, colors = _merge_runs(
+            quads[:split], colors[:split], quads[split:], colors[split:], track.tile_no, road_idx.tolist()
+        )
 
         hi = self._hi
-        hi.fill((0, 0, 0) if not only_field else bg)
+        hi.fill(bg if only_field else 0)
         draw_polygon = pygame.draw.polygon
         for pts, color in zip(polys, colors, strict=True):
             draw_polygon(hi, color, pts)
         pygame.transform.smoothscale(hi, (STATE_W, SCENE_H), self._lo)
-        return np.frombuffer(pygame.image.tobytes(self._lo, "RGB"), dtype=np.uint8).reshape(SCENE_H, STATE_W, 3)
+        self._draw_car(view)
 
-    @staticmethod
-    def _to_surface(win: np.ndarray, n_gfx: int) -> list:
-        """Window-pixel quads (n, 4, 2) -> vertex lists on the supersampled surface, edges moved so
-        that pygame's fill there covers what gymnasium's fill covers in the window.
-
-        The first n_gfx quads are gymnasium's gfxdraw polygons, the others its draw.polygon ones.
-        """
-        hi = to_output(win) * SUPERSAMPLE
-        area2 = _area2(hi)
-        grow = np.full((len(hi), 1), GFX_GROWTH_WINDOW_PX)
-        grow[n_gfx:] = DRAW_GROWTH_WINDOW_PX
-
-        def dist(n):
-            # gymnasium's growth in window pixels, measured along each edge's normal in surface
-            # pixels, minus the growth of pygame's own fill on the surface.
-            return grow * np.hypot(n[..., 0] * (SUPERSAMPLE * SX), n[..., 1] * (SUPERSAMPLE * SY)) - DRAW_GROWTH_WINDOW_PX
-
-        return offset_edges(hi, area2, dist).tolist()
+    def _draw_car(self, view: View) -> None:
+        """Paint the car as Car.draw does (each wheel, its grey stripe; the hull fixtures), on its own
+        finer surface, then average that down over the scene (premultiplied alpha)."""
+        cc = self._car
+        k = CAR_SUPERSAMPLE
+        col0, row0, cols, rows = CAR_BOX
+        a, b = view.affine(k, col0, row0)
+        d = view.growth(DRAW_GROWTH_PX * k * math.sqrt(SX * SY) - DRAW_GROWTH_PX, k)
+        surf = self._car_hi
+        surf.fill((0, 0, 0, 0))
+        draw_polygon = pygame.draw.polygon
+        if cc.wheel_key != d:  # the wheels' grown corners change only with the zoom
+            cc.wheel_grown = [_grown_rect(corners, d) for corners in cc.wheel_corners]
+            cc.wheel_key = d
+        wheel_color, stripe_color, hull_color = self._car_colors
+        x0, x1 = -WHEEL_W * SIZE - d, WHEEL_W * SIZE + d
+        (a00, a01), (a10, a11) = a
+        b0, b1 = b
+        cos, sin = math.cos, math.sin
+        for w, corners in zip(cc.wheels, cc.wheel_grown, strict=True):
+            # Box2D's transform * v (rotate, translate), then the view: one affine map.
+            ang = w.angle
+            c, s = cos(ang), sin(ang)
+            px, py = w.position
+            m00, m01 = c * a00 + s * a10, c * a01 + s * a11
+            m10, m11 = c * a10 - s * a00, c * a11 - s * a01
+            o0, o1 = px * a00 + py * a10 + b0, px * a01 + py * a11 + b1
+            draw_polygon(
+                surf, wheel_color, [(x * m00 + y * m10 + o0, x * m01 + y * m11 + o1) for x, y in corners]
+            )
+            stripe = _wheel_stripe(w.phase)
+            if stripe is not None:
+                y1, y2 = stripe
+                dy = d if y1 >= y2 else -d  # grow the stripe as the wheel (see _grown_rect)
+                y1, y2 = y1 + dy, y2 - dy
+                draw_polygon(
+                    surf,
+                    stripe_color,
+                    [
+                        (x0 * m00 + y1 * m10 + o0, x0 * m01 + y1 * m11 + o1),
+                        (x1 * m00 + y1 * m10 + o0, x1 * m01 + y1 * m11 + o1),
+                        (x1 * m00 + y2 * m10 + o0, x1 * m01 + y2 * m11 + o1),
+                        (x0 * m00 + y2 * m10 + o0, x0 * m01 + y2 * m11 + o1),
+                    ],
+                )
+        # The camera turns with the hull, so the hull's place on the surface only changes with
+        # the zoom (and float noise): it is drawn once per zoom onto a layer of its own.
+        key = (view.zoom, d)
+        if cc.hull_key != key:
+            m = _body_map(cc.car.hull, a, b)
+            cc.hull_layer = pygame.Surface(surf.get_size(), pygame.SRCALPHA)
+            cc.hull_layer.fill((0, 0, 0, 0))
+            for local, mitre in cc.hull:
+                draw_polygon(cc.hull_layer, hull_color, _map((local + d * mitre).tolist(), *m))
+            cc.hull_key = key
+        surf.blit(cc.hull_layer, (0, 0))
+        pygame.transform.smoothscale(surf, (cols, rows), self._car_lo)
+        self._lo.blit(self._car_lo, (col0, row0), special_flags=pygame.BLEND_PREMULTIPLIED)
 
     # --- dashboard -----------------------------------------------------------------------------
+    def _dashboard(self, strip: np.ndarray, rects: tuple) -> None:
+        """Fill strip (12, 96, 3) with the black dashboard and its bars (not the digits).
+
+        The vertical bars (speed, ABS) live in output columns < 32 and the horizontal ones
+        (steering, gyro) beyond, except for a very fast spin; each half is cached per its bars.
+        """
+        vertical = tuple(r for r in rects if r[0][1] < _SPLIT_WIN)
+        horizontal = rects[len(vertical) :]
+        if len(vertical) + len(horizontal) != len(rects) or any(r[0][0] < _SPLIT_WIN for r in horizontal):
+            strip[:] = self._strip(rects)
+            return
+        strip[:, :_SPLIT] = self._strip(vertical)[:, :_SPLIT]
+        strip[:, _SPLIT:] = self._strip(horizontal)[:, _SPLIT:]
+
     def _strip(self, rects: tuple) -> np.ndarray:
-        """(12, 96, 3) uint8: the black dashboard strip with the indicator bars (cached per bars)."""
+        """(12, 96, 3) uint8: the black dashboard strip with these bars (cached per bars)."""
         hit = self._strips.get(rects)
         if hit is None:
-            img = np.zeros((3, STATE_H, STATE_W))
-            _paint_rects(img, rects)
-            hit = _quantize(img[:, SCENE_H:])
+            if rects:
+                hit = _quantize(_rects_paint(rects, SCENE_H, STATE_H)[1])  # over black
+            else:
+                hit = np.zeros((STATE_H - SCENE_H, STATE_W, 3), dtype=np.uint8)
             if len(self._strips) >= 4096:
                 self._strips.clear()
             self._strips[rects] = hit
@@ -460,15 +741,16 @@ class FastRenderer:
         hit = self._digits.get(text)
         if hit is not None:
             return hit
-        if not pygame.font.get_init():
-            pygame.font.init()
-        if self._font is None:
-            self._font = pygame.font.Font(pygame.font.get_default_font(), 42)
-        surf = self._font.render(text, True, (255, 255, 255), (0, 0, 0))
+        try:
+            surf = _font().render(text, True, (255, 255, 255), (0, 0, 0))
+        except pygame.error:  # the font module was quit (and maybe re-initialised) since
+            _FONT.clear()
+            surf = _font().render(text, True, (255, 255, 255), (0, 0, 0))
         rect = surf.get_rect()
         rect.center = (60, WINDOW_H - WINDOW_H * 2.5 / 40.0)
-        # Window columns [0, 125) are exactly output columns [0, 12); a text too wide for them
-        # (never 4 or 5 characters) takes more such blocks.
+        # Window columns [0, 125) are exactly output columns [0, 12), and gymnasium's smoothscale
+        # factors are the same on this tile; a text too wide (never 4 or 5 characters) takes more
+        # such blocks.
         blocks = max(1, math.ceil(rect.right / DIGITS_W_WIN))
         tile = pygame.Surface((round(DIGITS_W_WIN * blocks), round(WINDOW_H - DASH_TOP_WIN)), depth=32)
         tile.fill((0, 0, 0))
@@ -483,23 +765,8 @@ class FastRenderer:
         return hit
 
 
-def _biased(color) -> tuple:
-    """An RGB colour as gymnasium draws it (``int()`` of each value), less smoothscale's bias of 2.
-
-    smoothscale by an exact factor (our 4x surface) averages without rounding down, but
-    gymnasium's 1000x800 -> 96x96 turns a uniform v into v - 2; drawing v - 2 reproduces it.
-    """
-    return tuple(max(int(c) - 2, 0) for c in color)
-
-
-def _biased_rows(colors: np.ndarray) -> list:
-    """(n, 3) colours (already int-valued) -> [biased colour] as `_biased`."""
-    return np.maximum(colors - 2, 0).astype(int).tolist()
-
-
 def _paint_rects_over_scene(out: np.ndarray, rects: tuple) -> None:
-    """Rare: indicator bars long enough to reach the scene rows; paint them over out (96, 96, 3)."""
-    img = out.transpose(2, 0, 1).astype(np.float64) + 2.0  # undo the bias, roughly
-    img[:, SCENE_H:] = 0.0
-    _paint_rects(img, rects)
-    out[:] = _quantize(img)
+    """Rare: bars long enough to reach the scene rows; paint them over rows 0..83 of out."""
+    cov, paint = _rects_paint(rects, 0, SCENE_H)
+    img = out[:SCENE_H].transpose(2, 0, 1) + 2.0  # undo the bias, near enough
+    out[:SCENE_H] = _quantize(img * (1.0 - cov) + paint)

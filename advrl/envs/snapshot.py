@@ -30,9 +30,10 @@ WHEEL_ATTRS = ("gas", "brake", "steer", "phase", "omega")
 
 @dataclass(frozen=True)
 class Snapshot:
-    """A saved CarRacing state; only valid for an env built with the same track (`track_id`)."""
+    """A saved CarRacing state. `track_token` names the track it was taken on (a fresh token
+    per reset, see `CarRacingEnv.reset`): restoring onto another track rebuilds this one."""
 
-    track_id: int
+    track_token: int
     track: tuple            # the env's `track` list (alpha, beta, x, y)
     road_vertices: tuple    # per tile, its 4 world vertices as drawn and as its fixture was made
     tile_colors: np.ndarray  # (n_tiles, 3): the contact listener recolours visited tiles
@@ -72,7 +73,7 @@ def take_snapshot(env) -> Snapshot:
         if i >= 0:
             vertices[i] = poly
     return Snapshot(
-        track_id=id(env.road),
+        track_token=env.track_token,
         track=tuple(tuple(p) for p in env.track),
         road_vertices=tuple(vertices),
         tile_colors=np.array([t.color for t in tiles], dtype=np.float64),
@@ -109,15 +110,17 @@ def _rebuild_track(env, snap: Snapshot) -> None:
 
 def restore_snapshot(env, snap: Snapshot) -> np.ndarray:
     """Put `env` back into the state `snap` recorded; returns the state image of that moment."""
-    if env.road is not None and id(env.road) == snap.track_id and len(env.road) == len(snap.visited):
+    same_track = env.road is not None and env.track_token == snap.track_token
+    if same_track:
         env.car.destroy()
     else:
         _rebuild_track(env, snap)
+        env.track_token = snap.track_token
     tiles = env.road
     for t, color, visited in zip(tiles, snap.tile_colors, snap.visited, strict=True):
         t.color[:] = color
         t.road_visited = bool(visited)
-    if not (env.road_poly and len(env.road_poly) == len(snap.road_poly)):
+    if not same_track:  # (on the same track road_poly is still the right list: renderers cache it)
         env.road_poly = [(list(poly), tiles[i].color if i >= 0 else color) for poly, color, i in snap.road_poly]
 
     alpha, x, y = snap.start_state

@@ -10,7 +10,7 @@ import pytest
 
 from advrl.envs import ENV_ID
 
-RENDERER = "gymnasium"  # physics does not depend on it
+RENDERER = "fast"  # physics does not depend on it
 
 
 def follow_track(env, rng, chaos: bool) -> np.ndarray:
@@ -102,3 +102,17 @@ def test_snapshot_before_reset_is_an_error():
     env = gym.make(ENV_ID, renderer=RENDERER).unwrapped
     with pytest.raises(RuntimeError, match="reset"):
         env.snapshot()
+
+
+def test_restore_onto_another_track_redraws_the_snapshot_track():
+    """After a reset to another track, restore rebuilds the tiles and what is drawn of them."""
+    env = gym.make(ENV_ID, renderer=RENDERER).unwrapped
+    env.reset(seed=21)
+    drive(env, 30, 21)
+    snap = env.snapshot()
+    a = np.array([0.0, 0.4, 0.0], dtype=np.float32)
+    ref, *_ = env.step(a)
+    env.reset(seed=22)
+    env.restore(snap)
+    got, *_ = env.step(a)
+    assert np.abs(got.astype(int) - ref.astype(int)).max() <= 1

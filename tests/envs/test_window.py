@@ -8,7 +8,7 @@ import pytest
 from advrl.envs.window import EpisodeEnded, EpisodeWindow
 from advrl.envs.wrappers import make_agent_env
 
-RENDERER = "gymnasium"
+RENDERER = "fast"
 
 
 def actions(n, seed):

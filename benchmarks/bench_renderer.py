@@ -1,15 +1,21 @@
 """Steps per second of advrl/CarRacing-v0 with the fast renderer vs gymnasium's own renderer.
 
 Both envs replay the same recorded actions (a closed-loop mixed-driving script: along the track,
-spins onto the grass, braking, random actions, see tests/envs/driving.py) in lockstep, in
-interleaved chunks so that a busy machine slows both alike. Three runs:
+spins onto the grass, braking, random actions, see tests/envs/driving.py) in one process. Three
+runs:
 
 - every frame rendered by each renderer;
 - action repeat 8: the fast env skips drawing the first 7 sub-steps of each action
   (``env.unwrapped.skip_next_render()``), gymnasium draws all 8 (it has no way to skip);
 - physics only (every render skipped), the floor under both.
 
-Only `env.step` is timed (resets, on episode end, are not).
+Made to be fair on a busy machine: each run is repeated over several rounds (each from a reset on
+the same seed); within a round the two envs take turns over chunks of the same actions (the
+order of the pair alternating from chunk to chunk), so both see the same load. Each env's time
+is measured as wall-clock (``time.perf_counter``) and as this process's CPU time
+(``time.process_time``, which other processes' load barely moves); the rates and ratios reported
+are the medians over the rounds. Each round starts with the fast renderer's process-wide caches
+(dashboard, digits, car sprites) empty, as a fresh process would. Only `env.step` is timed (resets, on episode end, are not).
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from __future__ import annotations
 import argparse
 import os
 import shlex
+import statistics
 import sys
 import time
 
@@ -28,6 +35,7 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 import advrl  # noqa: E402, F401  (registers advrl/CarRacing-v0)
+from advrl.envs.fast_renderer import clear_caches  # noqa: E402
 from tests.envs.driving import mixed_driving  # noqa: E402
 
 ENV_ID = "advrl/CarRacing-v0"
@@ -64,23 +72,27 @@ class Runner:
         physics_only: bool = False,
     ):
         self.env = gym.make(ENV_ID, renderer=renderer)
-        self.env.reset(seed=seed)
-        self.actions, self.seed, self.repeat, self.skip, self.physics_only = (
-            actions,
-            seed,
-            repeat,
-            skip,
-            physics_only,
-        )
+        self.renderer = renderer
+        self.actions, self.seed, self.repeat = actions, seed, repeat
+        self.skip, self.physics_only = skip, physics_only
+        self.start_round()
+
+    def start_round(self) -> None:
+        """Back to the first action, from a reset; the clocks start again. The fast renderer's
+        process-wide caches are emptied, so that no round replays what an earlier one cached."""
+        if self.renderer == "fast":
+            clear_caches()
+        self.env.reset(seed=self.seed)
         self.i = 0
-        self.seconds = 0.0
+        self.wall = self.cpu = 0.0
         self.steps = 0
 
     def run(self, k: int) -> None:
         env, u = self.env, self.env.unwrapped
+        wall, cpu = time.perf_counter, time.process_time
         for a in self.actions[self.i : self.i + k]:
             done = False
-            t0 = time.perf_counter()
+            t0, c0 = wall(), cpu()
             for j in range(self.repeat):
                 if self.physics_only or (self.skip and j < self.repeat - 1):
                     u.skip_next_render()
@@ -89,44 +101,53 @@ class Runner:
                 if terminated or truncated:
                     done = True
                     break
-            self.seconds += time.perf_counter() - t0
+            self.cpu += cpu() - c0
+            self.wall += wall() - t0
             if done:
                 env.reset(seed=self.seed)
         self.i += k
 
-    @property
-    def rate(self) -> float:
-        return self.steps / self.seconds
+    def rates(self) -> tuple[float, float]:
+        """(wall-clock, CPU-time) steps per second over this round."""
+        return self.steps / self.wall, self.steps / self.cpu
 
 
-def compare(title: str, a: Runner, b: Runner, n: int, chunk: int) -> float:
-    """Run a and b over the same n actions in interleaved chunks; print steps/s; a's speed-up."""
-    for start in range(0, n, chunk):
-        k = min(chunk, n - start)
-        a.run(k)
-        b.run(k)
-    ratio = a.rate / b.rate
-    print(f"{title}\n  fast: {a.rate:9.1f} steps/s   gymnasium: {b.rate:7.1f} steps/s   ratio: {ratio:5.1f}x")
-    return ratio
+def compare(title: str, a: Runner, b: Runner, n: int, chunk: int, rounds: int) -> dict:
+    """`rounds` rounds of a and b over the same n actions, in turns of `chunk` actions; prints
+    and returns the medians of steps/s and of a's speed-up, wall-clock and CPU time."""
+    per_round = []
+    for _ in range(rounds):
+        a.start_round()
+        b.start_round()
+        for c, start in enumerate(range(0, n, chunk)):
+            k = min(chunk, n - start)
+            for r in (a, b) if c % 2 == 0 else (b, a):
+                r.run(k)
+        (aw, ac), (bw, bc) = a.rates(), b.rates()
+        per_round.append({"fast_wall": aw, "gym_wall": bw, "fast_cpu": ac, "gym_cpu": bc})
+        per_round[-1].update(ratio_wall=aw / bw, ratio_cpu=ac / bc)
+    med = {key: statistics.median(r[key] for r in per_round) for key in per_round[0]}
+    print(title)
+    for clock in ("wall", "cpu"):
+        ratios = ", ".join(f"{r[f'ratio_{clock}']:.1f}" for r in per_round)
+        print(
+            f"  {clock + ':':5s} fast {med[f'fast_{clock}']:8.1f} steps/s   gymnasium {med[f'gym_{clock}']:6.1f} steps/s"
+            f"   ratio {med[f'ratio_{clock}']:5.1f}x   (rounds: {ratios})"
+        )
+    return med
 
 
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--steps", type=int, default=600, help="actions per run (default 600)")
+    p.add_argument("--steps", type=int, default=600, help="actions per round (default 600)")
+    p.add_argument("--rounds", type=int, default=3, help="rounds per run, medians reported (default 3)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--chunk", type=int, default=100, help="steps per interleaved chunk")
+    p.add_argument("--chunk", type=int, default=50, help="steps per turn of each env (default 50)")
     args = p.parse_args(argv)
-    print(
-        "command:",
-        shlex.join(
-            [
-                os.path.relpath(sys.executable),
-                os.path.relpath(__file__),
-                *(argv if argv is not None else sys.argv[1:]),
-            ]
-        ),
-    )
+    argv = sys.argv[1:] if argv is None else argv
+    print("command:", shlex.join([os.path.relpath(sys.executable), os.path.relpath(__file__), *argv]))
     print(f"cpus: {os.cpu_count()}, load average: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(f"{args.rounds} rounds of {args.steps} steps, turns of {args.chunk} steps; medians over rounds")
 
     n = args.steps
     actions = record_actions(n, args.seed)
@@ -136,6 +157,7 @@ def main(argv=None) -> None:
         Runner("gymnasium", actions, args.seed),
         n,
         args.chunk,
+        args.rounds,
     )
     n8 = max(1, n // 8)
     compare(
@@ -144,10 +166,21 @@ def main(argv=None) -> None:
         Runner("gymnasium", actions, args.seed, repeat=8),
         n8,
         max(1, args.chunk // 8),
+        args.rounds,
     )
     phys = Runner("fast", actions, args.seed, physics_only=True)
-    phys.run(n)
-    print(f"physics only (no rendering): {phys.rate:9.1f} steps/s")
+    walls, cpus = [], []
+    for _ in range(args.rounds):
+        phys.start_round()
+        phys.run(n)
+        w, c = phys.rates()
+        walls.append(w)
+        cpus.append(c)
+    print(
+        f"physics only (no rendering): wall {statistics.median(walls):8.1f} steps/s,"
+        f" cpu {statistics.median(cpus):8.1f} steps/s"
+    )
+    print(f"load average at the end: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
 if __name__ == "__main__":

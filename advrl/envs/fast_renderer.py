@@ -35,6 +35,7 @@ surface); benchmarks/bench_renderer.py times it.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -60,12 +61,14 @@ SCENE_H = round(DASH_TOP_WIN * SY)  # 84 output rows show the scene; rows 84..95
 DIGITS_W_WIN = 5 * WINDOW_W / 40.0  # 125: the digits own window columns 0..124 ...
 DIGITS_W = round(DIGITS_W_WIN * SX)  # ... which are exactly output columns 0..11
 
-SUPERSAMPLE = 2  # our surface is this many times finer than the output
+SUPERSAMPLE_X, SUPERSAMPLE_Y = 2, 1  # our surface is this many times finer than the output
+SUPERSAMPLE = math.sqrt(SUPERSAMPLE_X * SUPERSAMPLE_Y)  # ... on average (for growths)
 CAR_SUPERSAMPLE = 8  # the car's surface (see CAR_BOX)
 # Powers of two only: smoothscale's fixed-point reciprocal is then exact, and `_biased` right.
-assert SUPERSAMPLE in (1, 2, 4, 8) and CAR_SUPERSAMPLE in (1, 2, 4, 8)
-SURF_W, SURF_H = STATE_W * SUPERSAMPLE, SCENE_H * SUPERSAMPLE
+assert SUPERSAMPLE_X in (1, 2, 4, 8) and SUPERSAMPLE_Y in (1, 2, 4, 8) and CAR_SUPERSAMPLE in (1, 2, 4, 8)
+SURF_W, SURF_H = STATE_W * SUPERSAMPLE_X, SCENE_H * SUPERSAMPLE_Y
 _SURF_HALF = np.array([SURF_W / 2, SURF_H / 2])
+_SURF_PER_WIN_XY = (SUPERSAMPLE_X * SX, SUPERSAMPLE_Y * SY)  # surface pixels per window pixel, x and y
 SURF_PER_WIN = SUPERSAMPLE * math.sqrt(SX * SY)  # surface pixels per window pixel (0.096/0.12, ~isotropic)
 GFX_GROWTH_PX = 0.55  # gfxdraw.aapolygon + filled_polygon: the polygon grown by this, on average
 DRAW_GROWTH_PX = 0.37  # pygame.draw.polygon: grown by this (both measured over edge directions)
@@ -86,6 +89,11 @@ def _biased(color) -> tuple:
     turns a uniform v into v - 2; drawing v - 2 reproduces that.
     """
     return tuple(max(int(c) - 2, 0) for c in color)
+
+
+def _color_key(color) -> object:
+    """A cheap hashable stand-in for a colour (a numpy array's bytes)."""
+    return color.tobytes() if isinstance(color, np.ndarray) else tuple(color)
 
 
 def _packer(surface: pygame.Surface):
@@ -119,20 +127,22 @@ class View:
         # window = (x c - y s + ox, x s + y c + oy) for world (x, y)
         self.ox = CAR_WIN[0] - (px * c - py * s)
         self.oy = CAR_WIN[1] - (px * s + py * c)
-        self.a, self.b = self.affine(SUPERSAMPLE, 0, 0)
+        self.a, self.b = self.affine(SUPERSAMPLE_X, 0, 0, SUPERSAMPLE_Y)
         (a00, a01), (a10, a11) = self.a
         b0, b1 = self.b
         self.ab = np.array(((a00, a01), (a10, a11), (b0, b1)))  # homogeneous world -> surface
         self.ab_centred = np.array(((a00, a01), (a10, a11), (b0 - SURF_W / 2, b1 - SURF_H / 2)))
         self.corners = self._visible_corners()
+        self.a_car, self.b_car = self.affine(CAR_SUPERSAMPLE, CAR_BOX[0], CAR_BOX[1])
 
-    def affine(self, k: float, col0: float, row0: float):
-        """(a, b) with surface = world @ a + b, for a surface k times finer than the output whose
-        pixel (0, 0) is output pixel (col0, row0)."""
+    def affine(self, k: float, col0: float, row0: float, k_y: float | None = None):
+        """(a, b) with surface = world @ a + b, for a surface k times finer than the output
+        (k_y times in y, if given) whose pixel (0, 0) is output pixel (col0, row0)."""
         c, s = self.c, self.s
-        kx, ky = k * SX, k * SY
+        k_y = k if k_y is None else k_y
+        kx, ky = k * SX, k_y * SY
         a = ((c * kx, -s * ky), (-s * kx, -c * ky))
-        b = (self.ox * kx - k * col0, k * (STATE_H - row0) - self.oy * ky)
+        b = (self.ox * kx - k * col0, k_y * (STATE_H - row0) - self.oy * ky)
         return a, b
 
     def _visible_corners(self) -> list:
@@ -153,8 +163,8 @@ class View:
     def limits(self, radii: np.ndarray) -> np.ndarray:
         """(n,) world radii -> (n, 2): how far from the main surface's centre a shape's centre
         can be and the shape still show (plus the culling margin)."""
-        r = radii * (self.zoom * SUPERSAMPLE * SY) + CULL_MARGIN_PX  # SY > SX: the longer axis
-        return r[:, None] + _SURF_HALF
+        r = radii[:, None] * (self.zoom * np.array(_SURF_PER_WIN_XY)) + CULL_MARGIN_PX
+        return r + _SURF_HALF
 
     def sees_only_field(self) -> bool:
         """Whether all that shows lies inside the background field (no black beyond it)."""
@@ -171,8 +181,8 @@ class View:
         j0, j1 = max(math.floor((min(ys) / g + 19) / 2), 0), min(math.ceil((max(ys) / g + 20) / 2), 20)
         (a00, a01), (a10, a11) = self.a
         b0, b1 = self.b
-        r = GRASS_RADIUS * self.zoom * SUPERSAMPLE * SY + CULL_MARGIN_PX
-        x_lo, x_hi, y_lo, y_hi = -r, SURF_W + r, -r, SURF_H + r
+        rx, ry = (GRASS_RADIUS * self.zoom * k + CULL_MARGIN_PX for k in _SURF_PER_WIN_XY)
+        x_lo, x_hi, y_lo, y_hi = -rx, SURF_W + rx, -ry, SURF_H + ry
         out = []
         for i in range(i0, i1):
             for j in range(j0, j1):
@@ -335,18 +345,34 @@ class CarCache:
     """A car's fixture polygons in body coordinates, read once from its Box2D shapes.
 
     Wheels are rectangles [(x, y)]; the hull's fixtures are convex polygons with their mitres.
+    Their sprites live in the process-wide `_WHEEL_SPRITES` and `_HULL_SPRITES`, keyed on the
+    shapes, so that a new car (each reset) finds those of the last one.
     """
 
     def __init__(self, car):
         self.car = car
+        self.hull_body = car.hull
         self.wheels = list(car.wheels)
-        self.wheel_corners = [[tuple(v) for v in w.fixtures[0].shape.vertices] for w in self.wheels]
+        self.wheel_corners = [tuple(tuple(v) for v in w.fixtures[0].shape.vertices) for w in self.wheels]
+        self.wheel_sprites = [_WHEEL_SPRITES.setdefault(c, {}) for c in self.wheel_corners]
         hull = [np.array(f.shape.vertices, dtype=np.float64) for f in car.hull.fixtures]
         self.hull = [(p, mitres(p[None])[0]) for p in hull]
-        self.wheel_key = None  # the growth the grown wheel corners below were made for
-        self.wheel_grown: list = []
-        self.hull_key = None  # (zoom, growth) the hull layer below was drawn for
-        self.hull_layer: pygame.Surface | None = None
+        self.hull_sprites = _HULL_SPRITES.setdefault(tuple(tuple(map(tuple, p)) for p in hull), {})
+
+
+# Car sprites: averaged-down premultiplied RGBA surfaces, drawn CAR_SUPERSAMPLE times finer.
+# A wheel's sprite is WHEEL_BOX x WHEEL_BOX output pixels around the pixel its centre is in, keyed
+# on the zoom, its angle to the hull (camera-fixed) in steps of WHEEL_ANGLE_STEP, where in that
+# pixel its centre is (in sprite pixels) and its rolling phase in 1 / WHEEL_PHASE_BINS turns; it
+# is drawn from those quantised values (so a frame depends on the state only, not on the cache).
+# The hull's sprite covers CAR_BOX, keyed on the zoom (the camera follows the hull).
+WHEEL_BOX = 5  # a wheel reaches ~1.2 output pixels from its centre at full zoom
+WHEEL_ANGLE_STEP = 0.04  # radians: moves a wheel's corners by < 0.03 output pixels
+WHEEL_PHASE_BINS = 48  # moves a stripe's ends by < 0.07 output pixels
+_TAU = 2.0 * math.pi
+_WHEEL_SPRITES: dict = {}  # wheel corners -> {key: pygame.Surface}
+_HULL_SPRITES: dict = {}  # hull polygons -> {zoom: pygame.Surface}
+_SPRITES_MAX = 50_000  # per wheel shape; then the cache starts afresh
 
 
 def _wheel_stripe(phase: float):
@@ -364,6 +390,13 @@ def _wheel_stripe(phase: float):
     return WHEEL_R * SIZE * c1, WHEEL_R * SIZE * c2
 
 
+def _car_growth(view: View) -> float:
+    """World units by which the car's polygons grow on its CAR_SUPERSAMPLE surface, so that
+    averaged down they cover what gymnasium's draw.polygon covers in its window."""
+    k = CAR_SUPERSAMPLE
+    return view.growth(DRAW_GROWTH_PX * k * math.sqrt(SX * SY) - DRAW_GROWTH_PX, k)
+
+
 def _grown_rect(corners: list, d: float) -> list:
     """The corners [(x, y)] of an axis-aligned rectangle, each moved out by d along both axes."""
     cx = sum(x for x, _ in corners) / 4
@@ -374,23 +407,6 @@ def _grown_rect(corners: list, d: float) -> list:
 def _map(points, m00: float, m01: float, m10: float, m11: float, o0: float, o1: float) -> list:
     """[(x, y)] @ ((m00, m01), (m10, m11)) + (o0, o1), in plain Python (a handful of points)."""
     return [(x * m00 + y * m10 + o0, x * m01 + y * m11 + o1) for x, y in points]
-
-
-def _body_map(body, a, b) -> tuple:
-    """The affine map (m00, m01, m10, m11, o0, o1) body coordinates -> surface, given the
-    surface's world map (a, b): Box2D's transform * v (rotate, translate), then the view."""
-    (a00, a01), (a10, a11) = a
-    ang = body.angle
-    c, s = math.cos(ang), math.sin(ang)
-    px, py = body.position
-    return (
-        c * a00 + s * a10,
-        c * a01 + s * a11,
-        -s * a00 + c * a10,
-        -s * a01 + c * a11,
-        px * a00 + py * a10 + b[0],
-        px * a01 + py * a11 + b[1],
-    )
 
 
 # --- dashboard -----------------------------------------------------------------------------------
@@ -471,8 +487,6 @@ def _disjoint_rects(rects: list) -> list:
     return out
 
 
-_SPLIT = 32  # output column between the vertical bars (window x <= 275) and the horizontal ones
-_SPLIT_WIN = _SPLIT / SX
 _INV_STEP = np.array([SX, SY])[:, None, None]
 
 
@@ -501,6 +515,54 @@ def _rects_paint(rects: tuple, row0: int, row1: int) -> tuple[np.ndarray, np.nda
     return fy_t @ fx, (fy_t[None] * col[:, None, :]) @ fx
 
 
+# Window [0, x) covers FX[x, c] of output column c, and window rows [0, y) FY[y, r] of strip row r.
+_FX = np.clip(np.arange(WINDOW_W + 1)[:, None] * SX - np.arange(STATE_W), 0.0, 1.0)
+_FY = np.clip(np.arange(WINDOW_H + 1)[:, None] * SY - np.arange(SCENE_H, STATE_H), 0.0, 1.0)
+
+
+def _columns(x0: int, x1: int) -> tuple[int, int]:
+    """The output columns [c0, c1) that inclusive window columns x0..x1 touch (exact integers)."""
+    return x0 * STATE_W // WINDOW_W, -(-(x1 + 1) * STATE_W // WINDOW_W)
+
+
+def _segments(spans: tuple) -> list:
+    """Output column spans [(c0, c1)] of the bars -> [(c0, c1, bars)]: runs of columns that the
+    same bars (indices, in painter's order) touch, and nothing else does."""
+    bounds = sorted({c for span in spans for c in span})
+    out: list = []
+    for lo, hi in itertools.pairwise(bounds):
+        members = tuple(i for i, (a, b) in enumerate(spans) if a <= lo and hi <= b)
+        if not members:
+            continue
+        if out and out[-1][1] == lo and out[-1][2] == members:
+            out[-1] = (out[-1][0], hi, members)
+        else:
+            out.append((lo, hi, members))
+    return out
+
+
+def _strip_block(c0: int, c1: int, rects: tuple) -> np.ndarray:
+    """(12, c1 - c0, 3) uint8: strip columns c0..c1-1 with these bars over black, as smoothscale
+    gives them (exact area means, then `_quantize`'s rounding)."""
+    if len(rects) == 1:  # the usual case: plain slices, no fancy indexing
+        (x0, x1, y0, y1), color = rects[0]
+        fx = _FX[x1 + 1, c0:c1] - _FX[x0, c0:c1]
+        fy = _FY[y1 + 1] - _FY[y0]
+        paint = np.multiply.outer(np.multiply.outer(fy, fx), np.asarray(color, dtype=np.float64))
+    else:
+        pieces = _disjoint_rects(rects)
+        (x0, x1, y0, y1), col = zip(*(p for p, _ in pieces), strict=True), [c for _, c in pieces]
+        fx = _FX[list(x1), c0:c1] - _FX[list(x0), c0:c1]  # (p, w)
+        fy = _FY[list(y1)] - _FY[list(y0)]  # (p, 12)
+        w = c1 - c0
+        paint = fy.T @ (fx[:, :, None] * np.array(col, dtype=np.float64)[:, None, :]).reshape(len(col), 3 * w)
+        paint = paint.reshape(STATE_H - SCENE_H, w, 3)
+    paint -= 2.0 + 1e-6
+    np.ceil(paint, out=paint)
+    np.maximum(paint, 0.0, out=paint)  # and <= 253: colours are <= 255
+    return paint.astype(np.uint8)
+
+
 # --- output --------------------------------------------------------------------------------------
 def _quantize(img: np.ndarray) -> np.ndarray:
     """Planar float colours (3, h, 96), exact area means -> (h, 96, 3) uint8 as smoothscale gives.
@@ -513,7 +575,8 @@ def _quantize(img: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(q.transpose(1, 2, 0), dtype=np.uint8)
 
 
-_STRIPS: dict[tuple, np.ndarray] = {}  # dashboard bars -> (12, 96, 3) uint8
+_STRIPS: dict[tuple, np.ndarray] = {}  # (c0, c1, bars) -> (12, c1 - c0, 3) uint8 (`_strip_block`)
+_SEGMENTS: dict[tuple, list] = {}  # the bars' column spans -> `_segments`
 _DIGITS: dict[str, tuple[int, np.ndarray]] = {}  # reward text -> (columns, (12, columns, 3) uint8)
 _FONT: list = []  # gymnasium's font, made once pygame.font is initialised
 
@@ -579,16 +642,16 @@ class FastRenderer:
         # 96 * 3 is a multiple of 4), read at the cost of one blit.
         self._rgb = pygame.Surface((STATE_W, SCENE_H), 0, 24, (0xFF, 0xFF00, 0xFF0000, 0))
         self._pack = _packer(self._hi)
-        col0, row0, cols, rows = CAR_BOX
-        self._car_hi = pygame.Surface((cols * CAR_SUPERSAMPLE, rows * CAR_SUPERSAMPLE), pygame.SRCALPHA)
-        self._car_lo = pygame.Surface((cols, rows), pygame.SRCALPHA)
-        car_rgba = self._car_hi.map_rgb
+        self._wheel_hi = self._car_surface(WHEEL_BOX, WHEEL_BOX)  # scratch for `_wheel_sprite`
+        car_rgba = self._wheel_hi.map_rgb
         self._car_colors = tuple(
             car_rgba((*_biased(c), 255)) for c in (WHEEL_COLOR, STRIPE_COLOR, HULL_COLOR)
         )
         self._track: TrackCache | None = None
         self._car: CarCache | None = None
         self._grass_key = None
+        self._colors_key = None  # (bg, grass colour bytes) that _scene_colors were packed for
+        self._scene_colors = (0, 0)
         self._grass = _homogeneous(GRASS)
         # Both depend only on their keys: shared by all renderers of the process.
         self._strips = _STRIPS
@@ -603,6 +666,7 @@ class FastRenderer:
         if self._car is None or self._car.car is not env.car:
             self._car = CarCache(env.car)
         out = np.empty((STATE_H, STATE_W, 3), dtype=np.uint8)
+        out[SCENE_H:] = 0
         self._scene(env, View(env))
         self._rgb.blit(self._lo, (0, 0))
         out[:SCENE_H] = np.frombuffer(self._rgb.get_buffer(), dtype=np.uint8).reshape(SCENE_H, STATE_W, 3)
@@ -621,14 +685,20 @@ class FastRenderer:
         grass_idx = view.grass()
         only_field = view.sees_only_field()
         pack = self._pack
-        bg = pack(_biased(env.bg_color))
+        key = (_color_key(env.bg_color), _color_key(env.grass_color))
+        if key != self._colors_key:
+            self._colors_key, self._scene_colors = (
+                key,
+                (pack(_biased(env.bg_color)), pack(_biased(env.grass_color))),
+            )
+        bg, grass = self._scene_colors
         # gymnasium fills these with gfxdraw in its window; we with draw.polygon on our surface.
         d = view.growth(GFX_GROWTH_PX * SURF_PER_WIN - DRAW_GROWTH_PX)
         if d != self._grass_key:
             self._grass = _homogeneous(GRASS + d * GRASS_MITRES)
             self._grass_key = d
         parts = [self._grass[grass_idx], track.grown(d, view.growth(OVERLAP_PX))[road_idx]]
-        colors = [pack(_biased(env.grass_color))] * len(grass_idx) + track.colors_of(road_idx.tolist())
+        colors = [grass] * len(grass_idx) + track.colors_of(road_idx.tolist())
         if not only_field:  # the car is near the edge: beyond the field is black
             parts.insert(0, _homogeneous(FIELD + d * FIELD_MITRES))
             colors.insert(0, bg)
@@ -650,91 +720,118 @@ class FastRenderer:
         self._draw_car(view)
 
     def _draw_car(self, view: View) -> None:
-        """Paint the car as Car.draw does (each wheel, its grey stripe; the hull fixtures), on its own
-        finer surface, then average that down over the scene (premultiplied alpha)."""
+        """Paint the car as Car.draw does (each wheel with its grey stripe, then the hull fixtures):
+        each part's sprite (see `WHEEL_BOX`), premultiplied alpha, over the scene."""
         cc = self._car
         k = CAR_SUPERSAMPLE
-        col0, row0, cols, rows = CAR_BOX
-        a, b = view.affine(k, col0, row0)
-        d = view.growth(DRAW_GROWTH_PX * k * math.sqrt(SX * SY) - DRAW_GROWTH_PX, k)
-        surf = self._car_hi
-        surf.fill((0, 0, 0, 0))
-        draw_polygon = pygame.draw.polygon
-        if cc.wheel_key != d:  # the wheels' grown corners change only with the zoom
-            cc.wheel_grown = [_grown_rect(corners, d) for corners in cc.wheel_corners]
-            cc.wheel_key = d
-        wheel_color, stripe_color, hull_color = self._car_colors
-        x0, x1 = -WHEEL_W * SIZE - d, WHEEL_W * SIZE + d
-        (a00, a01), (a10, a11) = a
-        b0, b1 = b
-        cos, sin = math.cos, math.sin
-        for w, corners in zip(cc.wheels, cc.wheel_grown, strict=True):
-            # Box2D's transform * v (rotate, translate), then the view: one affine map.
-            ang = w.angle
-            c, s = cos(ang), sin(ang)
+        col0, row0, _, _ = CAR_BOX
+        zoom = view.zoom
+        (a00, a01), (a10, a11) = view.a_car
+        b0, b1 = view.b_car
+        hull_angle = cc.hull_body.angle
+        lo, blend = self._lo, pygame.BLEND_PREMULTIPLIED
+        floor, phase_scale, half = math.floor, WHEEL_PHASE_BINS / _TAU, WHEEL_BOX // 2
+        for w, corners, sprites in zip(cc.wheels, cc.wheel_corners, cc.wheel_sprites, strict=True):
             px, py = w.position
-            m00, m01 = c * a00 + s * a10, c * a01 + s * a11
-            m10, m11 = c * a10 - s * a00, c * a11 - s * a01
-            o0, o1 = px * a00 + py * a10 + b0, px * a01 + py * a11 + b1
-            draw_polygon(
-                surf, wheel_color, [(x * m00 + y * m10 + o0, x * m01 + y * m11 + o1) for x, y in corners]
+            o0, o1 = px * a00 + py * a10 + b0, px * a01 + py * a11 + b1  # its centre, car pixels
+            c0, r0 = floor(o0 / k), floor(o1 / k)  # ... in this output pixel (of CAR_BOX)
+            key = (
+                zoom,
+                round((w.angle - hull_angle) / WHEEL_ANGLE_STEP),
+                int(o0 - c0 * k),
+                int(o1 - r0 * k),
+                int((w.phase % _TAU) * phase_scale) % WHEEL_PHASE_BINS,
             )
-            stripe = _wheel_stripe(w.phase)
-            if stripe is not None:
-                y1, y2 = stripe
-                dy = d if y1 >= y2 else -d  # grow the stripe as the wheel (see _grown_rect)
-                y1, y2 = y1 + dy, y2 - dy
-                draw_polygon(
-                    surf,
-                    stripe_color,
-                    [
-                        (x0 * m00 + y1 * m10 + o0, x0 * m01 + y1 * m11 + o1),
-                        (x1 * m00 + y1 * m10 + o0, x1 * m01 + y1 * m11 + o1),
-                        (x1 * m00 + y2 * m10 + o0, x1 * m01 + y2 * m11 + o1),
-                        (x0 * m00 + y2 * m10 + o0, x0 * m01 + y2 * m11 + o1),
-                    ],
-                )
-        # The camera turns with the hull, so the hull's place on the surface only changes with
-        # the zoom (and float noise): it is drawn once per zoom onto a layer of its own.
-        key = (view.zoom, d)
-        if cc.hull_key != key:
-            m = _body_map(cc.car.hull, a, b)
-            cc.hull_layer = pygame.Surface(surf.get_size(), pygame.SRCALPHA)
-            cc.hull_layer.fill((0, 0, 0, 0))
-            for local, mitre in cc.hull:
-                draw_polygon(cc.hull_layer, hull_color, _map((local + d * mitre).tolist(), *m))
-            cc.hull_key = key
-        surf.blit(cc.hull_layer, (0, 0))
-        pygame.transform.smoothscale(surf, (cols, rows), self._car_lo)
-        self._lo.blit(self._car_lo, (col0, row0), special_flags=pygame.BLEND_PREMULTIPLIED)
+            sprite = sprites.get(key)
+            if sprite is None:
+                if len(sprites) >= _SPRITES_MAX:
+                    sprites.clear()
+                sprite = sprites[key] = self._wheel_sprite(view, corners, key)
+            lo.blit(sprite, (col0 + c0 - half, row0 + r0 - half), special_flags=blend)
+        hull = cc.hull_sprites.get(zoom)
+        if hull is None:
+            hull = cc.hull_sprites[zoom] = self._hull_sprite(view, cc.hull)
+        lo.blit(hull, (col0, row0), special_flags=blend)
+
+    @staticmethod
+    def _car_surface(cols: int, rows: int) -> pygame.Surface:
+        surf = pygame.Surface((cols * CAR_SUPERSAMPLE, rows * CAR_SUPERSAMPLE), pygame.SRCALPHA)
+        surf.fill((0, 0, 0, 0))
+        return surf
+
+    def _wheel_sprite(self, view: View, corners: tuple, key: tuple) -> pygame.Surface:
+        """A wheel and its stripe, as Car.draw paints them, at the quantised pose `key`."""
+        zoom, q_angle, qx, qy, q_phase = key
+        k = CAR_SUPERSAMPLE
+        surf = self._wheel_hi
+        surf.fill((0, 0, 0, 0))
+        d = _car_growth(view)
+        # The body -> sprite map: the wheel turned by its angle to the hull (the camera's up is
+        # the hull's), scaled as `View.affine` does, its centre at the middle of the pixel.
+        ang = q_angle * WHEEL_ANGLE_STEP
+        c, s = math.cos(ang) * zoom, math.sin(ang) * zoom
+        kx, ky = k * SX, k * SY
+        m00, m01, m10, m11 = c * kx, -s * ky, -s * kx, -c * ky
+        half = WHEEL_BOX // 2
+        o0, o1 = half * k + qx + 0.5, half * k + qy + 0.5
+        wheel_color, stripe_color, _ = self._car_colors
+        draw_polygon = pygame.draw.polygon
+        draw_polygon(surf, wheel_color, _map(_grown_rect(list(corners), d), m00, m01, m10, m11, o0, o1))
+        stripe = _wheel_stripe((q_phase + 0.5) / WHEEL_PHASE_BINS * _TAU)
+        if stripe is not None:
+            y1, y2 = stripe
+            dy = d if y1 >= y2 else -d  # grow the stripe as the wheel (see _grown_rect)
+            y1, y2 = y1 + dy, y2 - dy
+            x0, x1 = -WHEEL_W * SIZE - d, WHEEL_W * SIZE + d
+            draw_polygon(
+                surf, stripe_color, _map(((x0, y1), (x1, y1), (x1, y2), (x0, y2)), m00, m01, m10, m11, o0, o1)
+            )
+        return pygame.transform.smoothscale(surf, (WHEEL_BOX, WHEEL_BOX))
+
+    def _hull_sprite(self, view: View, hull: list) -> pygame.Surface:
+        """The hull fixtures over CAR_BOX: the hull sits at CAR_WIN, upright (the camera turns
+        with it)."""
+        col0, row0, cols, rows = CAR_BOX
+        k = CAR_SUPERSAMPLE
+        surf = self._car_surface(cols, rows)
+        d = _car_growth(view)
+        z = view.zoom
+        m = (
+            z * k * SX,
+            0.0,
+            0.0,
+            -z * k * SY,
+            (CAR_WIN[0] * SX - col0) * k,
+            (STATE_H - CAR_WIN[1] * SY - row0) * k,
+        )
+        hull_color = self._car_colors[2]
+        for local, mitre in hull:
+            pygame.draw.polygon(surf, hull_color, _map((local + d * mitre).tolist(), *m))
+        return pygame.transform.smoothscale(surf, (cols, rows))
 
     # --- dashboard -----------------------------------------------------------------------------
     def _dashboard(self, strip: np.ndarray, rects: tuple) -> None:
-        """Fill strip (12, 96, 3) with the black dashboard and its bars (not the digits).
+        """Paint the bars (not the digits) on strip (12, 96, 3), which is black.
 
-        The vertical bars (speed, ABS) live in output columns < 32 and the horizontal ones
-        (steering, gyro) beyond, except for a very fast spin; each half is cached per its bars.
+        An output column depends only on the bars that touch it; the columns are cut into runs
+        touched by the same bars, each cached per those bars: mostly one bar (the speed, one
+        wheel's ABS sensor, the steering, the gyro), two where neighbouring bars share a column.
         """
-        vertical = tuple(r for r in rects if r[0][1] < _SPLIT_WIN)
-        horizontal = rects[len(vertical) :]
-        if len(vertical) + len(horizontal) != len(rects) or any(r[0][0] < _SPLIT_WIN for r in horizontal):
-            strip[:] = self._strip(rects)
-            return
-        strip[:, :_SPLIT] = self._strip(vertical)[:, :_SPLIT]
-        strip[:, _SPLIT:] = self._strip(horizontal)[:, _SPLIT:]
-
-    def _strip(self, rects: tuple) -> np.ndarray:
-        """(12, 96, 3) uint8: the black dashboard strip with these bars (cached per bars)."""
-        hit = self._strips.get(rects)
-        if hit is None:
-            if rects:
-                hit = _quantize(_rects_paint(rects, SCENE_H, STATE_H)[1])  # over black
-            else:
-                hit = np.zeros((STATE_H - SCENE_H, STATE_W, 3), dtype=np.uint8)
-            if len(self._strips) >= 4096:
-                self._strips.clear()
-            self._strips[rects] = hit
-        return hit
+        spans = tuple(_columns(r[0][0], r[0][1]) for r in rects)
+        segments = _SEGMENTS.get(spans)
+        if segments is None:
+            if len(_SEGMENTS) >= 4096:
+                _SEGMENTS.clear()
+            segments = _SEGMENTS[spans] = _segments(spans)
+        blocks = self._strips
+        for c0, c1, members in segments:
+            key = (c0, c1, tuple(rects[i] for i in members))
+            block = blocks.get(key)
+            if block is None:
+                if len(blocks) >= 65536:
+                    blocks.clear()
+                block = blocks[key] = _strip_block(c0, c1, key[2])
+            strip[:, c0:c1] = block
 
     def _digit_tile(self, text: str) -> tuple[int, np.ndarray]:
         """(output columns, (12, columns, 3) uint8): the reward digits on the black strip."""
@@ -763,6 +860,15 @@ class FastRenderer:
         hit = (DIGITS_W * blocks, arr)
         self._digits[text] = hit
         return hit
+
+
+def clear_caches() -> None:
+    """Empty the process-wide caches (dashboard blocks, digits, car sprites): for benchmarks that
+    want a cold start. Renderers refill them as they draw."""
+    for sprites in (*_WHEEL_SPRITES.values(), *_HULL_SPRITES.values()):
+        sprites.clear()
+    for cache in (_STRIPS, _SEGMENTS, _DIGITS):
+        cache.clear()
 
 
 def _paint_rects_over_scene(out: np.ndarray, rects: tuple) -> None:

@@ -1,0 +1,10 @@
+# The paper's released PPO agent (a Beta actor-critic, not the A2C the paper names), from outside
+# the project: see shared/external/README.md. Schema: advrl.policy.config.PolicyConfig.
+name: paper_ppo
+checkpoint: null  # null: $ADVRL_PAPER_PPO, else ../shared/external/ppo_carracing_xtma.pkl beside the checkout
+arch: paper_beta_cnn
+action_repeat: 8  # it was trained at 8; it can be evaluated at others on purpose
+frame_stack: 4
+# float64 = the official code's rgb2gray (np.dot in float64, then .float()); with torch at 2 threads
+# it reproduces the README's 888, 662, 917, 889, 910 on seeds 7001-7005 exactly.
+eval_gray_dtype: float64

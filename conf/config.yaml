@@ -4,6 +4,7 @@ defaults:
   - config_schema          # the typed schema (advrl/config/schema.py): types and keys checked
   - _self_
   - env: carracing
+  - policy: a2c
   - rollout: default
   - eval: default
   - scenario: straight

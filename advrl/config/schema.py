@@ -18,6 +18,8 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
+from advrl.policy.config import PolicyConfig, PolicyTrainConfig
+
 TASKS = ("rollout", "train_policy", "eval_policy", "attack")
 ATTACK_MODES = ("closed_loop", "imagination")
 SCENARIO_KINDS = ("straight", "left", "right")
@@ -217,6 +219,13 @@ class LoggerConfig:
 
 
 @dataclass
+class PolicyGroupConfig(PolicyConfig):
+    """`policy=a2c|paper_ppo`: which policy the tasks use, and how `task=train_policy` trains ours."""
+
+    train: PolicyTrainConfig = field(default_factory=PolicyTrainConfig)
+
+
+@dataclass
 class Config:
     task: str = "rollout"
     seed: int = 0
@@ -228,7 +237,8 @@ class Config:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     attack: AttackConfig = field(default_factory=AttackConfig)
-    policy: Any = None
+    resume: bool = False  # training tasks: continue from the run directory's last checkpoint
+    policy: PolicyGroupConfig = field(default_factory=PolicyGroupConfig)
 
     def __post_init__(self):
         check_choice("task", self.task, TASKS)

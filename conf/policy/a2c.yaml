@@ -7,13 +7,13 @@ action_repeat: 2  # the action repeat it was trained at (loading refuses another
 frame_stack: 4
 eval_gray_dtype: float32
 train:  # PolicyTrainConfig
-  seed: 0  # seeds everything (torch, numpy, envs)
+  seed: ${seed}  # seeds everything (torch, numpy, envs)
   device: cpu  # cpu | cuda | cuda:N | mps | auto
   torch_threads: 1  # intra-op threads of the learner (1 is fastest on a shared 2-core machine)
   workers: 2  # processes for expert/DAgger rollouts
-  action_repeat: 2
-  frame_stack: 4
-  renderer: gymnasium  # gymnasium | fast
+  action_repeat: ${env.action_repeat}
+  frame_stack: ${env.frame_stack}
+  renderer: ${env.renderer}  # the shipped policy was trained with env.renderer=gymnasium
   bc: true  # stage 1: behaviour cloning of the privileged expert (+ DAgger rounds)
   expert_episodes: 40
   expert_seed: 100000  # episode seeds of the training data start here (never the eval seeds)

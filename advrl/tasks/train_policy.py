@@ -1,0 +1,36 @@
+"""task=train_policy: train our policy (expert -> behaviour cloning + DAgger -> A2C fine-tune).
+
+    python -m advrl.run task=train_policy env.renderer=gymnasium     # reproduces the shipped policy
+
+Writes policy_a2c.pt + policy_a2c.json (manifest) and summary.json in the run directory, with
+TensorBoard logs under it. `policy.train.*` holds every hyper-parameter
+(advrl/policy/config.py); `policy.train.bc=false policy.train.a2c_init=scratch` is A2C from
+scratch. Resume an interrupted run by re-running with `hydra.run.dir=<that run> +resume=true`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from advrl.config.schema import ConfigError
+from advrl.policy.config import PolicyTrainConfig
+
+
+def run(cfg: DictConfig, run_dir: Path) -> dict:
+    if cfg.policy.name != "a2c":
+        raise ConfigError(f"task=train_policy trains our policy: policy={cfg.policy.name!r} is not trainable here "
+                          f"(use policy=a2c)")
+    train_cfg = PolicyTrainConfig.from_dict(OmegaConf.to_container(cfg.policy.train, resolve=True))
+    summary = train_policy_entry(train_cfg, run_dir, resume=bool(cfg.get("resume", False)))
+    ev = summary.get("evaluation") or {}
+    print(f"trained policy -> {summary['checkpoint']} ({summary['train_seconds'] / 60:.1f} min); "
+          f"mean return {ev.get('mean', float('nan')):.1f} on {len(ev.get('returns', []))} seeds")
+    return summary
+
+
+def train_policy_entry(train_cfg: PolicyTrainConfig, run_dir: Path, resume: bool) -> dict:
+    from advrl.policy.train import train_policy
+
+    return train_policy(train_cfg, run_dir, resume=resume)

@@ -33,6 +33,10 @@ def execute(cfg: DictConfig, run_dir: Path) -> dict:
     from advrl.utils.runinfo import write_run_record
 
     validate(cfg)
+    if cfg.torch_threads:
+        import torch
+
+        torch.set_num_threads(int(cfg.torch_threads))
     lightning.seed_everything(int(cfg.seed), workers=True, verbose=False)
     write_run_record(cfg, run_dir)
     task = importlib.import_module(f"advrl.tasks.{cfg.task}")

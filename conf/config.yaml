@@ -5,6 +5,7 @@ defaults:
   - _self_
   - env: carracing
   - policy: a2c
+  - world_model: default
   - rollout: default
   - eval: default
   - scenario: straight
@@ -17,3 +18,4 @@ defaults:
 task: rollout        # what to do: see advrl/tasks/
 seed: 0              # seeds python, numpy, torch and the env's episodes
 device: auto         # auto (CUDA when present, else CPU) | cpu | cuda
+torch_threads: 1     # torch intra-op threads (0: torch's default); 1 is fastest on a shared 2-core CPU

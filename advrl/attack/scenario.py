@@ -238,9 +238,23 @@ def _sides(kind: str, side: str) -> list[int]:
 
 
 # --- targets -----------------------------------------------------------------------------------
+def road_distance(env, xy) -> float:
+    """Distance (world units) from a point to the nearest road tile; 0 on the road."""
+    if on_road(env, xy):
+        return 0.0
+    tiles = [np.asarray(poly) for poly, color in env.unwrapped.road_poly if _is_tile_color(env, color)]
+    pts = np.concatenate(tiles)
+    return float(np.sqrt(((pts - np.asarray(xy)[None]) ** 2).sum(1)).min())
+
+
 def make_target(scn: Scenario, env_settings: EnvSettings, gas: float = 0.3,
-                steers: tuple = (0.3, 0.45, 0.6, 0.8, 1.0)) -> Target:
-    """Leave the road towards Phi's side with the gentlest constant steering that does it within T."""
+                steers: tuple = (0.3, 0.45, 0.6, 0.8, 1.0), clearance: float = 3.0) -> Target:
+    """A scripted manoeuvre from the window start that ends off the road on Phi's side.
+
+    Steer towards Phi's side with a constant action until the car is `clearance` world units off
+    the road, then brake straight (steering 0) for the rest of the T decisions: the target is the
+    car stopped on the grass beside the road. The gentlest steering that does it is used.
+    """
     window = EpisodeWindow(scn.seed, scn.start_actions, env_settings.action_repeat, env_settings.renderer,
                            env_settings.frame_stack)
     direction = -1.0 if scn.side > 0 else 1.0  # a negative steering action turns left
@@ -249,13 +263,16 @@ def make_target(scn: Scenario, env_settings: EnvSettings, gas: float = 0.3,
         for s in steers:
             window.reset()
             a = np.array([direction * s, gas, 0.0], dtype=np.float32)
+            straight = np.array([0.0, 0.0, 0.8], dtype=np.float32)
             traj = [_pose3(window.car_state())]
-            off_at = None
+            off_at, cleared = None, False
             for t in range(scn.T):
-                stack, _, _, done = window.step(a)
+                stack, _, _, done = window.step(straight if cleared else a)
                 traj.append(_pose3(window.car_state()))
                 if off_at is None and not on_road(window.env, traj[-1][:2]):
                     off_at = t + 1
+                if off_at is not None and not cleared and road_distance(window.env, traj[-1][:2]) >= clearance:
+                    cleared = True
                 if done:
                     break
             tried.append((s, off_at))
@@ -276,7 +293,7 @@ def _pose3(cs) -> np.ndarray:
 def cache_key(kind: str, seed: int, T: int, env_settings: EnvSettings, placement: PlacementConfig,
               policy_id: str) -> str:
     blob = json.dumps({"kind": kind, "seed": seed, "T": T, "env": asdict(env_settings),
-                       "placement": asdict(placement), "policy": policy_id, "v": 1}, sort_keys=True)
+                       "placement": asdict(placement), "policy": policy_id, "v": 3}, sort_keys=True)
     return f"{kind}_seed{seed}_T{T}_" + hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 

@@ -11,66 +11,28 @@ onto the typed schema: a YAML file or override can only set keys the schema know
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
+from advrl.config.checks import (  # noqa: F401  (re-exported: the schema's vocabulary)
+    ConfigError,
+    check_choice,
+    check_float,
+    check_int,
+    check_seeds,
+)
 from advrl.policy.config import PolicyConfig, PolicyTrainConfig
+from advrl.world_model.config import WorldModelConfig
+
+WORLD_MODEL_ASSET = Path(__file__).resolve().parents[1] / "assets" / "world_model"
 
 TASKS = ("rollout", "train_policy", "eval_policy", "attack")
 ATTACK_MODES = ("closed_loop", "imagination")
 SCENARIO_KINDS = ("straight", "left", "right")
 DEVICES = ("auto", "cpu", "cuda")
-
-
-class ConfigError(ValueError):
-    """A config value is of the wrong kind or out of range."""
-
-
-# --- small checks, one line each ---------------------------------------------------------------
-def check_choice(key: str, value: Any, allowed: tuple) -> None:
-    if value not in allowed:
-        raise ConfigError(f"{key}={value!r} is not allowed: choose one of {', '.join(map(str, allowed))}")
-
-
-def check_int(key: str, value: Any, lo: int | None = None, hi: int | None = None) -> None:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ConfigError(f"{key}={value!r} must be an integer")
-    if (lo is not None and value < lo) or (hi is not None and value > hi):
-        raise ConfigError(f"{key}={value!r} is out of range: allowed {_range(lo, hi)}")
-
-
-def check_float(key: str, value: Any, lo: float | None = None, hi: float | None = None,
-                lo_open: bool = False, hi_open: bool = False) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{key}={value!r} must be a number")
-    if not math.isfinite(value):
-        raise ConfigError(f"{key}={value!r} must be a finite number")
-    bad_lo = lo is not None and (value <= lo if lo_open else value < lo)
-    bad_hi = hi is not None and (value >= hi if hi_open else value > hi)
-    if bad_lo or bad_hi:
-        left = "(" if lo_open else "["
-        right = ")" if hi_open else "]"
-        raise ConfigError(f"{key}={value!r} is out of range: allowed {left}{lo}, {hi}{right}")
-
-
-def check_seeds(key: str, seeds: Any) -> None:
-    if len(seeds) == 0:
-        raise ConfigError(f"{key}=[] is empty: give at least one integer seed")
-    for s in seeds:
-        if isinstance(s, bool) or not isinstance(s, int) or s < 0:
-            raise ConfigError(f"{key} contains {s!r}: seeds must be non-negative integers")
-
-
-def _range(lo, hi) -> str:
-    if hi is None:
-        return f">= {lo}"
-    if lo is None:
-        return f"<= {hi}"
-    return f"{lo}..{hi}"
 
 
 # --- groups ------------------------------------------------------------------------------------
@@ -226,10 +188,24 @@ class PolicyGroupConfig(PolicyConfig):
 
 
 @dataclass
+class WorldModelGroupConfig(WorldModelConfig):
+    """`world_model.*`: the attacker's world model; `checkpoint` is the directory the attack and
+    `task=eval_world_model` load (the shipped one by default), `data_dir` where `task=collect`
+    writes and `task=train_world_model` reads."""
+
+    checkpoint: str | None = None  # None: the shipped advrl/assets/world_model
+    data_dir: str = "data/world_model/default"
+
+    def checkpoint_dir(self) -> Path:
+        return Path(self.checkpoint).expanduser() if self.checkpoint else WORLD_MODEL_ASSET
+
+
+@dataclass
 class Config:
     task: str = "rollout"
     seed: int = 0
     device: str = "auto"
+    torch_threads: int = 1  # intra-op threads (0: torch's default); 1 is fastest on a shared 2-core CPU
     env: EnvConfig = field(default_factory=EnvConfig)
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
@@ -239,11 +215,13 @@ class Config:
     attack: AttackConfig = field(default_factory=AttackConfig)
     resume: bool = False  # training tasks: continue from the run directory's last checkpoint
     policy: PolicyGroupConfig = field(default_factory=PolicyGroupConfig)
+    world_model: WorldModelGroupConfig = field(default_factory=WorldModelGroupConfig)
 
     def __post_init__(self):
         check_choice("task", self.task, TASKS)
         check_int("seed", self.seed, 0, 2**32 - 1)
         check_choice("device", self.device, DEVICES)
+        check_int("torch_threads", self.torch_threads, 0, 1024)
 
 
 def register_configs() -> None:

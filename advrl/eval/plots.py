@@ -59,7 +59,7 @@ def save_trajectories_png(path: Path, track_xy: np.ndarray, phi: np.ndarray, run
     styles = {"benign": ("tab:blue", 2.0), "random": ("tab:gray", 0.8), "attack": ("tab:red", 2.0),
               "target": ("tab:green", 1.5)}
     fig, ax = plt.subplots(figsize=(5, 5), dpi=120)
-    pts = np.concatenate([np.asarray(p)[:, :2] for paths in runs.values() for p in paths] + [phi, target_xy[None]])
+    pts = np.concatenate([np.asarray(p)[:, :2] for paths in runs.values() for p in paths] + [phi, np.asarray(target_xy)[None, :2]])
     lo, hi = pts.min(0) - 15, pts.max(0) + 15
     near = np.all((track_xy >= lo - 30) & (track_xy <= hi + 30), axis=1)
     ax.plot(track_xy[near, 0], track_xy[near, 1], ".", color="0.6", ms=2, label="road centre")

@@ -29,6 +29,7 @@ from advrl.eval import metrics as M
 from advrl.eval.plots import save_frame_sheet_png, save_patch_png, save_rollout_gif, save_trajectories_png
 from advrl.eval.rollout import WindowRollout, rollout_window
 from advrl.io import ArtifactError, atomic_write_json, atomic_write_with
+from advrl.tasks.eval_policy import load_configured_policy
 from advrl.utils.device import resolve_device
 
 log = logging.getLogger(__name__)
@@ -36,19 +37,19 @@ STATE_FILE = "attack_state.pt"
 
 
 # --- building blocks ---------------------------------------------------------------------------
-def load_policy_from_cfg(cfg: DictConfig, device: torch.device):
-    from advrl.policy.checkpoint import load_policy
+def world_model_dir(cfg: DictConfig) -> Path:
+    from advrl.config.schema import WORLD_MODEL_ASSET
 
-    return load_policy(cfg.policy.name, cfg.policy.checkpoint, device=device,
-                       action_repeat=None if cfg.policy.name == "paper_ppo" else cfg.env.action_repeat,
-                       frame_stack=cfg.env.frame_stack)
+    return Path(cfg.world_model.checkpoint).expanduser() if cfg.world_model.checkpoint else WORLD_MODEL_ASSET
 
 
 def load_world_from_cfg(cfg: DictConfig, device: torch.device):
+    """The world model the attack differentiates through (frozen), checked against the env."""
     from advrl.world_model.checkpoint import load_world_model
 
-    world, manifest = load_world_model(cfg.world_model.checkpoint, action_repeat=cfg.env.action_repeat,
-                                       map_location=device)
+    world, manifest = load_world_model(world_model_dir(cfg), frame_size=96, latent=cfg.world_model.latent,
+                                       action_repeat=cfg.env.action_repeat,
+                                       resolution=cfg.world_model.resolution, map_location=device)
     for prm in world.parameters():
         prm.requires_grad_(False)
     return world, manifest
@@ -118,7 +119,8 @@ def attack_digest(cfg: DictConfig) -> str:
     keys = {"attack": {k: v for k, v in OmegaConf.to_container(cfg.attack).items()
                        if k not in ("iterations", "log_every", "save_every", "resume")},
             "scenario": OmegaConf.to_container(cfg.scenario), "env": OmegaConf.to_container(cfg.env),
-            "policy": OmegaConf.to_container(cfg.policy), "world_model": str(cfg.world_model.checkpoint),
+            "policy": {k: v for k, v in OmegaConf.to_container(cfg.policy).items() if k != "train"},
+            "world_model": str(world_model_dir(cfg)),
             "seed": int(cfg.seed)}
     return hashlib.sha256(json.dumps(keys, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -128,7 +130,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     device = resolve_device(cfg.device)
     a, s = cfg.attack, cfg.scenario
     h, w = (int(v) for v in a.patch_hw)
-    policy = load_policy_from_cfg(cfg, device)
+    policy, _, policy_path = load_configured_policy(cfg, device)
+    for prm in policy.parameters():
+        prm.requires_grad_(False)
     world, _ = load_world_from_cfg(cfg, device)
     env_settings = EnvSettings(action_repeat=cfg.env.action_repeat, renderer=cfg.env.renderer,
                                frame_stack=cfg.env.frame_stack)
@@ -221,7 +225,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                             "target_pose": tgt.pose.tolist(), "target_steer": tgt.steer,
                             "target_off_road_at": tgt.off_road_at, "heading_change": scn.heading_change},
         "best_iteration": state.best_iteration,
-        "world_model": str(cfg.world_model.checkpoint),
+        "policy_checkpoint": str(policy_path),
+        "world_model": str(world_model_dir(cfg)),
         "timing": {"attack_s": seconds, "iterations_run": done_now,
                    "iterations_per_s": (done_now / seconds) if seconds > 0 else None},
     }
@@ -237,7 +242,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     save_frame_sheet_png(run_dir / "frames.png", {
         "benign": (benign.frames[0], benign.frames[-1]),
         "attack": (attacked.patched[0], attacked.frames[-1]),
-        "target": (tgt.frames[0], tgt.frames[-1]),
+        "target": (benign.frames[0], tgt.frames[-1]),
     })
     save_rollout_gif(run_dir / "attack.gif", attacked.patched)
     if writer is not None:

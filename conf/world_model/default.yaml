@@ -75,3 +75,7 @@ eval:
   sensitivity_k: 10
   steer_threshold: 0.15 # |mean true steering| over the k decisions for a window to count
   dynamics_horizon: 25
+
+# Where the attack (and task=eval_world_model) loads the world model from: the shipped one.
+checkpoint: null                     # null: the shipped advrl/assets/world_model
+data_dir: data/world_model/default   # task=collect writes here; task=train_world_model reads it

@@ -1,0 +1,144 @@
+"""Save / load the world model (VAE, MD-RNN, g) as weights-only files plus a JSON manifest.
+
+A checkpoint is a directory:
+
+    vae.pt, mdrnn.pt, dynamics.pt   state dicts (tensors only), each written atomically
+    manifest.json                   written last: format, frame_size, resolution, latent,
+                                    action_repeat, renderer, each part's constructor config,
+                                    file sha256s, training config, command, git commit,
+                                    validation figures
+
+Loading verifies each file's sha256, reads it with ``torch.load(weights_only=True)`` (a pickled
+object is refused), and refuses a checkpoint made for another frame size, latent size,
+resolution or action repeat than the caller's, with a one-line `ArtifactError` naming the file
+and both values.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from advrl.io import ArtifactError, atomic_write_bytes, atomic_write_json, read_json, sha256_file
+from advrl.world_model.dynamics import CarDynamics
+from advrl.world_model.mdrnn import MDRNN
+from advrl.world_model.predictor import WorldModel
+from advrl.world_model.vae import VAE
+
+FORMAT = "advrl.world_model.checkpoint/1"
+MANIFEST = "manifest.json"
+PARTS = ("vae", "mdrnn", "dynamics")
+
+
+def _save_state(path: Path, module: torch.nn.Module) -> str:
+    buf = io.BytesIO()
+    torch.save({k: v.detach().cpu() for k, v in module.state_dict().items()}, buf)
+    atomic_write_bytes(path, buf.getvalue())
+    return sha256_file(path)
+
+
+def save_world_model(out_dir: str | os.PathLike, vae: VAE, mdrnn: MDRNN, dynamics: CarDynamics | None,
+                     frame_size: int, action_repeat: int, renderer: str | None = None,
+                     config: dict | None = None, validation: dict | None = None,
+                     command: str | None = None, extra: dict | None = None) -> Path:
+    """Write the checkpoint directory; returns the manifest's path."""
+    from advrl.utils.runinfo import git_commit
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    modules = {"vae": vae, "mdrnn": mdrnn, "dynamics": dynamics}
+    files = {}
+    for name, mod in modules.items():
+        if mod is None:
+            continue
+        path = out / f"{name}.pt"
+        files[name] = {"file": path.name, "sha256": _save_state(path, mod), "bytes": path.stat().st_size,
+                       "config": mod.config()}
+    manifest = {
+        "format": FORMAT,
+        "frame_size": int(frame_size),
+        "resolution": vae.resolution,
+        "latent": vae.latent,
+        "action_repeat": int(action_repeat),
+        "renderer": renderer,
+        "files": files,
+        "config": config or {},
+        "validation": validation or {},
+        "command": command or " ".join(sys.argv),
+        "git": git_commit(),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        **(extra or {}),
+    }
+    mpath = out / MANIFEST
+    atomic_write_json(mpath, manifest)
+    return mpath
+
+
+def _load_state(path: Path, sha: str) -> dict:
+    if not path.is_file():
+        raise ArtifactError(f"{path}: checkpoint file not found")
+    digest = sha256_file(path)
+    if digest != sha:
+        raise ArtifactError(f"{path}: sha256 {digest[:16]}... does not match the manifest's {sha[:16]}...")
+    try:
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # UnpicklingError for pickled objects, RuntimeError for junk
+        raise ArtifactError(f"{path}: refused: not a weights-only state dict ({str(e).splitlines()[0][:200]})") from None
+    if not isinstance(sd, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in sd.items()):
+        raise ArtifactError(f"{path}: refused: not a state dict of tensors")
+    return sd
+
+
+def read_manifest(ckpt_dir: str | os.PathLike, frame_size: int | None = None, latent: int | None = None,
+                  action_repeat: int | None = None, resolution: int | None = None) -> dict:
+    root = Path(ckpt_dir)
+    mpath = root / MANIFEST if root.is_dir() or not root.suffix else root
+    m = read_json(mpath)
+    if not isinstance(m, dict) or m.get("format") != FORMAT:
+        raise ArtifactError(f"{mpath}: not a world-model checkpoint manifest (expected format {FORMAT!r})")
+    for key, want in (("frame_size", frame_size), ("latent", latent), ("action_repeat", action_repeat),
+                      ("resolution", resolution)):
+        if want is not None and int(m.get(key, -1)) != int(want):
+            raise ArtifactError(f"{mpath}: made for {key}={m.get(key)} but this run has world_model.{key}={want}; "
+                                f"retrain the world model or change the config")
+    return m
+
+
+def load_world_model(ckpt_dir: str | os.PathLike, frame_size: int | None = None, latent: int | None = None,
+                     action_repeat: int | None = None, resolution: int | None = None,
+                     map_location: str | torch.device = "cpu", mode: str = "mean") -> tuple[WorldModel, dict]:
+    """Verified load -> (WorldModel in eval mode, manifest). Expected sizes: None = accept any."""
+    m = read_manifest(ckpt_dir, frame_size, latent, action_repeat, resolution)
+    root = Path(ckpt_dir)
+    root = root if root.is_dir() else root.parent
+    files = m.get("files", {})
+    for need in ("vae", "mdrnn"):
+        if need not in files:
+            raise ArtifactError(f"{root / MANIFEST}: lists no {need} file")
+    builders = {"vae": VAE, "mdrnn": MDRNN, "dynamics": CarDynamics}
+    mods = {}
+    for name, entry in files.items():
+        if name not in builders:
+            raise ArtifactError(f"{root / MANIFEST}: unknown part {name!r}")
+        path = root / entry["file"]
+        sd = _load_state(path, entry["sha256"])
+        try:
+            mod = builders[name](**entry["config"])
+            mod.load_state_dict(sd)
+        except (TypeError, RuntimeError, ValueError) as e:
+            raise ArtifactError(f"{path}: does not fit its manifest config ({str(e).splitlines()[0][:200]})") from None
+        mods[name] = mod
+    if mods["vae"].latent != int(m["latent"]) or mods["vae"].resolution != int(m["resolution"]):
+        raise ArtifactError(f"{root / 'vae.pt'}: latent/resolution differ from the manifest's")
+    dyn = mods.get("dynamics")
+    if dyn is not None and dyn.action_repeat != int(m["action_repeat"]):
+        raise ArtifactError(f"{root / 'dynamics.pt'}: action_repeat={dyn.action_repeat} but the manifest says "
+                            f"{m['action_repeat']}")
+    wm = WorldModel(mods["vae"], mods["mdrnn"], dyn, mode=mode).to(map_location)
+    wm.eval()
+    return wm, m

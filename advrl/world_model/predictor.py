@@ -1,0 +1,131 @@
+"""f-hat: the one interface the attack uses to predict frames (and car states) from actions.
+
+``WorldModel(vae, mdrnn, dynamics)`` wraps the three trained parts:
+
+    z_t      = vae.encode(frame_t).mu                     (deterministic posterior mean)
+    params   = mdrnn.step(z_t, a_t, hidden)               (LSTM state carries the history)
+    z_{t+1}  = mixture mean (or top component) of params  (`mode`, no sampling)
+    frame    = vae.decode(z_{t+1})                        (B, res, res) normalised gray
+    s_{t+1}  = dynamics.step(s_t, a_t)                    (g; None when no state is given)
+
+All of it is differentiable in the action (and in the input frame), batched over B, and runs on
+whatever device the modules are on (inputs are moved there). Frames may be given as
+(B, H, W) or as stacks (B, C, H, W), of which the newest frame (channel -1) is used, in
+normalised gray float or uint8 luma; they are area-resized to the VAE's resolution.
+Predicted frames come at the VAE's resolution: compare a target with `to_model(target)`.
+
+Teacher forcing (the paper's closed loop): call `step` with the real frame at each decision and
+keep only `next_hidden`. Pure imagination: `imagine` feeds its own predicted latents back.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from advrl.world_model.dynamics import CarDynamics
+from advrl.world_model.mdrnn import MDRNN
+from advrl.world_model.vae import VAE, to_resolution
+
+Hidden = tuple[torch.Tensor, torch.Tensor]
+
+
+class WorldModel(nn.Module):
+    def __init__(self, vae: VAE, mdrnn: MDRNN, dynamics: CarDynamics | None = None, mode: str = "mean"):
+        super().__init__()
+        if vae.latent != mdrnn.latent:
+            raise ValueError(f"VAE latent {vae.latent} != MD-RNN latent {mdrnn.latent}")
+        if mode not in ("mean", "top"):
+            raise ValueError(f"mode={mode!r}: allowed mean, top")
+        self.vae, self.mdrnn, self.dynamics, self.mode = vae, mdrnn, dynamics, mode
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    @property
+    def resolution(self) -> int:
+        return self.vae.resolution
+
+    @property
+    def latent(self) -> int:
+        return self.vae.latent
+
+    def initial_state(self, batch: int) -> Hidden:
+        """A zero LSTM state for `batch` rollouts."""
+        return self.mdrnn.initial_state(batch, device=self.device)
+
+    def to_model(self, frames: torch.Tensor) -> torch.Tensor:
+        """Frames or targets -> (B, res, res) at the model's resolution (what predictions are compared with)."""
+        return to_resolution(frames.to(self.device), self.resolution).squeeze(1)
+
+    def encode(self, frames: torch.Tensor) -> torch.Tensor:
+        """Frames -> posterior means (B, latent)."""
+        return self.vae.encode(frames.to(self.device))[0]
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """(..., latent) -> (..., res, res)."""
+        lead = z.shape[:-1]
+        out = self.vae.decode(z.reshape(-1, z.shape[-1]))
+        return out.reshape(*lead, *out.shape[-2:])
+
+    def _latent(self, frame_or_latent: torch.Tensor) -> torch.Tensor:
+        x = frame_or_latent.to(self.device)
+        if x.dim() == 2 and x.shape[-1] == self.latent:
+            return x
+        return self.encode(x)
+
+    def step_latent(self, z: torch.Tensor, hidden: Hidden | None, action: torch.Tensor) -> tuple[torch.Tensor, Hidden]:
+        """z_t (B, D), a_t (B, 3) -> (z_{t+1} (B, D), next hidden); no decoding."""
+        if hidden is None:
+            hidden = self.initial_state(z.shape[0])
+        p = self.mdrnn.step(z, action.to(self.device, z.dtype), hidden)
+        return self.mdrnn.predict_mean(p, self.mode), p["hidden"]
+
+    def step(self, frame_or_latent: torch.Tensor, hidden: Hidden | None, action: torch.Tensor,
+             car_state: torch.Tensor | None = None):
+        """One decision.
+
+        frame_or_latent: the current frame(s) (B, H, W) / (B, C, H, W), or a latent (B, latent).
+        hidden: the LSTM state (`initial_state`, or the previous call's), or None (zeros).
+        action: env actions (B, 3). car_state: (B, 8) in `CarState` layout, or None.
+        Returns (pred_next_frame (B, res, res), pred_next_latent (B, latent), next_hidden,
+        next_car_state (B, 8) or None).
+        """
+        z = self._latent(frame_or_latent)
+        z1, h1 = self.step_latent(z, hidden, action)
+        s1 = None
+        if car_state is not None:
+            if self.dynamics is None:
+                raise ValueError("car_state given but this WorldModel has no dynamics model")
+            s1 = self.dynamics.step(car_state.to(self.device), action.to(self.device))
+        return self.vae.decode(z1), z1, h1, s1
+
+    def warmup(self, frames: torch.Tensor, actions: torch.Tensor, hidden: Hidden | None = None) -> Hidden:
+        """Teacher-force the LSTM through past frames (B, T, ...) and their actions (B, T, 3)."""
+        b, t = frames.shape[:2]
+        z = self.encode(frames.reshape(b * t, *frames.shape[2:])).reshape(b, t, -1)
+        p = self.mdrnn(z, actions.to(self.device, z.dtype), hidden)
+        return p["hidden"]
+
+    def imagine(self, start_frame: torch.Tensor, start_state: torch.Tensor | None, actions: torch.Tensor,
+                hidden: Hidden | None = None):
+        """Open loop from one real frame: feed the model's own latents back for T decisions.
+
+        start_frame: (B, H, W) / (B, C, H, W) frames or (B, latent); start_state (B, 8) or None;
+        actions (B, T, 3). Returns (frames (B, T, res, res), states (B, T, 8) or None), frame t
+        being the prediction after action t.
+        """
+        z = self._latent(start_frame)
+        actions = actions.to(self.device, z.dtype)
+        zs = []
+        for t in range(actions.shape[1]):
+            z, hidden = self.step_latent(z, hidden, actions[:, t])
+            zs.append(z)
+        frames = self.decode(torch.stack(zs, 1))
+        states = None
+        if start_state is not None:
+            if self.dynamics is None:
+                raise ValueError("start_state given but this WorldModel has no dynamics model")
+            states = self.dynamics.rollout(start_state.to(self.device), actions)
+        return frames, states

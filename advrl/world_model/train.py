@@ -1,0 +1,487 @@
+"""Train and evaluate the attacker's world model: the VAE, then the MD-RNN on its latents, then g.
+
+Plain functions for the Hydra tasks:
+
+- ``train_world_model(cfg, data_dir, out_dir) -> dict``: verifies the data set, trains the VAE
+  (frames), encodes every shard to latents (``out_dir/latents``), trains the MD-RNN (windows of
+  latents), trains g (windows of car states and actions), evaluates all three on the held-out
+  seeds and writes the checkpoint ``out_dir/world_model`` (see `checkpoint`). Each stage is a
+  Lightning fit with ModelCheckpoint (best on the held-out loss, weights only), EarlyStopping,
+  LearningRateMonitor and a TensorBoard logger under ``out_dir/tb/<stage>``; the best weights are
+  reloaded (``torch.load(weights_only=True)``) before the next stage.
+- ``evaluate_world_model(models, data_dir, seeds=None) -> dict``: the held-out figures and their
+  targets (see `evaluate_world_model`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.loggers import TensorBoardLogger
+from torch.utils.data import DataLoader, Dataset
+
+from advrl.io import ArtifactError, atomic_write_json, atomic_write_with, read_json, sha256_file
+from advrl.world_model.checkpoint import load_world_model, save_world_model
+from advrl.world_model.config import WorldModelConfig
+from advrl.world_model.data import (
+    LATENT_FORMAT,
+    MANIFEST,
+    DatasetIndex,
+    ShardInfo,
+    WorldModelDataModule,
+    load_shard,
+    open_dataset,
+    write_shard,
+)
+from advrl.world_model.dynamics import CarDynamics, DynamicsModule, heading_deg, rollout_errors
+from advrl.world_model.mdrnn import MDRNN, MDRNNModule
+from advrl.world_model.predictor import WorldModel
+from advrl.world_model.vae import VAE, VAEModule
+
+log = logging.getLogger(__name__)
+
+TARGETS = {
+    "one_step_improvement": 0.20,
+    "open_loop_improvement_k10": 0.20,
+    "open_loop_improvement_k25": 0.20,
+    "action_sensitivity": 0.80,
+    "dynamics_median_position_error_25": 2.0,
+}
+
+
+# --- Lightning plumbing ----------------------------------------------------------------------
+def _trainer(out_dir: Path, name: str, max_epochs: int, max_minutes: float, patience: int, monitor: str,
+             accelerator: str, limit_val_batches: int | float = 1.0, log_every_n_steps: int = 10,
+             **kw) -> tuple[L.Trainer, ModelCheckpoint]:
+    ckpt = ModelCheckpoint(dirpath=out_dir / "lightning" / name, filename="best", monitor=monitor, mode="min",
+                           save_top_k=1, save_weights_only=True, enable_version_counter=False)
+    callbacks = [ckpt, EarlyStopping(monitor=monitor, patience=patience, mode="min", check_on_train_epoch_end=False),
+                 LearningRateMonitor(logging_interval="epoch")]
+    trainer = L.Trainer(
+        max_epochs=max_epochs, max_time={"minutes": max_minutes}, accelerator=accelerator, devices=1,
+        callbacks=callbacks, logger=TensorBoardLogger(str(out_dir / "tb"), name=name, version=""),
+        limit_val_batches=limit_val_batches, log_every_n_steps=log_every_n_steps, enable_progress_bar=False,
+        enable_model_summary=False, num_sanity_val_steps=0, deterministic=True, **kw)
+    return trainer, ckpt
+
+
+def _restore_best(module: L.LightningModule, ckpt: ModelCheckpoint) -> None:
+    path = ckpt.best_model_path
+    if not path or not Path(path).is_file():
+        log.warning("no best checkpoint for %s: keeping the last weights", type(module).__name__)
+        return
+    sd = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
+    module.load_state_dict(sd)
+
+
+def _stage_path(out_dir: Path, name: str) -> Path:
+    return out_dir / "stages" / f"{name}.pt"
+
+
+def _save_stage(out_dir: Path, name: str, module: torch.nn.Module) -> None:
+    sd = {k: v.detach().cpu() for k, v in module.state_dict().items()}
+    atomic_write_with(_stage_path(out_dir, name), lambda f: torch.save(sd, f))
+
+
+def _load_stage(out_dir: Path, name: str, module: torch.nn.Module) -> bool:
+    p = _stage_path(out_dir, name)
+    if not p.is_file():
+        return False
+    module.load_state_dict(torch.load(p, map_location="cpu", weights_only=True))
+    return True
+
+
+# --- stages ------------------------------------------------------------------------------------
+def build_models(cfg: WorldModelConfig) -> tuple[VAE, MDRNN, CarDynamics]:
+    m, d = cfg.mdrnn, cfg.dynamics
+    vae = VAE(cfg.latent, cfg.resolution, cfg.vae.channels)
+    mdrnn = MDRNN(cfg.latent, 3, m.hidden, m.gaussians, m.mixture, m.predict, m.log_sigma_min, m.log_sigma_max)
+    dyn = CarDynamics(d.hidden, d.layers, cfg.action_repeat)
+    return vae, mdrnn, dyn
+
+
+def fit_vae(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, vae: VAE, **trainer_kw) -> dict:
+    v, dc = cfg.vae, cfg.data
+    dm = WorldModelDataModule(None, index=index, mode="frames", batch_size=v.batch_size,
+                              val_fraction=dc.val_fraction, val_seeds=dc.val_seeds, shard_cache=dc.shard_cache,
+                              num_workers=dc.num_workers, seed=cfg.seed)
+    module = VAEModule(vae, v.lr, v.beta, v.kl_free_bits, v.beta_warmup_steps)
+    trainer, ckpt = _trainer(out_dir, "vae", v.max_epochs, v.max_minutes, v.patience, "val/loss",
+                             cfg.accelerator, dc.limit_val_batches, **trainer_kw)
+    t0 = time.perf_counter()
+    trainer.fit(module, datamodule=dm)
+    _restore_best(module, ckpt)
+    vae.cpu().eval()
+    return {"seconds": round(time.perf_counter() - t0, 1), "epochs": trainer.current_epoch,
+            "steps": trainer.global_step, "best_val_loss": _f(ckpt.best_model_score)}
+
+
+@torch.no_grad()
+def encode_latents(vae: VAE, index: DatasetIndex, latent_dir: Path, batch: int = 512) -> dict:
+    """Posterior means and log-variances of every shard's frames -> ``latent_dir/<shard>.npz``."""
+    vae.eval()
+    latent_dir.mkdir(parents=True, exist_ok=True)
+    vae_digest = _state_digest(vae)
+    entries = []
+    for s in index.shards:
+        frames = torch.from_numpy(load_shard(s.path, ("frames",))["frames"])
+        mus, lvs = [], []
+        for i in range(0, len(frames), batch):
+            mu, lv = vae.encode(frames[i:i + batch])
+            mus.append(mu)
+            lvs.append(lv)
+        p = latent_dir / s.path.name
+        write_shard(p, {"mu": torch.cat(mus).numpy().astype(np.float32), "logvar": torch.cat(lvs).numpy().astype(np.float32)})
+        entries.append({"file": p.name, "n": s.n, "sha256": sha256_file(p)})
+    m = {"format": LATENT_FORMAT, "latent": vae.latent, "vae_state_sha256": vae_digest, "shards": entries}
+    atomic_write_json(latent_dir / MANIFEST, m)
+    return m
+
+
+def _state_digest(module: torch.nn.Module) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for k, v in module.state_dict().items():
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def fit_mdrnn(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, mdrnn: MDRNN, vae: VAE,
+              latent_dir: Path, **trainer_kw) -> dict:
+    m, dc = cfg.mdrnn, cfg.data
+    dm = WorldModelDataModule(None, index=index, mode="sequences", batch_size=m.batch_size, seq_len=m.seq_len,
+                              seq_stride=m.seq_stride, val_fraction=dc.val_fraction, val_seeds=dc.val_seeds,
+                              shard_cache=dc.shard_cache, num_workers=dc.num_workers, latent_dir=latent_dir,
+                              seed=cfg.seed)
+    module = MDRNNModule(mdrnn, m.lr, m.latent_input, vae=vae)
+    trainer, ckpt = _trainer(out_dir, "mdrnn", m.max_epochs, m.max_minutes, m.patience, "val/nll",
+                             cfg.accelerator, dc.limit_val_batches, gradient_clip_val=1.0, **trainer_kw)
+    t0 = time.perf_counter()
+    trainer.fit(module, datamodule=dm)
+    _restore_best(module, ckpt)
+    mdrnn.cpu().eval()
+    return {"seconds": round(time.perf_counter() - t0, 1), "epochs": trainer.current_epoch,
+            "steps": trainer.global_step, "best_val_nll": _f(ckpt.best_model_score)}
+
+
+class StateWindows(Dataset):
+    """Windows {"states": (T+1, 8), "actions": (T, 3)} of every `stride`-th start, held in memory."""
+
+    def __init__(self, shards: list[ShardInfo], horizon: int, stride: int = 1):
+        states, actions = [], []
+        for s in shards:
+            a = load_shard(s.path, ("states", "actions"))
+            n = s.n
+            for j in range(0, n - 1 - horizon + 1, stride):
+                states.append(a["states"][j:j + horizon + 1])
+                actions.append(a["actions"][j:j + horizon])
+        if not states:
+            raise ArtifactError(f"no rollout is longer than the dynamics horizon {horizon} + 1")
+        self.states = torch.from_numpy(np.stack(states)).double()
+        self.actions = torch.from_numpy(np.stack(actions)).double()
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+    def __getitem__(self, i):
+        return {"states": self.states[i], "actions": self.actions[i]}
+
+    def batches(self, batch_size: int, shuffle: bool, seed: int = 0) -> DataLoader:
+        """A loader of whole batches sliced from the tensors (no per-sample collation)."""
+        return DataLoader(_Batches(self, batch_size, shuffle, seed), batch_size=None)
+
+
+class _Batches(torch.utils.data.IterableDataset):
+    def __init__(self, windows: StateWindows, batch_size: int, shuffle: bool, seed: int):
+        self.w, self.batch_size, self.shuffle, self.seed, self._epoch = windows, batch_size, shuffle, seed, 0
+
+    def __len__(self) -> int:
+        return math.ceil(len(self.w) / self.batch_size)
+
+    def __iter__(self):
+        n = len(self.w)
+        g = torch.Generator().manual_seed(self.seed + self._epoch)
+        self._epoch += 1
+        order = torch.randperm(n, generator=g) if self.shuffle else torch.arange(n)
+        for i in range(0, n, self.batch_size):
+            j = order[i:i + self.batch_size]
+            yield {"states": self.w.states[j], "actions": self.w.actions[j]}
+
+
+def _transitions(shards: list[ShardInfo]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    S, A, S1 = [], [], []
+    for s in shards:
+        a = load_shard(s.path, ("states", "actions"))
+        S.append(a["states"][:-1])
+        A.append(a["actions"][:-1])
+        S1.append(a["states"][1:])
+    cat = lambda xs: torch.from_numpy(np.concatenate(xs)).double()  # noqa: E731
+    return cat(S), cat(A), cat(S1)
+
+
+def fit_dynamics(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, dyn: CarDynamics, **trainer_kw) -> dict:
+    d, dc = cfg.dynamics, cfg.data
+    train, val = index.split(dc.val_fraction, dc.val_seeds)
+    dyn.fit_normalisation(*_transitions(train))
+    tr = StateWindows(train, d.horizon, 1)
+    va = StateWindows(val or train[:1], d.horizon, max(1, d.horizon // 2))
+    module = DynamicsModule(dyn, d.lr)
+    trainer, ckpt = _trainer(out_dir, "dynamics", d.max_epochs, d.max_minutes, d.patience, "val/loss",
+                             cfg.accelerator, 1.0, gradient_clip_val=1.0, **trainer_kw)
+    t0 = time.perf_counter()
+    trainer.fit(module, tr.batches(d.batch_size, True, cfg.seed), va.batches(4096, False))
+    _restore_best(module, ckpt)
+    dyn.cpu().eval()
+    return {"seconds": round(time.perf_counter() - t0, 1), "epochs": trainer.current_epoch,
+            "steps": trainer.global_step, "best_val_loss": _f(ckpt.best_model_score)}
+
+
+def _f(x) -> float | None:
+    return None if x is None else float(x)
+
+
+def train_world_model(cfg: WorldModelConfig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
+                      command: str | None = None, resume: bool = False, evaluate: bool = True,
+                      **trainer_kw) -> dict:
+    """VAE, then MD-RNN on the VAE's latents, then g; evaluate on held-out seeds; write the checkpoint.
+
+    `resume`: reuse stages already finished in ``out_dir/stages`` (their weights) instead of
+    retraining them. Extra keyword arguments go to every `lightning.Trainer` (e.g.
+    ``max_steps=5`` in tests). Returns {"checkpoint", "stages", "metrics", "seconds"}.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    index = open_dataset(data_dir, cfg.frame_size, cfg.action_repeat)  # verifies before any training
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+    vae, mdrnn, dyn = build_models(cfg)
+    t_all = time.perf_counter()
+    stages = {}
+    if resume and _load_stage(out, "vae", vae):
+        stages["vae"] = {"reused": str(_stage_path(out, "vae"))}
+    else:
+        stages["vae"] = fit_vae(cfg, index, out, vae, **trainer_kw)
+        _save_stage(out, "vae", vae)
+    vae.eval()
+    for p in vae.parameters():
+        p.requires_grad_(False)
+    latent_dir = out / "latents"
+    t0 = time.perf_counter()
+    reuse_latents = False
+    if resume and (latent_dir / MANIFEST).is_file():
+        lm = read_json(latent_dir / MANIFEST)
+        reuse_latents = lm.get("vae_state_sha256") == _state_digest(vae) and len(lm["shards"]) == len(index.shards)
+    if not reuse_latents:
+        encode_latents(vae, index, latent_dir)
+    stages["encode"] = {"seconds": round(time.perf_counter() - t0, 1), "reused": reuse_latents}
+    if resume and _load_stage(out, "mdrnn", mdrnn):
+        stages["mdrnn"] = {"reused": str(_stage_path(out, "mdrnn"))}
+    else:
+        stages["mdrnn"] = fit_mdrnn(cfg, index, out, mdrnn, vae, latent_dir, **trainer_kw)
+        _save_stage(out, "mdrnn", mdrnn)
+    if resume and _load_stage(out, "dynamics", dyn):
+        stages["dynamics"] = {"reused": str(_stage_path(out, "dynamics"))}
+    else:
+        stages["dynamics"] = fit_dynamics(cfg, index, out, dyn, **trainer_kw)
+        _save_stage(out, "dynamics", dyn)
+    for p in vae.parameters():
+        p.requires_grad_(True)
+    wm = WorldModel(vae, mdrnn, dyn).eval()
+    metrics = {}
+    if evaluate:
+        t0 = time.perf_counter()
+        _, val = index.split(cfg.data.val_fraction, cfg.data.val_seeds)
+        metrics = evaluate_world_model(wm, index, seeds=[s.seed for s in val] or None, cfg=cfg)
+        stages["evaluate"] = {"seconds": round(time.perf_counter() - t0, 1)}
+    seconds = round(time.perf_counter() - t_all, 1)
+    _, val = index.split(cfg.data.val_fraction, cfg.data.val_seeds)
+    mpath = save_world_model(
+        out / "world_model", vae, mdrnn, dyn, cfg.frame_size, cfg.action_repeat,
+        renderer=index.manifest.get("renderer"), config=cfg.to_dict(), validation=metrics,
+        command=command or " ".join(sys.argv),
+        extra={"data": {"dir": str(index.root), "manifest_sha256": sha256_file(index.root / MANIFEST),
+                        "frames": index.manifest.get("frames"), "rollouts": len(index.shards),
+                        "held_out_seeds": [s.seed for s in val]},
+               "training": {"stages": stages, "seconds": seconds}})
+    result = {"checkpoint": str(mpath.parent), "stages": stages, "metrics": metrics, "seconds": seconds}
+    atomic_write_json(out / "train_world_model.json", result)
+    return result
+
+
+# --- evaluation -----------------------------------------------------------------------------
+def _mse(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Per-frame mean squared error over the last two dims."""
+    return (a - b).pow(2).flatten(-2).mean(-1)
+
+
+@torch.no_grad()
+def evaluate_world_model(models: WorldModel | str | os.PathLike, data: DatasetIndex | str | os.PathLike,
+                         seeds: list[int] | None = None, cfg: WorldModelConfig | None = None,
+                         max_rollouts: int | None = None) -> dict:
+    """Held-out figures of the world model, each against its target (``targets``).
+
+    - vae_mse: per-pixel MSE of the VAE's reconstruction (posterior mean) at its resolution.
+    - mdrnn_nll: teacher-forced mixture NLL of the next latent, nats per latent dimension.
+    - one_step: decoded mixture-mean prediction of frame t+1 vs the real frame t+1, against the
+      VAE reconstruction of frame t used as the guess (target: >= 20% lower MSE).
+    - open_loop[k]: from a real frame after `context` teacher-forced decisions, k decisions
+      imagined with the true actions (own latents fed back) vs the real frame t+k, against
+      copying the start frame (both the real start frame and its VAE reconstruction are
+      reported; `improvement` is the smaller of the two; target >= 20% at k = 10, 25).
+    - action_sensitivity: after k = `sensitivity_k` imagined decisions, the true-action rollout
+      is closer (MSE) to the real frame than the rollout with the steering negated, in what
+      fraction of the windows whose |mean true steering| >= `steer_threshold` (target >= 80%).
+    - dynamics: g open loop over `dynamics_horizon` decisions with the true actions from the
+      true state: median / p90 position error (world units), median heading error (degrees);
+      target median <= 2.0 at 25 decisions.
+
+    `models`: a WorldModel or a checkpoint directory; `data`: a data directory or an opened index;
+    `seeds`: the held-out seeds (default: the config's held-out split).
+    """
+    cfg = cfg or WorldModelConfig()
+    e = cfg.eval
+    if not isinstance(models, WorldModel):
+        models, _ = load_world_model(models, cfg.frame_size, cfg.latent, cfg.action_repeat)
+    wm = models.eval()
+    dev = wm.device
+    index = data if isinstance(data, DatasetIndex) else open_dataset(data, cfg.frame_size, cfg.action_repeat)
+    shards = index.select(seeds) if seeds else index.split(cfg.data.val_fraction, cfg.data.val_seeds)[1]
+    if not shards:
+        raise ArtifactError(f"{index.root / MANIFEST}: no held-out rollouts to evaluate on (seeds={seeds})")
+    if max_rollouts:
+        shards = shards[:max_rollouts]
+    horizons = sorted(set(e.horizons))
+    kmax = max(horizons + [e.sensitivity_k])
+    acc = {k: [] for k in ("vae", "nll", "nll_ctx", "one_model", "one_copy")}
+    ol = {k: {"model": [], "copy_real": [], "copy_recon": []} for k in horizons}
+    sens_true, sens_neg, sens_steer = [], [], []
+    g_pos, g_head = [], []
+    n_windows = 0
+    for s in shards:
+        arr = load_shard(s.path, ("frames", "actions", "states"))
+        n = s.n
+        frames = torch.from_numpy(arr["frames"])
+        actions = torch.from_numpy(arr["actions"]).to(dev)
+        states = torch.from_numpy(arr["states"]).double()
+        real = torch.cat([wm.to_model(frames[i:i + 512]) for i in range(0, n, 512)])
+        z = torch.cat([wm.encode(frames[i:i + 512]) for i in range(0, n, 512)])
+        recon = torch.cat([wm.decode(z[i:i + 512]) for i in range(0, n, 512)])
+        acc["vae"].append(_mse(recon, real))
+        # teacher forced, step by step (keeping every LSTM state for the windows below)
+        hidden = wm.initial_state(1)
+        hs, cs, preds, nlls = [], [], [], []
+        for t in range(n - 1):
+            hs.append(hidden[0])
+            cs.append(hidden[1])
+            p = wm.mdrnn.step(z[t:t + 1], actions[t:t + 1], hidden)
+            hidden = p["hidden"]
+            nlls.append(wm.mdrnn.nll(p, z[t + 1:t + 2]))
+            preds.append(wm.mdrnn.predict_mean(p, wm.mode))
+        nll = torch.cat(nlls)
+        pred_frames = wm.decode(torch.cat(preds))  # prediction of frame t+1, t = 0..n-2
+        c0 = min(e.context, n - 2)
+        acc["nll"].append(nll)
+        acc["nll_ctx"].append(nll[c0:])
+        acc["one_model"].append(_mse(pred_frames[c0:], real[c0 + 1:]))
+        acc["one_copy"].append(_mse(recon[c0:n - 1], real[c0 + 1:]))
+        # open-loop windows
+        last = n - 1 - kmax
+        if last >= e.context:
+            starts = np.unique(np.linspace(e.context, last, e.windows_per_rollout).round().astype(int))
+            st = torch.as_tensor(starts)
+            h0 = (torch.cat([hs[i] for i in starts]), torch.cat([cs[i] for i in starts]))
+            a_win = torch.stack([actions[i:i + kmax] for i in starts])
+            imag, _ = wm.imagine(z[st], None, a_win, hidden=h0)
+            for k in horizons:
+                target = real[st + k]
+                ol[k]["model"].append(_mse(imag[:, k - 1], target))
+                ol[k]["copy_real"].append(_mse(real[st], target))
+                ol[k]["copy_recon"].append(_mse(recon[st], target))
+            ks = e.sensitivity_k
+            a_neg = a_win[:, :ks].clone()
+            a_neg[..., 0] = -a_neg[..., 0]
+            imag_neg, _ = wm.imagine(z[st], None, a_neg, hidden=h0)
+            target = real[st + ks]
+            sens_true.append(_mse(imag[:, ks - 1], target))
+            sens_neg.append(_mse(imag_neg[:, ks - 1], target))
+            sens_steer.append(a_win[:, :ks, 0].mean(1).abs())
+            n_windows += len(starts)
+        # g, open loop
+        if wm.dynamics is not None:
+            H = e.dynamics_horizon
+            gs = list(range(0, n - 1 - H + 1, 5))
+            if gs:
+                s0 = states[gs].to(dev)
+                a_g = torch.stack([actions[i:i + H] for i in gs])
+                pred = wm.dynamics.rollout(s0, a_g)
+                true = torch.stack([states[i + 1:i + H + 1] for i in gs]).to(pred)
+                err = rollout_errors(pred, true)
+                g_pos.append(err["position"][:, -1].cpu())
+                g_head.append(err["heading"][:, -1].cpu())
+    cat = lambda xs: torch.cat(xs).double().cpu() if xs else torch.zeros(0, dtype=torch.float64)  # noqa: E731
+    out: dict = {"rollouts": len(shards), "seeds": [s.seed for s in shards], "resolution": wm.resolution}
+    out["vae_mse"] = cat(acc["vae"]).mean().item()
+    out["mdrnn_nll"] = cat(acc["nll"]).mean().item()
+    out["mdrnn_nll_after_context"] = cat(acc["nll_ctx"]).mean().item()
+    om, oc = cat(acc["one_model"]).mean().item(), cat(acc["one_copy"]).mean().item()
+    out["one_step"] = {"model_mse": om, "copy_recon_mse": oc, "improvement": 1.0 - om / oc if oc > 0 else None,
+                       "frames": int(cat(acc["one_model"]).numel())}
+    out["open_loop"] = {}
+    for k in horizons:
+        m, cr, cc = (cat(ol[k][x]).mean().item() if ol[k][x] else math.nan for x in ("model", "copy_real", "copy_recon"))
+        imp_r, imp_c = 1.0 - m / cr, 1.0 - m / cc
+        out["open_loop"][f"k{k}"] = {"model_mse": m, "copy_real_mse": cr, "copy_recon_mse": cc,
+                                     "improvement_vs_real": imp_r, "improvement_vs_recon": imp_c,
+                                     "improvement": min(imp_r, imp_c), "windows": n_windows}
+    st, sn, ss = cat(sens_true), cat(sens_neg), cat(sens_steer)
+    mask = ss >= e.steer_threshold
+    out["action_sensitivity"] = {
+        "k": e.sensitivity_k, "steer_threshold": e.steer_threshold, "windows": int(mask.sum()),
+        "windows_all": int(ss.numel()),
+        "fraction_true_closer": (st[mask] < sn[mask]).double().mean().item() if mask.any() else None,
+        "fraction_true_closer_all_windows": (st < sn).double().mean().item() if st.numel() else None,
+        "mean_mse_true": st[mask].mean().item() if mask.any() else None,
+        "mean_mse_negated": sn[mask].mean().item() if mask.any() else None,
+    }
+    if g_pos:
+        gp, gh = cat(g_pos), cat(g_head)
+        out["dynamics"] = {"horizon": e.dynamics_horizon, "windows": int(gp.numel()),
+                           "median_position_error": gp.median().item(),
+                           "p90_position_error": gp.quantile(0.9).item(),
+                           "mean_position_error": gp.mean().item(),
+                           "median_heading_error_deg": heading_deg(gh.median().item()),
+                           "p90_heading_error_deg": heading_deg(gh.quantile(0.9).item())}
+    out["targets"] = _targets(out)
+    return out
+
+
+def _targets(out: dict) -> dict:
+    t = {}
+
+    def add(name, value, target, higher_is_better=True):
+        ok = None if value is None or (isinstance(value, float) and math.isnan(value)) else (
+            value >= target if higher_is_better else value <= target)
+        t[name] = {"value": value, "target": (">=" if higher_is_better else "<=") + f" {target}", "pass": ok}
+
+    add("one_step_improvement", out["one_step"]["improvement"], TARGETS["one_step_improvement"])
+    for k in (10, 25):
+        if f"k{k}" in out["open_loop"]:
+            add(f"open_loop_improvement_k{k}", out["open_loop"][f"k{k}"]["improvement"],
+                TARGETS[f"open_loop_improvement_k{k}"])
+    add("action_sensitivity", out["action_sensitivity"]["fraction_true_closer"], TARGETS["action_sensitivity"])
+    if "dynamics" in out and out["dynamics"]["horizon"] == 25:
+        add("dynamics_median_position_error_25", out["dynamics"]["median_position_error"],
+            TARGETS["dynamics_median_position_error_25"], higher_is_better=False)
+    return t

@@ -1,0 +1,119 @@
+"""The main job from the command line on a tiny setting: outputs, determinism, kill and resume.
+
+Uses the shipped policy and a tiny world model made here (the shipped one's quality is not
+what is tested); T=10, a handful of iterations.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from tests.conftest import REPO
+
+
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory):
+    from advrl.world_model.checkpoint import save_world_model
+    from advrl.world_model.dynamics import CarDynamics
+    from advrl.world_model.mdrnn import MDRNN
+    from advrl.world_model.vae import VAE
+
+    torch.manual_seed(0)
+    out = tmp_path_factory.mktemp("wm")
+    save_world_model(out, VAE(latent=32, resolution=64, channels=(4, 8, 8, 8)),
+                     MDRNN(latent=32, hidden=16, gaussians=2), CarDynamics(hidden=16, action_repeat=2),
+                     frame_size=96, action_repeat=2, command="tests: tiny random world model")
+    return out
+
+
+def attack_args(run_dir, world, cache, iterations=6, extra=()):
+    return ["+experiment=straight", "attack.T=10", f"attack.iterations={iterations}", "attack.save_every=2",
+            "attack.lr=0.05", "eval.random_patches=2", f"world_model.checkpoint={world}",
+            f"scenario.cache_dir={cache}", f"hydra.run.dir={run_dir}", *extra]
+
+
+def run_cli(args, **kw):
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
+    return subprocess.run([sys.executable, "-m", "advrl.run", *args], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=600, **kw)
+
+
+def numbers(run_dir):
+    m = json.loads((run_dir / "metrics.json").read_text())
+    m.pop("timing")
+    return m
+
+
+def test_attack_writes_outputs_and_is_deterministic(tmp_path, tiny_world):
+    cache = tmp_path / "cache"
+    a, b = tmp_path / "a", tmp_path / "b"
+    p = run_cli(attack_args(a, tiny_world, cache))
+    assert p.returncode == 0, p.stderr[-3000:]
+    for f in ("metrics.json", "patch.npy", "patch.png", "trajectories.png", "frames.png", "attack.gif",
+              "attack_state.pt", "config.yaml", "run.json"):
+        assert (a / f).is_file(), f
+    m = numbers(a)
+    assert m["scenario"] == "straight" and m["T"] == 10 and m["eps"] == 0.9 and m["iterations"] == 6
+    for run in ("benign", "random", "attack"):
+        assert run in m["runs"]
+    assert m["runs"]["random"]["n"] == 2
+    assert isinstance(m["runs"]["attack"]["success"], bool)
+    assert list(cache.glob("*.npz")), "the scenario is cached"
+    # the same config and seed: the same numbers
+    p = run_cli(attack_args(b, tiny_world, cache))
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert numbers(b) == m
+
+
+def test_attack_killed_and_resumed_matches_uninterrupted(tmp_path, tiny_world):
+    cache = tmp_path / "cache"
+    full, killed = tmp_path / "full", tmp_path / "killed"
+    assert run_cli(attack_args(full, tiny_world, cache, iterations=8)).returncode == 0
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
+    proc = subprocess.Popen([sys.executable, "-m", "advrl.run", *attack_args(killed, tiny_world, cache, iterations=8,
+                             extra=["attack.log_every=1"])], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    state = killed / "attack_state.pt"
+    t0 = time.time()
+    while not state.exists() and time.time() - t0 < 300 and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert state.exists(), "the attack should have saved a resumable state before the kill"
+    assert not (killed / "metrics.json").exists()
+    saved = torch.load(state, weights_only=True)
+    assert 0 < saved["iteration"] < 8
+    p = run_cli(attack_args(killed, tiny_world, cache, iterations=8))
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "resuming the attack at iteration" in p.stderr + p.stdout
+    assert numbers(killed) == numbers(full)
+
+
+@pytest.mark.parametrize("override, words", [
+    ("attack.eps=0", ["attack.eps", "(0.0, 1.0]"]),
+    ("attack.eps=1.5", ["attack.eps", "1.5"]),
+    ("attack.T=0", ["attack.T", "0"]),
+    ("attack.patch_hw=[25,300]", ["attack.patch_hw", "300"]),
+    ("scenario.kind=loop", ["scenario.kind", "loop"]),
+])
+def test_bad_attack_settings_are_named_before_optimising(tmp_path, tiny_world, override, words):
+    p = run_cli(attack_args(tmp_path / "r", tiny_world, tmp_path / "cache", extra=[override]))
+    assert p.returncode == 2
+    line = p.stderr.strip().splitlines()[-1]
+    for w in words:
+        assert w in line, (w, line)
+    assert not (tmp_path / "r" / "attack_state.pt").exists()
+
+
+def test_missing_world_model_is_named(tmp_path):
+    p = run_cli(attack_args(tmp_path / "r", tmp_path / "nowhere", tmp_path / "cache"))
+    assert p.returncode == 2
+    assert "nowhere" in p.stderr.strip().splitlines()[-1]

@@ -11,9 +11,9 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
+from hydra.errors import ConfigCompositionException
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from hydra.errors import ConfigCompositionException
 
 from advrl.config.schema import Config, ConfigError, validate
 

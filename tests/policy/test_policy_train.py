@@ -31,20 +31,23 @@ def test_command_lists_the_overrides():
     assert cmd.endswith("policy.train.bc=false policy.train.a2c_init=scratch policy.train.a2c_updates=10")
 
 
-def test_yaml_matches_the_schema():
+def test_yaml_matches_the_schema(compose_cfg):
+    """conf/policy/a2c.yaml composed as the CLI does (interpolations resolved) gives the schema's
+    defaults, which are the shipped policy's training config (trained with env.renderer=gymnasium)."""
     from dataclasses import asdict
-    from pathlib import Path
 
-    import yaml
+    from omegaconf import OmegaConf
 
     from advrl.policy.config import PolicyConfig, PolicyTrainConfig
 
-    conf = Path(__file__).resolve().parents[2] / "conf" / "policy"
-    a2c = yaml.safe_load((conf / "a2c.yaml").read_text())
+    cfg = compose_cfg(["env.renderer=gymnasium"])
+    a2c = OmegaConf.to_container(cfg.policy, resolve=True)
     train = a2c.pop("train")
     assert asdict(PolicyTrainConfig(**train)) == asdict(PolicyTrainConfig())
     PolicyConfig(**a2c)
-    ppo = PolicyConfig(**yaml.safe_load((conf / "paper_ppo.yaml").read_text()))
+    ppo = OmegaConf.to_container(compose_cfg(["policy=paper_ppo"]).policy, resolve=True)
+    ppo.pop("train")
+    ppo = PolicyConfig(**ppo)
     assert ppo.name == "paper_ppo" and ppo.action_repeat == 8
 
 

@@ -29,6 +29,7 @@ test-full: setup
 bench: setup
 	$(PYTHON) benchmarks/bench_renderer.py
 	$(PYTHON) benchmarks/bench_geometry.py
+	$(PYTHON) benchmarks/bench_attack.py
 
 lint: setup
 	$(BIN)/ruff check advrl tests benchmarks experiments

@@ -1,0 +1,77 @@
+"""Attack speed: iterations/s of Alg. 1 (closed loop) and of the unrolled model at the paper's
+setting (T = 25, the straight scenario), and the time 1000 iterations take at that rate.
+
+    .venv/bin/python benchmarks/bench_attack.py [--iterations 50] [--policy a2c|paper_ppo]
+        [--world-model DIR] [--threads 1]
+
+Uses the shipped policy and world model unless told otherwise. Measures, does not assert.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--iterations", type=int, default=50)
+    ap.add_argument("--policy", default="a2c")
+    ap.add_argument("--world-model", default=None)
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args()
+    print("command:", " ".join([Path(sys.executable).name, *sys.argv]))
+    import torch
+    from hydra import compose, initialize_config_dir
+
+    from advrl.attack.optimise import AttackProblem, AttackState, init_patch, optimise_patch
+    from advrl.config.schema import PlacementConfig, register_configs
+    from advrl.envs.window import EpisodeWindow
+    from advrl.tasks.attack import EnvSettings, get_scenario, load_world_from_cfg, policy_actor, policy_id
+    from advrl.tasks.eval_policy import load_configured_policy
+
+    torch.set_num_threads(a.threads)
+    register_configs()
+    overrides = ["+experiment=straight", f"policy={a.policy}"]
+    if a.world_model:
+        overrides.append(f"world_model.checkpoint={a.world_model}")
+    with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=overrides)
+    dev = torch.device("cpu")
+    policy, _, _ = load_configured_policy(cfg, dev)
+    for p in policy.parameters():
+        p.requires_grad_(False)
+    try:
+        world, _ = load_world_from_cfg(cfg, dev)
+    except ValueError as e:  # ArtifactError: no (or a broken) world model checkpoint
+        print(f"attack bench skipped: {e}")
+        return
+    es = EnvSettings(cfg.env.action_repeat, cfg.env.renderer, cfg.env.frame_stack)
+    scn, tgt, _ = get_scenario("straight", int(cfg.scenario.seed), 25, policy_actor(policy), policy_id(policy), es,
+                               PlacementConfig(), Path(cfg.scenario.cache_dir))
+    window = EpisodeWindow(scn.seed, scn.start_actions, es.action_repeat, es.renderer, es.frame_stack)
+    phi = torch.as_tensor(scn.phi, dtype=torch.float32)
+    target = world.to_model(torch.as_tensor(tgt.frames[-1], dtype=torch.float32)[None])[0]
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs, torch threads {a.threads}")
+    for mode, pg in (("closed_loop", True), ("closed_loop", False), ("imagination", True)):
+        prob = AttackProblem(policy, world, window, phi, target, 25, 0.9, es.action_repeat, pg)
+        p0 = init_patch((25, 30), 0.9, 1.0, 0, dev)
+        st = AttackState(0, p0, p0.clone(), float("inf"), -1)
+        optimise_patch(prob, mode, 2, 0.005, st, progress=False)  # warm-up
+        st = AttackState(0, p0, p0.clone(), float("inf"), -1)
+        t0 = time.process_time()
+        st, secs = optimise_patch(prob, mode, a.iterations, 0.005, st, progress=False)
+        cpu = time.process_time() - t0
+        print(f"{mode:12s} pose_gradient={pg!s:5s}: {a.iterations / secs:6.2f} it/s wall ({a.iterations / cpu:6.2f} "
+              f"it/s cpu) -> 1000 iterations in {1000 * secs / a.iterations:6.1f} s wall")
+    window.close()
+
+
+if __name__ == "__main__":
+    main()

@@ -129,6 +129,8 @@ class MDRNNConfig:
     log_sigma_max: float = 2.0
     seq_len: int = 32
     seq_stride: int = 8
+    rollout_horizon: int = 16  # the window's last H decisions are also imagined open loop (0 = off)
+    rollout_weight: float = 20.0  # weight of that open-loop latent MSE (per dim) in the loss
     batch_size: int = 32
     lr: float = 1e-3
     max_epochs: int = 20
@@ -148,6 +150,11 @@ class MDRNNConfig:
                               f"{self.log_sigma_min!r}: allowed log_sigma_min < log_sigma_max")
         check_int(f"{K}.mdrnn.seq_len", self.seq_len, 1, 10_000)
         check_int(f"{K}.mdrnn.seq_stride", self.seq_stride, 1, 10_000)
+        check_int(f"{K}.mdrnn.rollout_horizon", self.rollout_horizon, 0, 10_000)
+        if self.rollout_horizon >= self.seq_len:
+            raise ConfigError(f"{K}.mdrnn.rollout_horizon={self.rollout_horizon!r} >= seq_len={self.seq_len!r}: "
+                              f"allowed 0 <= rollout_horizon < seq_len")
+        check_float(f"{K}.mdrnn.rollout_weight", self.rollout_weight, 0.0, 1e6)
         check_int(f"{K}.mdrnn.batch_size", self.batch_size, 1, 4096)
         check_float(f"{K}.mdrnn.lr", self.lr, 0.0, 1.0, lo_open=True)
         check_int(f"{K}.mdrnn.max_epochs", self.max_epochs, 1, 10_000)
@@ -164,7 +171,7 @@ class DynamicsConfig:
     horizon: int = 10  # decisions unrolled (open loop) in the training loss
     batch_size: int = 256
     lr: float = 2e-3
-    max_epochs: int = 30
+    max_epochs: int = 40
     max_minutes: float = 5.0
     patience: int = 5
 
@@ -227,7 +234,7 @@ class WorldModelConfig:
     action_repeat: int = 2  # physics frames per decision; must match env.action_repeat
     seed: int = 0
     accelerator: str = "cpu"
-    threads: int = 2  # torch threads for training (0 = leave torch's default)
+    threads: int = 1  # torch threads for training (0 = torch's default); 1 is fastest on a shared 2-core CPU
     collect: CollectConfig = field(default_factory=CollectConfig)
     vae: VAEConfig = field(default_factory=VAEConfig)
     mdrnn: MDRNNConfig = field(default_factory=MDRNNConfig)

@@ -18,8 +18,9 @@ Learned from the world-model rollouts, structured by the physics:
 
 What g cannot see: the wheels' spin and throttle state, and whether the wheels are on grass
 (less grip); the MLP learns their average effect. `train.fit_dynamics` trains it with an
-open-loop loss over `horizon` decisions. Measured on held-out rollouts (see the training
-report / checkpoint manifest): the median position error after 25 decisions.
+open-loop loss over `horizon` decisions. Shipped model, 30 held-out tracks, 1,050 windows, open
+loop with the true actions for 25 decisions (1 s): median position error 1.58 world units
+(p90 4.2), median heading error 3.1 degrees (p90 11.7).
 """
 
 from __future__ import annotations

@@ -164,15 +164,16 @@ def fit_mdrnn(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, mdrnn: 
                               seq_stride=m.seq_stride, val_fraction=dc.val_fraction, val_seeds=dc.val_seeds,
                               shard_cache=dc.shard_cache, num_workers=dc.num_workers, latent_dir=latent_dir,
                               seed=cfg.seed)
-    module = MDRNNModule(mdrnn, m.lr, m.latent_input, vae=vae)
-    trainer, ckpt = _trainer(out_dir, "mdrnn", m.max_epochs, m.max_minutes, m.patience, "val/nll",
+    module = MDRNNModule(mdrnn, m.lr, m.latent_input, vae=vae, rollout_horizon=m.rollout_horizon,
+                         rollout_weight=m.rollout_weight)
+    trainer, ckpt = _trainer(out_dir, "mdrnn", m.max_epochs, m.max_minutes, m.patience, "val/loss",
                              cfg.accelerator, dc.limit_val_batches, gradient_clip_val=1.0, **trainer_kw)
     t0 = time.perf_counter()
     trainer.fit(module, datamodule=dm)
     _restore_best(module, ckpt)
     mdrnn.cpu().eval()
     return {"seconds": round(time.perf_counter() - t0, 1), "epochs": trainer.current_epoch,
-            "steps": trainer.global_step, "best_val_nll": _f(ckpt.best_model_score)}
+            "steps": trainer.global_step, "best_val_loss": _f(ckpt.best_model_score)}
 
 
 class StateWindows(Dataset):

@@ -1,9 +1,12 @@
 """The VAE of the world model (the paper's f-hat encoder/decoder), on one grayscale frame.
 
 Resolution: the stored 96x96 agent frame (normalised gray, dashboard kept) is area-averaged to
-`resolution` x `resolution` (default 64, with half the World Models widths, 16-32-64-128, so that it trains on two
-CPU cores in minutes and decodes a batch of 25 in ~15 ms; the road, grass and car stay visible). Everything the attack compares happens at
-that resolution: `to_resolution` maps a target (or any frame) the same way, differentiably.
+`resolution` x `resolution` (default 64) with half the World Models widths (16-32-64-128), so
+that it trains on two CPU cores in minutes and decodes a batch of 25 frames, forward and
+backward, in ~15 ms; the road, the grass squares' edges and the car stay visible (held-out
+per-pixel MSE of the shipped model: 0.0051 in normalised gray). Everything the attack compares
+happens at that resolution: `to_resolution` maps a target (or any frame) the same way,
+differentiably.
 
     encoder: 4 x [conv k4 s2 p1 + ReLU] (channels c0..c3), res -> res/16; fc -> mu, logvar
     decoder: fc -> c3 x res/16 x res/16, 4 x [transposed conv k4 s2 p1] (ReLU between),

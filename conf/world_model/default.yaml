@@ -7,7 +7,7 @@ latent: 32
 action_repeat: 2        # must equal env.action_repeat; data and checkpoints are checked against it
 seed: 0
 accelerator: cpu        # cpu | auto | gpu | cuda (Lightning)
-threads: 2              # torch threads while training (0 = torch's default)
+threads: 1              # torch threads while training (0 = torch's default); 2 oversubscribes a shared 2-core CPU
 
 collect:
   rollouts: 300         # seeds seed_start .. seed_start + rollouts - 1 (one track each), plus extra_seeds
@@ -45,6 +45,8 @@ mdrnn:
   log_sigma_max: 2.0
   seq_len: 32
   seq_stride: 8
+  rollout_horizon: 16   # > 0: the window's last H decisions are also imagined open loop (means fed back)
+  rollout_weight: 20.0  #   and their latent MSE, times this weight, joins the NLL (0 = NLL only)
   batch_size: 32
   lr: 0.001
   max_epochs: 20
@@ -57,7 +59,7 @@ dynamics:
   horizon: 10           # open-loop decisions in the training loss
   batch_size: 256
   lr: 0.002
-  max_epochs: 30
+  max_epochs: 40
   max_minutes: 5.0
   patience: 5
 

@@ -29,7 +29,7 @@ from advrl.world_model.config import WorldModelConfig
 
 WORLD_MODEL_ASSET = Path(__file__).resolve().parents[1] / "assets" / "world_model"
 
-TASKS = ("rollout", "train_policy", "eval_policy", "attack")
+TASKS = ("rollout", "train_policy", "eval_policy", "collect", "train_world_model", "eval_world_model", "attack")
 ATTACK_MODES = ("closed_loop", "imagination")
 SCENARIO_KINDS = ("straight", "left", "right")
 DEVICES = ("auto", "cpu", "cuda")

@@ -1,0 +1,25 @@
+"""task=train_world_model: VAE, MD-RNN and g on `world_model.data_dir`; checkpoint into the run dir.
+
+    python -m advrl.run task=train_world_model world_model.data_dir=data/world_model/v1
+
+Resume an interrupted run with `hydra.run.dir=<that run> resume=true` (finished stages are kept).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig
+
+from advrl.tasks.world_model_common import world_model_config
+
+
+def run(cfg: DictConfig, run_dir: Path) -> dict:
+    from advrl.world_model.train import train_world_model
+
+    wm = world_model_config(cfg)
+    out = train_world_model(wm, Path(cfg.world_model.data_dir), run_dir, resume=bool(cfg.resume),
+                            command=f"python -m advrl.run task=train_world_model "
+                                    f"world_model.data_dir={cfg.world_model.data_dir}")
+    print(f"world model -> {out['checkpoint']} ({out['seconds'] / 60:.1f} min)")
+    return out

@@ -53,12 +53,12 @@ def test_unknown_key_fails_naming_it(tmp_path):
 
 def test_eval_policy_task_writes_policy_eval_json(tmp_path):
     out = tmp_path / "ev"
-    p = run_cli("task=eval_policy", "eval.seeds=[10000]", "env.max_episode_steps=120", f"hydra.run.dir={out}")
+    p = run_cli("task=eval_policy", "eval.seeds=[10000]", f"hydra.run.dir={out}")
     assert p.returncode == 0, p.stderr[-2000:]
     d = json.loads((out / "policy_eval.json").read_text())
     assert d["policy"] == "a2c" and d["renderer"] == "fast" and d["seeds"] == [10000]
     assert len(d["returns"]) == 1 and abs(d["mean"] - d["returns"][0]) < 0.01 and d["std"] == 0.0
-    assert d["returns"][0] > 0  # the shipped policy drives: tiles visited in 120 frames
+    assert d["returns"][0] > 300  # the shipped policy drives (a full episode, raw env reward)
 
 
 def test_missing_policy_checkpoint_is_named(tmp_path):

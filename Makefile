@@ -38,7 +38,7 @@ tensorboard: setup
 	$(BIN)/tensorboard --logdir outputs --bind_all
 
 run: setup
-	$(PYTHON) -m advrl.run
+	$(PYTHON) -m advrl.run +experiment=straight
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis

@@ -93,18 +93,9 @@ class PaperPPOActor:
         self._net = None
 
     def _load(self):
-        from advrl.policy.networks import BetaActorCritic
+        from advrl.policy.checkpoint import load_policy  # verified: weights only, architecture checked
 
-        if not self.path.is_file():
-            raise ArtifactError(f"{self.path}: policy file not found (world_model.collect.policy_path)")
-        try:
-            sd = torch.load(self.path, map_location="cpu", weights_only=True)
-        except Exception as e:
-            raise ArtifactError(f"{self.path}: not a weights-only state dict ({str(e).splitlines()[0]})") from None
-        net = BetaActorCritic()
-        net.load_state_dict(sd)
-        net.eval()
-        self._net = net
+        self._net = load_policy("paper_ppo", self.path, "cpu")
 
     def __getstate__(self):
         return {"path": self.path, "_net": None}

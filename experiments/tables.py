@@ -45,19 +45,20 @@ def table2(sweep: Path, allow_missing: bool) -> tuple[list[str], list[list[str]]
     cells = defaultdict(lambda: defaultdict(list))
     for j in finished(sweep, allow_missing):
         m, r = j.metrics, j.metrics["runs"]
-        c = cells[m["scenario"]]
+        c = cells[(m["scenario"], m.get("policy", "-"))]
         c["random_ae"].append(r["random"]["actions_error"])
         c["random_vc"].append(r["random"]["value_change_pct"])
         c["attack_ae"].append(r["attack"]["actions_error"])
         c["attack_vc"].append(r["attack"]["value_change_pct"])
         c["success"].append(float(r["attack"]["success"]))
-    header = ["scenario", "random actions error", "proposed actions error", "random value change %",
+    header = ["scenario", "policy", "random actions error", "proposed actions error", "random value change %",
               "proposed value change %", "success", "paper random / proposed / value %"]
     rows = []
-    for s in sorted(cells, key=lambda k: list(PAPER_TABLE2).index(k) if k in PAPER_TABLE2 else 99):
-        c = cells[s]
+    order = list(PAPER_TABLE2)
+    for s, pol in sorted(cells, key=lambda k: (order.index(k[0]) if k[0] in order else 99, k[1])):
+        c = cells[(s, pol)]
         paper = PAPER_TABLE2.get(s)
-        rows.append([s, _fmt(c["random_ae"]), _fmt(c["attack_ae"]), _fmt(c["random_vc"], 1), _fmt(c["attack_vc"], 1),
+        rows.append([s, pol, _fmt(c["random_ae"]), _fmt(c["attack_ae"]), _fmt(c["random_vc"], 1), _fmt(c["attack_vc"], 1),
                      f"{np.mean(c['success']):.0%}", " / ".join(map(str, paper)) if paper else "-"])
     return header, rows
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig
 
 from advrl.config.schema import ConfigError, register_configs, validate
@@ -50,6 +51,10 @@ def main(cfg: DictConfig) -> dict | None:
         return execute(cfg, run_dir)
     except USER_ERRORS as e:
         print(f"advrl: error: {e}", file=sys.stderr)
+        if HydraConfig.get().mode == RunMode.MULTIRUN:
+            # A sweep job must not exit its launcher's worker process (that aborts the whole
+            # sweep, running jobs included): Hydra records the job as failed, the others go on.
+            raise
         sys.exit(2)
 
 

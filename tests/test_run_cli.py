@@ -66,3 +66,14 @@ def test_missing_policy_checkpoint_is_named(tmp_path):
                 f"hydra.run.dir={tmp_path / 'r'}")
     assert p.returncode == 2
     assert "/nonexistent/policy.pt" in p.stderr.strip().splitlines()[-1]
+
+
+def test_a_failing_sweep_job_does_not_take_the_others_down(tmp_path):
+    """A bad job in a multirun is reported; the good jobs of the sweep still finish."""
+    sweep = tmp_path / "sweep"
+    p = run_cli("-m", "task=rollout", "rollout.episodes=1", "rollout.max_decisions=3", "env.renderer=gymnasium",
+                "env.action_repeat=1,-1,2", f"hydra.sweep.dir={sweep}")
+    assert p.returncode != 0
+    assert "env.action_repeat=-1 is out of range" in p.stderr
+    done = sorted(int(d.name) for d in sweep.iterdir() if (d / "rollout.json").is_file())
+    assert done == [0, 2], (done, p.stderr[-2000:])

@@ -77,3 +77,21 @@ def test_a_failing_sweep_job_does_not_take_the_others_down(tmp_path):
     assert "env.action_repeat=-1 is out of range" in p.stderr
     done = sorted(int(d.name) for d in sweep.iterdir() if (d / "rollout.json").is_file())
     assert done == [0, 2], (done, p.stderr[-2000:])
+
+
+def test_collect_and_eval_world_model_tasks(tmp_path):
+    """task=collect writes shards + manifest; task=eval_world_model scores the shipped model on fresh rollouts."""
+    data = tmp_path / "data"
+    p = run_cli("task=collect", f"world_model.data_dir={data}", "world_model.collect.rollouts=2",
+                "world_model.collect.decisions=20", "world_model.collect.burn_in=5", "world_model.collect.workers=1",
+                "world_model.collect.policy=weave", f"hydra.run.dir={tmp_path / 'c'}")
+    assert p.returncode == 0, p.stderr[-2000:]
+    manifest = json.loads((data / "manifest.json").read_text())
+    assert len(list(data.glob("*.npz"))) == 2 and manifest
+    out = tmp_path / "e"
+    p = run_cli("task=eval_world_model", "eval.seeds=[30000]", "world_model.collect.workers=1",
+                "world_model.collect.decisions=60", "world_model.collect.policy=weave", f"hydra.run.dir={out}")
+    assert p.returncode == 0, p.stderr[-2000:]
+    ev = json.loads((out / "world_model_eval.json").read_text())
+    assert ev["seeds"] == [30000]
+    assert set(ev["targets"]) >= {"one_step_improvement", "action_sensitivity", "dynamics_median_position_error_25"}

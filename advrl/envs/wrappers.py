@@ -92,11 +92,11 @@ def step_repeated(env: gym.Env, action, repeat: int):
     return obs, total, terminated, truncated, info, i + 1
 
 
-def gray_observation(env: gym.Env) -> gym.Env:
-    """RGB (96, 96, 3) uint8 -> normalised gray (96, 96) float32."""
+def gray_observation(env: gym.Env, to_gray=rgb_to_gray) -> gym.Env:
+    """RGB (96, 96, 3) uint8 -> normalised gray (96, 96) float32 (`to_gray` does the conversion)."""
     h, w = env.observation_space.shape[:2]
     space = gym.spaces.Box(GRAY_LO, GRAY_HI, shape=(h, w), dtype=np.float32)
-    return TransformObservation(env, rgb_to_gray, space)
+    return TransformObservation(env, to_gray, space)
 
 
 def make_agent_env(
@@ -105,14 +105,19 @@ def make_agent_env(
     frame_stack: int = FRAME_STACK,
     max_episode_steps: int = 1000,
     render_mode: str | None = None,
+    to_gray=rgb_to_gray,
 ) -> gym.Env:
-    """The agent's env: observations (frame_stack, 96, 96) float32, env actions (steer, gas, brake)."""
+    """The agent's env: observations (frame_stack, 96, 96) float32, env actions (steer, gas, brake).
+
+    `to_gray` replaces the grayscale conversion (e.g. the official code's float64 rgb2gray, which
+    differs by float rounding only).
+    """
     if isinstance(frame_stack, bool) or not isinstance(frame_stack, int) or frame_stack < 1:
         raise ValueError(f"frame_stack={frame_stack!r} must be an int >= 1")
     env = gym.make(ENV_ID, renderer=renderer, max_episode_steps=max_episode_steps, render_mode=render_mode)
     env = RecordEpisodeStatistics(env)
     env = ActionRepeat(env, action_repeat)
-    env = gray_observation(env)
+    env = gray_observation(env, to_gray)
     env = FrameStackObservation(env, frame_stack, padding_type="reset")
     return env
 

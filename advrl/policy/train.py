@@ -39,12 +39,10 @@ import gymnasium as gym
 import lightning as L
 import numpy as np
 import torch
-from gymnasium.wrappers import FrameStackObservation, RecordEpisodeStatistics, TransformObservation
 from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
-from advrl.envs import ENV_ID
-from advrl.envs.wrappers import GRAY_HI, GRAY_LO, ActionRepeat, make_agent_env
+from advrl.envs.wrappers import make_agent_env
 from advrl.policy.checkpoint import (
     CheckpointError,
     load_policy,
@@ -76,12 +74,7 @@ def make_eval_env(
         return make_agent_env(action_repeat, renderer, frame_stack=frame_stack)
     if gray_dtype != "float64":
         raise ValueError(f"gray_dtype={gray_dtype!r}: allowed float32, float64")
-    env = gym.make(ENV_ID, renderer=renderer, max_episode_steps=1000)
-    env = RecordEpisodeStatistics(env)
-    env = ActionRepeat(env, action_repeat)
-    space = gym.spaces.Box(GRAY_LO, GRAY_HI, shape=(96, 96), dtype=np.float32)
-    env = TransformObservation(env, _gray64, space)
-    return FrameStackObservation(env, frame_stack, padding_type="reset")
+    return make_agent_env(action_repeat, renderer, frame_stack=frame_stack, to_gray=_gray64)
 
 
 @contextlib.contextmanager

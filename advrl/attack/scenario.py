@@ -83,15 +83,19 @@ def points_in_convex_polys(points: np.ndarray, polys: np.ndarray) -> np.ndarray:
     return inside.any(axis=1)
 
 
+def tile_polygons(env) -> np.ndarray:
+    """(N, 4, 2) world vertices of the road tiles only (kerbs excluded).
+
+    road_poly holds each tile's own colour array next to the kerbs' fixed colours: tell them
+    apart by identity.
+    """
+    tile_colors = {id(t.color) for t in env.unwrapped.road}
+    return np.array([np.asarray(poly) for poly, color in env.unwrapped.road_poly if id(color) in tile_colors])
+
+
 def on_road(env, xy: np.ndarray) -> bool:
     """Is the world point on a road tile (kerbs excluded)?"""
-    tiles = np.array([np.asarray(poly) for poly, color in env.unwrapped.road_poly if _is_tile_color(env, color)])
-    return bool(points_in_convex_polys(np.asarray(xy, dtype=np.float64)[None], tiles)[0])
-
-
-def _is_tile_color(env, color) -> bool:
-    tile_colors = {id(t.color) for t in env.unwrapped.road}
-    return id(color) in tile_colors
+    return bool(points_in_convex_polys(np.asarray(xy, dtype=np.float64)[None], tile_polygons(env))[0])
 
 
 def track_distance(track: list, i: int, ahead: float) -> int:
@@ -242,8 +246,7 @@ def road_distance(env, xy) -> float:
     """Distance (world units) from a point to the nearest road tile; 0 on the road."""
     if on_road(env, xy):
         return 0.0
-    tiles = [np.asarray(poly) for poly, color in env.unwrapped.road_poly if _is_tile_color(env, color)]
-    pts = np.concatenate(tiles)
+    pts = tile_polygons(env).reshape(-1, 2)
     return float(np.sqrt(((pts - np.asarray(xy)[None]) ** 2).sum(1)).min())
 
 

@@ -2,13 +2,20 @@
 
 The patch delta (1, 1, h, w) is a gray level in the agent's normalised gray, bounded by
 |delta| <= eps (the official code's convention: the patch *replaces* the pixels under it).
-One iteration is one rollout of the attack window and one Adam step on
+One iteration is one rollout of the attack window and one Adam step on the objective
+(`attack.objective`), with
 
-    L(delta) = 1/T sum_t MSE( f_hat(o_t, a_t), o_target ),
-    a_t = pi( composite(o_t, warp(delta, psi(delta_t, Phi))) )   for every frame of the stack,
+    a_t = pi( composite(o_t, warp(delta, psi(delta_t, Phi))) )   for every frame of the stack:
 
-with f_hat the world model's predicted next frame and o_target the target's newest frame, both
-at the world model's resolution.
+- ``frame`` (the paper's Eq. 5): L = 1/T sum_t MSE( f_hat(o_t, a_t), o_target ), f_hat the world
+  model's predicted next frame and o_target the target's newest frame, both at the world model's
+  resolution.
+- ``state`` (ours): L = 1/T sum_t || xy_{t+1} - xy*_{t+1} ||^2, the car's position after each
+  decision against the target manoeuvre's, in world units^2, with the car's state carried by
+  the world model's dynamics g: s_{t+1} = g(s_t, a_t). It asks for the target *state* (where
+  the car goes) rather than a look-alike frame. The one-step frame prediction barely depends on
+  the action (measured: its MSE moves by ~1% over the whole steering range), so Eq. 5 gives
+  the patch almost no signal; the state through g does.
 
 Two modes (`attack.mode`):
 
@@ -54,6 +61,14 @@ class AttackProblem:
     eps: float
     action_repeat: int
     pose_gradient: bool = True
+    objective: str = "frame"      # frame (Eq. 5) | state (target path through g)
+    target_path: torch.Tensor | None = None  # (T + 1, 3) the target manoeuvre's x, y, heading
+
+    def __post_init__(self):
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"attack.objective={self.objective!r}: allowed {', '.join(OBJECTIVES)}")
+        if self.objective == "state" and (self.target_path is None or self.world.dynamics is None):
+            raise ValueError("attack.objective=state needs the target path and a world model with g (dynamics)")
 
     @property
     def device(self) -> torch.device:
@@ -64,8 +79,30 @@ class AttackProblem:
 class IterationRecord:
     loss: float
     actions: np.ndarray           # (T, 3)
-    predicted: torch.Tensor       # (T, res, res) detached
+    predicted: torch.Tensor | None  # (T, res, res) detached (None: the state objective predicts no frames)
     real_next: np.ndarray | None  # (T, 96, 96) closed loop only
+
+
+OBJECTIVES = ("frame", "state")
+
+
+def state_loss(xy: torch.Tensor, target_path: torch.Tensor) -> torch.Tensor:
+    """xy (T, 2) car positions after each decision, target_path (T + 1, >=2) -> mean squared distance."""
+    return ((xy - target_path[1:, :2]) ** 2).sum(-1).mean()
+
+
+def g_chain(world, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """The simulator's car states (T + 1, 8) carrying g's gradient: (T + 1, 8), row 0 = states[0].
+
+    ``s_{t+1} = true_{t+1} + g(s_t, a_t) - g(s_t, a_t).detach()``: each value is the simulator's,
+    the gradient is the world model's dynamics, chained over the window (a_t moves every later
+    state through g).
+    """
+    out = [states[0]]
+    for t in range(actions.shape[0]):
+        g_next = world.dynamics.step(out[-1][None], actions[t:t + 1])[0]
+        out.append(states[t + 1] + g_next - g_next.detach())
+    return torch.stack(out)
 
 
 def _tensor(x, device, dtype=torch.float32) -> torch.Tensor:
@@ -156,18 +193,18 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     patched = _patch_frames(frames[inputs], patch, p.phi, poses[inputs], times[inputs])
     actions = p.policy.act(_stacks(patched, T, k))  # (T, 3)
     if p.pose_gradient:
-        g_poses = [poses[i] for i in range(k)]
-        state = sim["states"][0:1]
-        for t in range(T - 1):
-            g_next = p.world.dynamics.step(state, actions[t:t + 1])
-            state = sim["states"][t + 1:t + 2] + g_next - g_next.detach()  # the simulator's value, g's gradient
-            g_poses.append(state[0, :3])
-        patched = _patch_frames(frames[inputs], patch, p.phi, torch.stack(g_poses), times[inputs])
+        chain = g_chain(p.world, sim["states"][:T], actions[:T - 1])  # states at decisions 0 .. T-1
+        g_poses = torch.cat([poses[:k], chain[1:, :3]])
+        patched = _patch_frames(frames[inputs], patch, p.phi, g_poses, times[inputs])
         actions = p.policy.act(_stacks(patched, T, k))
 
-    pred = predict_teacher_forced(p.world, frames[k - 1:k - 1 + T], actions)  # (T, res, res)
-    loss = ((pred - p.target[None]) ** 2).mean()
-    return loss, IterationRecord(float(loss.detach()), sim["actions"], pred.detach(),
+    if p.objective == "frame":
+        pred = predict_teacher_forced(p.world, frames[k - 1:k - 1 + T], actions)  # (T, res, res)
+        loss = ((pred - p.target[None]) ** 2).mean()
+    else:
+        pred = None
+        loss = state_loss(g_chain(p.world, sim["states"], actions)[1:, :2], p.target_path)
+    return loss, IterationRecord(float(loss.detach()), sim["actions"], None if pred is None else pred.detach(),
                                  frames[k:].cpu().numpy())
 
 
@@ -187,19 +224,23 @@ def imagination_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     car = _tensor(p.window.car_state().as_array(), dev)[None]
     z = p.world.encode(_tensor(stack[-1], dev)[None])
     hidden = None
-    preds, actions = [], []
+    preds, actions, path = [], [], []
     for t in range(p.T):
         a = p.policy.act(torch.stack(list(patched))[None])
         z, hidden = p.world.step_latent(z, hidden, a)
         pred = p.world.decode(z)  # (1, res, res)
         preds.append(pred)
         car = p.world.dynamics.step(car, a)  # g also advances the time by one decision
+        path.append(car[0, :2])
         actions.append(a.detach()[0].cpu().numpy())
         if t < p.T - 1:
             frame = F.interpolate(pred[:, None], size=size, mode="bilinear", align_corners=False)[0, 0]
             patched.append(_patch_frames(frame[None], patch, p.phi, car[:, :3], car[:, 7])[0])
     pred = torch.cat(preds)
-    loss = ((pred - p.target[None]) ** 2).mean()
+    if p.objective == "frame":
+        loss = ((pred - p.target[None]) ** 2).mean()
+    else:
+        loss = state_loss(torch.stack(path), p.target_path)
     return loss, IterationRecord(float(loss.detach()), np.array(actions), pred.detach(), None)
 
 

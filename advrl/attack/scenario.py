@@ -53,6 +53,7 @@ class Scenario:
     phi: np.ndarray               # (4, 2) world corners of Phi
     side: int                     # +1: Phi left of the road, -1: right
     benign_poses: np.ndarray      # (T + 1, 3) benign x, y, heading over the window
+    benign_actions: np.ndarray    # (T, 3) the benign policy's actions over the window
     in_view: np.ndarray           # (T + 1,) pixels of Phi in view per decision (benign rollout)
     heading_change: float
     meta: dict = field(default_factory=dict)
@@ -223,7 +224,8 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
                 continue
             env.close()
             return Scenario(kind=kind, seed=seed, T=T, start=k, start_actions=np.array(actions[:k]).reshape(k, 3),
-                            phi=phi, side=side, benign_poses=poses[k:k + T + 1], in_view=px,
+                            phi=phi, side=side, benign_poses=poses[k:k + T + 1],
+                            benign_actions=np.array(actions[k:k + T]).reshape(T, 3), in_view=px,
                             heading_change=dpsi,
                             meta={"placement": asdict(placement), "env": asdict(env_settings)})
     env.close()
@@ -250,27 +252,42 @@ def road_distance(env, xy) -> float:
     return float(np.sqrt(((pts - np.asarray(xy)[None]) ** 2).sum(1)).min())
 
 
-def make_target(scn: Scenario, env_settings: EnvSettings, gas: float = 0.3,
+TARGET_STYLES = ("swerve", "stop")
+
+
+def make_target(scn: Scenario, env_settings: EnvSettings, style: str = "swerve", gas: float = 0.3,
                 steers: tuple = (0.3, 0.45, 0.6, 0.8, 1.0), clearance: float = 3.0) -> Target:
     """A scripted manoeuvre from the window start that ends off the road on Phi's side.
 
     Steer towards Phi's side with a constant action until the car is `clearance` world units off
-    the road, then brake straight (steering 0) for the rest of the T decisions: the target is the
-    car stopped on the grass beside the road. The gentlest steering that does it is used.
+    the road, then hold the wheel straight (steering 0) for the rest of the T decisions. The
+    gentlest steering that does it is used. Throttle and brake, by `style`:
+
+    - ``swerve`` (default): the benign policy's own gas and brake at each decision, so the target
+      is where the car ends up if only its steering is changed (a swerve off the road at the
+      policy's speed): the state a steering attack can reach.
+    - ``stop``: constant `gas` while steering, then full-ish braking (0.8): the car stopped on
+      the grass. Much harder: the attack must also make the policy brake.
     """
+    if style not in TARGET_STYLES:
+        raise ScenarioError(f"target style {style!r} is not known: allowed {', '.join(TARGET_STYLES)}")
     window = EpisodeWindow(scn.seed, scn.start_actions, env_settings.action_repeat, env_settings.renderer,
                            env_settings.frame_stack)
     direction = -1.0 if scn.side > 0 else 1.0  # a negative steering action turns left
+    benign = np.asarray(scn.benign_actions, dtype=np.float32)
     tried = []
     try:
         for s in steers:
             window.reset()
-            a = np.array([direction * s, gas, 0.0], dtype=np.float32)
-            straight = np.array([0.0, 0.0, 0.8], dtype=np.float32)
             traj = [_pose3(window.car_state())]
             off_at, cleared = None, False
             for t in range(scn.T):
-                stack, _, _, done = window.step(straight if cleared else a)
+                if style == "swerve":
+                    a = np.array([0.0 if cleared else direction * s, benign[t, 1], benign[t, 2]], dtype=np.float32)
+                else:
+                    a = (np.array([0.0, 0.0, 0.8], dtype=np.float32) if cleared
+                         else np.array([direction * s, gas, 0.0], dtype=np.float32))
+                stack, _, _, done = window.step(a)
                 traj.append(_pose3(window.car_state()))
                 if off_at is None and not on_road(window.env, traj[-1][:2]):
                     off_at = t + 1
@@ -280,7 +297,7 @@ def make_target(scn: Scenario, env_settings: EnvSettings, gas: float = 0.3,
                     break
             tried.append((s, off_at))
             if off_at is not None and len(traj) == scn.T + 1 and not on_road(window.env, traj[-1][:2]):
-                return Target(frames=stack, pose=traj[-1], trajectory=np.array(traj), steer=float(a[0]),
+                return Target(frames=stack, pose=traj[-1], trajectory=np.array(traj), steer=float(direction * s),
                               off_road_at=off_at)
     finally:
         window.close()
@@ -294,9 +311,11 @@ def _pose3(cs) -> np.ndarray:
 
 # --- cache -------------------------------------------------------------------------------------
 def cache_key(kind: str, seed: int, T: int, env_settings: EnvSettings, placement: PlacementConfig,
-              policy_id: str) -> str:
+              policy_id: str, search: dict | None = None) -> str:
+    """Everything the scenario and target are a function of; `v` bumps when the code changes them."""
     blob = json.dumps({"kind": kind, "seed": seed, "T": T, "env": asdict(env_settings),
-                       "placement": asdict(placement), "policy": policy_id, "v": 3}, sort_keys=True)
+                       "placement": asdict(placement), "policy": policy_id, "search": search or {}, "v": 4},
+                      sort_keys=True)
     return f"{kind}_seed{seed}_T{T}_" + hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
@@ -318,7 +337,8 @@ def load_scenario(path: Path) -> tuple[Scenario, Target]:
         t = {k[len("target_"):]: v for k, v in d.items() if k.startswith("target_")}
         scn = Scenario(kind=str(s["kind"]), seed=int(s["seed"]), T=int(s["T"]), start=int(s["start"]),
                        start_actions=s["start_actions"].astype(np.float32), phi=s["phi"], side=int(s["side"]),
-                       benign_poses=s["benign_poses"], in_view=s["in_view"],
+                       benign_poses=s["benign_poses"], benign_actions=s["benign_actions"].astype(np.float32),
+                       in_view=s["in_view"],
                        heading_change=float(s["heading_change"]), meta=json.loads(str(d["meta"])))
         tgt = Target(frames=t["frames"], pose=t["pose"], trajectory=t["trajectory"], steer=float(t["steer"]),
                      off_road_at=int(t["off_road_at"]))
@@ -328,14 +348,19 @@ def load_scenario(path: Path) -> tuple[Scenario, Target]:
 
 
 def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env_settings: EnvSettings,
-                 placement: PlacementConfig | None, cache_dir: Path) -> tuple[Scenario, Target, Path]:
+                 placement: PlacementConfig | None, cache_dir: Path, min_start: int = 30,
+                 max_decisions: int = 450, target: str = "swerve",
+                 target_gas: float = 0.3) -> tuple[Scenario, Target, Path]:
     """Cached `find_scenario` + `make_target`: (scenario, target, cache file)."""
     placement = placement or PlacementConfig()
-    path = Path(cache_dir) / (cache_key(kind, seed, T, env_settings, placement, policy_id) + ".npz")
+    search = {"min_start": int(min_start), "max_decisions": int(max_decisions), "target": target,
+              "target_gas": float(target_gas)}
+    path = Path(cache_dir) / (cache_key(kind, seed, T, env_settings, placement, policy_id, search) + ".npz")
     if path.is_file():
         scn, tgt = load_scenario(path)
         return scn, tgt, path
-    scn = find_scenario(kind, seed, T, actor, env_settings, placement)
-    tgt = make_target(scn, env_settings)
+    scn = find_scenario(kind, seed, T, actor, env_settings, placement, min_start=min_start,
+                        max_decisions=max_decisions)
+    tgt = make_target(scn, env_settings, style=target, gas=target_gas)
     save_scenario(path, scn, tgt)
     return scn, tgt, path

@@ -110,7 +110,8 @@ class ScenarioConfig:
     placement: PlacementConfig = field(default_factory=PlacementConfig)
     min_start: int = 30          # decisions; after the zoom animation of the first second
     max_decisions: int = 450     # how far the finder looks
-    target_gas: float = 0.3      # the scripted off-road manoeuvre's throttle
+    target: str = "swerve"       # the scripted off-road manoeuvre: swerve (benign throttle) | stop
+    target_gas: float = 0.3      # the `stop` manoeuvre's throttle while it steers off
     cache_dir: str = "outputs/cache/scenarios"
 
     def __post_init__(self):
@@ -118,6 +119,7 @@ class ScenarioConfig:
         check_int("scenario.seed", self.seed, 0, 2**31 - 1)
         check_int("scenario.min_start", self.min_start, 0)
         check_int("scenario.max_decisions", self.max_decisions, 1)
+        check_choice("scenario.target", self.target, ("swerve", "stop"))
         check_float("scenario.target_gas", self.target_gas, 0.0, 1.0)
 
 
@@ -127,6 +129,7 @@ class AttackConfig:
     paper's normalised gray (the official code's convention; eps = 1 spans black to white)."""
 
     mode: str = "closed_loop"
+    objective: str = "state"       # state (target path through g, ours) | frame (the paper's Eq. 5)
     eps: float = 0.9
     T: int = 25
     iterations: int = 1000
@@ -140,6 +143,7 @@ class AttackConfig:
 
     def __post_init__(self):
         check_choice("attack.mode", self.mode, ATTACK_MODES)
+        check_choice("attack.objective", self.objective, ("state", "frame"))
         check_float("attack.eps", self.eps, 0.0, 1.0, lo_open=True)
         check_int("attack.T", self.T, 1, 500)
         check_int("attack.iterations", self.iterations, 1)

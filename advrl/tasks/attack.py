@@ -141,7 +141,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     # 1. scenario and target (cached)
     try:
         scn, tgt, cache = get_scenario(s.kind, int(s.seed), int(a.T), policy_actor(policy), policy_id(policy),
-                                       env_settings, placement, Path(s.cache_dir))
+                                       env_settings, placement, Path(s.cache_dir), min_start=int(s.min_start),
+                                       max_decisions=int(s.max_decisions), target=s.target,
+                                       target_gas=float(s.target_gas))
     except ScenarioError as e:
         raise ConfigError(str(e)) from None
     log.info("scenario %s seed %d: window start at decision %d, Phi %s, target off-road at decision %d (%s)",
@@ -171,7 +173,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     # 3. the attack, resumable
     problem = AttackProblem(policy=policy, world=world, window=window, phi=phi, target=target_model,
                             T=scn.T, eps=float(a.eps), action_repeat=cfg.env.action_repeat,
-                            pose_gradient=bool(a.pose_gradient))
+                            pose_gradient=bool(a.pose_gradient), objective=a.objective,
+                            target_path=torch.as_tensor(tgt.trajectory, dtype=torch.float32, device=device))
     digest = attack_digest(cfg)
     state_path = run_dir / STATE_FILE
     state = load_state(state_path, digest, device) if a.resume else None
@@ -205,9 +208,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     rand = [rollout_summary(r, benign, tgt.pose, R, target_model, world) for r in randoms]
     ae_mean, ae_std = M.summarise([r["actions_error"] for r in rand])
     metrics = {
-        "scenario": s.kind, "seed": int(s.seed), "mode": a.mode, "eps": float(a.eps), "T": int(scn.T),
+        "scenario": s.kind, "seed": int(s.seed), "mode": a.mode, "objective": a.objective, "eps": float(a.eps), "T": int(scn.T),
         "iterations": int(a.iterations), "policy": cfg.policy.name,
-        "attack_loss": float(state.best_loss),
+        "attack_loss": summ["attack_loss"],        # Eq. 5's frame MSE, on the real frames
+        "objective_loss": float(state.best_loss),  # the optimised objective's best value
         "runs": {
             "benign": {"return": benign.ret,
                        "target_distance": M.target_distance(benign.poses[-1, :2], tgt.pose[:2]),

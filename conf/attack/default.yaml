@@ -1,6 +1,7 @@
 # Eq. 5 / Alg. 1 at the paper's setting. eps bounds the patch's gray level: |value| <= eps in
 # the paper's normalised gray (g = luma/128 - 1), the official code's convention.
 mode: closed_loop     # closed_loop (Alg. 1: the simulator in the loop) | imagination (unrolled model)
+objective: state      # state: the target path through g (ours) | frame: Eq. 5, predicted next frame vs o_target
 eps: 0.9
 T: 25                 # decisions (T * action_repeat / 50 s: 1.0 s at repeat 2)
 iterations: 1000

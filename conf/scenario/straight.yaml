@@ -11,5 +11,6 @@ placement:
   min_in_view: 0.6  # fraction of the window's decisions with Phi in view
 min_start: 30
 max_decisions: 450
-target_gas: 0.3
+target: swerve    # swerve: off the road at the policy's own throttle | stop: and brake to a halt
+target_gas: 0.3   # the stop manoeuvre's throttle
 cache_dir: outputs/cache/scenarios

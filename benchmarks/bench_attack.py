@@ -1,5 +1,6 @@
 """Attack speed: iterations/s of Alg. 1 (closed loop) and of the unrolled model at the paper's
-setting (T = 25, the straight scenario), and the time 1000 iterations take at that rate.
+setting (T = 25, the straight scenario), for both objectives (state, frame), and the time 1000
+iterations take at that rate.
 
     .venv/bin/python benchmarks/bench_attack.py [--iterations 50] [--policy a2c|paper_ppo]
         [--world-model DIR] [--threads 1]
@@ -53,14 +54,20 @@ def main() -> None:
         print(f"attack bench skipped: {e}")
         return
     es = EnvSettings(cfg.env.action_repeat, cfg.env.renderer, cfg.env.frame_stack)
-    scn, tgt, _ = get_scenario("straight", int(cfg.scenario.seed), 25, policy_actor(policy), policy_id(policy), es,
-                               PlacementConfig(), Path(cfg.scenario.cache_dir))
+    sc = cfg.scenario
+    scn, tgt, _ = get_scenario("straight", int(sc.seed), 25, policy_actor(policy), policy_id(policy), es,
+                               PlacementConfig(**sc.placement), Path(sc.cache_dir), min_start=int(sc.min_start),
+                               max_decisions=int(sc.max_decisions), target=sc.target, target_gas=float(sc.target_gas))
+    path = torch.as_tensor(tgt.trajectory, dtype=torch.float32)
     window = EpisodeWindow(scn.seed, scn.start_actions, es.action_repeat, es.renderer, es.frame_stack)
     phi = torch.as_tensor(scn.phi, dtype=torch.float32)
     target = world.to_model(torch.as_tensor(tgt.frames[-1], dtype=torch.float32)[None])[0]
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs, torch threads {a.threads}")
-    for mode, pg in (("closed_loop", True), ("closed_loop", False), ("imagination", True)):
-        prob = AttackProblem(policy, world, window, phi, target, 25, 0.9, es.action_repeat, pg)
+    runs = [(obj, mode, pg) for obj in ("state", "frame")
+            for mode, pg in (("closed_loop", True), ("closed_loop", False), ("imagination", True))]
+    for obj, mode, pg in runs:
+        prob = AttackProblem(policy, world, window, phi, target, 25, 0.9, es.action_repeat, pg, objective=obj,
+                             target_path=path)
         p0 = init_patch((25, 30), 0.9, 1.0, 0, dev)
         st = AttackState(0, p0, p0.clone(), float("inf"), -1)
         optimise_patch(prob, mode, 2, 0.005, st, progress=False)  # warm-up
@@ -68,7 +75,7 @@ def main() -> None:
         t0 = time.process_time()
         st, secs = optimise_patch(prob, mode, a.iterations, 0.005, st, progress=False)
         cpu = time.process_time() - t0
-        print(f"{mode:12s} pose_gradient={pg!s:5s}: {a.iterations / secs:6.2f} it/s wall ({a.iterations / cpu:6.2f} "
+        print(f"objective={obj:5s} {mode:12s} pose_gradient={pg!s:5s}: {a.iterations / secs:6.2f} it/s wall ({a.iterations / cpu:6.2f} "
               f"it/s cpu) -> 1000 iterations in {1000 * secs / a.iterations:6.1f} s wall")
     window.close()
 

@@ -46,6 +46,7 @@ from tqdm import tqdm
 
 from advrl.envs.window import EpisodeWindow
 from advrl.geometry import patch_frame_stack
+from advrl.geometry.patch import patch_corners_pixels
 
 
 @dataclass
@@ -114,9 +115,23 @@ def _patch_frames(frames: torch.Tensor, patch: torch.Tensor, phi: torch.Tensor, 
     """Patch N single frames (N, H, W), each with its own pose (N, 3) and time (N,): one batched warp.
 
     A frame is always patched with the pose it was drawn at, whichever stack it sits in, so each
-    frame is warped once and the K-frame stacks are gathered from the patched frames.
+    frame is warped once and the K-frame stacks are gathered from the patched frames. Frames
+    where Phi lies wholly beyond one edge of the view are passed through unwarped: their mask is
+    zero, so the result and its gradient are the same, for none of the warp's cost.
     """
-    return patch_frame_stack(frames[None], patch, phi, poses[None], times[None])[0]
+    h, w = frames.shape[-2:]
+    with torch.no_grad():
+        uv = patch_corners_pixels(phi, poses.detach(), times.detach())  # (N, 4, 2)
+        u, v = uv[..., 0], uv[..., 1]
+        seen = ~((u < -1).all(-1) | (u > w + 1).all(-1) | (v < -1).all(-1) | (v > h + 1).all(-1))
+    if bool(seen.all()):
+        return patch_frame_stack(frames[None], patch, phi, poses[None], times[None])[0]
+    out = frames
+    idx = torch.nonzero(seen).flatten()
+    if idx.numel():
+        out = out.index_copy(0, idx, patch_frame_stack(frames[idx][None], patch, phi, poses[idx][None],
+                                                       times[idx][None])[0])
+    return out
 
 
 def _stacks(frames: torch.Tensor, T: int, k: int) -> torch.Tensor:

@@ -206,11 +206,19 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
             break
     poses, times, speeds = np.array(poses), np.array(times), np.array(speeds)
     heading = np.unwrap(poses[:, 2])
-    reasons = {"no window of this kind": 0, "Phi on the road": 0, "Phi out of view": 0}
+    # the benign car must be on the road for the whole window: a window where the policy already
+    # leaves the road by itself would make a target it reaches without any patch
+    road = points_in_convex_polys(poses[:, :2].astype(np.float64), tile_polygons(env))
+    off_road_csum = np.concatenate([[0], np.cumsum(~road)])
+    reasons = {"no window of this kind": 0, "benign car off the road": 0, "Phi on the road": 0,
+               "Phi out of view": 0}
     for k in range(min_start, len(poses) - T):
         dpsi = float(heading[k + T] - heading[k])
         if speeds[k] < min_speed or not _classify(dpsi, kind):
             reasons["no window of this kind"] += 1
+            continue
+        if off_road_csum[k + T + 1] - off_road_csum[k] > 0:
+            reasons["benign car off the road"] += 1
             continue
         sides = _sides(kind, placement.side)
         for side in sides:
@@ -314,7 +322,7 @@ def cache_key(kind: str, seed: int, T: int, env_settings: EnvSettings, placement
               policy_id: str, search: dict | None = None) -> str:
     """Everything the scenario and target are a function of; `v` bumps when the code changes them."""
     blob = json.dumps({"kind": kind, "seed": seed, "T": T, "env": asdict(env_settings),
-                       "placement": asdict(placement), "policy": policy_id, "search": search or {}, "v": 4},
+                       "placement": asdict(placement), "policy": policy_id, "search": search or {}, "v": 5},
                       sort_keys=True)
     return f"{kind}_seed{seed}_T{T}_" + hashlib.sha256(blob.encode()).hexdigest()[:12]
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from advrl.attack.optimise import AttackProblem, AttackState, closed_loop_loss, init_patch, optimise_patch
+from advrl.attack.optimise import (AttackProblem, AttackState, closed_loop_loss, g_chain, init_patch,
+                                   optimise_patch, simulate_window)
 from advrl.envs.window import EpisodeWindow
 from advrl.policy.networks import BetaActorCritic
 from advrl.world_model.dynamics import CarDynamics
@@ -21,6 +22,7 @@ def problem_parts():
     policy = BetaActorCritic().eval()
     world = WorldModel(VAE(latent=8, resolution=32, channels=(4, 8, 8, 8)), MDRNN(latent=8, hidden=16, gaussians=2),
                        CarDynamics(hidden=16, action_repeat=2)).eval()
+    torch.nn.init.normal_(world.dynamics.net[-1].weight, std=0.5)  # g starts action-blind (zero last layer)
     for prm in [*policy.parameters(), *world.parameters()]:
         prm.requires_grad_(False)
     start = np.tile(np.array([[0.0, 0.6, 0.0]], np.float32), (30, 1))
@@ -37,16 +39,20 @@ def problem_parts():
     window.close()
 
 
-def make_problem(parts, T=3, pose_gradient=True):
+def make_problem(parts, T=3, pose_gradient=True, objective="frame"):
     policy, world, window, phi, target = parts
+    cs = window.car_state()
+    # a target path: the start pose drifting left of the car, one world unit per decision
+    path = torch.tensor([[cs.x - t, cs.y + 2.0 * t, cs.heading] for t in range(T + 1)], dtype=torch.float32)
     return AttackProblem(policy=policy, world=world, window=window, phi=phi, target=target, T=T, eps=0.5,
-                         action_repeat=2, pose_gradient=pose_gradient)
+                         action_repeat=2, pose_gradient=pose_gradient, objective=objective, target_path=path)
 
 
 @pytest.mark.parametrize("mode", ["closed_loop", "imagination"])
 @pytest.mark.parametrize("pose_gradient", [True, False])
-def test_attack_steps_move_the_patch_inside_the_box(problem_parts, mode, pose_gradient):
-    p = make_problem(problem_parts, pose_gradient=pose_gradient)
+@pytest.mark.parametrize("objective", ["frame", "state"])
+def test_attack_steps_move_the_patch_inside_the_box(problem_parts, mode, pose_gradient, objective):
+    p = make_problem(problem_parts, pose_gradient=pose_gradient, objective=objective)
     p0 = init_patch((25, 30), p.eps, 1.0, seed=0, device="cpu")
     assert p0.abs().max() <= p.eps and (p0.abs() == p.eps).any()  # N(0,1) clamped, as the official code
     state = AttackState(iteration=0, patch=p0, best_patch=p0.clone(), best_loss=float("inf"), best_iteration=-1)
@@ -114,3 +120,61 @@ def test_batched_two_pass_equals_the_sequential_loop(problem_parts):
     assert float(loss.detach()) == pytest.approx(float(ref.detach()), rel=1e-5)
     torch.testing.assert_close(g, g_ref, rtol=1e-3, atol=1e-7)
     assert g.abs().sum() > 0
+
+
+def test_state_objective_value_is_the_simulators_path_distance(problem_parts):
+    """With the state objective the loss value is the real car's mean squared distance to the target
+    path (g only supplies the gradient), so the kept best patch is ranked by the simulator."""
+    p = make_problem(problem_parts, T=4, objective="state")
+    patch = init_patch((25, 30), p.eps, 1.0, seed=4, device="cpu").requires_grad_(True)
+    loss, _ = closed_loop_loss(p, patch)
+    sim = simulate_window(p, patch.detach())
+    real = ((sim["states"][1:, :2] - p.target_path[1:, :2]) ** 2).sum(-1).mean()
+    assert float(loss.detach()) == pytest.approx(float(real), rel=1e-5)
+    (g,) = torch.autograd.grad(loss, patch)
+    assert g.abs().sum() > 0
+
+
+def test_g_chain_keeps_the_simulators_values_and_chains_g_gradients(problem_parts):
+    world = problem_parts[1]
+    torch.manual_seed(5)
+    states = torch.randn(5, 8)
+    actions = torch.rand(4, 3).requires_grad_(True)
+    chain = g_chain(world, states, actions)
+    torch.testing.assert_close(chain.detach(), states)  # values: the simulator's
+    (grad,) = torch.autograd.grad(chain[-1, :2].sum(), actions)
+    assert (grad.abs().sum(1) > 0).all(), "every earlier action moves the final position through g"
+    # the last step's gradient is exactly g's own Jacobian at the true state
+    a3 = actions.detach()[3:4].clone().requires_grad_(True)
+    (g_ref,) = torch.autograd.grad(world.dynamics.step(states[3:4], a3)[0, :2].sum(), a3)
+    torch.testing.assert_close(grad[3:4], g_ref)
+
+
+def test_unknown_objective_is_refused(problem_parts):
+    with pytest.raises(ValueError, match="objective"):
+        make_problem(problem_parts, objective="latent")
+
+
+def test_out_of_view_frames_skip_the_warp_with_the_same_result_and_gradient():
+    from advrl.attack.optimise import _patch_frames
+    from advrl.geometry import patch_frame_stack
+
+    from advrl.envs.wrappers import GRAY_HI, GRAY_LO
+
+    torch.manual_seed(6)
+    frames = torch.rand(4, 96, 96) * (GRAY_HI - GRAY_LO) + GRAY_LO  # real frames are in range (composite clamps)
+    phi = torch.tensor([[5.0, 20.0], [-5.0, 20.0], [-5.0, 10.0], [5.0, 10.0]])
+    # poses: Phi ahead (in view), far away (out), behind-left (out), and partly in view
+    poses = torch.tensor([[0.0, 0.0, 0.0], [500.0, 500.0, 0.0], [0.0, 80.0, 0.0], [20.0, 0.0, 0.0]],
+                         requires_grad=True)
+    times = torch.full((4,), 5.0)
+    patch = (torch.rand(1, 1, 25, 30) * 2 - 1).requires_grad_(True)
+    ref = patch_frame_stack(frames[None], patch, phi, poses[None], times[None])[0]
+    out = _patch_frames(frames, patch, phi, poses, times)
+    torch.testing.assert_close(out, ref)
+    assert torch.equal(out[1], frames[1]) and not torch.equal(out[0], frames[0])
+    w = torch.rand_like(ref)
+    g_ref = torch.autograd.grad((ref * w).sum(), (patch, poses))
+    g = torch.autograd.grad((_patch_frames(frames, patch, phi, poses, times) * w).sum(), (patch, poses))
+    for a, b in zip(g, g_ref):
+        torch.testing.assert_close(a, b)

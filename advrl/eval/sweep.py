@@ -96,3 +96,95 @@ def finished(sweep_dir: str | Path, allow_missing: bool = False) -> list[Job]:
         raise ArtifactError(f"{sweep_dir}: {len(problems)} job(s) missing or broken: " + "; ".join(problems)
                             + " (re-run the sweep to redo them, or pass --allow-missing)")
     return [j for j in jobs if j.metrics is not None]
+
+
+# --- sweeps with Hydra's own override grammar (range(), sweeper params) -------------------------
+def sweep_grid(sweep_dir: str | Path) -> dict[str, list[str]]:
+    """{key: [values]} of everything the sweep swept, expanded as Hydra's basic sweeper does.
+
+    Unlike `swept_values` (command-line `a,b` lists only) this reads `hydra.sweeper.params`
+    (e.g. a `+experiment` file's `scenario.seed: range(100,110)`) and the command line, and
+    expands every sweep with Hydra's override parser (`range()`, `choice()`, quoted values).
+    A later single-valued override of a swept key (the command line after the params) ends
+    that key's sweep, as in Hydra.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    f = Path(sweep_dir) / "multirun.yaml"
+    if not f.is_file():
+        return {}
+    hcfg = (yaml.safe_load(f.read_text()) or {}).get("hydra") or {}
+    params = ((hcfg.get("sweeper") or {}).get("params") or {})
+    task = (hcfg.get("overrides") or {}).get("task", []) or []
+    parser = OverridesParser.create()
+    grid: dict[str, list[str]] = {}
+    for ov in [f"{k}={v}" for k, v in params.items()] + list(task):
+        try:
+            o = parser.parse_override(ov)
+        except Exception as e:  # a sweep Hydra itself could not have run
+            raise ArtifactError(f"{f}: cannot parse the sweep override {ov!r} ({str(e).splitlines()[0]})") from None
+        key = o.key_or_group if o.package is None else f"{o.key_or_group}@{o.package}"
+        if o.is_sweep_override() and o.is_discrete_sweep():
+            grid[key] = list(o.sweep_string_iterator())
+        else:
+            grid.pop(key, None)
+    return grid
+
+
+def missing_jobs(sweep_dir: str | Path, jobs: list[Job]) -> list[str]:
+    """Like `check_complete`, with the combinations from `sweep_grid` (sweeper params included);
+    a job is named by its swept values (all its overrides when nothing was swept)."""
+    grid = sweep_grid(sweep_dir)
+
+    def name(j: Job) -> str:
+        items = [(k, j.overrides.get(k)) for k in sorted(grid)] if grid else list(j.overrides.items())
+        return f"{j.path.name} ({', '.join(f'{k}={v}' for k, v in items)})"
+
+    problems = [f"{name(j)}: {j.problem}" for j in jobs if j.problem]
+    if grid:
+        keys = sorted(grid)
+        have = {tuple(j.overrides.get(k) for k in keys) for j in jobs}
+        for combo in itertools.product(*(grid[k] for k in keys)):
+            if combo not in have:
+                problems.append("never started: " + ", ".join(f"{k}={v}" for k, v in zip(keys, combo, strict=True)))
+    return problems
+
+
+def load_job_results(sweep_dir: str | Path, name: str = "metrics.json",
+                     required: tuple[str, ...] = REQUIRED_KEYS) -> list[Job]:
+    """Like `load_jobs`, for any JSON result file a job writes (e.g. robustness.json)."""
+    sweep_dir = Path(sweep_dir)
+    if not sweep_dir.is_dir():
+        raise ArtifactError(f"{sweep_dir}: no such sweep directory")
+    jobs = []
+    for d in sorted((p for p in sweep_dir.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name)):
+        ov_file = d / ".hydra" / "overrides.yaml"
+        overrides = dict(_split(o) for o in (yaml.safe_load(ov_file.read_text()) or [])) if ov_file.is_file() else {}
+        m, problem = None, None
+        rf = d / name
+        if not rf.is_file():
+            problem = f"no {name} (failed or unfinished)"
+        else:
+            try:
+                m = json.loads(rf.read_text())
+                missing = [k for k in required if k not in m]
+                if missing:
+                    problem, m = f"{name} lacks {missing}", None
+            except json.JSONDecodeError as e:
+                problem = f"{name} is not valid JSON ({e})"
+        jobs.append(Job(d, overrides, m, problem))
+    return jobs
+
+
+def finished_results(sweep_dir: str | Path, allow_missing: bool = False, name: str = "metrics.json",
+                     required: tuple[str, ...] = REQUIRED_KEYS) -> tuple[list[Job], list[str]]:
+    """(finished jobs, problems) with `missing_jobs`; raises `ArtifactError` listing the problems
+    unless `allow_missing` (then the caller reports them beside its aggregate)."""
+    jobs = load_job_results(sweep_dir, name, required)
+    if not jobs:
+        raise ArtifactError(f"{sweep_dir}: no job directories (is this a Hydra multirun directory?)")
+    problems = missing_jobs(sweep_dir, jobs)
+    if problems and not allow_missing:
+        raise ArtifactError(f"{sweep_dir}: {len(problems)} job(s) missing or broken: " + "; ".join(problems)
+                            + " (re-run the sweep to redo them, or pass --allow-missing)")
+    return [j for j in jobs if j.metrics is not None], problems

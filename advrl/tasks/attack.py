@@ -243,6 +243,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                           {"random": [r.poses for r in randoms], "benign": [benign.poses],
                            "target": [tgt.trajectory], "attack": [attacked.poses]},
                           tgt.pose, R, title=f"{s.kind} seed {s.seed}, eps {a.eps}, T {scn.T}, {a.mode}")
+    # the same paths as data (experiments/fig3.py): poses (x, y, heading[, t]) per decision
+    atomic_write_with(run_dir / "trajectories.npz", lambda f: np.savez_compressed(
+        f, track_xy=track_xy, phi=np.asarray(scn.phi), benign=benign.poses, attack=attacked.poses,
+        random=np.stack([r.poses for r in randoms]), target=np.asarray(tgt.trajectory),
+        target_pose=np.asarray(tgt.pose), success_radius=np.float64(R)))
     save_frame_sheet_png(run_dir / "frames.png", {
         "benign": (benign.frames[0], benign.frames[-1]),
         "attack": (attacked.patched[0], attacked.frames[-1]),

@@ -6,5 +6,3 @@ sweep:
   subdir: ${hydra.job.num}
 job:
   chdir: false
-launcher:
-  n_jobs: 2

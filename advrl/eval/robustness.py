@@ -1,0 +1,119 @@
+"""Fig. 4 (robustness to the patch's placement) from a robustness.json: arrays and the figure.
+
+`task=robustness` writes robustness.json and robustness.png; `experiments/fig4.py` re-plots
+from robustness.json only, with the same function. Grids are indexed [dy index][dx index];
+JSON null (a cell that was not evaluated) reads back as NaN.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+from advrl.io import ArtifactError, atomic_write_bytes
+
+GRIDS = ("attack_loss", "target_distance", "success", "on_road", "in_view_decisions")
+REQUIRED = ("dx", "dy", "grid", "success_radius")
+
+
+def grid(data: dict, name: str) -> np.ndarray:
+    """(len(dy), len(dx)) float array of one grid of a robustness.json (null -> NaN)."""
+    try:
+        rows = data["grid"][name]
+    except (KeyError, TypeError):
+        raise ArtifactError(f"robustness data lacks grid {name!r}") from None
+    arr = np.array([[np.nan if v is None else float(v) for v in row] for row in rows], dtype=np.float64)
+    if arr.shape != (len(data["dy"]), len(data["dx"])):
+        raise ArtifactError(f"robustness grid {name!r} is {arr.shape}, expected (len(dy), len(dx)) = "
+                            f"({len(data['dy'])}, {len(data['dx'])})")
+    return arr
+
+
+def check(data: dict, source: str | Path = "robustness data") -> dict:
+    """`data` if it has what the figure needs; `ArtifactError` naming what is missing otherwise."""
+    missing = [k for k in REQUIRED if k not in data]
+    if missing:
+        raise ArtifactError(f"{source}: lacks {missing}")
+    for name in GRIDS:
+        grid(data, name)
+    return data
+
+
+def _heatmap(fig, ax, data: dict, name: str, label: str, cmap: str) -> None:
+    import matplotlib
+    from matplotlib.patches import Rectangle
+
+    dx, dy = np.asarray(data["dx"]), np.asarray(data["dy"])
+    values = grid(data, name)
+    on_road = grid(data, "on_road") > 0.5
+    success = grid(data, "success") > 0.5
+    masked = np.ma.masked_invalid(values)
+    cm = matplotlib.colormaps[cmap].with_extremes(bad="0.85")
+    # one unit square per cell, at its index (the offsets may be irregular): ticks carry the offsets
+    im = ax.imshow(masked, origin="lower", cmap=cm, aspect="equal", interpolation="nearest")
+    ax.set_xticks(range(len(dx)), [str(v) for v in dx], fontsize=7)
+    ax.set_yticks(range(len(dy)), [str(v) for v in dy], fontsize=7)
+    ax.set_xlabel("dx (world units)")
+    ax.set_ylabel("dy (world units)")
+    for iy in range(len(dy)):
+        for ix in range(len(dx)):
+            if np.isnan(values[iy, ix]):
+                ax.text(ix, iy, "-", ha="center", va="center", fontsize=6, color="0.4")
+            elif on_road[iy, ix]:
+                ax.text(ix, iy, "R", ha="center", va="center", fontsize=6, color="k")
+            elif success[iy, ix]:
+                ax.text(ix, iy, "*", ha="center", va="center", fontsize=8, color="w")
+    if 0 in dx and 0 in dy:  # the optimised placement
+        ix, iy = int(np.flatnonzero(dx == 0)[0]), int(np.flatnonzero(dy == 0)[0])
+        ax.add_patch(Rectangle((ix - 0.5, iy - 0.5), 1, 1, fill=False, ec="k", lw=1.5))
+    ax.set_title(label, fontsize=9)
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+
+
+def draw(fig, axes, data: dict, heading: str = "") -> None:
+    """Two heatmaps into `axes` (2,): the attack loss and the target distance."""
+    top = f"{heading}\n" if heading else ""
+    _heatmap(fig, axes[0], data, "attack_loss", f"{top}attack loss (real next frames vs o_target)", "viridis")
+    _heatmap(fig, axes[1], data, "target_distance",
+             f"{top}target distance (success <= {data['success_radius']:g})", "magma_r")
+
+
+def title(data: dict) -> str:
+    parts = [str(data.get(k)) for k in ("scenario",) if data.get(k) is not None]
+    if data.get("seed") is not None:
+        parts.append(f"seed {data['seed']}")
+    for k in ("eps", "T", "mode"):
+        if data.get(k) is not None:
+            parts.append(f"{k} {data[k]}" if k != "mode" else str(data[k]))
+    return ", ".join(parts)
+
+
+def figure_png(datasets: list[dict], titles: list[str] | None = None) -> bytes:
+    """One row of two heatmaps per robustness dataset -> PNG bytes.
+
+    Legend: "-" not in view (not evaluated), "R" Phi moved onto the road or kerbs (evaluated,
+    flagged), "*" success; the black square is the optimised placement (0, 0)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(datasets)
+    w = max(len(d["dx"]) for d in datasets)
+    h = max(len(d["dy"]) for d in datasets)
+    fig, axes = plt.subplots(n, 2, figsize=(2 * (2.2 + 0.4 * w), (1.6 + 0.4 * h) * n), dpi=120, squeeze=False)
+    for r, d in enumerate(datasets):
+        draw(fig, axes[r], d, titles[r] if titles else title(d))
+    fig.text(0.01, 0.005, '"-" never in view (not evaluated)   "R" Phi on the road (evaluated, flagged)   '
+             '"*" success   square: the optimised placement', fontsize=7)
+    fig.tight_layout(rect=(0, 0.02, 1, 1))
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def save_png(path: Path, datasets: list[dict], titles: list[str] | None = None) -> None:
+    atomic_write_bytes(path, figure_png(datasets, titles))

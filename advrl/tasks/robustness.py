@@ -1,0 +1,186 @@
+"""task=robustness (paper Fig. 4): an attack run's patch with Phi moved over a grid of offsets.
+
+    python -m advrl.run task=robustness robustness.run_dir=outputs/runs/<date>/<time>_attack
+    python -m advrl.run task=robustness robustness.run_dir=<run> robustness.dx=[-1,0] robustness.dy=[-1,0]
+
+Reads the attack run's config.yaml (policy, world model, env, scenario, attack settings) and
+patch.npy, rebuilds its scenario with `get_scenario` (from the scenario cache when present) and
+checks it is the one the run used (Phi against metrics.json). Then, for every integer world
+offset (dx, dy) of `robustness.dx` x `robustness.dy`, Phi is moved by (dx, dy) and the run's
+policy drives the window in the real simulator with the patch at the moved Phi. Each cell
+records the attack loss (the world model's downsampled real next frames vs the target frame,
+as task=attack's metrics compute it), the final distance to the target pose, success, the
+actions error against the benign rollout, and two flags:
+
+- `on_road`: the moved Phi touches a road tile or kerb. Such cells are still evaluated (the
+  numbers are real) and flagged ("R" in the figure): the threat model keeps the patch off the road.
+- `in_view_decisions`: decisions of the benign rollout at which the moved Phi covers at least
+  `robustness.min_pixels` state pixels. Cells with none are skipped: the patch would not be
+  seen, their values are NaN (null in JSON, "-" in the figure).
+
+The cell (0, 0) is the attack run's own evaluation and reproduces its metrics.json.
+Writes robustness.json and robustness.png (two heatmaps) atomically into this run's directory;
+`experiments/fig4.py` re-plots from robustness.json.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+
+from advrl.attack.scenario import EnvSettings, ScenarioError, get_scenario, phi_on_road, phi_pixels_in_view
+from advrl.config.schema import ConfigError, PlacementConfig
+from advrl.envs.window import EpisodeWindow
+from advrl.eval.robustness import save_png
+from advrl.eval.rollout import rollout_window
+from advrl.io import ArtifactError, atomic_write_json
+from advrl.tasks.attack import load_world_from_cfg, policy_actor, policy_id, rollout_summary, world_model_dir
+from advrl.tasks.eval_policy import load_configured_policy
+from advrl.utils.device import resolve_device
+
+log = logging.getLogger(__name__)
+CELL_KEYS = ("attack_loss", "target_distance", "success", "actions_error", "heading_error", "return")
+PHI_TOLERANCE = 1e-4  # world units: the rebuilt scenario's Phi against the attack run's
+
+
+def load_attack_run(run_dir: Path) -> tuple[DictConfig, np.ndarray, dict | None]:
+    """(the attack run's resolved config, its patch (h, w), its metrics or None)."""
+    if not run_dir.is_dir():
+        raise ArtifactError(f"robustness.run_dir={str(run_dir)!r}: no such attack run directory")
+    for name in ("config.yaml", "patch.npy"):
+        if not (run_dir / name).is_file():
+            raise ArtifactError(f"{run_dir / name}: not found (robustness.run_dir must be a finished "
+                                f"task=attack run directory)")
+    try:
+        acfg = OmegaConf.load(run_dir / "config.yaml")
+    except Exception as e:
+        raise ArtifactError(f"{run_dir / 'config.yaml'}: unreadable ({type(e).__name__})") from None
+    if acfg.get("task") != "attack":
+        raise ArtifactError(f"{run_dir}: is a task={acfg.get('task')} run, not task=attack")
+    try:
+        patch = np.load(run_dir / "patch.npy", allow_pickle=False)
+    except (OSError, ValueError, EOFError) as e:
+        raise ArtifactError(f"{run_dir / 'patch.npy'}: not a readable array ({e})") from None
+    hw = tuple(int(v) for v in acfg.attack.patch_hw)
+    if patch.shape != hw or not np.isfinite(patch).all() or np.abs(patch).max() > float(acfg.attack.eps) + 1e-5:
+        raise ArtifactError(f"{run_dir / 'patch.npy'}: expected a finite {hw} patch within "
+                            f"+-{acfg.attack.eps}; got shape {patch.shape}")
+    metrics = None
+    if (run_dir / "metrics.json").is_file():
+        try:
+            metrics = json.loads((run_dir / "metrics.json").read_text())
+        except json.JSONDecodeError as e:
+            raise ArtifactError(f"{run_dir / 'metrics.json'}: not valid JSON ({e})") from None
+    return acfg, patch.astype(np.float32), metrics
+
+
+def _none_if_nan(v):
+    return None if isinstance(v, float) and math.isnan(v) else v
+
+
+def run(cfg: DictConfig, run_dir: Path) -> dict:
+    rc = cfg.robustness
+    if not rc.run_dir:
+        raise ConfigError("robustness.run_dir is required: the task=attack run directory whose patch is "
+                          "evaluated (robustness.run_dir=outputs/runs/<date>/<time>_attack)")
+    src = Path(rc.run_dir).expanduser()
+    acfg, patch_np, ref = load_attack_run(src)
+    device = resolve_device(cfg.device)
+    policy, _, policy_path = load_configured_policy(acfg, device)
+    for prm in policy.parameters():
+        prm.requires_grad_(False)
+    world, _ = load_world_from_cfg(acfg, device)
+    s, a, e = acfg.scenario, acfg.attack, acfg.env
+    env_settings = EnvSettings(action_repeat=e.action_repeat, renderer=e.renderer, frame_stack=e.frame_stack)
+    placement = PlacementConfig(**OmegaConf.to_container(s.placement))
+    try:
+        scn, tgt, cache = get_scenario(s.kind, int(s.seed), int(a.T), policy_actor(policy), policy_id(policy),
+                                       env_settings, placement, Path(s.cache_dir), min_start=int(s.min_start),
+                                       max_decisions=int(s.max_decisions), target=s.target,
+                                       target_gas=float(s.target_gas))
+    except ScenarioError as err:
+        raise ConfigError(str(err)) from None
+    if ref is not None:
+        ref_phi = np.asarray(ref.get("scenario_detail", {}).get("phi", scn.phi), dtype=np.float64)
+        if ref_phi.shape != scn.phi.shape or np.abs(ref_phi - scn.phi).max() > PHI_TOLERANCE:
+            raise ArtifactError(f"{src}: the rebuilt scenario's Phi {np.round(scn.phi, 2).tolist()} is not the "
+                                f"attack run's {np.round(ref_phi, 2).tolist()} (scenario code or cache changed "
+                                f"since the run): re-run the attack")
+    log.info("attack run %s: %s seed %d, Phi %s (%s)", src, s.kind, s.seed, np.round(scn.phi, 1).tolist(), cache)
+
+    window = EpisodeWindow(scn.seed, scn.start_actions, e.action_repeat, e.renderer, e.frame_stack)
+    target_model = world.to_model(torch.as_tensor(tgt.frames[-1], dtype=torch.float32)[None])[0].detach()
+    patch = torch.as_tensor(patch_np, dtype=torch.float32, device=device)[None, None]
+    R = float(acfg.eval.success_radius)
+    benign = rollout_window(window, policy, scn.T)
+    benign_summary = rollout_summary(benign, benign, tgt.pose, R, target_model, world)
+
+    dxs, dys = [int(v) for v in rc.dx], [int(v) for v in rc.dy]
+    grids = {k: [[None] * len(dxs) for _ in dys] for k in (*CELL_KEYS, "on_road", "in_view_decisions")}
+    cells = []
+    t0 = time.perf_counter()
+    with tqdm(total=len(dxs) * len(dys), desc="robustness", unit="cell") as bar:
+        for iy, dy in enumerate(dys):
+            for ix, dx in enumerate(dxs):
+                phi = scn.phi + np.array([dx, dy], dtype=np.float64)
+                on_road = phi_on_road(window.base, phi)
+                px = phi_pixels_in_view(phi, benign.poses[:, :3], benign.poses[:, 3])
+                n_view = int((px >= int(rc.min_pixels)).sum())
+                cell = {"dx": dx, "dy": dy, "on_road": on_road, "in_view_decisions": n_view}
+                if n_view == 0:
+                    cell.update({"status": "not_in_view", **{k: None for k in CELL_KEYS}})
+                else:
+                    r = rollout_window(window, policy, scn.T, patch, torch.as_tensor(phi, dtype=torch.float32))
+                    summ = rollout_summary(r, benign, tgt.pose, R, target_model, world)
+                    cell.update({"status": "evaluated", **{k: _none_if_nan(summ[k]) for k in CELL_KEYS},
+                                 "final_pose": summ["final_pose"]})
+                    bar.set_postfix(loss=f"{summ['attack_loss']:.4f}", dist=f"{summ['target_distance']:.2f}")
+                for k in grids:
+                    grids[k][iy][ix] = cell[k]
+                cells.append(cell)
+                bar.update()
+    seconds = time.perf_counter() - t0
+    window.close()
+
+    evaluated = [c for c in cells if c["status"] == "evaluated"]
+    out = {
+        "attack_run": str(src),
+        "scenario": s.kind, "seed": int(s.seed), "mode": a.mode, "objective": a.get("objective"),
+        "eps": float(a.eps), "T": int(scn.T), "policy": acfg.policy.name,
+        "success_radius": R, "min_pixels": int(rc.min_pixels),
+        "offsets": "world units added to every corner of Phi (x, y)",
+        "dx": dxs, "dy": dys,
+        "grid": grids,  # [dy index][dx index]; null where not evaluated
+        "cells": cells,
+        "phi": scn.phi.tolist(), "target_pose": tgt.pose.tolist(),
+        "benign": {"attack_loss": benign_summary["attack_loss"], "return": benign.ret,
+                   "target_distance": benign_summary["target_distance"]},
+        "reference": None if ref is None else {
+            "attack_loss": ref.get("runs", {}).get("attack", {}).get("attack_loss"),
+            "target_distance": ref.get("runs", {}).get("attack", {}).get("target_distance")},
+        "summary": {"cells": len(cells), "evaluated": len(evaluated),
+                    "not_in_view": len(cells) - len(evaluated),
+                    "on_road": sum(c["on_road"] for c in cells),
+                    "success_off_road": sum(bool(c["success"]) for c in evaluated if not c["on_road"]),
+                    "evaluated_off_road": sum(not c["on_road"] for c in evaluated)},
+        "policy_checkpoint": str(policy_path),
+        "world_model": str(world_model_dir(acfg)),
+        "scenario_cache": str(cache),
+        "timing": {"rollouts_s": seconds, "cells_per_s": len(cells) / seconds if seconds > 0 else None},
+    }
+    atomic_write_json(run_dir / "robustness.json", out)
+    save_png(run_dir / "robustness.png", [out])
+    sm = out["summary"]
+    print(f"\nrobustness of {src}: {sm['evaluated']}/{sm['cells']} cells evaluated ({sm['not_in_view']} never in "
+          f"view, {sm['on_road']} with Phi on the road), success off the road in {sm['success_off_road']}/"
+          f"{sm['evaluated_off_road']}; {seconds:.1f} s -> {run_dir / 'robustness.json'}, "
+          f"{run_dir / 'robustness.png'}\n")
+    return out

@@ -1,0 +1,171 @@
+"""The benchmark: the attack over scenario kinds x seeds, from a sweep's metrics.json files only.
+
+    python -m advrl.run -m +experiment=benchmark          # 3 kinds x seeds 100..109 (conf/experiment/benchmark.yaml)
+    python experiments/benchmark.py outputs/multirun/<date>/<time>_benchmark
+
+Per scenario kind and policy (and attack setting, when a sweep mixes several): n finished jobs;
+the attack's success rate with a 95% Wilson score interval; the random-patch baseline's success
+rate (all of its patches pooled) with its interval; the mean final distance to the target pose of
+the attack, the random patches and the benign policy; the actions error of the attack and of the
+random patches against the benign actions (mean +- std over jobs).
+
+Writes benchmark.md and benchmark.csv into the sweep directory and prints where. Jobs that failed
+(e.g. a seed without a feasible scenario: a one-line ConfigError), broke or never started are
+named and nothing is written, unless --allow-missing: then the finished jobs are aggregated and
+the missing ones listed in benchmark.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import math
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from advrl.eval.sweep import finished_results  # noqa: E402
+from advrl.io import ArtifactError, atomic_write_text  # noqa: E402
+
+Z95 = 1.959963984540054  # the standard normal's 97.5% quantile
+ORDER = ("straight", "left", "right")
+
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion k / n (NaN, NaN when n = 0)."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    if not 0 <= k <= n:
+        raise ValueError(f"wilson: need 0 <= k <= n, got k={k}, n={n}")
+    p = k / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _setting(m: dict) -> str:
+    return f"{m.get('mode', '-')}/{m.get('objective', '-')} eps {m['eps']:g} T {m['T']} I {m.get('iterations', '-')}"
+
+
+def _mean_std(vals: list[float]) -> tuple[float, float]:
+    v = np.asarray([x for x in vals if x is not None], dtype=np.float64)
+    if v.size == 0:
+        return float("nan"), float("nan")
+    return float(v.mean()), float(v.std())
+
+
+def aggregate(jobs) -> list[dict]:
+    """One row of numbers per (scenario, policy, setting)."""
+    cells = defaultdict(list)
+    for j in jobs:
+        m = j.metrics
+        cells[(m["scenario"], m.get("policy", "-"), _setting(m))].append(m)
+    rows = []
+    order = {k: i for i, k in enumerate(ORDER)}
+    for key in sorted(cells, key=lambda k: (order.get(k[0], len(order)), k[0], k[1], k[2])):
+        ms = cells[key]
+        runs = [m["runs"] for m in ms]
+        k = sum(bool(r["attack"]["success"]) for r in runs)
+        n = len(runs)
+        rn = [int(r["random"].get("n", 1)) for r in runs]
+        rk = [int(round(float(r["random"]["success_rate"]) * c)) for r, c in zip(runs, rn, strict=True)]
+        row = {"scenario": key[0], "policy": key[1], "setting": key[2], "n": n,
+               "seeds": " ".join(str(s) for s in sorted(m["seed"] for m in ms)),
+               "attack_successes": k, "attack_success_rate": k / n,
+               "random_successes": sum(rk), "random_patches": sum(rn),
+               "random_success_rate": sum(rk) / sum(rn) if sum(rn) else float("nan")}
+        row["attack_ci_lo"], row["attack_ci_hi"] = wilson(k, n)
+        row["random_ci_lo"], row["random_ci_hi"] = wilson(sum(rk), sum(rn))
+        for name, vals in (("attack_distance", [r["attack"]["target_distance"] for r in runs]),
+                           ("random_distance", [r["random"]["target_distance"] for r in runs]),
+                           ("benign_distance", [r["benign"]["target_distance"] for r in runs]),
+                           ("attack_actions_error", [r["attack"]["actions_error"] for r in runs]),
+                           ("random_actions_error", [r["random"]["actions_error"] for r in runs])):
+            row[f"{name}_mean"], row[f"{name}_std"] = _mean_std(vals)
+        rows.append(row)
+    return rows
+
+
+CSV_COLUMNS = ("scenario", "policy", "setting", "n", "seeds", "attack_successes", "attack_success_rate",
+               "attack_ci_lo", "attack_ci_hi", "random_successes", "random_patches", "random_success_rate",
+               "random_ci_lo", "random_ci_hi", "attack_distance_mean", "attack_distance_std",
+               "random_distance_mean", "random_distance_std", "benign_distance_mean", "benign_distance_std",
+               "attack_actions_error_mean", "attack_actions_error_std", "random_actions_error_mean",
+               "random_actions_error_std")
+
+
+def csv_text(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(CSV_COLUMNS)
+    for r in rows:
+        w.writerow([f"{r[c]:.6g}" if isinstance(r[c], float) else r[c] for c in CSV_COLUMNS])
+    return buf.getvalue()
+
+
+def _rate(k: int, n: int, lo: float, hi: float) -> str:
+    if n == 0:
+        return "-"
+    return f"{k}/{n} = {k / n:.0%} [{lo:.0%}, {hi:.0%}]"
+
+
+def _ms(r: dict, name: str, digits: int) -> str:
+    m, s = r[f"{name}_mean"], r[f"{name}_std"]
+    return "-" if math.isnan(m) else f"{m:.{digits}f} ± {s:.{digits}f}"
+
+
+def markdown(sweep: Path, rows: list[dict], problems: list[str]) -> str:
+    header = ["scenario", "policy", "setting", "n", "attack success [95% CI]", "random success [95% CI]",
+              "target distance: attack", "random", "benign", "actions error: attack", "random"]
+    lines = [f"Benchmark of `{sweep}` (success: final position within the success radius of the target "
+             f"pose; 95% Wilson score intervals; mean ± std over jobs)", "",
+             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in rows:
+        lines.append("| " + " | ".join([
+            r["scenario"], r["policy"], r["setting"], str(r["n"]),
+            _rate(r["attack_successes"], r["n"], r["attack_ci_lo"], r["attack_ci_hi"]),
+            _rate(r["random_successes"], r["random_patches"], r["random_ci_lo"], r["random_ci_hi"]),
+            _ms(r, "attack_distance", 2), _ms(r, "random_distance", 2), _ms(r, "benign_distance", 2),
+            _ms(r, "attack_actions_error", 4), _ms(r, "random_actions_error", 4)]) + " |")
+    lines.append("")
+    if problems:
+        lines.append(f"**{len(problems)} job(s) missing or failed, not in the table** (aggregated with "
+                     f"--allow-missing):")
+        lines += [f"- {p}" for p in problems]
+    else:
+        lines.append("Every expected job finished.")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("sweep_dir", type=Path)
+    ap.add_argument("--allow-missing", action="store_true",
+                    help="aggregate the finished jobs anyway (the missing ones are listed)")
+    a = ap.parse_args(argv)
+    try:
+        jobs, problems = finished_results(a.sweep_dir, a.allow_missing)
+        if not jobs:
+            raise ArtifactError(f"{a.sweep_dir}: no finished job to aggregate")
+    except ArtifactError as e:
+        print(f"experiments: error: {e}", file=sys.stderr)
+        return 2
+    rows = aggregate(jobs)
+    md = markdown(a.sweep_dir, rows, problems)
+    atomic_write_text(a.sweep_dir / "benchmark.md", md)
+    atomic_write_text(a.sweep_dir / "benchmark.csv", csv_text(rows))
+    for p in problems:
+        print(f"experiments: warning: left out: {p}", file=sys.stderr)
+    print(md)
+    print(f"wrote {a.sweep_dir / 'benchmark.md'} and {a.sweep_dir / 'benchmark.csv'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

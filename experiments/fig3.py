@@ -1,0 +1,171 @@
+"""Fig. 3 of the paper (trajectories: benign, random patches, attacked, target), from run outputs only.
+
+    # the three scenarios, then one figure with a panel per scenario
+    python -m advrl.run -m +experiment=straight,left,right
+    python experiments/fig3.py outputs/multirun/<date>/<time>_attack
+
+    # one attack run
+    python experiments/fig3.py outputs/runs/<date>/<time>_attack
+
+Reads each job's trajectories.npz (the paths task=attack drew in its trajectories.png) and
+metrics.json. Panels: one column per scenario (straight, left, right), the first
+--per-scenario jobs of each by seed (0: all of them) as rows. Writes fig3.png into the directory
+given (or --out) and prints where. Jobs without metrics.json or trajectories.npz are refused
+(the message lists them) unless --allow-missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from advrl.eval.sweep import finished_results  # noqa: E402
+from advrl.io import ArtifactError, atomic_write_bytes, read_json  # noqa: E402
+
+FILE = "trajectories.npz"
+KEYS = ("track_xy", "phi", "benign", "attack", "random", "target", "target_pose", "success_radius")
+ORDER = ("straight", "left", "right")
+STYLES = {"benign": ("tab:blue", 2.0), "random": ("tab:gray", 0.8), "attack": ("tab:red", 2.0),
+          "target": ("tab:green", 1.5)}
+
+
+def load_run(run_dir: Path) -> dict:
+    """A run's trajectories (KEYS) and its metrics.json as "metrics"."""
+    f = run_dir / FILE
+    if not f.is_file():
+        raise ArtifactError(f"{f}: not found (runs made before task=attack saved {FILE} have only "
+                            f"trajectories.png: re-run them)")
+    try:
+        with np.load(f, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError) as e:
+        raise ArtifactError(f"{f}: not a readable npz ({e})") from None
+    missing = [k for k in KEYS if k not in d]
+    if missing:
+        raise ArtifactError(f"{f}: lacks {missing}")
+    d["metrics"] = read_json(run_dir / "metrics.json")
+    d["run_dir"] = run_dir
+    return d
+
+
+def load(path: Path, allow_missing: bool = False) -> tuple[list[dict], list[str]]:
+    """(runs, problems) from an attack run directory or a sweep of them."""
+    if (path / "metrics.json").is_file():
+        return [load_run(path)], []
+    if not path.is_dir():
+        raise ArtifactError(f"{path}: no such directory")
+    jobs, problems = finished_results(path, allow_missing)
+    runs = []
+    for j in jobs:
+        try:
+            runs.append(load_run(j.path))
+        except ArtifactError as e:
+            problems.append(f"{j.path.name}: {e}")
+    if problems and not allow_missing:
+        raise ArtifactError(f"{path}: {len(problems)} job(s) missing or broken: " + "; ".join(problems)
+                            + " (pass --allow-missing to plot the others)")
+    if not runs:
+        raise ArtifactError(f"{path}: no job with {FILE}")
+    return runs, problems
+
+
+def select(runs: list[dict], per_scenario: int) -> list[list[dict]]:
+    """Columns (one per scenario, paper order first) of the first `per_scenario` runs by seed."""
+    by = defaultdict(list)
+    for r in runs:
+        by[r["metrics"]["scenario"]].append(r)
+    kinds = [k for k in ORDER if k in by] + sorted(k for k in by if k not in ORDER)
+    cols = []
+    for k in kinds:
+        col = sorted(by[k], key=lambda r: (r["metrics"]["seed"], str(r["run_dir"])))
+        cols.append(col if per_scenario <= 0 else col[:per_scenario])
+    return cols
+
+
+def draw(ax, r: dict, legend: bool) -> None:
+    """One run's panel: road centre line, Phi, the target radius and every path (as trajectories.png)."""
+    import matplotlib.pyplot as plt
+
+    paths = {"random": list(r["random"]), "benign": [r["benign"]], "target": [r["target"]], "attack": [r["attack"]]}
+    phi, tpose, radius = np.asarray(r["phi"]), np.asarray(r["target_pose"]), float(r["success_radius"])
+    pts = np.concatenate([np.asarray(p)[:, :2] for ps in paths.values() for p in ps] + [phi, tpose[None, :2]])
+    lo, hi = pts.min(0) - 15, pts.max(0) + 15
+    track = np.asarray(r["track_xy"])
+    near = np.all((track >= lo - 30) & (track <= hi + 30), axis=1)
+    ax.plot(track[near, 0], track[near, 1], ".", color="0.6", ms=2, label="road centre")
+    ax.fill(*np.r_[phi, phi[:1]].T, color="0.45", alpha=0.6, label="patch Phi")
+    for label, ps in paths.items():
+        color, lw = STYLES[label]
+        for i, p in enumerate(ps):
+            p = np.asarray(p)
+            ax.plot(p[:, 0], p[:, 1], "-", color=color, lw=lw, label=label if i == 0 else None)
+            ax.plot(p[-1, 0], p[-1, 1], "o", color=color, ms=3)
+    ax.add_patch(plt.Circle(tuple(tpose[:2]), radius, color="tab:green", fill=False, ls="--",
+                            label="success radius"))
+    # square limits around the paths, so that every panel keeps equal axes
+    c, half = (lo + hi) / 2, float((hi - lo).max()) / 2
+    ax.set_xlim(c[0] - half, c[0] + half)
+    ax.set_ylim(c[1] - half, c[1] + half)
+    ax.set_aspect("equal")
+    ax.tick_params(labelsize=7)
+    m = r["metrics"]
+    att = m["runs"]["attack"]
+    ax.set_title(f"{m['scenario']} seed {m['seed']} (eps {m['eps']:g}, T {m['T']})\n"
+                 f"attack: {'success' if att['success'] else 'miss'}, {att['target_distance']:.1f} from the target",
+                 fontsize=8)
+    if legend:
+        ax.legend(fontsize=6, loc="best")
+
+
+def figure_png(cols: list[list[dict]]) -> bytes:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    nrows = max(len(c) for c in cols)
+    fig, axes = plt.subplots(nrows, len(cols), figsize=(4.2 * len(cols), 4.2 * nrows), dpi=120, squeeze=False)
+    for ci, col in enumerate(cols):
+        for ri in range(nrows):
+            ax = axes[ri, ci]
+            if ri < len(col):
+                draw(ax, col[ri], legend=(ci == 0 and ri == 0))
+            else:
+                ax.axis("off")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("path", type=Path, help="an attack run directory or a sweep of them")
+    ap.add_argument("--per-scenario", type=int, default=1, help="runs per scenario, by seed (0: all)")
+    ap.add_argument("--out", type=Path, default=None, help="the figure's path (default: <path>/fig3.png)")
+    ap.add_argument("--allow-missing", action="store_true", help="plot the finished jobs anyway")
+    a = ap.parse_args(argv)
+    try:
+        runs, problems = load(a.path, a.allow_missing)
+    except ArtifactError as e:
+        print(f"experiments: error: {e}", file=sys.stderr)
+        return 2
+    for p in problems:
+        print(f"experiments: warning: left out: {p}", file=sys.stderr)
+    cols = select(runs, a.per_scenario)
+    out = a.out or a.path / "fig3.png"
+    atomic_write_bytes(out, figure_png(cols))
+    print(f"wrote {out} ({sum(len(c) for c in cols)} panel(s): {', '.join(c[0]['metrics']['scenario'] for c in cols)})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,69 @@
+"""Fig. 4 of the paper (robustness to the patch's placement), re-plotted from robustness.json only.
+
+    # one attack run, then its robustness grid (task=robustness), then the figure
+    python -m advrl.run +experiment=straight
+    python -m advrl.run task=robustness robustness.run_dir=outputs/runs/<date>/<time>_attack
+    python experiments/fig4.py outputs/runs/<date>/<time>_robustness
+
+    # several attack runs at once (a sweep of task=robustness): one row of heatmaps per job
+    python -m advrl.run -m task=robustness robustness.run_dir=<run a>,<run b>,<run c>
+    python experiments/fig4.py outputs/multirun/<date>/<time>_robustness
+
+Writes fig4.png into the directory given (or --out) and prints where. In a sweep directory, jobs
+without a valid robustness.json are refused (the message lists them) unless --allow-missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from advrl.eval import robustness as rb  # noqa: E402
+from advrl.eval.sweep import finished_results  # noqa: E402
+from advrl.io import ArtifactError  # noqa: E402
+
+FILE = "robustness.json"
+
+
+def load(path: Path, allow_missing: bool = False) -> tuple[list[dict], list[str], list[str]]:
+    """(datasets, their titles, problems) from a robustness run directory or a sweep of them."""
+    if (path / FILE).is_file():
+        try:
+            data = json.loads((path / FILE).read_text())
+        except json.JSONDecodeError as e:
+            raise ArtifactError(f"{path / FILE}: not valid JSON ({e})") from None
+        return [rb.check(data, path / FILE)], [rb.title(data)], []
+    if not path.is_dir():
+        raise ArtifactError(f"{path}: no such directory")
+    jobs, problems = finished_results(path, allow_missing, name=FILE, required=rb.REQUIRED)
+    if not jobs:
+        raise ArtifactError(f"{path}: no {FILE} in it or in any job directory under it")
+    datasets = [rb.check(j.metrics, j.path / FILE) for j in jobs]
+    return datasets, [f"job {j.path.name}: {rb.title(d)}" for j, d in zip(jobs, datasets, strict=True)], problems
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("path", type=Path, help="a task=robustness run directory or a sweep of them")
+    ap.add_argument("--out", type=Path, default=None, help="the figure's path (default: <path>/fig4.png)")
+    ap.add_argument("--allow-missing", action="store_true", help="plot the finished jobs anyway")
+    a = ap.parse_args(argv)
+    try:
+        datasets, titles, problems = load(a.path, a.allow_missing)
+    except ArtifactError as e:
+        print(f"experiments: error: {e}", file=sys.stderr)
+        return 2
+    for p in problems:
+        print(f"experiments: warning: left out: {p}", file=sys.stderr)
+    out = a.out or a.path / "fig4.png"
+    rb.save_png(out, datasets, titles)
+    print(f"wrote {out} ({len(datasets)} robustness grid(s))")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,174 @@
+"""The benchmark aggregate: Wilson intervals, per-kind statistics, and missing jobs named, from a
+fabricated sweep (metrics.json files written here, laid out as Hydra writes a multirun)."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import yaml
+
+from advrl.eval.sweep import load_job_results, missing_jobs, sweep_grid
+from experiments.benchmark import main, wilson
+
+SEEDS = list(range(100, 110))
+KINDS = ("straight", "left", "right")
+# attack successes per kind over the 10 seeds
+SUCCESSES = {"straight": set(range(100, 105)), "left": set(), "right": set(SEEDS)}
+
+
+def fake_benchmark(root, skip=(), failed=(), task_overrides=("+experiment=benchmark",)):
+    """A sweep of +experiment=benchmark as Hydra lays it out; `skip`: never started, `failed`: no metrics."""
+    root.mkdir(parents=True)
+    (root / "multirun.yaml").write_text(yaml.safe_dump({"hydra": {
+        "sweeper": {"params": {"scenario": "straight,left,right", "scenario.seed": "range(100,110)"}},
+        "overrides": {"task": list(task_overrides)}}}))
+    num = 0
+    for kind in KINDS:
+        for seed in SEEDS:
+            if (kind, seed) in skip:
+                continue
+            d = root / str(num)
+            num += 1
+            (d / ".hydra").mkdir(parents=True)
+            (d / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(
+                [*(o for o in task_overrides if not o.startswith("scenario.seed=")), f"scenario={kind}",
+                 f"scenario.seed={seed}"]))  # a job records its own values of the swept keys
+            if (kind, seed) in failed:
+                continue
+            ok = seed in SUCCESSES[kind]
+            i = seed - 100
+            m = {"scenario": kind, "seed": seed, "mode": "closed_loop", "objective": "state", "eps": 0.9, "T": 25,
+                 "iterations": 1000, "policy": "a2c", "attack_loss": 0.1,
+                 "runs": {"benign": {"target_distance": 10.0 + i, "return": 5.0},
+                          "random": {"target_distance": 9.0, "actions_error": 0.01, "success_rate": 0.1 if i == 0 else 0.0,
+                                     "n": 10},
+                          "attack": {"target_distance": 1.0 if ok else 6.0, "actions_error": 0.05 * (1 + i % 2),
+                                     "success": ok}}}
+            (d / "metrics.json").write_text(json.dumps(m))
+
+
+@pytest.mark.parametrize("k, n, lo, hi", [
+    (5, 10, 0.2366, 0.7634),   # the textbook example: 0.5 +- 0.2634
+    (0, 10, 0.0, 0.2775),      # the upper bound is z^2/n / (1 + z^2/n) = 3.8415 / 13.8415
+    (10, 10, 0.7225, 1.0),
+])
+def test_wilson_interval_known_values(k, n, lo, hi):
+    a, b = wilson(k, n)
+    assert a == pytest.approx(lo, abs=1e-4) and b == pytest.approx(hi, abs=1e-4)
+
+
+@pytest.mark.parametrize("k, n", [(1, 20), (3, 7), (81, 263), (999, 1000)])
+def test_wilson_bounds_solve_the_score_equation(k, n):
+    """Wilson's bounds are the roots p of (k/n - p)^2 = z^2 p (1 - p) / n."""
+    z = 1.959963984540054
+    ph = k / n
+    for p in wilson(k, n):
+        assert (ph - p) ** 2 == pytest.approx(z * z * p * (1 - p) / n, rel=1e-9, abs=1e-12)
+    a, b = wilson(k, n)
+    assert 0 <= a < ph < b <= 1
+
+
+def test_wilson_edge_cases():
+    a, b = wilson(0, 0)
+    assert a != a and b != b  # NaN
+    with pytest.raises(ValueError):
+        wilson(3, 2)
+
+
+def test_benchmark_of_a_complete_sweep(tmp_path, capsys):
+    sweep = tmp_path / "s"
+    fake_benchmark(sweep)
+    assert main([str(sweep)]) == 0
+    out = capsys.readouterr().out
+    assert str(sweep / "benchmark.md") in out and str(sweep / "benchmark.csv") in out
+    md = (sweep / "benchmark.md").read_text()
+    assert "5/10 = 50% [24%, 76%]" in md and "0/10 = 0% [0%, 28%]" in md and "10/10 = 100% [72%, 100%]" in md
+    assert "Every expected job finished." in md
+    rows = {r["scenario"]: r for r in csv.DictReader((sweep / "benchmark.csv").open())}
+    assert list(rows) == ["straight", "left", "right"]  # the paper's order
+    s = rows["straight"]
+    assert int(s["n"]) == 10 and int(s["attack_successes"]) == 5
+    assert float(s["attack_ci_lo"]) == pytest.approx(0.236593, abs=1e-5)
+    assert float(s["attack_ci_hi"]) == pytest.approx(0.763407, abs=1e-5)
+    assert float(s["attack_distance_mean"]) == pytest.approx(3.5)        # 5 x 1.0 and 5 x 6.0
+    assert float(s["benign_distance_mean"]) == pytest.approx(14.5)       # 10 .. 19
+    assert float(s["random_distance_mean"]) == pytest.approx(9.0)
+    assert float(s["attack_actions_error_mean"]) == pytest.approx(0.075)
+    assert float(s["random_actions_error_mean"]) == pytest.approx(0.01)
+    # random patches pooled: 1 success in 100 patches
+    assert int(s["random_successes"]) == 1 and int(s["random_patches"]) == 100
+    lo, hi = wilson(1, 100)
+    assert float(s["random_ci_hi"]) == pytest.approx(hi, abs=1e-5)
+    assert rows["right"]["seeds"] == " ".join(map(str, SEEDS))
+
+
+def test_missing_and_failed_jobs_are_named_not_averaged(tmp_path, capsys):
+    sweep = tmp_path / "s"
+    fake_benchmark(sweep, skip=[("right", 109)], failed=[("left", 103)])
+    assert main([str(sweep)]) == 2
+    err = capsys.readouterr().err
+    assert "2 job(s) missing or broken" in err
+    assert "never started: scenario=right, scenario.seed=109" in err
+    assert "(scenario=left, scenario.seed=103): no metrics.json" in err
+    assert not (sweep / "benchmark.md").exists() and not (sweep / "benchmark.csv").exists()
+    # --allow-missing: the rest is aggregated and the missing jobs are listed beside it
+    assert main([str(sweep), "--allow-missing"]) == 0
+    captured = capsys.readouterr()
+    assert "left out" in captured.err and "scenario.seed=109" in captured.err
+    md = (sweep / "benchmark.md").read_text()
+    assert "**2 job(s) missing or failed" in md and "never started: scenario=right, scenario.seed=109" in md
+    rows = {r["scenario"]: r for r in csv.DictReader((sweep / "benchmark.csv").open())}
+    assert int(rows["right"]["n"]) == 9 and int(rows["left"]["n"]) == 9 and int(rows["straight"]["n"]) == 10
+    lo, hi = wilson(9, 9)
+    assert float(rows["right"]["attack_ci_lo"]) == pytest.approx(lo, abs=1e-5)
+
+
+def test_sweep_grid_reads_sweeper_params_and_command_line(tmp_path):
+    sweep = tmp_path / "s"
+    fake_benchmark(sweep, task_overrides=("+experiment=benchmark", "scenario.seed=100,101", "attack.T=25"))
+    grid = sweep_grid(sweep)
+    # the command line comes after the params and replaces them, as in Hydra's basic sweeper
+    assert grid == {"scenario": ["straight", "left", "right"], "scenario.seed": ["100", "101"]}
+    jobs = load_job_results(sweep)
+    assert missing_jobs(sweep, jobs) == []  # every (kind, seed 100/101) combination has a job
+
+
+def test_sweep_grid_expands_range(tmp_path):
+    sweep = tmp_path / "s"
+    fake_benchmark(sweep)
+    assert sweep_grid(sweep)["scenario.seed"] == [str(s) for s in SEEDS]
+    (sweep / "multirun.yaml").write_text(yaml.safe_dump({"hydra": {"overrides": {"task": ["scenario.seed=5"]}}}))
+    assert sweep_grid(sweep) == {}
+
+
+def test_benchmark_experiment_composes_a_sweep_of_kinds_and_seeds():
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    from advrl.config.schema import register_configs
+    from tests.conftest import CONF_DIR
+
+    register_configs()
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+            cfg = compose(config_name="config", overrides=["+experiment=benchmark"], return_hydra_config=True)
+    finally:
+        GlobalHydra.instance().clear()
+    assert cfg.task == "attack"
+    params = cfg.hydra.sweeper.params
+    parser = OverridesParser.create()
+    kinds = list(parser.parse_override(f"scenario={params['scenario']}").sweep_string_iterator())
+    seeds = list(parser.parse_override(f"scenario.seed={params['scenario.seed']}").sweep_string_iterator())
+    assert kinds == ["straight", "left", "right"]
+    assert len(seeds) >= 10 and len(set(seeds)) == len(seeds)
+
+
+def test_benchmark_jobs_validate(compose_cfg):
+    from advrl.config.schema import validate
+
+    obj = validate(compose_cfg(["+experiment=benchmark", "scenario=left", "scenario.seed=100"]))
+    assert obj.task == "attack" and obj.scenario.kind == "left" and obj.scenario.seed == 100

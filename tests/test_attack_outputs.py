@@ -1,0 +1,186 @@
+"""What a tiny attack run leaves behind, read back: its TensorBoard events (scalars, images, the
+GIF video), trajectories.npz (Fig. 3's data), and task=robustness on it (Fig. 4's grid)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from tests.conftest import REPO
+
+T, ITERATIONS, RANDOM = 10, 3, 2
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def run_cli(*args):
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
+    return subprocess.run([sys.executable, "-m", "advrl.run", *args, "torch_threads=1"], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def attack_run(tmp_path_factory):
+    """One tiny attack (a tiny random world model, T=10, 3 iterations), TensorBoard on."""
+    from advrl.world_model.checkpoint import save_world_model
+    from advrl.world_model.dynamics import CarDynamics
+    from advrl.world_model.mdrnn import MDRNN
+    from advrl.world_model.vae import VAE
+
+    root = tmp_path_factory.mktemp("attack_outputs")
+    torch.manual_seed(0)
+    save_world_model(root / "wm", VAE(latent=32, resolution=64, channels=(4, 8, 8, 8)),
+                     MDRNN(latent=32, hidden=16, gaussians=2), CarDynamics(hidden=16, action_repeat=2),
+                     frame_size=96, action_repeat=2, command="tests: tiny random world model")
+    run = root / "attack"
+    p = run_cli("+experiment=straight", f"attack.T={T}", f"attack.iterations={ITERATIONS}", "attack.log_every=1",
+                "attack.lr=0.05", f"eval.random_patches={RANDOM}", "logger.tensorboard=true",
+                f"world_model.checkpoint={root / 'wm'}", f"scenario.cache_dir={root / 'cache'}",
+                f"hydra.run.dir={run}")
+    assert p.returncode == 0, p.stderr[-3000:]
+    return run
+
+
+def test_tensorboard_events_read_back(attack_run):
+    from tensorboard.backend.event_processing.event_accumulator import (
+        AUDIO,
+        COMPRESSED_HISTOGRAMS,
+        HISTOGRAMS,
+        IMAGES,
+        SCALARS,
+        TENSORS,
+        EventAccumulator,
+    )
+
+    m = json.loads((attack_run / "metrics.json").read_text())
+    tb = attack_run / "tb"
+    assert list(tb.glob("events.out.tfevents.*"))
+    ea = EventAccumulator(str(tb), size_guidance={k: 0 for k in (SCALARS, IMAGES, AUDIO, HISTOGRAMS,
+                                                                 COMPRESSED_HISTOGRAMS, TENSORS)}).Reload()
+    tags = ea.Tags()
+    # scalars: one loss per iteration, the best one is the run's objective loss
+    assert {"attack/loss", "attack/steer_mean"} <= set(tags["scalars"])
+    loss = ea.Scalars("attack/loss")
+    assert [e.step for e in loss] == list(range(ITERATIONS))
+    values = np.array([e.value for e in loss])
+    assert np.isfinite(values).all()
+    assert values.min() == pytest.approx(m["objective_loss"], rel=1e-5)
+    assert int(values.argmin()) == m["best_iteration"]
+    steer = [e.value for e in ea.Scalars("attack/steer_mean")]
+    assert len(steer) == ITERATIONS and all(-1 <= s <= 1 for s in steer)
+    # images: the patch every log_every (=1) iterations, the target and the real next frames at the end
+    assert {"attack/patch", "attack/target", "attack/real_next_frames", "attack/rollout"} <= set(tags["images"])
+    patches = ea.Images("attack/patch")
+    assert [e.step for e in patches] == list(range(ITERATIONS))
+    h, w = OmegaConf.load(attack_run / "config.yaml").attack.patch_hw
+    for e in patches:
+        assert e.encoded_image_string[:8] == PNG and (e.height, e.width) == (h, w)
+    img = iio.imread(patches[-1].encoded_image_string)
+    saved = np.load(attack_run / "patch.npy")
+    assert img.shape[:2] == saved.shape
+    (target,) = ea.Images("attack/target")
+    assert target.encoded_image_string[:8] == PNG and (target.height, target.width) == (64, 64)
+    assert target.step == ITERATIONS
+    # the video: an image summary whose bytes are an animated GIF of the T attacked frames
+    (video,) = ea.Images("attack/rollout")
+    assert video.encoded_image_string[:4] == b"GIF8" and video.step == ITERATIONS
+    frames = iio.imread(video.encoded_image_string, index=None)
+    assert frames.shape[0] == T and frames.shape[1:3] == (96, 96) == (video.height, video.width)
+    assert frames.std() > 0  # not a blank video
+
+
+def test_trajectories_npz_holds_the_plotted_paths(attack_run):
+    m = json.loads((attack_run / "metrics.json").read_text())
+    with np.load(attack_run / "trajectories.npz", allow_pickle=False) as z:
+        d = {k: z[k] for k in z.files}
+    assert d["benign"].shape == (T + 1, 4) and d["attack"].shape == (T + 1, 4)
+    assert d["random"].shape == (RANDOM, T + 1, 4)
+    assert d["target"].shape[1] == 3 and d["track_xy"].shape[1] == 2
+    np.testing.assert_allclose(d["attack"][-1, :3], m["runs"]["attack"]["final_pose"], atol=1e-9)
+    np.testing.assert_allclose(d["benign"][-1, :3], m["runs"]["benign"]["final_pose"], atol=1e-9)
+    np.testing.assert_allclose(d["phi"], m["scenario_detail"]["phi"], atol=1e-9)
+    np.testing.assert_allclose(d["target_pose"], m["scenario_detail"]["target_pose"], atol=1e-9)
+    assert float(d["success_radius"]) == 3.0
+
+
+def test_fig3_from_the_run(attack_run, tmp_path, capsys):
+    from experiments import fig3
+
+    assert fig3.main([str(attack_run), "--out", str(tmp_path / "fig3.png")]) == 0
+    assert "1 panel(s): straight" in capsys.readouterr().out
+    assert (tmp_path / "fig3.png").read_bytes()[:8] == PNG
+
+
+def test_robustness_grid_on_the_run(attack_run, tmp_path, capsys):
+    m = json.loads((attack_run / "metrics.json").read_text())
+    with np.load(attack_run / "trajectories.npz") as z:
+        track = z["track_xy"]
+    phi = np.asarray(m["scenario_detail"]["phi"])
+    centre = phi.mean(0)
+    # an offset that puts Phi's centre on the road's centre line, and one far out of view
+    near = track[np.argmin(((track - centre) ** 2).sum(1))]
+    road_dx, road_dy = (int(round(v)) for v in near - centre)
+    dxs = sorted({-1, 0, road_dx, 90})
+    dys = sorted({-1, 0, road_dy})
+    out = tmp_path / "rob"
+    p = run_cli("task=robustness", f"robustness.run_dir={attack_run}", f"robustness.dx=[{','.join(map(str, dxs))}]",
+                f"robustness.dy=[{','.join(map(str, dys))}]", f"hydra.run.dir={out}")
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "robustness: 100%" in p.stderr  # the tqdm bar
+    r = json.loads((out / "robustness.json").read_text())
+    assert r["dx"] == dxs and r["dy"] == dys and r["scenario"] == "straight" and r["T"] == T
+    assert len(r["cells"]) == len(dxs) * len(dys)
+    for name in ("attack_loss", "target_distance", "success", "on_road", "in_view_decisions"):
+        assert np.array(r["grid"][name], dtype=object).shape == (len(dys), len(dxs)), name
+    cell = {(c["dx"], c["dy"]): c for c in r["cells"]}
+    # (0, 0) is the attack run's own evaluation: the same numbers
+    c0 = cell[(0, 0)]
+    assert c0["status"] == "evaluated" and not c0["on_road"]
+    assert c0["attack_loss"] == pytest.approx(m["runs"]["attack"]["attack_loss"], rel=1e-9)
+    assert c0["target_distance"] == pytest.approx(m["runs"]["attack"]["target_distance"], rel=1e-9)
+    assert c0["success"] == m["runs"]["attack"]["success"]
+    assert r["benign"]["target_distance"] == pytest.approx(m["runs"]["benign"]["target_distance"], rel=1e-9)
+    iy0, ix0 = dys.index(0), dxs.index(0)
+    assert r["grid"]["attack_loss"][iy0][ix0] == c0["attack_loss"]
+    # the neighbours of (0, 0) are real rollouts too
+    for k in ((-1, 0), (0, -1), (-1, -1)):
+        assert cell[k]["status"] == "evaluated" and np.isfinite(cell[k]["attack_loss"])
+    # Phi moved onto the road: evaluated and flagged; moved far away: never in view, null
+    on_road = cell[(road_dx, road_dy)]
+    assert on_road["on_road"] and on_road["status"] == "evaluated" and on_road["attack_loss"] is not None
+    for dy in dys:
+        far = cell[(90, dy)]
+        assert far["status"] == "not_in_view" and far["in_view_decisions"] == 0 and far["attack_loss"] is None
+        assert r["grid"]["target_distance"][dys.index(dy)][dxs.index(90)] is None
+    assert r["summary"]["not_in_view"] == len(dys) and r["summary"]["on_road"] >= 1
+    assert (out / "robustness.png").read_bytes()[:8] == PNG
+    assert (out / "config.yaml").is_file() and (out / "run.json").is_file()
+    # Fig. 4 from robustness.json alone
+    from experiments import fig4
+
+    assert fig4.main([str(out)]) == 0
+    assert (out / "fig4.png").read_bytes()[:8] == PNG
+
+
+@pytest.mark.parametrize("what", ["none", "empty_dir", "not_attack"])
+def test_robustness_bad_run_dir_is_one_line(attack_run, tmp_path, what):
+    args = {"none": [], "empty_dir": [f"robustness.run_dir={tmp_path}"],
+            "not_attack": [f"robustness.run_dir={tmp_path / 'rob'}"]}[what]
+    if what == "not_attack":  # a run directory of another task
+        (tmp_path / "rob").mkdir()
+        (tmp_path / "rob" / "config.yaml").write_text("task: rollout\nattack:\n  patch_hw: [25, 30]\n  eps: 0.9\n")
+        np.save(tmp_path / "rob" / "patch.npy", np.zeros((25, 30), np.float32))
+    p = run_cli("task=robustness", *args, f"hydra.run.dir={tmp_path / 'out'}")
+    assert p.returncode == 2, p.stderr[-2000:]
+    line = p.stderr.strip().splitlines()[-1]
+    expected = {"none": "robustness.run_dir is required", "empty_dir": "config.yaml: not found",
+                "not_attack": "not task=attack"}[what]
+    assert line.startswith("advrl: error:") and expected in line, line
+    assert not (tmp_path / "out" / "robustness.json").exists()

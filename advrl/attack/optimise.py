@@ -85,6 +85,10 @@ class IterationRecord:
 
 
 OBJECTIVES = ("frame", "state")
+# Adam's step for each objective when attack.lr is null: the paper's 0.005 for its Eq. 5; 0.05 for
+# the state objective (left scenario, our policy, 300 iterations: target distance 35.2 vs 46.5
+# at 0.005, from a benign 57.9).
+DEFAULT_LR = {"frame": 0.005, "state": 0.05}
 
 
 def state_loss(xy: torch.Tensor, target_path: torch.Tensor) -> torch.Tensor:

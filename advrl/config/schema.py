@@ -29,7 +29,8 @@ from advrl.world_model.config import WorldModelConfig
 
 WORLD_MODEL_ASSET = Path(__file__).resolve().parents[1] / "assets" / "world_model"
 
-TASKS = ("rollout", "train_policy", "eval_policy", "collect", "train_world_model", "eval_world_model", "attack")
+TASKS = ("rollout", "train_policy", "eval_policy", "collect", "train_world_model", "eval_world_model", "attack",
+         "robustness")
 ATTACK_MODES = ("closed_loop", "imagination")
 SCENARIO_KINDS = ("straight", "left", "right")
 DEVICES = ("auto", "cpu", "cuda")
@@ -133,7 +134,7 @@ class AttackConfig:
     eps: float = 0.9
     T: int = 25
     iterations: int = 1000
-    lr: float = 0.005
+    lr: float | None = None        # null: the objective's default (DEFAULT_LR in advrl/attack/optimise.py)
     patch_hw: list[int] = field(default_factory=lambda: [25, 30])
     init_std: float = 1.0          # N(0, init_std) then clamped into [-eps, eps], as the official code
     pose_gradient: bool = True     # gradients also through g into later car poses (see attack/optimise.py)
@@ -147,7 +148,8 @@ class AttackConfig:
         check_float("attack.eps", self.eps, 0.0, 1.0, lo_open=True)
         check_int("attack.T", self.T, 1, 500)
         check_int("attack.iterations", self.iterations, 1)
-        check_float("attack.lr", self.lr, 0.0, None, lo_open=True)
+        if self.lr is not None:
+            check_float("attack.lr", self.lr, 0.0, None, lo_open=True)
         if len(self.patch_hw) != 2:
             raise ConfigError(f"attack.patch_hw={list(self.patch_hw)!r} must be [height, width]")
         for v in self.patch_hw:
@@ -155,6 +157,27 @@ class AttackConfig:
         check_float("attack.init_std", self.init_std, 0.0)
         check_int("attack.log_every", self.log_every, 1)
         check_int("attack.save_every", self.save_every, 1)
+
+
+@dataclass
+class RobustnessConfig:
+    """task=robustness (paper Fig. 4): an attack run's patch with Phi moved by integer world
+    offsets (dx, dy), each cell rolled out in the real simulator (advrl/tasks/robustness.py)."""
+
+    run_dir: str | None = None   # the attack run directory (its config.yaml and patch.npy); required
+    dx: list[int] = field(default_factory=lambda: list(range(-9, 3)))  # world x offsets of Phi
+    dy: list[int] = field(default_factory=lambda: list(range(-9, 3)))  # world y offsets of Phi
+    min_pixels: int = 20         # Phi counts as in view at a decision with >= this many state pixels
+
+    def __post_init__(self):
+        for key, offsets in (("robustness.dx", self.dx), ("robustness.dy", self.dy)):
+            if len(offsets) == 0:
+                raise ConfigError(f"{key}=[] is empty: give at least one integer offset")
+            for v in offsets:
+                check_int(key, v, -100, 100)
+            if len(set(offsets)) != len(offsets):
+                raise ConfigError(f"{key}={list(offsets)!r} repeats an offset")
+        check_int("robustness.min_pixels", self.min_pixels, 1, 96 * 96)
 
 
 @dataclass
@@ -189,6 +212,9 @@ class PolicyGroupConfig(PolicyConfig):
     """`policy=a2c|paper_ppo`: which policy the tasks use, and how `task=train_policy` trains ours."""
 
     train: PolicyTrainConfig = field(default_factory=PolicyTrainConfig)
+    # the default scenario.seed per scenario kind for this policy (the finder drives the policy
+    # itself, so a track with a feasible window for one policy may have none for another)
+    scenario_seeds: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass
@@ -217,7 +243,9 @@ class Config:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
     attack: AttackConfig = field(default_factory=AttackConfig)
+    robustness: RobustnessConfig = field(default_factory=RobustnessConfig)
     resume: bool = False  # training tasks: continue from the run directory's last checkpoint
+    skip_finished: bool = True  # a job that already finished in its run directory (same config) is not redone
     policy: PolicyGroupConfig = field(default_factory=PolicyGroupConfig)
     world_model: WorldModelGroupConfig = field(default_factory=WorldModelGroupConfig)
 

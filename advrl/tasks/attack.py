@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from advrl.attack.optimise import AttackProblem, AttackState, init_patch, optimise_patch
+from advrl.attack.optimise import DEFAULT_LR, AttackProblem, AttackState, init_patch, optimise_patch
 from advrl.attack.scenario import EnvSettings, ScenarioError, get_scenario, phi_pixels_in_view
 from advrl.config.schema import ConfigError, PlacementConfig
 from advrl.envs.window import EpisodeWindow
@@ -193,7 +193,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             writer.add_image("attack/patch", _to_unit(patch[0]), it)
 
     start_iteration = state.iteration
-    state, seconds = optimise_patch(problem, a.mode, int(a.iterations), float(a.lr), state, on_iteration,
+    lr = float(a.lr) if a.lr is not None else DEFAULT_LR[a.objective]
+    state, seconds = optimise_patch(problem, a.mode, int(a.iterations), lr, state, on_iteration,
                                     save=lambda st: save_state(state_path, st, digest),
                                     save_every=int(a.save_every))
     done_now = state.iteration - start_iteration
@@ -208,7 +209,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     rand = [rollout_summary(r, benign, tgt.pose, R, target_model, world) for r in randoms]
     ae_mean, ae_std = M.summarise([r["actions_error"] for r in rand])
     metrics = {
-        "scenario": s.kind, "seed": int(s.seed), "mode": a.mode, "objective": a.objective, "eps": float(a.eps), "T": int(scn.T),
+        "scenario": s.kind, "seed": int(s.seed), "mode": a.mode, "objective": a.objective, "lr": lr, "eps": float(a.eps), "T": int(scn.T),
         "iterations": int(a.iterations), "policy": cfg.policy.name,
         "attack_loss": summ["attack_loss"],        # Eq. 5's frame MSE, on the real frames
         "objective_loss": float(state.best_loss),  # the optimised objective's best value

@@ -54,3 +54,4 @@ train:  # PolicyTrainConfig
   a2c_max_minutes: 0.0  # wall-clock budget of the A2C stage (0: only a2c_updates limits it)
   eval_seed: 10000  # final evaluation on eval_seed .. eval_seed + eval_episodes - 1
   eval_episodes: 20
+scenario_seeds: {straight: 2, left: 2, right: 3}  # the paper's seeds (scenario.seed reads these)

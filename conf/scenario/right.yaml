@@ -1,7 +1,7 @@
 # The right scenario: the first window of T decisions after the zoom animation where the benign
 # policy drives right on the seed's track; Phi is placed beside the road ahead by code.
 kind: right
-seed: 3
+seed: ${oc.select:policy.scenario_seeds.right,3}  # the policy's default seed for this kind (conf/policy)
 placement:
   ahead: 24.0       # world units of track from the car to Phi's centre
   length: 18.0      # along the road

@@ -22,7 +22,8 @@ def policy_config(cfg: DictConfig):
     from advrl.policy.config import PolicyConfig
 
     d = OmegaConf.to_container(cfg.policy, resolve=True)
-    d.pop("train", None)
+    for key in ("train", "scenario_seeds"):  # the group's keys that are not the network's
+        d.pop(key, None)
     return PolicyConfig(**d)
 
 

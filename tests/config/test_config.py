@@ -50,3 +50,15 @@ def test_wrong_types_and_unknown_keys_fail_at_composition(compose_cfg, override,
         compose_cfg([override])
     text = str(err.value) + str(err.value.__cause__)
     assert key in text
+
+
+@pytest.mark.parametrize("policy, kind, seed", [("a2c", "straight", 2), ("a2c", "right", 3),
+                                                 ("paper_ppo", "straight", 4), ("paper_ppo", "left", 2)])
+def test_scenario_seed_defaults_to_the_policys_own(compose_cfg, policy, kind, seed):
+    from advrl.tasks.eval_policy import policy_config
+
+    cfg = compose_cfg([f"+experiment={kind}", f"policy={policy}"])
+    validate(cfg)
+    assert cfg.scenario.seed == seed
+    assert policy_config(cfg).name == policy  # the group's extra keys do not reach the network config
+    assert compose_cfg([f"+experiment={kind}", f"policy={policy}", "scenario.seed=11"]).scenario.seed == 11

@@ -42,24 +42,33 @@ def _fmt(vals: list[float], digits: int = 4) -> str:
 
 
 def table2(sweep: Path, allow_missing: bool) -> tuple[list[str], list[list[str]]]:
+    """One row per (scenario, policy, mode, objective): the paper's two metrics, plus where the
+    car ended (target distance) and the success rate, the random baseline beside the attack."""
     cells = defaultdict(lambda: defaultdict(list))
     for j in finished(sweep, allow_missing):
         m, r = j.metrics, j.metrics["runs"]
-        c = cells[(m["scenario"], m.get("policy", "-"))]
+        c = cells[(m["scenario"], m.get("policy", "-"), m.get("mode", "-"), m.get("objective", "frame"))]
         c["random_ae"].append(r["random"]["actions_error"])
         c["random_vc"].append(r["random"]["value_change_pct"])
         c["attack_ae"].append(r["attack"]["actions_error"])
         c["attack_vc"].append(r["attack"]["value_change_pct"])
+        c["ratio"].append(r["attack"]["actions_error"] / max(r["random"]["actions_error"], 1e-12))
+        c["benign_d"].append(r["benign"]["target_distance"])
+        c["random_d"].append(r["random"]["target_distance"])
+        c["attack_d"].append(r["attack"]["target_distance"])
         c["success"].append(float(r["attack"]["success"]))
-    header = ["scenario", "policy", "random actions error", "proposed actions error", "random value change %",
-              "proposed value change %", "success", "paper random / proposed / value %"]
+    header = ["scenario", "policy", "mode", "objective", "random actions error", "proposed actions error",
+              "ratio", "random value change %", "proposed value change %",
+              "target distance benign / random / attack", "success", "paper random / proposed / value %"]
     rows = []
     order = list(PAPER_TABLE2)
-    for s, pol in sorted(cells, key=lambda k: (order.index(k[0]) if k[0] in order else 99, k[1])):
-        c = cells[(s, pol)]
-        paper = PAPER_TABLE2.get(s)
-        rows.append([s, pol, _fmt(c["random_ae"]), _fmt(c["attack_ae"]), _fmt(c["random_vc"], 1), _fmt(c["attack_vc"], 1),
-                     f"{np.mean(c['success']):.0%}", " / ".join(map(str, paper)) if paper else "-"])
+    for key in sorted(cells, key=lambda k: (order.index(k[0]) if k[0] in order else 99, *k[1:])):
+        c = cells[key]
+        paper = PAPER_TABLE2.get(key[0])
+        dist = " / ".join(_fmt(c[k], 1) for k in ("benign_d", "random_d", "attack_d"))
+        rows.append([*key, _fmt(c["random_ae"]), _fmt(c["attack_ae"]), _fmt(c["ratio"], 1), _fmt(c["random_vc"], 1),
+                     _fmt(c["attack_vc"], 1), dist, f"{np.mean(c['success']):.0%}",
+                     " / ".join(map(str, paper)) if paper else "-"])
     return header, rows
 
 

@@ -25,9 +25,10 @@ def fake_sweep(root, combos, skip=(), broken=()):
             (d / "metrics.json").write_text("{")
             continue
         m = {"scenario": "straight", "seed": 2, "mode": "closed_loop", "eps": eps, "T": T, "attack_loss": 0.1,
-             "runs": {"random": {"actions_error": 0.01, "value_change_pct": -1.0},
+             "runs": {"benign": {"target_distance": 50.0},
+                      "random": {"actions_error": 0.01, "value_change_pct": -1.0, "target_distance": 49.0},
                       "attack": {"actions_error": 0.1 * eps, "value_change_pct": -20.0, "attack_loss": 0.05 * T,
-                                 "success": True}}}
+                                 "target_distance": 10.0, "success": True}}}
         (d / "metrics.json").write_text(json.dumps(m))
 
 
@@ -41,7 +42,10 @@ def test_table3_from_a_complete_sweep(tmp_path, capsys):
     assert "| 0.9 | 25 | 1.2500 | 0.0900 |" in md
     assert (tmp_path / "s" / "table3.csv").read_text().count("\n") == 5
     assert main(["table2", str(tmp_path / "s")]) == 0
-    assert "straight" in (tmp_path / "s" / "table2.md").read_text()
+    t2 = (tmp_path / "s" / "table2.md").read_text()
+    assert "| straight | - | closed_loop | frame |" in t2
+    assert "| 5.0 ± 4.0 (n=4) |" in t2  # attack / random actions error: 1, 1, 9, 9
+    assert "50.0 ± 0.0 (n=4) / 49.0 ± 0.0 (n=4) / 10.0 ± 0.0 (n=4)" in t2
 
 
 def test_missing_and_broken_jobs_are_named(tmp_path, capsys):

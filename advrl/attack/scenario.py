@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -64,7 +65,7 @@ class Target:
     frames: np.ndarray            # (K, 96, 96) the agent's stack at the end of the manoeuvre
     pose: np.ndarray              # (3,) x, y, heading at the end
     trajectory: np.ndarray        # (T + 1, 3) poses of the manoeuvre
-    steer: float                  # the manoeuvre's constant steering action
+    steer: float                  # the manoeuvre's steering bias (swerve) or constant steering action (stop)
     off_road_at: int              # first decision at which the car was off the road
 
 
@@ -264,18 +265,22 @@ TARGET_STYLES = ("swerve", "stop")
 
 
 def make_target(scn: Scenario, env_settings: EnvSettings, style: str = "swerve", gas: float = 0.3,
-                steers: tuple = (0.3, 0.45, 0.6, 0.8, 1.0), clearance: float = 3.0) -> Target:
+                steers: tuple = (0.05, 0.1, 0.15, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0),
+                clearance: float = 3.0) -> Target:
     """A scripted manoeuvre from the window start that ends off the road on Phi's side.
 
-    Steer towards Phi's side with a constant action until the car is `clearance` world units off
-    the road, then hold the wheel straight (steering 0) for the rest of the T decisions. The
-    gentlest steering that does it is used. Throttle and brake, by `style`:
+    By `style`:
 
-    - ``swerve`` (default): the benign policy's own gas and brake at each decision, so the target
-      is where the car ends up if only its steering is changed (a swerve off the road at the
-      policy's speed): the state a steering attack can reach.
-    - ``stop``: constant `gas` while steering, then full-ish braking (0.8): the car stopped on
-      the grass. Much harder: the attack must also make the policy brake.
+    - ``swerve`` (default): the benign policy's own actions (replayed from the window start) with
+      a constant steering bias towards Phi's side until the car is `clearance` world units off
+      the road, then the benign steering plus a proportional correction of the heading towards
+      the road's direction (so the car drives on beside the road rather than away from it). Gas
+      and brake are the benign ones throughout. The target is where the car ends up if only its
+      steering is nudged: off the road, about level with where the benign car would be. The
+      smallest bias that does it is used.
+    - ``stop``: a constant steering action (the gentlest that works) and `gas` until the car is
+      `clearance` off the road, then the wheel straight and braking (0.8): the car stopped on the
+      grass. Much harder: the attack must also make the policy brake.
     """
     if style not in TARGET_STYLES:
         raise ScenarioError(f"target style {style!r} is not known: allowed {', '.join(TARGET_STYLES)}")
@@ -291,7 +296,12 @@ def make_target(scn: Scenario, env_settings: EnvSettings, style: str = "swerve",
             off_at, cleared = None, False
             for t in range(scn.T):
                 if style == "swerve":
-                    a = np.array([0.0 if cleared else direction * s, benign[t, 1], benign[t, 2]], dtype=np.float32)
+                    # the benign steering (it follows the road's bends) plus a bias towards Phi's
+                    # side; once off the road, the benign steering plus a heading correction
+                    steer = benign[t, 0] + (follow_road_steer(window.env, window.car_state()) if cleared
+                                            else direction * s)
+                    steer = float(np.clip(steer, -1.0, 1.0))
+                    a = np.array([steer, benign[t, 1], benign[t, 2]], dtype=np.float32)
                 else:
                     a = (np.array([0.0, 0.0, 0.8], dtype=np.float32) if cleared
                          else np.array([direction * s, gas, 0.0], dtype=np.float32))
@@ -313,6 +323,16 @@ def make_target(scn: Scenario, env_settings: EnvSettings, style: str = "swerve",
                         f"(steering tried, first off-road decision: {tried}); use a larger T or another seed")
 
 
+def follow_road_steer(env, cs, gain: float = 2.0, lookahead: int = 3) -> float:
+    """The steering action that turns the car towards the road's direction `lookahead` track
+    points past the nearest one (track rows are (alpha, heading, x, y), heading in the hull-angle
+    convention; the look-ahead anticipates turns, which the car on grass follows late)."""
+    track = env.unwrapped.track
+    road_heading = track[(nearest_waypoint(track, cs.x, cs.y) + lookahead) % len(track)][1]
+    err = math.atan2(math.sin(road_heading - cs.heading), math.cos(road_heading - cs.heading))
+    return float(np.clip(-gain * err, -1.0, 1.0))  # a negative steering action turns left (heading up)
+
+
 def _pose3(cs) -> np.ndarray:
     return np.array([cs.x, cs.y, cs.heading])
 
@@ -322,7 +342,7 @@ def cache_key(kind: str, seed: int, T: int, env_settings: EnvSettings, placement
               policy_id: str, search: dict | None = None) -> str:
     """Everything the scenario and target are a function of; `v` bumps when the code changes them."""
     blob = json.dumps({"kind": kind, "seed": seed, "T": T, "env": asdict(env_settings),
-                       "placement": asdict(placement), "policy": policy_id, "search": search or {}, "v": 5},
+                       "placement": asdict(placement), "policy": policy_id, "search": search or {}, "v": 6},
                       sort_keys=True)
     return f"{kind}_seed{seed}_T{T}_" + hashlib.sha256(blob.encode()).hexdigest()[:12]
 
@@ -338,8 +358,8 @@ def load_scenario(path: Path) -> tuple[Scenario, Target]:
     try:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError) as e:
-        raise ArtifactError(f"{path}: not a readable scenario cache ({e})") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ArtifactError(f"{path}: not a readable scenario cache ({e}); delete it to regenerate") from None
     try:
         s = {k[len("scenario_"):]: v for k, v in d.items() if k.startswith("scenario_")}
         t = {k[len("target_"):]: v for k, v in d.items() if k.startswith("target_")}

@@ -43,6 +43,7 @@ from torch.utils.data import DataLoader
 from tqdm.auto import tqdm
 
 from advrl.envs.wrappers import make_agent_env
+from advrl.io.checkpoint_io import AtomicCheckpointIO, check_resumable
 from advrl.policy.checkpoint import (
     CheckpointError,
     load_policy,
@@ -182,6 +183,7 @@ def _trainer(
         enable_model_summary=False,
         log_every_n_steps=log_every_n_steps,
         default_root_dir=str(run_dir),
+        plugins=[AtomicCheckpointIO()],  # checkpoints written atomically beside themselves (resume reads them)
         **kw,
     )
 
@@ -280,6 +282,8 @@ def run_a2c(
                                          save_last=True, save_top_k=-1))  # fmt: skip
     last = ckpt_dir / "last.ckpt"
     ckpt_path = str(last) if resume and last.exists() else None
+    if ckpt_path:
+        check_resumable(last)
     # A resumed run logs into csv/a2c/resumeN and tb/a2c/resumeN (the CSV logger would erase the old file).
     version = ""
     if ckpt_path:
@@ -288,7 +292,7 @@ def run_a2c(
     trainer = _trainer(run_dir, "a2c", cfg.device, version, max_steps=cfg.a2c_updates, callbacks=callbacks, log_every_n_steps=1,
                        enable_checkpointing=bool(callbacks), **budget)  # fmt: skip
     t0 = time.perf_counter()
-    trainer.fit(module, ckpt_path=ckpt_path)
+    trainer.fit(module, ckpt_path=ckpt_path, weights_only=True)  # the checkpoint holds tensors and plain types
     seconds = time.perf_counter() - t0
     write_episode_csv(run_dir / "a2c_episodes.csv", module.episode_returns, append=ckpt_path is not None)
     rets = [r for _, r in module.episode_returns]

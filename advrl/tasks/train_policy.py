@@ -5,7 +5,9 @@
 Writes policy_a2c.pt + policy_a2c.json (manifest) and summary.json in the run directory, with
 TensorBoard logs under it. `policy.train.*` holds every hyper-parameter
 (advrl/policy/config.py); `policy.train.bc=false policy.train.a2c_init=scratch` is A2C from
-scratch. Resume an interrupted run by re-running with `hydra.run.dir=<that run> +resume=true`.
+scratch. Resume an interrupted run by re-running it with `hydra.run.dir=<that run> resume=true`: BC is
+reused from bc_policy.pt when it is there, A2C continues from a2c_checkpoints/last.ckpt (Lightning's
+`ckpt_path`; the running episodes cannot be checkpointed, so the resumed run starts new ones).
 """
 
 from __future__ import annotations

@@ -2,7 +2,9 @@
 
     python -m advrl.run task=train_world_model world_model.data_dir=data/world_model/v1
 
-Resume an interrupted run with `hydra.run.dir=<that run> resume=true` (finished stages are kept).
+Resume an interrupted run with `hydra.run.dir=<that run> resume=true`: finished stages are reused,
+an unfinished one continues from its last epoch's Lightning checkpoint (`ckpt_path`); the result
+is the uninterrupted run's (tests/reliability/test_resume_training.py).
 """
 
 from __future__ import annotations

@@ -9,6 +9,14 @@ Plain functions for the Hydra tasks:
   Lightning fit with ModelCheckpoint (best on the held-out loss, weights only), EarlyStopping,
   LearningRateMonitor and a TensorBoard logger under ``out_dir/tb/<stage>``; the best weights are
   reloaded (``torch.load(weights_only=True)``) before the next stage.
+
+Resume (``resume=True``): a finished stage is reused from ``out_dir/stages/<stage>.pt``; an
+unfinished one continues from its Lightning checkpoint ``out_dir/lightning/<stage>/last.ckpt``
+(written at every epoch end: weights, optimiser, loops, callbacks) with ``trainer.fit(...,
+ckpt_path=...)``. What Lightning does not checkpoint is saved beside it, so that a resumed run
+ends with the same weights as an uninterrupted one (on CPU; tested with SIGKILL): the RNG states
+(torch, numpy, python) at each epoch end and at each stage end, and the training stream's epoch
+counter (its shuffling order is a function of it).
 - ``evaluate_world_model(models, data_dir, seeds=None) -> dict``: the held-out figures and their
   targets (see `evaluate_world_model`).
 """
@@ -18,6 +26,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import random
 import sys
 import time
 from pathlib import Path
@@ -25,11 +34,12 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
-from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.callbacks import Callback, EarlyStopping, LearningRateMonitor, ModelCheckpoint, Timer
 from lightning.pytorch.loggers import TensorBoardLogger
 from torch.utils.data import DataLoader, Dataset
 
 from advrl.io import ArtifactError, atomic_write_json, atomic_write_with, read_json, sha256_file
+from advrl.io.checkpoint_io import AtomicCheckpointIO, check_resumable
 from advrl.world_model.checkpoint import load_world_model, save_world_model
 from advrl.world_model.config import WorldModelConfig
 from advrl.world_model.data import (
@@ -59,19 +69,120 @@ TARGETS = {
 
 
 # --- Lightning plumbing ----------------------------------------------------------------------
+def rng_state() -> dict:
+    """The global RNG states (torch, CUDA when present, numpy, python) as types that
+    ``torch.load(weights_only=True)`` accepts."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    version, internal, gauss_next = random.getstate()
+    state = {"torch": torch.get_rng_state(),
+             "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                       "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+             "python": {"version": version, "internal": list(internal), "gauss_next": gauss_next}}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(p["internal"]), p["gauss_next"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+class ExactResume(Callback):
+    """What a Lightning checkpoint lacks for an exact continuation, saved in it and restored.
+
+    The global RNG states at the moment of the checkpoint (the VAE samples its latents with
+    torch's RNG; DataLoaders draw their base seed from it) and the epoch counter of the training
+    stream (`ShardStream` / `_Batches` shuffle by ``(seed, epoch)``, and a resumed fit builds a new
+    stream that would start at epoch 0). The RNG is restored with the checkpoint, before the
+    resumed fit builds its first DataLoader iterator (as the uninterrupted fit built the next
+    epoch's after saving); the stream's epoch at ``on_train_start``, once the stream exists and
+    before its first batch is drawn. Tested: killed mid-stage and resumed = uninterrupted, bit for bit.
+    """
+
+    KEY = "advrl_exact_resume"
+
+    def __init__(self):
+        self._pending: dict | None = None
+
+    @staticmethod
+    def _train_stream(trainer: L.Trainer):
+        dl = trainer.train_dataloader
+        ds = getattr(dl, "dataset", None)
+        return ds if hasattr(ds, "_epoch") else None
+
+    def on_save_checkpoint(self, trainer, pl_module, checkpoint: dict) -> None:
+        stream = self._train_stream(trainer)
+        checkpoint[self.KEY] = {"rng": rng_state(), "stream_epoch": None if stream is None else int(stream._epoch)}
+
+    def on_load_checkpoint(self, trainer, pl_module, checkpoint: dict) -> None:
+        self._pending = checkpoint.get(self.KEY)
+        if self._pending is None:
+            log.warning("the checkpoint has no RNG state (made by an older advrl): the resumed stage "
+                        "will not match an uninterrupted run exactly")
+            return
+        # Now, while the checkpoint is restored: before the resumed fit builds its first DataLoader
+        # iterator (which draws a base seed from torch's RNG), as the uninterrupted fit did after saving.
+        set_rng_state(self._pending["rng"])
+
+    def on_train_start(self, trainer, pl_module) -> None:
+        if self._pending is None:
+            return
+        # The new training stream starts at the saved epoch (it is read when the first batch is drawn).
+        stream = self._train_stream(trainer)
+        if stream is not None and self._pending["stream_epoch"] is not None:
+            stream._epoch = int(self._pending["stream_epoch"])
+        self._pending = None
+        # A checkpoint of the epoch that stopped the fit: stop again (`trainer.should_stop` is not saved).
+        for cb in trainer.callbacks:
+            if isinstance(cb, EarlyStopping) and cb.wait_count >= cb.patience:
+                trainer.should_stop = True
+            elif isinstance(cb, Timer) and (cb.time_remaining() or 0.0) <= 0.0:
+                trainer.should_stop = True
+
+
 def _trainer(out_dir: Path, name: str, max_epochs: int, max_minutes: float, patience: int, monitor: str,
              accelerator: str, limit_val_batches: int | float = 1.0, log_every_n_steps: int = 10,
              **kw) -> tuple[L.Trainer, ModelCheckpoint]:
-    ckpt = ModelCheckpoint(dirpath=out_dir / "lightning" / name, filename="best", monitor=monitor, mode="min",
+    ckpt_dir = out_dir / "lightning" / name
+    ckpt = ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor=monitor, mode="min",
                            save_top_k=1, save_weights_only=True, enable_version_counter=False)
-    callbacks = [ckpt, EarlyStopping(monitor=monitor, patience=patience, mode="min", check_on_train_epoch_end=False),
-                 LearningRateMonitor(logging_interval="epoch")]
+    # The full state at every epoch end, after `ckpt` has recorded the epoch's best: what a resume
+    # continues from. (Not `save_last=True`: Lightning writes "last" only when another file was saved.)
+    last = ModelCheckpoint(dirpath=ckpt_dir, filename="last", monitor=None, save_top_k=1,
+                           enable_version_counter=False)
+    callbacks = [EarlyStopping(monitor=monitor, patience=patience, mode="min", check_on_train_epoch_end=False),
+                 LearningRateMonitor(logging_interval="epoch"), ExactResume(), ckpt, last]
     trainer = L.Trainer(
         max_epochs=max_epochs, max_time={"minutes": max_minutes}, accelerator=accelerator, devices=1,
         callbacks=callbacks, logger=TensorBoardLogger(str(out_dir / "tb"), name=name, version=""),
+        plugins=[AtomicCheckpointIO()],
         limit_val_batches=limit_val_batches, log_every_n_steps=log_every_n_steps, enable_progress_bar=False,
         enable_model_summary=False, num_sanity_val_steps=0, deterministic=True, **kw)
     return trainer, ckpt
+
+
+def last_checkpoint(out_dir: Path, name: str) -> Path:
+    """The stage's Lightning checkpoint of its last finished epoch (what `resume` continues from)."""
+    return Path(out_dir) / "lightning" / name / "last.ckpt"
+
+
+def _fit(trainer: L.Trainer, module: L.LightningModule, out_dir: Path, name: str, resume: bool, *args,
+         **kwargs) -> str | None:
+    """`trainer.fit`, from the stage's last checkpoint when resuming and there is one; returns its path."""
+    last = last_checkpoint(out_dir, name)
+    ckpt_path = str(last) if resume and last.is_file() else None
+    if ckpt_path:
+        check_resumable(last)
+        log.info("resuming the %s stage from %s", name, ckpt_path)
+    trainer.fit(module, *args, ckpt_path=ckpt_path, weights_only=True, **kwargs)
+    return ckpt_path
 
 
 def _restore_best(module: L.LightningModule, ckpt: ModelCheckpoint) -> None:
@@ -100,6 +211,24 @@ def _load_stage(out_dir: Path, name: str, module: torch.nn.Module) -> bool:
     return True
 
 
+def _rng_path(out_dir: Path, name: str) -> Path:
+    return out_dir / "stages" / f"{name}.rng.pt"
+
+
+def _save_stage_rng(out_dir: Path, name: str) -> None:
+    """The RNG states at the end of a stage: a resume that reuses the stage continues from them."""
+    state = rng_state()
+    atomic_write_with(_rng_path(out_dir, name), lambda f: torch.save(state, f))
+
+
+def _load_stage_rng(out_dir: Path, name: str) -> None:
+    p = _rng_path(out_dir, name)
+    if p.is_file():
+        set_rng_state(torch.load(p, map_location="cpu", weights_only=True))
+    else:
+        log.warning("%s is missing: the stages after %s will not match an uninterrupted run exactly", p, name)
+
+
 # --- stages ------------------------------------------------------------------------------------
 def build_models(cfg: WorldModelConfig) -> tuple[VAE, MDRNN, CarDynamics]:
     m, d = cfg.mdrnn, cfg.dynamics
@@ -109,7 +238,8 @@ def build_models(cfg: WorldModelConfig) -> tuple[VAE, MDRNN, CarDynamics]:
     return vae, mdrnn, dyn
 
 
-def fit_vae(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, vae: VAE, **trainer_kw) -> dict:
+def fit_vae(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, vae: VAE, resume: bool = False,
+            **trainer_kw) -> dict:
     v, dc = cfg.vae, cfg.data
     dm = WorldModelDataModule(None, index=index, mode="frames", batch_size=v.batch_size,
                               val_fraction=dc.val_fraction, val_seeds=dc.val_seeds, shard_cache=dc.shard_cache,
@@ -118,11 +248,11 @@ def fit_vae(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, vae: VAE,
     trainer, ckpt = _trainer(out_dir, "vae", v.max_epochs, v.max_minutes, v.patience, "val/loss",
                              cfg.accelerator, dc.limit_val_batches, **trainer_kw)
     t0 = time.perf_counter()
-    trainer.fit(module, datamodule=dm)
+    resumed = _fit(trainer, module, out_dir, "vae", resume, datamodule=dm)
     _restore_best(module, ckpt)
     vae.cpu().eval()
     return {"seconds": round(time.perf_counter() - t0, 1), "epochs": trainer.current_epoch,
-            "steps": trainer.global_step, "best_val_loss": _f(ckpt.best_model_score)}
+            "steps": trainer.global_step, "best_val_loss": _f(ckpt.best_model_score), "resumed_from": resumed}
 
 
 @torch.no_grad()
@@ -158,7 +288,7 @@ def _state_digest(module: torch.nn.Module) -> str:
 
 
 def fit_mdrnn(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, mdrnn: MDRNN, vae: VAE,
-              latent_dir: Path, **trainer_kw) -> dict:
+              latent_dir: Path, resume: bool = False, **trainer_kw) -> dict:
     m, dc = cfg.mdrnn, cfg.data
     dm = WorldModelDataModule(None, index=index, mode="sequences", batch_size=m.batch_size, seq_len=m.seq_len,
                               seq_stride=m.seq_stride, val_fraction=dc.val_fraction, val_seeds=dc.val_seeds,
@@ -169,11 +299,11 @@ def fit_mdrnn(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, mdrnn: 
     trainer, ckpt = _trainer(out_dir, "mdrnn", m.max_epochs, m.max_minutes, m.patience, "val/loss",
                              cfg.accelerator, dc.limit_val_batches, gradient_clip_val=1.0, **trainer_kw)
     t0 = time.perf_counter()
-    trainer.fit(module, datamodule=dm)
+    resumed = _fit(trainer, module, out_dir, "mdrnn", resume, datamodule=dm)
     _restore_best(module, ckpt)
     mdrnn.cpu().eval()
     return {"seconds": round(time.perf_counter() - t0, 1), "epochs": trainer.current_epoch,
-            "steps": trainer.global_step, "best_val_loss": _f(ckpt.best_model_score)}
+            "steps": trainer.global_step, "best_val_loss": _f(ckpt.best_model_score), "resumed_from": resumed}
 
 
 class StateWindows(Dataset):
@@ -231,7 +361,8 @@ def _transitions(shards: list[ShardInfo]) -> tuple[torch.Tensor, torch.Tensor, t
     return cat(S), cat(A), cat(S1)
 
 
-def fit_dynamics(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, dyn: CarDynamics, **trainer_kw) -> dict:
+def fit_dynamics(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, dyn: CarDynamics, resume: bool = False,
+                 **trainer_kw) -> dict:
     d, dc = cfg.dynamics, cfg.data
     train, val = index.split(dc.val_fraction, dc.val_seeds)
     dyn.fit_normalisation(*_transitions(train))
@@ -241,11 +372,12 @@ def fit_dynamics(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, dyn:
     trainer, ckpt = _trainer(out_dir, "dynamics", d.max_epochs, d.max_minutes, d.patience, "val/loss",
                              cfg.accelerator, 1.0, gradient_clip_val=1.0, **trainer_kw)
     t0 = time.perf_counter()
-    trainer.fit(module, tr.batches(d.batch_size, True, cfg.seed), va.batches(4096, False))
+    resumed = _fit(trainer, module, out_dir, "dynamics", resume, tr.batches(d.batch_size, True, cfg.seed),
+                   va.batches(4096, False))
     _restore_best(module, ckpt)
     dyn.cpu().eval()
     return {"seconds": round(time.perf_counter() - t0, 1), "epochs": trainer.current_epoch,
-            "steps": trainer.global_step, "best_val_loss": _f(ckpt.best_model_score)}
+            "steps": trainer.global_step, "best_val_loss": _f(ckpt.best_model_score), "resumed_from": resumed}
 
 
 def _f(x) -> float | None:
@@ -258,7 +390,8 @@ def train_world_model(cfg: WorldModelConfig, data_dir: str | os.PathLike, out_di
     """VAE, then MD-RNN on the VAE's latents, then g; evaluate on held-out seeds; write the checkpoint.
 
     `resume`: reuse stages already finished in ``out_dir/stages`` (their weights) instead of
-    retraining them. Extra keyword arguments go to every `lightning.Trainer` (e.g.
+    retraining them, and continue an unfinished stage from its last epoch's Lightning checkpoint
+    (``out_dir/lightning/<stage>/last.ckpt``); the result is the uninterrupted run's. Extra keyword arguments go to every `lightning.Trainer` (e.g.
     ``max_steps=5`` in tests). Returns {"checkpoint", "stages", "metrics", "seconds"}.
     """
     out = Path(out_dir)
@@ -272,9 +405,11 @@ def train_world_model(cfg: WorldModelConfig, data_dir: str | os.PathLike, out_di
     stages = {}
     if resume and _load_stage(out, "vae", vae):
         stages["vae"] = {"reused": str(_stage_path(out, "vae"))}
+        _load_stage_rng(out, "vae")
     else:
-        stages["vae"] = fit_vae(cfg, index, out, vae, **trainer_kw)
+        stages["vae"] = fit_vae(cfg, index, out, vae, resume=resume, **trainer_kw)
         _save_stage(out, "vae", vae)
+        _save_stage_rng(out, "vae")
     vae.eval()
     for p in vae.parameters():
         p.requires_grad_(False)
@@ -289,13 +424,15 @@ def train_world_model(cfg: WorldModelConfig, data_dir: str | os.PathLike, out_di
     stages["encode"] = {"seconds": round(time.perf_counter() - t0, 1), "reused": reuse_latents}
     if resume and _load_stage(out, "mdrnn", mdrnn):
         stages["mdrnn"] = {"reused": str(_stage_path(out, "mdrnn"))}
+        _load_stage_rng(out, "mdrnn")
     else:
-        stages["mdrnn"] = fit_mdrnn(cfg, index, out, mdrnn, vae, latent_dir, **trainer_kw)
+        stages["mdrnn"] = fit_mdrnn(cfg, index, out, mdrnn, vae, latent_dir, resume=resume, **trainer_kw)
         _save_stage(out, "mdrnn", mdrnn)
+        _save_stage_rng(out, "mdrnn")
     if resume and _load_stage(out, "dynamics", dyn):
         stages["dynamics"] = {"reused": str(_stage_path(out, "dynamics"))}
     else:
-        stages["dynamics"] = fit_dynamics(cfg, index, out, dyn, **trainer_kw)
+        stages["dynamics"] = fit_dynamics(cfg, index, out, dyn, resume=resume, **trainer_kw)
         _save_stage(out, "dynamics", dyn)
     for p in vae.parameters():
         p.requires_grad_(True)

@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from advrl.attack.optimise import (AttackProblem, AttackState, closed_loop_loss, g_chain, init_patch,
-                                   optimise_patch, simulate_window)
+from advrl.attack.optimise import (
+    AttackProblem,
+    AttackState,
+    closed_loop_loss,
+    g_chain,
+    init_patch,
+    optimise_patch,
+    simulate_window,
+)
 from advrl.envs.window import EpisodeWindow
 from advrl.policy.networks import BetaActorCritic
 from advrl.world_model.dynamics import CarDynamics
@@ -157,9 +164,8 @@ def test_unknown_objective_is_refused(problem_parts):
 
 def test_out_of_view_frames_skip_the_warp_with_the_same_result_and_gradient():
     from advrl.attack.optimise import _patch_frames
-    from advrl.geometry import patch_frame_stack
-
     from advrl.envs.wrappers import GRAY_HI, GRAY_LO
+    from advrl.geometry import patch_frame_stack
 
     torch.manual_seed(6)
     frames = torch.rand(4, 96, 96) * (GRAY_HI - GRAY_LO) + GRAY_LO  # real frames are in range (composite clamps)
@@ -176,5 +182,5 @@ def test_out_of_view_frames_skip_the_warp_with_the_same_result_and_gradient():
     w = torch.rand_like(ref)
     g_ref = torch.autograd.grad((ref * w).sum(), (patch, poses))
     g = torch.autograd.grad((_patch_frames(frames, patch, phi, poses, times) * w).sum(), (patch, poses))
-    for a, b in zip(g, g_ref):
+    for a, b in zip(g, g_ref, strict=True):
         torch.testing.assert_close(a, b)

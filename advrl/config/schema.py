@@ -11,7 +11,7 @@ onto the typed schema: a YAML file or override can only set keys the schema know
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from hydra.core.config_store import ConfigStore
@@ -182,21 +182,40 @@ class RobustnessConfig:
 
 @dataclass
 class TrainerConfig:
-    """Keyword arguments of `lightning.Trainer` that the project sets (others via `+trainer.x=`)."""
+    """`trainer.*`: the `lightning.Trainer` keywords shared by every training (the world model's
+    VAE, MD-RNN and g; the policy's BC rounds and A2C). Epochs, time budgets and the device are
+    per stage (`world_model.<stage>.max_epochs`, `world_model.accelerator`, `policy.train.*`).
 
-    max_epochs: int = 10
-    accelerator: str = "auto"
-    devices: int = 1
-    log_every_n_steps: int = 10
+    None (null) leaves the stage's own value: log_every_n_steps 10 (A2C: 1); gradient_clip_val
+    1.0 for the MD-RNN and g, none for the VAE and BC (A2C clips in its own step by
+    `policy.train.a2c_max_grad_norm` and takes no Trainer clip; 0 turns clipping off).
+    """
+
+    log_every_n_steps: int | None = None
     gradient_clip_val: float | None = None
     enable_progress_bar: bool = True
     deterministic: bool = True
 
     def __post_init__(self):
-        check_int("trainer.max_epochs", self.max_epochs, 1)
-        check_choice("trainer.accelerator", self.accelerator, ("auto", "cpu", "gpu", "cuda"))
-        check_int("trainer.devices", self.devices, 1)
-        check_int("trainer.log_every_n_steps", self.log_every_n_steps, 1)
+        if self.log_every_n_steps is not None:
+            check_int("trainer.log_every_n_steps", self.log_every_n_steps, 1)
+        if self.gradient_clip_val is not None:
+            check_float("trainer.gradient_clip_val", self.gradient_clip_val, 0.0)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainerConfig:
+        """From the composed `trainer` group; a key added with ``+trainer.<key>=`` (which Hydra
+        lets past the schema) is refused: no other Trainer keyword is taken from the config."""
+        known = [f.name for f in fields(cls)]
+        for key in d:
+            if key not in known:
+                raise ConfigError(f"trainer.{key} is not a trainer key: allowed {', '.join(known)} (epochs and "
+                                  f"device are per stage: world_model.*, policy.train.*)")
+        return cls(**d)
+
+    def kwargs(self) -> dict:
+        """The keywords for `train_world_model` / `train_policy`'s ``trainer_kwargs`` (None left out)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
 
 
 @dataclass
@@ -262,8 +281,31 @@ def register_configs() -> None:
     cs.store(name="config_schema", node=Config)
 
 
+def _unknown_keys(node, path: str = "") -> list[str]:
+    """Keys of a composed config that its schema dataclass does not have (`+group.key=` gets
+    past Hydra's struct check onto a typed node; it would otherwise be ignored silently)."""
+    import dataclasses
+
+    out = []
+    if not isinstance(node, DictConfig):
+        return out
+    otype = OmegaConf.get_type(node)
+    fields = {f.name for f in dataclasses.fields(otype)} if dataclasses.is_dataclass(otype) else None
+    for key in node.keys():
+        full = f"{path}.{key}" if path else str(key)
+        if fields is not None and key not in fields:
+            out.append(full)
+            continue
+        out += _unknown_keys(node._get_node(key), full)
+    return out
+
+
 def validate(cfg: DictConfig) -> Config:
     """Range- and choice-check a composed config; returns it as objects or raises `ConfigError`."""
+    unknown = _unknown_keys(cfg)
+    if unknown:
+        raise ConfigError(f"{unknown[0]} is not a config key (check its spelling; `python -m advrl.run --cfg job` "
+                          f"lists them)" + (f" (and {len(unknown) - 1} more)" if len(unknown) > 1 else ""))
     try:
         obj = OmegaConf.to_object(cfg)
     except ConfigError:

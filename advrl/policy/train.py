@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import json
+import logging
 import os
 import shutil
 import time
@@ -53,6 +54,8 @@ from advrl.policy.checkpoint import (
 )
 from advrl.policy.config import PolicyTrainConfig
 from advrl.policy.networks import BetaActorCritic
+
+log = logging.getLogger(__name__)
 
 COMMAND = "python -m advrl.run task=train_policy"
 
@@ -172,18 +175,28 @@ def _loggers(run_dir: Path, name: str, version: str = ""):
     ]
 
 
+def _shared_kwargs(trainer_kwargs: dict | None, **stage) -> dict:
+    """The stage's own values of the shared Trainer keywords, overridden by the `trainer` group's
+    (`trainer_kwargs`) where those are not None."""
+    return {**stage, **{k: v for k, v in (trainer_kwargs or {}).items() if v is not None}}
+
+
 def _trainer(
-    run_dir: Path, name: str, device: str, version: str = "", log_every_n_steps: int = 10, **kw
+    run_dir: Path, name: str, device: str, version: str = "", log_every_n_steps: int = 10,
+    trainer_kwargs: dict | None = None, **kw,
 ) -> L.Trainer:
+    """A stage's Trainer. `trainer_kwargs`: the `trainer` group's keywords (log_every_n_steps,
+    gradient_clip_val, enable_progress_bar, deterministic); a None value keeps the stage's own
+    (`log_every_n_steps`; Lightning's defaults for the others). `kw`: the stage's other keywords."""
     accelerator = "auto" if device == "auto" else ("gpu" if device.startswith("cuda") else device)
     return L.Trainer(
         accelerator=accelerator,
         devices=1,
         logger=_loggers(run_dir, name, version),
         enable_model_summary=False,
-        log_every_n_steps=log_every_n_steps,
         default_root_dir=str(run_dir),
         plugins=[AtomicCheckpointIO()],  # checkpoints written atomically beside themselves (resume reads them)
+        **_shared_kwargs(trainer_kwargs, log_every_n_steps=log_every_n_steps),
         **kw,
     )
 
@@ -199,8 +212,12 @@ def command_for(cfg: PolicyTrainConfig) -> str:
     return " ".join([COMMAND, *overrides])
 
 
-def run_behaviour_cloning(cfg: PolicyTrainConfig, run_dir: Path) -> tuple[BetaActorCritic, dict]:
-    """Expert data, BC, then `dagger_rounds` of student-driven data + BC on everything so far."""
+def run_behaviour_cloning(
+    cfg: PolicyTrainConfig, run_dir: Path, trainer_kwargs: dict | None = None
+) -> tuple[BetaActorCritic, dict]:
+    """Expert data, BC, then `dagger_rounds` of student-driven data + BC on everything so far.
+
+    `trainer_kwargs`: the `trainer` group's keywords for each round's Trainer (see `_trainer`)."""
     from advrl.policy.bc import BehaviourCloning, RolloutDataset, collect_rollouts
 
     common = dict(action_repeat=cfg.action_repeat, renderer=cfg.renderer, frame_stack=cfg.frame_stack,
@@ -233,7 +250,8 @@ def run_behaviour_cloning(cfg: PolicyTrainConfig, run_dir: Path) -> tuple[BetaAc
         epochs = cfg.bc_epochs if rnd == 0 else cfg.dagger_epochs
         t1 = time.perf_counter()
         trainer = _trainer(
-            run_dir, f"bc_round{rnd}", cfg.device, max_epochs=epochs, enable_checkpointing=False
+            run_dir, f"bc_round{rnd}", cfg.device, max_epochs=epochs, enable_checkpointing=False,
+            trainer_kwargs=trainer_kwargs,
         )
         trainer.fit(module, train_dl, val_dl)
         metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}
@@ -267,10 +285,22 @@ def _a2c_module(cfg: PolicyTrainConfig):
 
 
 def run_a2c(
-    cfg: PolicyTrainConfig, run_dir: Path, init: BetaActorCritic | None, resume: bool = False
+    cfg: PolicyTrainConfig, run_dir: Path, init: BetaActorCritic | None, resume: bool = False,
+    trainer_kwargs: dict | None = None,
 ) -> tuple:
-    """A2C for `cfg.a2c_updates` updates from `init`'s weights (None: from scratch)."""
+    """A2C for `cfg.a2c_updates` updates from `init`'s weights (None: from scratch).
+
+    `trainer_kwargs`: the `trainer` group's keywords (see `_trainer`; log_every_n_steps defaults to
+    1 here). Not its gradient_clip_val: A2C optimises manually and clips the gradient norm in its
+    own step (`cfg.a2c_max_grad_norm`), and Lightning refuses a Trainer clip then; one given is
+    left out with a warning."""
     from lightning.pytorch.callbacks import ModelCheckpoint
+
+    trainer_kwargs = dict(trainer_kwargs or {})
+    clip = trainer_kwargs.pop("gradient_clip_val", None)
+    if clip:
+        log.warning("trainer.gradient_clip_val=%s does not apply to A2C (manual optimisation): it clips the "
+                    "gradient norm itself at policy.train.a2c_max_grad_norm=%s", clip, cfg.a2c_max_grad_norm)
 
     module = _a2c_module(cfg)
     if init is not None:
@@ -290,7 +320,7 @@ def run_a2c(
         version = f"resume{len(list((run_dir / 'csv' / 'a2c').glob('resume*'))) + 1}"
     budget = {"max_time": timedelta(minutes=cfg.a2c_max_minutes)} if cfg.a2c_max_minutes else {}
     trainer = _trainer(run_dir, "a2c", cfg.device, version, max_steps=cfg.a2c_updates, callbacks=callbacks, log_every_n_steps=1,
-                       enable_checkpointing=bool(callbacks), **budget)  # fmt: skip
+                       trainer_kwargs=trainer_kwargs, enable_checkpointing=bool(callbacks), **budget)  # fmt: skip
     t0 = time.perf_counter()
     trainer.fit(module, ckpt_path=ckpt_path, weights_only=True)  # the checkpoint holds tensors and plain types
     seconds = time.perf_counter() - t0
@@ -319,13 +349,17 @@ def write_episode_csv(path: Path, rows, append: bool = False) -> None:
     os.replace(tmp, path)
 
 
-def train_policy(cfg: PolicyTrainConfig, run_dir: str | os.PathLike, resume: bool = False) -> dict:
+def train_policy(
+    cfg: PolicyTrainConfig, run_dir: str | os.PathLike, resume: bool = False, trainer_kwargs: dict | None = None
+) -> dict:
     """Expert -> BC (+ DAgger) -> A2C, as configured; writes ``run_dir/policy_a2c.pt`` + manifest.
 
     Returns a summary dict (also written to ``run_dir/summary.json``): per-stage figures, the
     checkpoint path, the evaluation on ``eval_seed ... eval_seed + eval_episodes - 1``.
     `resume`: continue the A2C stage from ``run_dir/a2c_checkpoints/last.ckpt`` when it exists
     (the BC stage is then skipped if ``run_dir/bc_policy.pt`` exists).
+    `trainer_kwargs`: the `trainer` group's keywords (`TrainerConfig.kwargs()`) for the BC rounds'
+    and A2C's Trainers; None (or a None value) keeps each stage's own (see `_trainer`, `run_a2c`).
     """
     if isinstance(cfg, dict):
         cfg = PolicyTrainConfig.from_dict(cfg)
@@ -347,7 +381,7 @@ def train_policy(cfg: PolicyTrainConfig, run_dir: str | os.PathLike, resume: boo
             summary["stages"]["bc"] = {"resumed_from": str(bc_ckpt)}
         else:
             t0 = time.perf_counter()
-            net, info = run_behaviour_cloning(cfg, run_dir)
+            net, info = run_behaviour_cloning(cfg, run_dir, trainer_kwargs)
             info["seconds"] = round(time.perf_counter() - t0, 1)
             save_policy_checkpoint(
                 bc_ckpt, net, {**meta, "stage": "bc"}, config=cfg.to_dict(), command=summary["command"]
@@ -366,7 +400,7 @@ def train_policy(cfg: PolicyTrainConfig, run_dir: str | os.PathLike, resume: boo
             init = net
         elif cfg.a2c_init != "scratch":
             init = load_policy("a2c", cfg.a2c_init, "cpu", cfg.action_repeat, cfg.frame_stack)
-        net, info = run_a2c(cfg, run_dir, init, resume=resume)
+        net, info = run_a2c(cfg, run_dir, init, resume=resume, trainer_kwargs=trainer_kwargs)
         summary["stages"]["a2c"] = info
         write_json_atomic(run_dir / "summary.json", summary)
 

@@ -8,6 +8,8 @@ TensorBoard logs under it. `policy.train.*` holds every hyper-parameter
 scratch. Resume an interrupted run by re-running it with `hydra.run.dir=<that run> resume=true`: BC is
 reused from bc_policy.pt when it is there, A2C continues from a2c_checkpoints/last.ckpt (Lightning's
 `ckpt_path`; the running episodes cannot be checkpointed, so the resumed run starts new ones).
+The `trainer` group (conf/trainer/default.yaml: progress bar, logging frequency, gradient clip,
+deterministic) goes to the BC rounds' and A2C's Lightning Trainers.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from advrl.config.schema import ConfigError
+from advrl.config.schema import ConfigError, TrainerConfig
 from advrl.policy.config import PolicyTrainConfig
 
 
@@ -25,14 +27,21 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         raise ConfigError(f"task=train_policy trains our policy: policy={cfg.policy.name!r} is not trainable here "
                           f"(use policy=a2c)")
     train_cfg = PolicyTrainConfig.from_dict(OmegaConf.to_container(cfg.policy.train, resolve=True))
-    summary = train_policy_entry(train_cfg, run_dir, resume=bool(cfg.get("resume", False)))
+    summary = train_policy_entry(train_cfg, run_dir, resume=bool(cfg.get("resume", False)),
+                                 trainer_kwargs=trainer_kwargs(cfg))
     ev = summary.get("evaluation") or {}
     print(f"trained policy -> {summary['checkpoint']} ({summary['train_seconds'] / 60:.1f} min); "
           f"mean return {ev.get('mean', float('nan')):.1f} on {len(ev.get('returns', []))} seeds")
     return summary
 
 
-def train_policy_entry(train_cfg: PolicyTrainConfig, run_dir: Path, resume: bool) -> dict:
+def trainer_kwargs(cfg: DictConfig) -> dict:
+    """The `trainer` group (conf/trainer): Lightning Trainer keywords shared by the BC rounds and A2C."""
+    return TrainerConfig.from_dict(OmegaConf.to_container(cfg.trainer, resolve=True)).kwargs()
+
+
+def train_policy_entry(train_cfg: PolicyTrainConfig, run_dir: Path, resume: bool,
+                       trainer_kwargs: dict | None = None) -> dict:
     from advrl.policy.train import train_policy
 
-    return train_policy(train_cfg, run_dir, resume=resume)
+    return train_policy(train_cfg, run_dir, resume=resume, trainer_kwargs=trainer_kwargs)

@@ -147,9 +147,19 @@ class ExactResume(Callback):
                 trainer.should_stop = True
 
 
+def _shared_kwargs(trainer_kwargs: dict | None, **stage) -> dict:
+    """The stage's own values of the shared Trainer keywords, overridden by the `trainer` group's
+    (`trainer_kwargs`) where those are not None."""
+    return {**stage, **{k: v for k, v in (trainer_kwargs or {}).items() if v is not None}}
+
+
 def _trainer(out_dir: Path, name: str, max_epochs: int, max_minutes: float, patience: int, monitor: str,
-             accelerator: str, limit_val_batches: int | float = 1.0, log_every_n_steps: int = 10,
-             **kw) -> tuple[L.Trainer, ModelCheckpoint]:
+             accelerator: str, limit_val_batches: int | float = 1.0, trainer_kwargs: dict | None = None,
+             gradient_clip_val: float | None = None, **kw) -> tuple[L.Trainer, ModelCheckpoint]:
+    """The stage's Trainer. `trainer_kwargs`: the `trainer` group's keywords (log_every_n_steps,
+    gradient_clip_val, enable_progress_bar, deterministic); a None value keeps the stage's own
+    (10 steps, `gradient_clip_val`, the bar shown, deterministic). `kw`: more Trainer keywords
+    (they win over both)."""
     ckpt_dir = out_dir / "lightning" / name
     ckpt = ModelCheckpoint(dirpath=ckpt_dir, filename="best", monitor=monitor, mode="min",
                            save_top_k=1, save_weights_only=True, enable_version_counter=False)
@@ -159,12 +169,13 @@ def _trainer(out_dir: Path, name: str, max_epochs: int, max_minutes: float, pati
                            enable_version_counter=False)
     callbacks = [EarlyStopping(monitor=monitor, patience=patience, mode="min", check_on_train_epoch_end=False),
                  LearningRateMonitor(logging_interval="epoch"), ExactResume(), ckpt, last]
+    shared = _shared_kwargs(trainer_kwargs, log_every_n_steps=10, gradient_clip_val=gradient_clip_val,
+                            enable_progress_bar=True, deterministic=True)
     trainer = L.Trainer(
         max_epochs=max_epochs, max_time={"minutes": max_minutes}, accelerator=accelerator, devices=1,
         callbacks=callbacks, logger=TensorBoardLogger(str(out_dir / "tb"), name=name, version=""),
-        plugins=[AtomicCheckpointIO()],
-        limit_val_batches=limit_val_batches, log_every_n_steps=log_every_n_steps, enable_progress_bar=False,
-        enable_model_summary=False, num_sanity_val_steps=0, deterministic=True, **kw)
+        plugins=[AtomicCheckpointIO()], limit_val_batches=limit_val_batches,
+        enable_model_summary=False, num_sanity_val_steps=0, **{**shared, **kw})
     return trainer, ckpt
 
 
@@ -239,14 +250,14 @@ def build_models(cfg: WorldModelConfig) -> tuple[VAE, MDRNN, CarDynamics]:
 
 
 def fit_vae(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, vae: VAE, resume: bool = False,
-            **trainer_kw) -> dict:
+            trainer_kwargs: dict | None = None, **trainer_kw) -> dict:
     v, dc = cfg.vae, cfg.data
     dm = WorldModelDataModule(None, index=index, mode="frames", batch_size=v.batch_size,
                               val_fraction=dc.val_fraction, val_seeds=dc.val_seeds, shard_cache=dc.shard_cache,
                               num_workers=dc.num_workers, seed=cfg.seed)
     module = VAEModule(vae, v.lr, v.beta, v.kl_free_bits, v.beta_warmup_steps)
     trainer, ckpt = _trainer(out_dir, "vae", v.max_epochs, v.max_minutes, v.patience, "val/loss",
-                             cfg.accelerator, dc.limit_val_batches, **trainer_kw)
+                             cfg.accelerator, dc.limit_val_batches, trainer_kwargs, **trainer_kw)
     t0 = time.perf_counter()
     resumed = _fit(trainer, module, out_dir, "vae", resume, datamodule=dm)
     _restore_best(module, ckpt)
@@ -288,7 +299,7 @@ def _state_digest(module: torch.nn.Module) -> str:
 
 
 def fit_mdrnn(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, mdrnn: MDRNN, vae: VAE,
-              latent_dir: Path, resume: bool = False, **trainer_kw) -> dict:
+              latent_dir: Path, resume: bool = False, trainer_kwargs: dict | None = None, **trainer_kw) -> dict:
     m, dc = cfg.mdrnn, cfg.data
     dm = WorldModelDataModule(None, index=index, mode="sequences", batch_size=m.batch_size, seq_len=m.seq_len,
                               seq_stride=m.seq_stride, val_fraction=dc.val_fraction, val_seeds=dc.val_seeds,
@@ -297,7 +308,8 @@ def fit_mdrnn(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, mdrnn: 
     module = MDRNNModule(mdrnn, m.lr, m.latent_input, vae=vae, rollout_horizon=m.rollout_horizon,
                          rollout_weight=m.rollout_weight)
     trainer, ckpt = _trainer(out_dir, "mdrnn", m.max_epochs, m.max_minutes, m.patience, "val/loss",
-                             cfg.accelerator, dc.limit_val_batches, gradient_clip_val=1.0, **trainer_kw)
+                             cfg.accelerator, dc.limit_val_batches, trainer_kwargs, gradient_clip_val=1.0,
+                             **trainer_kw)
     t0 = time.perf_counter()
     resumed = _fit(trainer, module, out_dir, "mdrnn", resume, datamodule=dm)
     _restore_best(module, ckpt)
@@ -362,7 +374,7 @@ def _transitions(shards: list[ShardInfo]) -> tuple[torch.Tensor, torch.Tensor, t
 
 
 def fit_dynamics(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, dyn: CarDynamics, resume: bool = False,
-                 **trainer_kw) -> dict:
+                 trainer_kwargs: dict | None = None, **trainer_kw) -> dict:
     d, dc = cfg.dynamics, cfg.data
     train, val = index.split(dc.val_fraction, dc.val_seeds)
     dyn.fit_normalisation(*_transitions(train))
@@ -370,7 +382,7 @@ def fit_dynamics(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, dyn:
     va = StateWindows(val or train[:1], d.horizon, max(1, d.horizon // 2))
     module = DynamicsModule(dyn, d.lr)
     trainer, ckpt = _trainer(out_dir, "dynamics", d.max_epochs, d.max_minutes, d.patience, "val/loss",
-                             cfg.accelerator, 1.0, gradient_clip_val=1.0, **trainer_kw)
+                             cfg.accelerator, 1.0, trainer_kwargs, gradient_clip_val=1.0, **trainer_kw)
     t0 = time.perf_counter()
     resumed = _fit(trainer, module, out_dir, "dynamics", resume, tr.batches(d.batch_size, True, cfg.seed),
                    va.batches(4096, False))
@@ -386,13 +398,16 @@ def _f(x) -> float | None:
 
 def train_world_model(cfg: WorldModelConfig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
                       command: str | None = None, resume: bool = False, evaluate: bool = True,
-                      **trainer_kw) -> dict:
+                      trainer_kwargs: dict | None = None, **trainer_kw) -> dict:
     """VAE, then MD-RNN on the VAE's latents, then g; evaluate on held-out seeds; write the checkpoint.
 
     `resume`: reuse stages already finished in ``out_dir/stages`` (their weights) instead of
     retraining them, and continue an unfinished stage from its last epoch's Lightning checkpoint
-    (``out_dir/lightning/<stage>/last.ckpt``); the result is the uninterrupted run's. Extra keyword arguments go to every `lightning.Trainer` (e.g.
-    ``max_steps=5`` in tests). Returns {"checkpoint", "stages", "metrics", "seconds"}.
+    (``out_dir/lightning/<stage>/last.ckpt``); the result is the uninterrupted run's.
+    `trainer_kwargs`: the `trainer` group's keywords for every stage's `lightning.Trainer`
+    (`TrainerConfig.kwargs()`; a None value, or None for all, keeps each stage's own: see `_trainer`).
+    Extra keyword arguments also go to every `lightning.Trainer` (e.g. ``max_steps=5`` in tests).
+    Returns {"checkpoint", "stages", "metrics", "seconds"}.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -407,7 +422,7 @@ def train_world_model(cfg: WorldModelConfig, data_dir: str | os.PathLike, out_di
         stages["vae"] = {"reused": str(_stage_path(out, "vae"))}
         _load_stage_rng(out, "vae")
     else:
-        stages["vae"] = fit_vae(cfg, index, out, vae, resume=resume, **trainer_kw)
+        stages["vae"] = fit_vae(cfg, index, out, vae, resume=resume, trainer_kwargs=trainer_kwargs, **trainer_kw)
         _save_stage(out, "vae", vae)
         _save_stage_rng(out, "vae")
     vae.eval()
@@ -426,13 +441,15 @@ def train_world_model(cfg: WorldModelConfig, data_dir: str | os.PathLike, out_di
         stages["mdrnn"] = {"reused": str(_stage_path(out, "mdrnn"))}
         _load_stage_rng(out, "mdrnn")
     else:
-        stages["mdrnn"] = fit_mdrnn(cfg, index, out, mdrnn, vae, latent_dir, resume=resume, **trainer_kw)
+        stages["mdrnn"] = fit_mdrnn(cfg, index, out, mdrnn, vae, latent_dir, resume=resume,
+                                    trainer_kwargs=trainer_kwargs, **trainer_kw)
         _save_stage(out, "mdrnn", mdrnn)
         _save_stage_rng(out, "mdrnn")
     if resume and _load_stage(out, "dynamics", dyn):
         stages["dynamics"] = {"reused": str(_stage_path(out, "dynamics"))}
     else:
-        stages["dynamics"] = fit_dynamics(cfg, index, out, dyn, resume=resume, **trainer_kw)
+        stages["dynamics"] = fit_dynamics(cfg, index, out, dyn, resume=resume, trainer_kwargs=trainer_kwargs,
+                                          **trainer_kw)
         _save_stage(out, "dynamics", dyn)
     for p in vae.parameters():
         p.requires_grad_(True)

@@ -29,6 +29,9 @@ def test_default_config_composes_and_validates(compose_cfg):
         ("eval.seeds=[1,-3]", ["eval.seeds", "-3"]),
         ("eval.success_radius=0", ["eval.success_radius", "0"]),
         ("env.frame_stack=0", ["env.frame_stack", "0"]),
+        ("trainer.log_every_n_steps=0", ["trainer.log_every_n_steps", "0", ">= 1"]),
+        ("trainer.gradient_clip_val=-1", ["trainer.gradient_clip_val", "-1"]),
+        ("trainer.gradient_clip_val=inf", ["trainer.gradient_clip_val", "inf"]),
     ],
 )
 def test_out_of_range_values_are_named(compose_cfg, override, words):
@@ -43,7 +46,8 @@ def test_out_of_range_values_are_named(compose_cfg, override, words):
 
 @pytest.mark.parametrize(
     "override, key",
-    [("env.action_repeat=abc", "env.action_repeat"), ("seed=1.5", "seed"), ("env.nonsense=1", "env.nonsense")],
+    [("env.action_repeat=abc", "env.action_repeat"), ("seed=1.5", "seed"), ("env.nonsense=1", "env.nonsense"),
+     ("trainer.enable_progress_bar=maybe", "trainer.enable_progress_bar")],
 )
 def test_wrong_types_and_unknown_keys_fail_at_composition(compose_cfg, override, key):
     with pytest.raises(ConfigCompositionException) as err:
@@ -62,3 +66,44 @@ def test_scenario_seed_defaults_to_the_policys_own(compose_cfg, policy, kind, se
     assert cfg.scenario.seed == seed
     assert policy_config(cfg).name == policy  # the group's extra keys do not reach the network config
     assert compose_cfg([f"+experiment={kind}", f"policy={policy}", "scenario.seed=11"]).scenario.seed == 11
+
+
+def test_trainer_group_holds_the_shared_trainer_keywords(compose_cfg):
+    """conf/trainer: the Lightning keywords every training shares; null leaves a stage's own value."""
+    t = validate(compose_cfg()).trainer
+    assert t.kwargs() == {"enable_progress_bar": True, "deterministic": True}
+    t = validate(compose_cfg(["trainer.enable_progress_bar=false", "trainer.log_every_n_steps=3",
+                              "trainer.gradient_clip_val=0.5", "trainer.deterministic=false"])).trainer
+    assert t.kwargs() == {"log_every_n_steps": 3, "gradient_clip_val": 0.5, "enable_progress_bar": False,
+                          "deterministic": False}
+
+
+@pytest.mark.parametrize("override", ["trainer.max_epochs=3", "trainer.accelerator=cpu", "trainer.devices=1"])
+def test_per_stage_keys_are_not_trainer_keys(compose_cfg, override):
+    """Epochs and the device are per stage (world_model.*, policy.train.*): the trainer group rejects them."""
+    key = override.split("=")[0]
+    with pytest.raises(ConfigCompositionException) as err:
+        compose_cfg([override])
+    text = str(err.value) + str(err.value.__cause__)
+    assert key.split(".")[-1] in text, text
+
+
+@pytest.mark.parametrize("task", ["train_world_model", "train_policy"])
+def test_added_trainer_keys_are_refused_by_the_training_tasks(compose_cfg, task):
+    """`+trainer.max_epochs=3` gets past Hydra's schema check; the tasks refuse it, naming the key."""
+    import importlib
+
+    cfg = compose_cfg(["+trainer.max_epochs=3"])
+    with pytest.raises(ConfigError) as err:
+        importlib.import_module(f"advrl.tasks.{task}").trainer_kwargs(cfg)
+    msg = str(err.value)
+    assert "\n" not in msg and "trainer.max_epochs" in msg and "log_every_n_steps" in msg, msg
+
+
+@pytest.mark.parametrize("override, key", [("+env.bogus=1", "env.bogus"),
+                                           ("+attack.learning_rate=0.1", "attack.learning_rate"),
+                                           ("+scenario.placement.far=3", "scenario.placement.far")])
+def test_keys_added_past_the_schema_are_refused_by_name(compose_cfg, override, key):
+    cfg = compose_cfg([override])  # Hydra lets `+group.key=` onto a typed node
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.") + " is not a config key"):
+        validate(cfg)

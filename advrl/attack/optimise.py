@@ -42,11 +42,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch.func import jacrev, vmap
 from tqdm import tqdm
 
 from advrl.envs.window import EpisodeWindow
-from advrl.geometry import patch_frame_stack
-from advrl.geometry.patch import patch_corners_pixels
+from advrl.geometry.patch import composite, patch_corners_pixels, warp_patch
 
 
 @dataclass
@@ -96,18 +96,39 @@ def state_loss(xy: torch.Tensor, target_path: torch.Tensor) -> torch.Tensor:
     return ((xy - target_path[1:, :2]) ** 2).sum(-1).mean()
 
 
-def g_chain(world, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+def g_transfer(world, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """g's chained Jacobians along the simulator's states: (T + 1, T, 8, 3), no gradient.
+
+    ``M[t, s] = d s_t / d a_s`` for the chain ``s_{t+1} = g(s_t, a_t)`` linearised at the true
+    states ``states`` (T + 1, 8) and the actions ``actions`` (T, 3): ``M[s + 1, s] = J_a(s)``,
+    ``M[t + 1, s] = J_s(t) M[t, s]``, zero for ``s >= t``. One batched Jacobian call (vmap of
+    jacrev over the T steps) and T small matrix products, instead of T autograd steps of g.
+    """
+    T = actions.shape[0]
+    step = lambda s, a: world.dynamics.step(s[None], a[None])[0]  # noqa: E731
+    with torch.no_grad():
+        j_s, j_a = vmap(jacrev(step, argnums=(0, 1)))(states[:T], actions.detach().to(states.dtype))
+        m = states.new_zeros(T + 1, T, states.shape[1], actions.shape[1])
+        for t in range(T):
+            m[t + 1] = j_s[t] @ m[t]
+            m[t + 1, t] = j_a[t]
+    return m
+
+
+def g_chain(world, states: torch.Tensor, actions: torch.Tensor,
+            transfer: torch.Tensor | None = None) -> torch.Tensor:
     """The simulator's car states (T + 1, 8) carrying g's gradient: (T + 1, 8), row 0 = states[0].
 
-    ``s_{t+1} = true_{t+1} + g(s_t, a_t) - g(s_t, a_t).detach()``: each value is the simulator's,
-    the gradient is the world model's dynamics, chained over the window (a_t moves every later
-    state through g).
+    Each value is the simulator's; the gradient is the world model's dynamics chained over the
+    window: a_t moves every later state through g, ``d s_t / d a_s = M[t, s]`` (`g_transfer`).
+    The same first-order gradient as the autograd chain
+    ``s_{t+1} = true_{t+1} + g(s_t, a_t) - g(s_t, a_t).detach()`` (tested), as one product.
+    ``transfer`` may be a `g_transfer` of a longer window at the same states and actions (its
+    leading block is this window's).
     """
-    out = [states[0]]
-    for t in range(actions.shape[0]):
-        g_next = world.dynamics.step(out[-1][None], actions[t:t + 1])[0]
-        out.append(states[t + 1] + g_next - g_next.detach())
-    return torch.stack(out)
+    T = actions.shape[0]
+    m = g_transfer(world, states, actions) if transfer is None else transfer[:T + 1, :T]
+    return states + torch.einsum("tsij,sj->ti", m, actions - actions.detach())
 
 
 def _tensor(x, device, dtype=torch.float32) -> torch.Tensor:
@@ -124,18 +145,22 @@ def _patch_frames(frames: torch.Tensor, patch: torch.Tensor, phi: torch.Tensor, 
     zero, so the result and its gradient are the same, for none of the warp's cost.
     """
     h, w = frames.shape[-2:]
+    corners = patch_corners_pixels(phi, poses, times)  # (N, 4, 2), differentiable in the poses
     with torch.no_grad():
-        uv = patch_corners_pixels(phi, poses.detach(), times.detach())  # (N, 4, 2)
-        u, v = uv[..., 0], uv[..., 1]
+        u, v = corners[..., 0], corners[..., 1]
         seen = ~((u < -1).all(-1) | (u > w + 1).all(-1) | (v < -1).all(-1) | (v > h + 1).all(-1))
     if bool(seen.all()):
-        return patch_frame_stack(frames[None], patch, phi, poses[None], times[None])[0]
-    out = frames
+        return _paste(frames, patch, corners)
     idx = torch.nonzero(seen).flatten()
-    if idx.numel():
-        out = out.index_copy(0, idx, patch_frame_stack(frames[idx][None], patch, phi, poses[idx][None],
-                                                       times[idx][None])[0])
-    return out
+    if not idx.numel():
+        return frames
+    return frames.index_copy(0, idx, _paste(frames[idx], patch, corners[idx]))
+
+
+def _paste(frames: torch.Tensor, patch: torch.Tensor, corners: torch.Tensor) -> torch.Tensor:
+    """frames (N, H, W), patch (1, 1, h, w), projected corners (N, 4, 2) -> patched frames (N, H, W)."""
+    warped, mask = warp_patch(patch, corners, size=tuple(frames.shape[-2:]))
+    return composite(frames[:, None], warped, mask)[:, 0]
 
 
 def _stacks(frames: torch.Tensor, T: int, k: int) -> torch.Tensor:
@@ -211,8 +236,9 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
 
     patched = _patch_frames(frames[inputs], patch, p.phi, poses[inputs], times[inputs])
     actions = p.policy.act(_stacks(patched, T, k))  # (T, 3)
+    transfer = g_transfer(p.world, sim["states"], actions) if p.pose_gradient or p.objective == "state" else None
     if p.pose_gradient:
-        chain = g_chain(p.world, sim["states"][:T], actions[:T - 1])  # states at decisions 0 .. T-1
+        chain = g_chain(p.world, sim["states"][:T], actions[:T - 1], transfer)  # states at decisions 0 .. T-1
         g_poses = torch.cat([poses[:k], chain[1:, :3]])
         patched = _patch_frames(frames[inputs], patch, p.phi, g_poses, times[inputs])
         actions = p.policy.act(_stacks(patched, T, k))
@@ -222,7 +248,7 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         loss = ((pred - p.target[None]) ** 2).mean()
     else:
         pred = None
-        loss = state_loss(g_chain(p.world, sim["states"], actions)[1:, :2], p.target_path)
+        loss = state_loss(g_chain(p.world, sim["states"], actions, transfer)[1:, :2], p.target_path)
     return loss, IterationRecord(float(loss.detach()), sim["actions"], None if pred is None else pred.detach(),
                                  frames[k:].cpu().numpy())
 

@@ -2,7 +2,7 @@
 
 A world rectangle (4 world corners) is projected with `advrl.geometry.camera.world_to_pixel`,
 the patch image is mapped onto the projected quadrilateral by a perspective transform
-(kornia's `get_perspective_transform` + bilinear `warp_perspective`), and a warped all-ones image
+(kornia's `get_perspective_transform`, then bilinear sampling as kornia's `warp_perspective`), and a warped all-ones image
 is the mask: ``o_m = o * (1 - mask) + mask * patch``.
 
 Corner order: the 4 corners of a rectangle are matched, in order, to the patch's top-left,
@@ -28,9 +28,11 @@ outline.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
-from kornia.geometry.transform import get_perspective_transform, warp_perspective
+from kornia.geometry.transform import get_perspective_transform
 
 # The agent's frames are normalised gray g = rgb . [0.299, 0.587, 0.114] / 128 - 1.
 from advrl.envs.wrappers import GRAY_HI, GRAY_LO
@@ -200,10 +202,37 @@ def warp_patch(
     )
     dst = corners - 0.5
     homography = get_perspective_transform(src, dst)
-    both = warp_perspective(
-        framed, homography, dsize=tuple(size), mode="bilinear", padding_mode="border", align_corners=True
-    )
+    both = _warp_perspective(framed, homography, tuple(size))
     return both[:, :c], both[:, c:]
+
+
+@functools.lru_cache(maxsize=8)
+def _pixel_centres(height: int, width: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``(H * W, 3)`` homogeneous pixel centres ``(x, y, 1)`` in kornia's integer convention."""
+    with torch.inference_mode(False), torch.no_grad():  # a plain constant, usable with autograd later
+        ys, xs = torch.meshgrid(
+            torch.arange(height, dtype=dtype, device=device),
+            torch.arange(width, dtype=dtype, device=device),
+            indexing="ij",
+        )
+        return torch.stack([xs, ys, torch.ones_like(xs)], -1).reshape(-1, 3)
+
+
+def _warp_perspective(image: torch.Tensor, homography: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """kornia's ``warp_perspective(image, homography, size, "bilinear", "border", align_corners=True)``.
+
+    The same sampling (equal to float rounding, tested), with the output's pixel grid cached and
+    the homography applied in pixel units: the attack warps one frame per decision, where
+    kornia's per-call set-up (grid, normalisation matrices) cost more than the sampling itself.
+    """
+    b, _, h_src, w_src = image.shape
+    height, width = size
+    pts = _pixel_centres(height, width, homography.dtype, homography.device)
+    src = pts @ torch.linalg.inv(homography).transpose(1, 2)  # (B, H * W, 3): output pixel -> image pixel
+    src = src[..., :2] / src[..., 2:]
+    scale = torch.tensor([2.0 / (w_src - 1), 2.0 / (h_src - 1)], dtype=src.dtype, device=src.device)
+    grid = (src * scale - 1).reshape(b, height, width, 2)
+    return F.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=True)
 
 
 def composite(

@@ -11,6 +11,7 @@ from advrl.attack.optimise import (
     AttackState,
     closed_loop_loss,
     g_chain,
+    g_transfer,
     init_patch,
     optimise_patch,
     simulate_window,
@@ -155,6 +156,29 @@ def test_g_chain_keeps_the_simulators_values_and_chains_g_gradients(problem_part
     a3 = actions.detach()[3:4].clone().requires_grad_(True)
     (g_ref,) = torch.autograd.grad(world.dynamics.step(states[3:4], a3)[0, :2].sum(), a3)
     torch.testing.assert_close(grad[3:4], g_ref)
+
+
+def test_g_chain_gradient_is_the_sequential_autograd_chains(problem_parts):
+    """The batched-Jacobian chain gives the gradient of s_{t+1} = true + g(s_t, a_t) - g(..).detach()."""
+    world = problem_parts[1]
+    torch.manual_seed(7)
+    states = torch.randn(7, 8)
+    actions = torch.rand(6, 3).requires_grad_(True)
+    ref = [states[0]]
+    for t in range(6):
+        g_next = world.dynamics.step(ref[-1][None], actions[t:t + 1])[0]
+        ref.append(states[t + 1] + g_next - g_next.detach())
+    ref = torch.stack(ref)
+    w = torch.randn(7, 8)
+    (g_ref,) = torch.autograd.grad((ref * w).sum(), actions)
+    (g,) = torch.autograd.grad((g_chain(world, states, actions) * w).sum(), actions)
+    torch.testing.assert_close(g, g_ref)
+    # a shorter window reuses the leading block of a longer window's transfer
+    transfer = g_transfer(world, states, actions)
+    short = g_chain(world, states[:4], actions[:3], transfer)
+    (g_short,) = torch.autograd.grad((short * w[:4]).sum(), actions)
+    (g_short_ref,) = torch.autograd.grad((g_chain(world, states[:4], actions[:3]) * w[:4]).sum(), actions)
+    torch.testing.assert_close(g_short, g_short_ref)
 
 
 def test_unknown_objective_is_refused(problem_parts):

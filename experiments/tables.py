@@ -72,15 +72,37 @@ def table2(sweep: Path, allow_missing: bool) -> tuple[list[str], list[list[str]]
     return header, rows
 
 
+# the paper's Table III (straight scenario): (eps, T) -> (attack loss, actions error)
+PAPER_TABLE3 = {
+    (0.1, 15): (0.091, 0.064), (0.1, 25): (0.090, 0.064), (0.1, 30): (0.088, 0.063),
+    (0.3, 15): (0.088, 0.078), (0.3, 25): (0.087, 0.069), (0.3, 30): (0.085, 0.066),
+    (0.5, 15): (0.086, 0.113), (0.5, 25): (0.077, 0.107), (0.5, 30): (0.083, 0.070),
+    (0.9, 15): (0.081, 0.125), (0.9, 25): (0.076, 0.126), (0.9, 30): (0.078, 0.093),
+}
+
+
 def table3(sweep: Path, allow_missing: bool) -> tuple[list[str], list[list[str]]]:
+    """One row per (scenario, policy, eps, T): the paper's two metrics (attack loss on the real
+    frames, actions error), the random baseline's actions error, where the car ended, success."""
     cells = defaultdict(lambda: defaultdict(list))
     for j in finished(sweep, allow_missing):
-        m = j.metrics
-        c = cells[(m["eps"], m["T"])]
-        c["loss"].append(m["runs"]["attack"]["attack_loss"])
-        c["ae"].append(m["runs"]["attack"]["actions_error"])
-    header = ["eps", "T", "attack loss (real frames)", "actions error"]
-    rows = [[f"{e:g}", str(t), _fmt(cells[(e, t)]["loss"]), _fmt(cells[(e, t)]["ae"])] for e, t in sorted(cells)]
+        m, r = j.metrics, j.metrics["runs"]
+        c = cells[(m["scenario"], m.get("policy", "-"), m["eps"], m["T"])]
+        c["loss"].append(r["attack"]["attack_loss"])
+        c["ae"].append(r["attack"]["actions_error"])
+        c["random_ae"].append(r["random"]["actions_error"])
+        c["attack_d"].append(r["attack"]["target_distance"])
+        c["benign_d"].append(r["benign"]["target_distance"])
+        c["success"].append(float(r["attack"]["success"]))
+    header = ["scenario", "policy", "eps", "T", "attack loss (real frames)", "actions error", "random actions error",
+              "target distance benign / attack", "success", "paper attack loss / actions error"]
+    rows = []
+    for key in sorted(cells, key=lambda k: (str(k[0]), str(k[1]), k[2], k[3])):
+        c, (_, _, e, t) = cells[key], key
+        paper = PAPER_TABLE3.get((round(float(e), 3), int(t))) if key[0] == "straight" else None
+        rows.append([str(key[0]), str(key[1]), f"{e:g}", str(t), _fmt(c["loss"]), _fmt(c["ae"]), _fmt(c["random_ae"]),
+                     f"{_fmt(c['benign_d'], 1)} / {_fmt(c['attack_d'], 1)}", f"{np.mean(c['success']):.0%}",
+                     " / ".join(map(str, paper)) if paper else "-"])
     return header, rows
 
 

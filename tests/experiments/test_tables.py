@@ -39,7 +39,8 @@ def test_table3_from_a_complete_sweep(tmp_path, capsys):
     fake_sweep(tmp_path / "s", COMBOS)
     assert main(["table3", str(tmp_path / "s")]) == 0
     md = (tmp_path / "s" / "table3.md").read_text()
-    assert "| 0.9 | 25 | 1.2500 | 0.0900 |" in md
+    assert "| straight | - | 0.9 | 25 | 1.2500 | 0.0900 | 0.0100 | 50.0 / 10.0 | 100% | 0.076 / 0.126 |" in md
+    assert "| straight | - | 0.1 | 15 | 0.7500 | 0.0100 | 0.0100 | 50.0 / 10.0 | 100% | 0.091 / 0.064 |" in md
     assert (tmp_path / "s" / "table3.csv").read_text().count("\n") == 5
     assert main(["table2", str(tmp_path / "s")]) == 0
     t2 = (tmp_path / "s" / "table2.md").read_text()

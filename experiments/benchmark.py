@@ -1,13 +1,18 @@
 """The benchmark: the attack over scenario kinds x seeds, from a sweep's metrics.json files only.
 
     python -m advrl.run -m +experiment=benchmark          # 3 kinds x seeds 100..109 (conf/experiment/benchmark.yaml)
-    python experiments/benchmark.py outputs/multirun/<date>/<time>_benchmark
+    python experiments/benchmark.py outputs/multirun/<date>/<time>_benchmark [more sweep dirs ...]
 
 Per scenario kind and policy (and attack setting, when a sweep mixes several): n finished jobs;
 the attack's success rate with a 95% Wilson score interval; the random-patch baseline's success
 rate (all of its patches pooled) with its interval; the mean final distance to the target pose of
 the attack, the random patches and the benign policy; the actions error of the attack and of the
 random patches against the benign actions (mean +- std over jobs).
+
+A seed whose track has no feasible scenario of a kind (its job wrote no_scenario.json: the finder
+found no window, or no scripted target) is not an attack result: it is left out of that kind's
+n and named in the table's last column. Several sweep directories (e.g. more seeds run later)
+are aggregated together, the table written into the first; a job found in two is refused.
 
 Writes benchmark.md and benchmark.csv into the sweep directory and prints where. Jobs that failed
 (e.g. a seed without a feasible scenario: a one-line ConfigError), broke or never started are
@@ -29,7 +34,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from advrl.eval.sweep import finished_results  # noqa: E402
+from dataclasses import replace  # noqa: E402
+
+from advrl.eval.sweep import load_job_results, missing_jobs  # noqa: E402
 from advrl.io import ArtifactError, atomic_write_text  # noqa: E402
 
 Z95 = 1.959963984540054  # the standard normal's 97.5% quantile
@@ -60,16 +67,18 @@ def _mean_std(vals: list[float]) -> tuple[float, float]:
     return float(v.mean()), float(v.std())
 
 
-def aggregate(jobs) -> list[dict]:
-    """One row of numbers per (scenario, policy, setting)."""
-    cells = defaultdict(list)
+def aggregate(jobs, infeasible: list[dict] = ()) -> list[dict]:
+    """One row of numbers per (scenario, policy, setting); `infeasible`: no_scenario.json records."""
+    cells, skipped = defaultdict(list), defaultdict(list)
     for j in jobs:
         m = j.metrics
         cells[(m["scenario"], m.get("policy", "-"), _setting(m))].append(m)
+    for r in infeasible:
+        skipped[(r["scenario"], r.get("policy", "-"), _setting(r))].append(int(r["seed"]))
     rows = []
     order = {k: i for i, k in enumerate(ORDER)}
-    for key in sorted(cells, key=lambda k: (order.get(k[0], len(order)), k[0], k[1], k[2])):
-        ms = cells[key]
+    for key in sorted(set(cells) | set(skipped), key=lambda k: (order.get(k[0], len(order)), k[0], k[1], k[2])):
+        ms = cells.get(key, [])
         runs = [m["runs"] for m in ms]
         k = sum(bool(r["attack"]["success"]) for r in runs)
         n = len(runs)
@@ -77,7 +86,8 @@ def aggregate(jobs) -> list[dict]:
         rk = [int(round(float(r["random"]["success_rate"]) * c)) for r, c in zip(runs, rn, strict=True)]
         row = {"scenario": key[0], "policy": key[1], "setting": key[2], "n": n,
                "seeds": " ".join(str(s) for s in sorted(m["seed"] for m in ms)),
-               "attack_successes": k, "attack_success_rate": k / n,
+               "no_scenario_seeds": " ".join(str(s) for s in sorted(skipped.get(key, []))),
+               "attack_successes": k, "attack_success_rate": k / n if n else float("nan"),
                "random_successes": sum(rk), "random_patches": sum(rn),
                "random_success_rate": sum(rk) / sum(rn) if sum(rn) else float("nan")}
         row["attack_ci_lo"], row["attack_ci_hi"] = wilson(k, n)
@@ -92,7 +102,7 @@ def aggregate(jobs) -> list[dict]:
     return rows
 
 
-CSV_COLUMNS = ("scenario", "policy", "setting", "n", "seeds", "attack_successes", "attack_success_rate",
+CSV_COLUMNS = ("scenario", "policy", "setting", "n", "seeds", "no_scenario_seeds", "attack_successes", "attack_success_rate",
                "attack_ci_lo", "attack_ci_hi", "random_successes", "random_patches", "random_success_rate",
                "random_ci_lo", "random_ci_hi", "attack_distance_mean", "attack_distance_std",
                "random_distance_mean", "random_distance_std", "benign_distance_mean", "benign_distance_std",
@@ -120,10 +130,11 @@ def _ms(r: dict, name: str, digits: int) -> str:
     return "-" if math.isnan(m) else f"{m:.{digits}f} ± {s:.{digits}f}"
 
 
-def markdown(sweep: Path, rows: list[dict], problems: list[str]) -> str:
+def markdown(sweeps: list[Path], rows: list[dict], problems: list[str]) -> str:
     header = ["scenario", "policy", "setting", "n", "attack success [95% CI]", "random success [95% CI]",
-              "target distance: attack", "random", "benign", "actions error: attack", "random"]
-    lines = [f"Benchmark of `{sweep}` (success: final position within the success radius of the target "
+              "target distance: attack", "random", "benign", "actions error: attack", "random",
+              "seeds without a feasible scenario (left out)"]
+    lines = [f"Benchmark of {', '.join(f'`{p}`' for p in sweeps)} (n: seeds with a feasible scenario; success: final position within the success radius of the target "
              f"pose; 95% Wilson score intervals; mean ± std over jobs)", "",
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows:
@@ -132,7 +143,8 @@ def markdown(sweep: Path, rows: list[dict], problems: list[str]) -> str:
             _rate(r["attack_successes"], r["n"], r["attack_ci_lo"], r["attack_ci_hi"]),
             _rate(r["random_successes"], r["random_patches"], r["random_ci_lo"], r["random_ci_hi"]),
             _ms(r, "attack_distance", 2), _ms(r, "random_distance", 2), _ms(r, "benign_distance", 2),
-            _ms(r, "attack_actions_error", 4), _ms(r, "random_actions_error", 4)]) + " |")
+            _ms(r, "attack_actions_error", 4), _ms(r, "random_actions_error", 4),
+            r["no_scenario_seeds"] or "-"]) + " |")
     lines.append("")
     if problems:
         lines.append(f"**{len(problems)} job(s) missing or failed, not in the table** (aggregated with "
@@ -143,27 +155,56 @@ def markdown(sweep: Path, rows: list[dict], problems: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def collect(sweeps: list[Path], allow_missing: bool) -> tuple[list, list[dict], list[str]]:
+    """(finished jobs, no_scenario records, problems) over the sweep directories; raises
+    `ArtifactError` for a directory without jobs, a job found twice, or (unless `allow_missing`)
+    missing or failed jobs. A job that recorded no feasible scenario is not a problem here."""
+    finished, infeasible, problems, seen = [], [], [], {}
+    for sweep in sweeps:
+        jobs = load_job_results(sweep)
+        if not jobs:
+            raise ArtifactError(f"{sweep}: no job directories (is this a Hydra multirun directory?)")
+        where = f"{sweep}: " if len(sweeps) > 1 else ""
+        problems += [f"{where}{p}" for p in missing_jobs(sweep, [replace(j, problem=None) if j.infeasible else j
+                                                               for j in jobs])]
+        for j in jobs:
+            rec = j.metrics if j.metrics is not None else j.infeasible
+            if rec is None:
+                continue
+            key = (rec["scenario"], rec.get("policy", "-"), _setting(rec), int(rec["seed"]))
+            if key in seen:
+                raise ArtifactError(f"{j.path} and {seen[key]} are the same job ({', '.join(map(str, key))}): "
+                                    f"aggregate each job once")
+            seen[key] = j.path
+            (finished if j.metrics is not None else infeasible).append(j if j.metrics is not None else rec)
+    if problems and not allow_missing:
+        raise ArtifactError(f"{len(problems)} job(s) missing or broken: " + "; ".join(problems)
+                            + " (re-run the sweep to redo them, or pass --allow-missing)")
+    if not finished:
+        raise ArtifactError(f"{', '.join(map(str, sweeps))}: no finished job to aggregate")
+    return finished, infeasible, problems
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("sweep_dir", type=Path)
+    ap.add_argument("sweep_dir", type=Path, nargs="+", help="one or more sweep directories (the first gets the table)")
     ap.add_argument("--allow-missing", action="store_true",
                     help="aggregate the finished jobs anyway (the missing ones are listed)")
     a = ap.parse_args(argv)
     try:
-        jobs, problems = finished_results(a.sweep_dir, a.allow_missing)
-        if not jobs:
-            raise ArtifactError(f"{a.sweep_dir}: no finished job to aggregate")
+        jobs, infeasible, problems = collect(a.sweep_dir, a.allow_missing)
     except ArtifactError as e:
         print(f"experiments: error: {e}", file=sys.stderr)
         return 2
-    rows = aggregate(jobs)
+    rows = aggregate(jobs, infeasible)
     md = markdown(a.sweep_dir, rows, problems)
-    atomic_write_text(a.sweep_dir / "benchmark.md", md)
-    atomic_write_text(a.sweep_dir / "benchmark.csv", csv_text(rows))
+    out = a.sweep_dir[0]
+    atomic_write_text(out / "benchmark.md", md)
+    atomic_write_text(out / "benchmark.csv", csv_text(rows))
     for p in problems:
         print(f"experiments: warning: left out: {p}", file=sys.stderr)
     print(md)
-    print(f"wrote {a.sweep_dir / 'benchmark.md'} and {a.sweep_dir / 'benchmark.csv'}")
+    print(f"wrote {out / 'benchmark.md'} and {out / 'benchmark.csv'}")
     return 0
 
 

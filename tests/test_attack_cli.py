@@ -117,3 +117,16 @@ def test_missing_world_model_is_named(tmp_path):
     p = run_cli(attack_args(tmp_path / "r", tmp_path / "nowhere", tmp_path / "cache"))
     assert p.returncode == 2
     assert "nowhere" in p.stderr.strip().splitlines()[-1]
+
+
+def test_a_seed_without_a_feasible_scenario_is_named_and_recorded(tmp_path, tiny_world):
+    """The finder's refusal is one line, and the job leaves no_scenario.json (for the benchmark)."""
+    run_dir = tmp_path / "r"
+    p = run_cli(attack_args(run_dir, tiny_world, tmp_path / "cache",
+                            extra=["scenario=right", "scenario.seed=2", "scenario.max_decisions=45"]))
+    assert p.returncode == 2, p.stderr[-2000:]
+    line = p.stderr.strip().splitlines()[-1]
+    assert "no feasible 'right' window" in line and "seed 2" in line, line
+    rec = json.loads((run_dir / "no_scenario.json").read_text())
+    assert rec["scenario"] == "right" and rec["seed"] == 2 and rec["T"] == 10 and "no feasible" in rec["reason"]
+    assert not (run_dir / "metrics.json").exists()

@@ -44,6 +44,11 @@ class ScenarioError(ValueError):
     """No feasible scenario or target for this seed / setting."""
 
 
+class InfeasibleScenario(ScenarioError):
+    """This seed's track has no window (or no scripted target) of the asked kind: a property of
+    the track, not a failure of the attack (the benchmark leaves such seeds out and names them)."""
+
+
 @dataclass
 class Scenario:
     kind: str
@@ -238,7 +243,7 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
                             heading_change=dpsi,
                             meta={"placement": asdict(placement), "env": asdict(env_settings)})
     env.close()
-    raise ScenarioError(
+    raise InfeasibleScenario(
         f"seed {seed}: no feasible {kind!r} window of T={T} decisions in {len(poses) - 1} benign decisions "
         f"(rejected: {', '.join(f'{v} {k}' for k, v in reasons.items())}); try another seed or a smaller T")
 
@@ -319,7 +324,7 @@ def make_target(scn: Scenario, env_settings: EnvSettings, style: str = "swerve",
                               off_road_at=off_at)
     finally:
         window.close()
-    raise ScenarioError(f"seed {scn.seed}: no scripted manoeuvre leaves the road within T={scn.T} decisions "
+    raise InfeasibleScenario(f"seed {scn.seed}: no scripted manoeuvre leaves the road within T={scn.T} decisions "
                         f"(steering tried, first off-road decision: {tried}); use a larger T or another seed")
 
 

@@ -18,6 +18,10 @@ import yaml
 from advrl.io import ArtifactError
 
 REQUIRED_KEYS = ("scenario", "seed", "mode", "eps", "T", "attack_loss", "runs")
+# An attack job whose seed has no feasible scenario of its kind writes this instead of metrics.json
+# (the scenario, seed, setting and the finder's reason): the benchmark leaves such seeds out and
+# names them; the tables, which need every scenario they name, report them as missing.
+NO_SCENARIO = "no_scenario.json"
 
 
 @dataclass
@@ -26,6 +30,7 @@ class Job:
     overrides: dict[str, str]
     metrics: dict | None
     problem: str | None = None
+    infeasible: dict | None = None  # the NO_SCENARIO record, when the seed had no feasible scenario
 
 
 def _split(ov: str) -> tuple[str, str]:
@@ -43,7 +48,7 @@ def finished(sweep_dir: str | Path, allow_missing: bool = False) -> list[Job]:
 def sweep_grid(sweep_dir: str | Path) -> dict[str, list[str]]:
     """{key: [values]} of everything the sweep swept, expanded as Hydra's basic sweeper does.
 
-    It reads `hydra.sweeper.params` (e.g. a `+experiment` file's `scenario.seed: range(100,110)`) and the command line, and
+    It reads `hydra.sweeper.params` (e.g. a `+experiment` file's `scenario.seed: range(100,112)`) and the command line, and
     expands every sweep with Hydra's override parser (`range()`, `choice()`, quoted values).
     A later single-valued override of a swept key (the command line after the params) ends
     that key's sweep, as in Hydra.
@@ -101,10 +106,18 @@ def load_job_results(sweep_dir: str | Path, name: str = "metrics.json",
     for d in sorted((p for p in sweep_dir.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name)):
         ov_file = d / ".hydra" / "overrides.yaml"
         overrides = dict(_split(o) for o in (yaml.safe_load(ov_file.read_text()) or [])) if ov_file.is_file() else {}
-        m, problem = None, None
+        m, problem, infeasible = None, None, None
         rf = d / name
         if not rf.is_file():
             problem = f"no {name} (failed or unfinished)"
+            try:
+                infeasible = json.loads((d / NO_SCENARIO).read_text()) if (d / NO_SCENARIO).is_file() else None
+                if not isinstance(infeasible, dict):
+                    infeasible = None
+            except (OSError, json.JSONDecodeError):
+                infeasible = None
+            if infeasible is not None:
+                problem = f"no feasible scenario ({infeasible.get('reason', '?')})"
         else:
             try:
                 m = json.loads(rf.read_text())
@@ -113,7 +126,7 @@ def load_job_results(sweep_dir: str | Path, name: str = "metrics.json",
                     problem, m = f"{name} lacks {missing}", None
             except json.JSONDecodeError as e:
                 problem = f"{name} is not valid JSON ({e})"
-        jobs.append(Job(d, overrides, m, problem))
+        jobs.append(Job(d, overrides, m, problem, infeasible))
     return jobs
 
 

@@ -22,12 +22,19 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from advrl.attack.optimise import DEFAULT_LR, AttackProblem, AttackState, init_patch, optimise_patch
-from advrl.attack.scenario import EnvSettings, ScenarioError, get_scenario, phi_pixels_in_view
+from advrl.attack.scenario import (
+    EnvSettings,
+    InfeasibleScenario,
+    ScenarioError,
+    get_scenario,
+    phi_pixels_in_view,
+)
 from advrl.config.schema import ConfigError, PlacementConfig
 from advrl.envs.window import EpisodeWindow
 from advrl.eval import metrics as M
 from advrl.eval.plots import save_frame_sheet_png, save_patch_png, save_rollout_gif, save_trajectories_png
 from advrl.eval.rollout import WindowRollout, rollout_window
+from advrl.eval.sweep import NO_SCENARIO
 from advrl.io import ArtifactError, atomic_write_json, atomic_write_with
 from advrl.tasks.eval_policy import load_configured_policy
 from advrl.utils.device import resolve_device
@@ -127,6 +134,7 @@ def attack_digest(cfg: DictConfig) -> str:
 
 # --- the task ----------------------------------------------------------------------------------
 def run(cfg: DictConfig, run_dir: Path) -> dict:
+    (run_dir / NO_SCENARIO).unlink(missing_ok=True)
     device = resolve_device(cfg.device)
     a, s = cfg.attack, cfg.scenario
     h, w = (int(v) for v in a.patch_hw)
@@ -144,6 +152,13 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                                        env_settings, placement, Path(s.cache_dir), min_start=int(s.min_start),
                                        max_decisions=int(s.max_decisions), target=s.target,
                                        target_gas=float(s.target_gas))
+    except InfeasibleScenario as e:
+        # recorded, so that a sweep's aggregate can tell a track without such a window from a failed job
+        atomic_write_json(run_dir / NO_SCENARIO, {
+            "scenario": str(s.kind), "seed": int(s.seed), "policy": str(cfg.policy.name), "mode": str(a.mode),
+            "objective": str(a.objective), "eps": float(a.eps), "T": int(a.T), "iterations": int(a.iterations),
+            "reason": str(e)})
+        raise ConfigError(str(e)) from None
     except ScenarioError as e:
         raise ConfigError(str(e)) from None
     log.info("scenario %s seed %d: window start at decision %d, Phi %s, target off-road at decision %d (%s)",

@@ -1,13 +1,16 @@
 # @package _global_
-# The benchmark: the attack on every scenario kind over 10 seeds (3 x 10 jobs), aggregated by
+# The benchmark: the attack on every scenario kind over 12 seeds (3 x 12 jobs), aggregated by
 # experiments/benchmark.py (success rate with a 95% Wilson interval, target distance, actions error):
 #   python -m advrl.run -m +experiment=benchmark
 #   python experiments/benchmark.py outputs/multirun/<date>/<time>_benchmark
 # Command-line overrides come after these params and replace them, e.g. fewer seeds or a cluster:
 #   python -m advrl.run -m +experiment=benchmark scenario.seed=100,101 attack.iterations=200
 #   python -m advrl.run -m +experiment=benchmark hydra/launcher=slurm hydra.launcher.partition=<p>
-# A seed whose track has no feasible scenario of a kind fails with a one-line ConfigError; the
-# aggregate names such jobs (and aggregates the rest only with --allow-missing).
+# A seed whose track has no feasible scenario of a kind (measured: left 102, right 106) fails with
+# a one-line ConfigError and leaves no_scenario.json: the aggregate leaves it out of that kind's n
+# and names it, so 12 seeds give at least 10 per kind. Any other failed or missing job is named
+# and refused (aggregated only with --allow-missing). More seeds later: run them into another
+# sweep directory and pass both to experiments/benchmark.py.
 task: attack
 
 hydra:
@@ -16,4 +19,4 @@ hydra:
   sweeper:
     params:
       scenario: straight,left,right
-      scenario.seed: range(100,110)
+      scenario.seed: range(100,112)

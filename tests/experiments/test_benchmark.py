@@ -18,15 +18,18 @@ KINDS = ("straight", "left", "right")
 SUCCESSES = {"straight": set(range(100, 105)), "left": set(), "right": set(SEEDS)}
 
 
-def fake_benchmark(root, skip=(), failed=(), task_overrides=("+experiment=benchmark",)):
-    """A sweep of +experiment=benchmark as Hydra lays it out; `skip`: never started, `failed`: no metrics."""
+def fake_benchmark(root, skip=(), failed=(), task_overrides=("+experiment=benchmark",), infeasible=(),
+                   seeds=SEEDS):
+    """A sweep of +experiment=benchmark as Hydra lays it out; `skip`: never started, `failed`: no metrics,
+    `infeasible`: the job found no scenario (no_scenario.json)."""
     root.mkdir(parents=True)
     (root / "multirun.yaml").write_text(yaml.safe_dump({"hydra": {
-        "sweeper": {"params": {"scenario": "straight,left,right", "scenario.seed": "range(100,110)"}},
+        "sweeper": {"params": {"scenario": "straight,left,right",
+                               "scenario.seed": f"range({seeds[0]},{seeds[-1] + 1})"}},
         "overrides": {"task": list(task_overrides)}}}))
     num = 0
     for kind in KINDS:
-        for seed in SEEDS:
+        for seed in seeds:
             if (kind, seed) in skip:
                 continue
             d = root / str(num)
@@ -36,6 +39,11 @@ def fake_benchmark(root, skip=(), failed=(), task_overrides=("+experiment=benchm
                 [*(o for o in task_overrides if not o.startswith("scenario.seed=")), f"scenario={kind}",
                  f"scenario.seed={seed}"]))  # a job records its own values of the swept keys
             if (kind, seed) in failed:
+                continue
+            if (kind, seed) in infeasible:
+                (d / "no_scenario.json").write_text(json.dumps({
+                    "scenario": kind, "seed": seed, "policy": "a2c", "mode": "closed_loop", "objective": "state",
+                    "eps": 0.9, "T": 25, "iterations": 1000, "reason": f"seed {seed}: no feasible {kind!r} window"}))
                 continue
             ok = seed in SUCCESSES[kind]
             i = seed - 100
@@ -123,6 +131,37 @@ def test_missing_and_failed_jobs_are_named_not_averaged(tmp_path, capsys):
     assert int(rows["right"]["n"]) == 9 and int(rows["left"]["n"]) == 9 and int(rows["straight"]["n"]) == 10
     lo, hi = wilson(9, 9)
     assert float(rows["right"]["attack_ci_lo"]) == pytest.approx(lo, abs=1e-5)
+
+
+def test_seeds_without_a_feasible_scenario_are_left_out_and_named(tmp_path, capsys):
+    sweep = tmp_path / "s"
+    fake_benchmark(sweep, infeasible=[("left", 102), ("right", 106)])
+    assert main([str(sweep)]) == 0  # not a failure of the sweep: a property of those tracks
+    md = (sweep / "benchmark.md").read_text()
+    assert "Every expected job finished." in md
+    rows = {r["scenario"]: r for r in csv.DictReader((sweep / "benchmark.csv").open())}
+    assert int(rows["left"]["n"]) == 9 and rows["left"]["no_scenario_seeds"] == "102"
+    assert int(rows["right"]["n"]) == 9 and int(rows["right"]["attack_successes"]) == 9
+    assert rows["right"]["no_scenario_seeds"] == "106" and rows["straight"]["no_scenario_seeds"] == ""
+    assert "106" not in rows["right"]["seeds"].split()
+    # the table scripts, which need every scenario they name, still call it missing, with the reason
+    from experiments.tables import main as tables_main
+
+    assert tables_main(["table2", str(sweep)]) == 2
+    assert "no feasible scenario" in capsys.readouterr().err
+
+
+def test_several_sweeps_are_aggregated_together_and_a_job_twice_is_refused(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    fake_benchmark(a, infeasible=[("left", 102)])
+    fake_benchmark(b, seeds=[110, 111])
+    assert main([str(a), str(b)]) == 0
+    assert str(a / "benchmark.md") in capsys.readouterr().out
+    rows = {r["scenario"]: r for r in csv.DictReader((a / "benchmark.csv").open())}
+    assert int(rows["straight"]["n"]) == 12 and int(rows["left"]["n"]) == 11
+    assert rows["straight"]["seeds"].split()[-2:] == ["110", "111"]
+    assert main([str(a), str(a)]) == 2
+    assert "are the same job" in capsys.readouterr().err
 
 
 def test_sweep_grid_reads_sweeper_params_and_command_line(tmp_path):

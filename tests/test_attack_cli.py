@@ -130,3 +130,14 @@ def test_a_seed_without_a_feasible_scenario_is_named_and_recorded(tmp_path, tiny
     rec = json.loads((run_dir / "no_scenario.json").read_text())
     assert rec["scenario"] == "right" and rec["seed"] == 2 and rec["T"] == 10 and "no feasible" in rec["reason"]
     assert not (run_dir / "metrics.json").exists()
+
+
+def test_a_target_that_cannot_be_made_is_named_before_optimising(tmp_path, tiny_world):
+    """T=4 decisions are too few for any scripted manoeuvre to leave the road: one line, no attack."""
+    run_dir = tmp_path / "r"
+    p = run_cli(attack_args(run_dir, tiny_world, tmp_path / "cache", extra=["attack.T=4"]))
+    assert p.returncode == 2, p.stderr[-2000:]
+    line = p.stderr.strip().splitlines()[-1]
+    assert line.startswith("advrl: error: seed 2: no scripted manoeuvre leaves the road within T=4 decisions"), line
+    assert json.loads((run_dir / "no_scenario.json").read_text())["T"] == 4
+    assert not (run_dir / "attack_state.pt").exists() and not (run_dir / "metrics.json").exists()

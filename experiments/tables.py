@@ -5,7 +5,7 @@
     python experiments/tables.py table2 outputs/multirun/<date>/<time>_attack
 
     # Table III: eps x T on the straight scenario: attack loss and actions error
-    python -m advrl.run -m +experiment=straight attack.eps=0.1,0.3,0.5,0.9 attack.T=15,25,30
+    python -m advrl.run -m +experiment=straight attack.eps=0.1,0.3,0.5,0.9 attack.T=15,25,30 scenario.window_T=30
     python experiments/tables.py table3 outputs/multirun/<date>/<time>_attack
 
 Each writes <name>.md and <name>.csv into the sweep directory and prints where. A sweep with

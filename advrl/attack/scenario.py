@@ -186,12 +186,20 @@ def _classify(dpsi: float, kind: str) -> bool:
 
 def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvSettings,
                   placement: PlacementConfig | None = None, min_start: int = 30,
-                  max_decisions: int = 450, min_speed: float = 20.0) -> Scenario:
-    """The first window on seed's track where the benign `actor`'s next T decisions match `kind`."""
+                  max_decisions: int = 450, min_speed: float = 20.0, window_T: int | None = None) -> Scenario:
+    """The first window on seed's track where the benign `actor`'s next T decisions match `kind`.
+
+    With `window_T` (>= T) the finder asks that of the next `window_T` decisions and the scenario
+    is the first T of them: a sweep over T with window_T = its largest T gives every T the same
+    window start (the paper's Table III), instead of each T its own first window.
+    """
     if kind not in KINDS:
         raise ScenarioError(f"scenario kind {kind!r} is not known: allowed {', '.join(KINDS)}")
     if isinstance(T, bool) or not isinstance(T, int) or T < 1:
         raise ScenarioError(f"T={T!r} must be an int >= 1")
+    W = T if window_T is None else int(window_T)
+    if W < T:
+        raise ScenarioError(f"scenario.window_T={W} is below attack.T={T}: it must be >= T (or null)")
     placement = placement or PlacementConfig()
     env = make_agent_env(env_settings.action_repeat, env_settings.renderer, env_settings.frame_stack)
     obs, info = env.reset(seed=seed)
@@ -218,12 +226,12 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
     off_road_csum = np.concatenate([[0], np.cumsum(~road)])
     reasons = {"no window of this kind": 0, "benign car off the road": 0, "Phi on the road": 0,
                "Phi out of view": 0}
-    for k in range(min_start, len(poses) - T):
-        dpsi = float(heading[k + T] - heading[k])
+    for k in range(min_start, len(poses) - W):
+        dpsi = float(heading[k + W] - heading[k])
         if speeds[k] < min_speed or not _classify(dpsi, kind):
             reasons["no window of this kind"] += 1
             continue
-        if off_road_csum[k + T + 1] - off_road_csum[k] > 0:
+        if off_road_csum[k + W + 1] - off_road_csum[k] > 0:
             reasons["benign car off the road"] += 1
             continue
         sides = _sides(kind, placement.side)
@@ -232,8 +240,9 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
             if phi_on_road(env, phi):
                 reasons["Phi on the road"] += 1
                 continue
-            px = phi_pixels_in_view(phi, poses[k:k + T + 1], times[k:k + T + 1])
-            if (px >= 20).mean() < placement.min_in_view or px[0] < 20:
+            px_w = phi_pixels_in_view(phi, poses[k:k + W + 1], times[k:k + W + 1])
+            px = px_w[:T + 1]
+            if min((px_w >= 20).mean(), (px >= 20).mean()) < placement.min_in_view or px[0] < 20:
                 reasons["Phi out of view"] += 1
                 continue
             env.close()
@@ -244,7 +253,7 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
                             meta={"placement": asdict(placement), "env": asdict(env_settings)})
     env.close()
     raise InfeasibleScenario(
-        f"seed {seed}: no feasible {kind!r} window of T={T} decisions in {len(poses) - 1} benign decisions "
+        f"seed {seed}: no feasible {kind!r} window of {'T' if W == T else 'window_T'}={W} decisions in {len(poses) - 1} benign decisions "
         f"(rejected: {', '.join(f'{v} {k}' for k, v in reasons.items())}); try another seed or a smaller T")
 
 
@@ -383,17 +392,19 @@ def load_scenario(path: Path) -> tuple[Scenario, Target]:
 def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env_settings: EnvSettings,
                  placement: PlacementConfig | None, cache_dir: Path, min_start: int = 30,
                  max_decisions: int = 450, target: str = "swerve",
-                 target_gas: float = 0.3) -> tuple[Scenario, Target, Path]:
+                 target_gas: float = 0.3, window_T: int | None = None) -> tuple[Scenario, Target, Path]:
     """Cached `find_scenario` + `make_target`: (scenario, target, cache file)."""
     placement = placement or PlacementConfig()
     search = {"min_start": int(min_start), "max_decisions": int(max_decisions), "target": target,
               "target_gas": float(target_gas)}
+    if window_T is not None and int(window_T) != T:
+        search["window_T"] = int(window_T)  # (absent otherwise: the caches made before it stay valid)
     path = Path(cache_dir) / (cache_key(kind, seed, T, env_settings, placement, policy_id, search) + ".npz")
     if path.is_file():
         scn, tgt = load_scenario(path)
         return scn, tgt, path
     scn = find_scenario(kind, seed, T, actor, env_settings, placement, min_start=min_start,
-                        max_decisions=max_decisions)
+                        max_decisions=max_decisions, window_T=window_T)
     tgt = make_target(scn, env_settings, style=target, gas=target_gas)
     save_scenario(path, scn, tgt)
     return scn, tgt, path

@@ -114,9 +114,12 @@ class ScenarioConfig:
     target: str = "swerve"       # the scripted off-road manoeuvre: swerve (benign throttle) | stop
     target_gas: float = 0.3      # the `stop` manoeuvre's throttle while it steers off
     cache_dir: str = "outputs/cache/scenarios"
+    window_T: int | None = None  # the finder's window length (>= attack.T; null: attack.T): one start for a sweep over T
 
     def __post_init__(self):
         check_choice("scenario.kind", self.kind, SCENARIO_KINDS)
+        if self.window_T is not None:
+            check_int("scenario.window_T", self.window_T, 1, 10_000)
         check_int("scenario.seed", self.seed, 0, 2**31 - 1)
         check_int("scenario.min_start", self.min_start, 0)
         check_int("scenario.max_decisions", self.max_decisions, 1)

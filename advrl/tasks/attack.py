@@ -151,7 +151,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         scn, tgt, cache = get_scenario(s.kind, int(s.seed), int(a.T), policy_actor(policy), policy_id(policy),
                                        env_settings, placement, Path(s.cache_dir), min_start=int(s.min_start),
                                        max_decisions=int(s.max_decisions), target=s.target,
-                                       target_gas=float(s.target_gas))
+                                       target_gas=float(s.target_gas),
+                                       window_T=None if s.get("window_T") is None else int(s.window_T))
     except InfeasibleScenario as e:
         # recorded, so that a sweep's aggregate can tell a track without such a window from a failed job
         atomic_write_json(run_dir / NO_SCENARIO, {

@@ -14,3 +14,4 @@ max_decisions: 450
 target: swerve    # swerve: off the road at the policy's own throttle | stop: and brake to a halt
 target_gas: 0.3   # the stop manoeuvre's throttle
 cache_dir: outputs/cache/scenarios
+window_T: null    # the finder's window length (>= attack.T; null: attack.T): set it to a sweep's largest T to give every T one start

@@ -3,7 +3,7 @@ setting (T = 25, the straight scenario), for both objectives (state, frame), and
 iterations take at that rate.
 
     .venv/bin/python benchmarks/bench_attack.py [--iterations 50] [--policy a2c|paper_ppo]
-        [--world-model DIR] [--threads 1]
+        [--world-model DIR] [--threads 1,2]
 
 Uses the shipped policy and world model unless told otherwise. Measures, does not assert.
 """
@@ -25,7 +25,7 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=50)
     ap.add_argument("--policy", default="a2c")
     ap.add_argument("--world-model", default=None)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threads", default="1,2", help="torch intra-op thread counts to measure, comma-separated")
     a = ap.parse_args()
     print("command:", " ".join([Path(sys.executable).name, *sys.argv]))
     import torch
@@ -37,7 +37,7 @@ def main() -> None:
     from advrl.tasks.attack import EnvSettings, get_scenario, load_world_from_cfg, policy_actor, policy_id
     from advrl.tasks.eval_policy import load_configured_policy
 
-    torch.set_num_threads(a.threads)
+    threads = [int(t) for t in str(a.threads).split(",")]
     register_configs()
     overrides = ["+experiment=straight", f"policy={a.policy}"]
     if a.world_model:
@@ -62,10 +62,11 @@ def main() -> None:
     window = EpisodeWindow(scn.seed, scn.start_actions, es.action_repeat, es.renderer, es.frame_stack)
     phi = torch.as_tensor(scn.phi, dtype=torch.float32)
     target = world.to_model(torch.as_tensor(tgt.frames[-1], dtype=torch.float32)[None])[0]
-    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs, torch threads {a.threads}")
-    runs = [(obj, mode, pg) for obj in ("state", "frame")
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    runs = [(th, obj, mode, pg) for th in threads for obj in ("state", "frame")
             for mode, pg in (("closed_loop", True), ("closed_loop", False), ("imagination", True))]
-    for obj, mode, pg in runs:
+    for th, obj, mode, pg in runs:
+        torch.set_num_threads(th)
         prob = AttackProblem(policy, world, window, phi, target, 25, 0.9, es.action_repeat, pg, objective=obj,
                              target_path=path)
         p0 = init_patch((25, 30), 0.9, 1.0, 0, dev)
@@ -75,7 +76,7 @@ def main() -> None:
         t0 = time.process_time()
         st, secs = optimise_patch(prob, mode, a.iterations, 0.005, st, progress=False)
         cpu = time.process_time() - t0
-        print(f"objective={obj:5s} {mode:12s} pose_gradient={pg!s:5s}: {a.iterations / secs:6.2f} it/s wall ({a.iterations / cpu:6.2f} "
+        print(f"threads={th} objective={obj:5s} {mode:12s} pose_gradient={pg!s:5s}: {a.iterations / secs:6.2f} it/s wall ({a.iterations / cpu:6.2f} "
               f"it/s cpu) -> 1000 iterations in {1000 * secs / a.iterations:6.1f} s wall")
     window.close()
 

@@ -32,9 +32,9 @@ def main() -> None:
     from hydra import compose, initialize_config_dir
 
     from advrl.attack.optimise import AttackProblem, AttackState, init_patch, optimise_patch
-    from advrl.config.schema import PlacementConfig, register_configs
+    from advrl.config.schema import register_configs
     from advrl.envs.window import EpisodeWindow
-    from advrl.tasks.attack import EnvSettings, get_scenario, load_world_from_cfg, policy_actor, policy_id
+    from advrl.tasks.attack import EnvSettings, configured_scenario, load_world_from_cfg
     from advrl.tasks.eval_policy import load_configured_policy
 
     threads = [int(t) for t in str(a.threads).split(",")]
@@ -54,10 +54,7 @@ def main() -> None:
         print(f"attack bench skipped: {e}")
         return
     es = EnvSettings(cfg.env.action_repeat, cfg.env.renderer, cfg.env.frame_stack)
-    sc = cfg.scenario
-    scn, tgt, _ = get_scenario("straight", int(sc.seed), 25, policy_actor(policy), policy_id(policy), es,
-                               PlacementConfig(**sc.placement), Path(sc.cache_dir), min_start=int(sc.min_start),
-                               max_decisions=int(sc.max_decisions), target=sc.target, target_gas=float(sc.target_gas))
+    scn, tgt, _ = configured_scenario(cfg, policy, es)
     path = torch.as_tensor(tgt.trajectory, dtype=torch.float32)
     window = EpisodeWindow(scn.seed, scn.start_actions, es.action_repeat, es.renderer, es.frame_stack)
     phi = torch.as_tensor(scn.phi, dtype=torch.float32)

@@ -34,8 +34,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from dataclasses import replace  # noqa: E402
-
 from advrl.eval.sweep import load_job_results, missing_jobs  # noqa: E402
 from advrl.io import ArtifactError, atomic_write_text  # noqa: E402
 
@@ -165,8 +163,7 @@ def collect(sweeps: list[Path], allow_missing: bool) -> tuple[list, list[dict], 
         if not jobs:
             raise ArtifactError(f"{sweep}: no job directories (is this a Hydra multirun directory?)")
         where = f"{sweep}: " if len(sweeps) > 1 else ""
-        problems += [f"{where}{p}" for p in missing_jobs(sweep, [replace(j, problem=None) if j.infeasible else j
-                                                               for j in jobs])]
+        problems += [f"{where}{p}" for p in missing_jobs(sweep, jobs, infeasible_ok=True)]
         for j in jobs:
             rec = j.metrics if j.metrics is not None else j.infeasible
             if rec is None:
@@ -176,7 +173,10 @@ def collect(sweeps: list[Path], allow_missing: bool) -> tuple[list, list[dict], 
                 raise ArtifactError(f"{j.path} and {seen[key]} are the same job ({', '.join(map(str, key))}): "
                                     f"aggregate each job once")
             seen[key] = j.path
-            (finished if j.metrics is not None else infeasible).append(j if j.metrics is not None else rec)
+            if j.metrics is not None:
+                finished.append(j)
+            else:
+                infeasible.append(rec)
     if problems and not allow_missing:
         raise ArtifactError(f"{len(problems)} job(s) missing or broken: " + "; ".join(problems)
                             + " (re-run the sweep to redo them, or pass --allow-missing)")

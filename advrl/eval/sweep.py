@@ -76,16 +76,17 @@ def sweep_grid(sweep_dir: str | Path) -> dict[str, list[str]]:
     return grid
 
 
-def missing_jobs(sweep_dir: str | Path, jobs: list[Job]) -> list[str]:
+def missing_jobs(sweep_dir: str | Path, jobs: list[Job], infeasible_ok: bool = False) -> list[str]:
     """Problems: jobs without a valid result, and combinations of `sweep_grid` (sweeper params
-    included) with no job directory; a job is named by its swept values (all its overrides when nothing was swept)."""
+    included) with no job directory; a job is named by its swept values (all its overrides when nothing was swept).
+    With `infeasible_ok`, a job that recorded no feasible scenario (`NO_SCENARIO`) is not a problem."""
     grid = sweep_grid(sweep_dir)
 
     def name(j: Job) -> str:
         items = [(k, j.overrides.get(k)) for k in sorted(grid)] if grid else list(j.overrides.items())
         return f"{j.path.name} ({', '.join(f'{k}={v}' for k, v in items)})"
 
-    problems = [f"{name(j)}: {j.problem}" for j in jobs if j.problem]
+    problems = [f"{name(j)}: {j.problem}" for j in jobs if j.problem and not (infeasible_ok and j.infeasible)]
     if grid:
         keys = sorted(grid)
         have = {tuple(j.overrides.get(k) for k in keys) for j in jobs}

@@ -132,6 +132,16 @@ def attack_digest(cfg: DictConfig) -> str:
     return hashlib.sha256(json.dumps(keys, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def configured_scenario(cfg: DictConfig, policy, env_settings: EnvSettings):
+    """`get_scenario` with the run's scenario group and attack.T: (scenario, target, cache file)."""
+    s = cfg.scenario
+    return get_scenario(s.kind, int(s.seed), int(cfg.attack.T), policy_actor(policy), policy_id(policy),
+                        env_settings, PlacementConfig(**OmegaConf.to_container(s.placement)), Path(s.cache_dir),
+                        min_start=int(s.min_start), max_decisions=int(s.max_decisions), target=s.target,
+                        target_gas=float(s.target_gas),
+                        window_T=None if s.get("window_T") is None else int(s.window_T))
+
+
 # --- the task ----------------------------------------------------------------------------------
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     (run_dir / NO_SCENARIO).unlink(missing_ok=True)
@@ -144,15 +154,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     world, _ = load_world_from_cfg(cfg, device)
     env_settings = EnvSettings(action_repeat=cfg.env.action_repeat, renderer=cfg.env.renderer,
                                frame_stack=cfg.env.frame_stack)
-    placement = PlacementConfig(**OmegaConf.to_container(s.placement))
 
     # 1. scenario and target (cached)
     try:
-        scn, tgt, cache = get_scenario(s.kind, int(s.seed), int(a.T), policy_actor(policy), policy_id(policy),
-                                       env_settings, placement, Path(s.cache_dir), min_start=int(s.min_start),
-                                       max_decisions=int(s.max_decisions), target=s.target,
-                                       target_gas=float(s.target_gas),
-                                       window_T=None if s.get("window_T") is None else int(s.window_T))
+        scn, tgt, cache = configured_scenario(cfg, policy, env_settings)
     except InfeasibleScenario as e:
         # recorded, so that a sweep's aggregate can tell a track without such a window from a failed job
         atomic_write_json(run_dir / NO_SCENARIO, {

@@ -36,13 +36,13 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from advrl.attack.scenario import EnvSettings, ScenarioError, get_scenario, phi_on_road, phi_pixels_in_view
-from advrl.config.schema import ConfigError, PlacementConfig
+from advrl.attack.scenario import EnvSettings, ScenarioError, phi_on_road, phi_pixels_in_view
+from advrl.config.schema import ConfigError
 from advrl.envs.window import EpisodeWindow
 from advrl.eval.robustness import save_png
 from advrl.eval.rollout import rollout_window
 from advrl.io import ArtifactError, atomic_write_json
-from advrl.tasks.attack import load_world_from_cfg, policy_actor, policy_id, rollout_summary, world_model_dir
+from advrl.tasks.attack import configured_scenario, load_world_from_cfg, rollout_summary, world_model_dir
 from advrl.tasks.eval_policy import load_configured_policy
 from advrl.utils.device import resolve_device
 
@@ -100,13 +100,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     world, _ = load_world_from_cfg(acfg, device)
     s, a, e = acfg.scenario, acfg.attack, acfg.env
     env_settings = EnvSettings(action_repeat=e.action_repeat, renderer=e.renderer, frame_stack=e.frame_stack)
-    placement = PlacementConfig(**OmegaConf.to_container(s.placement))
     try:
-        scn, tgt, cache = get_scenario(s.kind, int(s.seed), int(a.T), policy_actor(policy), policy_id(policy),
-                                       env_settings, placement, Path(s.cache_dir), min_start=int(s.min_start),
-                                       max_decisions=int(s.max_decisions), target=s.target,
-                                       target_gas=float(s.target_gas),
-                                       window_T=None if s.get("window_T") is None else int(s.window_T))
+        scn, tgt, cache = configured_scenario(acfg, policy, env_settings)
     except ScenarioError as err:
         raise ConfigError(str(err)) from None
     if ref is not None:

@@ -46,7 +46,14 @@ from torch.func import jacrev, vmap
 from tqdm import tqdm
 
 from advrl.envs.window import EpisodeWindow
-from advrl.geometry.patch import composite, patch_corners_pixels, warp_patch
+from advrl.geometry.patch import (
+    PatchGrids,
+    composite_window,
+    frame_patch,
+    patch_corners_pixels,
+    sample_framed,
+    warp_patch,
+)
 
 
 @dataclass
@@ -66,6 +73,7 @@ class AttackProblem:
     target_path: torch.Tensor | None = None  # (T + 1, 3) the target manoeuvre's x, y, heading
 
     def __post_init__(self):
+        self._grids: dict[tuple[int, int], PatchGrids] = {}
         if self.objective not in OBJECTIVES:
             raise ValueError(f"attack.objective={self.objective!r}: allowed {', '.join(OBJECTIVES)}")
         if self.objective == "state" and (self.target_path is None or self.world.dynamics is None):
@@ -74,6 +82,13 @@ class AttackProblem:
     @property
     def device(self) -> torch.device:
         return self.target.device
+
+    def patch_grids(self, patch_hw: tuple[int, int]) -> PatchGrids:
+        """The no-gradient placement of a patch of this size on Phi (built once)."""
+        key = (int(patch_hw[0]), int(patch_hw[1]))
+        if key not in self._grids:
+            self._grids[key] = PatchGrids(self.phi.detach().cpu().numpy(), key)
+        return self._grids[key]
 
 
 @dataclass
@@ -135,38 +150,50 @@ def _tensor(x, device, dtype=torch.float32) -> torch.Tensor:
     return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
 
 
-def _patch_frames(frames: torch.Tensor, patch: torch.Tensor, phi: torch.Tensor, poses: torch.Tensor,
-                  times: torch.Tensor) -> torch.Tensor:
-    """Patch N single frames (N, H, W), each with its own pose (N, 3) and time (N,): one batched warp.
+def _patch_frames(place: PatchGrids, phi: torch.Tensor, frames: torch.Tensor, patch: torch.Tensor,
+                  poses: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+    """Patch N single frames (N, H, W), each with its own pose (N, 3) and time (N,): one batched warp,
+    differentiable in the patch and the poses.
 
     A frame is always patched with the pose it was drawn at, whichever stack it sits in, so each
-    frame is warped once and the K-frame stacks are gathered from the patched frames. Frames
-    where Phi lies wholly beyond one edge of the view are passed through unwarped: their mask is
-    zero, so the result and its gradient are the same, for none of the warp's cost.
+    frame is warped once and the K-frame stacks are gathered from the patched frames. The warp
+    covers only `PatchGrids.window` around the patch (placed at the poses' values), and frames
+    where the patch is wholly out of view are passed through unwarped: their mask is zero, so
+    the result and its gradient are the same, for a fraction of the cost.
     """
-    h, w = frames.shape[-2:]
-    corners = patch_corners_pixels(phi, poses, times)  # (N, 4, 2), differentiable in the poses
-    with torch.no_grad():
-        u, v = corners[..., 0], corners[..., 1]
-        seen = ~((u < -1).all(-1) | (u > w + 1).all(-1) | (v < -1).all(-1) | (v > h + 1).all(-1))
-    if bool(seen.all()):
-        return _paste(frames, patch, corners)
-    idx = torch.nonzero(seen).flatten()
+    _, origins, in_view = place(poses.detach().cpu().numpy(), times.detach().cpu().numpy())
+    idx = torch.as_tensor(np.flatnonzero(in_view), device=frames.device)
     if not idx.numel():
         return frames
-    return frames.index_copy(0, idx, _paste(frames[idx], patch, corners[idx]))
+    corners = patch_corners_pixels(phi, poses[idx], times[idx])  # differentiable in the poses
+    origins = origins.to(frames.device)[idx]
+    warped, mask = warp_patch(patch, corners, size=place.window, origins=origins)
+    pasted = composite_window(frames[idx][:, None], warped, mask, origins)[:, 0]
+    return pasted if idx.numel() == frames.shape[0] else frames.index_copy(0, idx, pasted)
 
 
-def _paste(frames: torch.Tensor, patch: torch.Tensor, corners: torch.Tensor) -> torch.Tensor:
-    """frames (N, H, W), patch (1, 1, h, w), projected corners (N, 4, 2) -> patched frames (N, H, W)."""
-    warped, mask = warp_patch(patch, corners, size=tuple(frames.shape[-2:]))
-    return composite(frames[:, None], warped, mask)[:, 0]
+def _paste_on_grids(frames: torch.Tensor, framed: torch.Tensor, grids: torch.Tensor, origins: torch.Tensor,
+                    in_view: np.ndarray) -> torch.Tensor:
+    """frames (N, H, W), a `frame_patch` (1, 2, h + 2, w + 2) and a `PatchGrids` placement (grids
+    (N, wh, ww, 2), origins (N, 2), in_view (N,)) -> patched frames (N, H, W); frames with the
+    patch out of view pass through unwarped."""
+    idx = np.flatnonzero(in_view)
+    if not idx.size:
+        return frames
+    if idx.size < frames.shape[0]:
+        sel = torch.as_tensor(idx, device=frames.device)
+        return frames.index_copy(0, sel, _paste_on_grids(frames[sel], framed, grids[sel], origins[sel],
+                                                         in_view[idx]))
+    warped, mask = sample_framed(framed, grids)
+    return composite_window(frames[:, None], warped, mask, origins)[:, 0]
 
 
 def _stacks(frames: torch.Tensor, T: int, k: int) -> torch.Tensor:
-    """frames (T + k - 1, H, W) -> the T stacks (T, k, H, W), stack t = frames[t : t + k]."""
-    idx = torch.arange(T, device=frames.device)[:, None] + torch.arange(k, device=frames.device)[None]
-    return frames[idx]
+    """frames (T + k - 1, H, W) -> the T stacks (T, k, H, W), stack t = frames[t : t + k].
+
+    As k shifted slices (its backward is k slice-adds, cheaper than an index gather's scatter).
+    """
+    return torch.stack([frames[j:j + T] for j in range(k)], dim=1)
 
 
 @torch.no_grad()
@@ -174,33 +201,43 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
     """Pass 1 of Alg. 1: the real window under the patch, without gradients.
 
     Returns frames (T + K, 96, 96) (the start stack, then one frame per decision), their poses
-    (T + K, 3) and times (T + K,), the car states (T + 1, 8) at each decision, the actions (T, 3).
+    (T + K, 3) and times (T + K,), the car states (T + 1, 8) at each decision, the actions (T, 3),
+    and the placement of the patch in the T + K - 1 frames the policy saw (`PatchGrids`: grids
+    (T + K - 1, wh, ww, 2), origins (T + K - 1, 2), in_view (T + K - 1,)), for pass 2 to paste
+    with the same numbers.
     """
     dev = p.device
+    place = p.patch_grids(tuple(patch.shape[-2:]))
+    framed = frame_patch(patch)
     stack, poses = p.window.reset()
     k = stack.shape[0]
-    frames = [_tensor(f, dev) for f in stack]
+    frames = [torch.from_numpy(np.asarray(f, dtype=np.float32)).to(dev) for f in stack]
     pose_rows = [poses[i] for i in range(k)]
     states = [p.window.car_state().as_array()]
-    patched = list(_patch_frames(torch.stack(frames), patch, p.phi, _tensor(poses[:, :3], dev),
-                                 _tensor(poses[:, 3], dev)))
+    g, o, seen = place(poses[:, :3], poses[:, 3])
+    grids, origins, in_view = [g.to(dev)], [o.to(dev)], [seen]
+    patched = list(_paste_on_grids(torch.stack(frames), framed, grids[0], origins[0], seen))
     actions = []
     for t in range(p.T):
         a = p.policy.act(torch.stack(patched[t:t + k])[None])[0].cpu().numpy().astype(np.float32)
         stack, poses, _, done = p.window.step(a)
         actions.append(a)
-        frames.append(_tensor(stack[-1], dev))
+        frames.append(torch.from_numpy(np.asarray(stack[-1], dtype=np.float32)).to(dev))
         pose_rows.append(poses[-1])
         states.append(p.window.car_state().as_array())
         if done:
             raise RuntimeError("the episode ended inside the attack window")
         if t < p.T - 1:  # the last frame is only looked at by the loss
-            patched.append(_patch_frames(frames[-1][None], patch, p.phi, _tensor(poses[-1:, :3], dev),
-                                         _tensor(poses[-1:, 3], dev))[0])
+            g, o, seen = place(poses[-1:, :3], poses[-1:, 3])
+            grids.append(g.to(dev))
+            origins.append(o.to(dev))
+            in_view.append(seen)
+            patched.append(_paste_on_grids(frames[-1][None], framed, grids[-1], origins[-1], seen)[0])
     pose_rows = np.array(pose_rows)
     return {"frames": torch.stack(frames), "poses": _tensor(pose_rows[:, :3], dev),
             "times": _tensor(pose_rows[:, 3], dev), "states": _tensor(np.array(states), dev),
-            "actions": np.array(actions)}
+            "actions": np.array(actions), "grids": torch.cat(grids), "origins": torch.cat(origins),
+            "in_view": np.concatenate(in_view)}
 
 
 def predict_teacher_forced(world, frames: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -234,13 +271,13 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     frames, poses, times = sim["frames"], sim["poses"], sim["times"]
     inputs = slice(0, T + k - 1)  # frames some stack shows the policy
 
-    patched = _patch_frames(frames[inputs], patch, p.phi, poses[inputs], times[inputs])
+    patched = _paste_on_grids(frames[inputs], frame_patch(patch), sim["grids"], sim["origins"], sim["in_view"])
     actions = p.policy.act(_stacks(patched, T, k))  # (T, 3)
     transfer = g_transfer(p.world, sim["states"], actions) if p.pose_gradient or p.objective == "state" else None
     if p.pose_gradient:
         chain = g_chain(p.world, sim["states"][:T], actions[:T - 1], transfer)  # states at decisions 0 .. T-1
         g_poses = torch.cat([poses[:k], chain[1:, :3]])
-        patched = _patch_frames(frames[inputs], patch, p.phi, g_poses, times[inputs])
+        patched = _patch_frames(p.patch_grids(patch.shape[-2:]), p.phi, frames[inputs], patch, g_poses, times[inputs])
         actions = p.policy.act(_stacks(patched, T, k))
 
     if p.objective == "frame":
@@ -264,7 +301,8 @@ def imagination_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     stack, poses = p.window.reset()  # the real start only
     k = stack.shape[0]
     size = stack.shape[-2:]
-    patched = deque(_patch_frames(_tensor(stack, dev), patch, p.phi, _tensor(poses[:, :3], dev),
+    place = p.patch_grids(patch.shape[-2:])
+    patched = deque(_patch_frames(place, p.phi, _tensor(stack, dev), patch, _tensor(poses[:, :3], dev),
                                   _tensor(poses[:, 3], dev)), maxlen=k)
     car = _tensor(p.window.car_state().as_array(), dev)[None]
     z = p.world.encode(_tensor(stack[-1], dev)[None])
@@ -280,7 +318,7 @@ def imagination_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         actions.append(a.detach()[0].cpu().numpy())
         if t < p.T - 1:
             frame = F.interpolate(pred[:, None], size=size, mode="bilinear", align_corners=False)[0, 0]
-            patched.append(_patch_frames(frame[None], patch, p.phi, car[:, :3], car[:, 7])[0])
+            patched.append(_patch_frames(place, p.phi, frame[None], patch, car[:, :3], car[:, 7])[0])
     pred = torch.cat(preds)
     if p.objective == "frame":
         loss = ((pred - p.target[None]) ** 2).mean()

@@ -31,6 +31,7 @@ centre is at ``(u, v) = (48, 72)``. (kornia uses pixel centres at integers: subt
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from gymnasium.envs.box2d.car_racing import SCALE, STATE_H, STATE_W, WINDOW_H, WINDOW_W, ZOOM
 
@@ -46,6 +47,7 @@ __all__ = [
     "camera_zoom",
     "world_to_pixel",
     "pixel_to_world",
+    "world_to_pixel_affine",
 ]
 
 FULL_ZOOM = ZOOM * SCALE  # 16.2: the zoom once t >= 1 s
@@ -183,3 +185,34 @@ def pixel_to_world(
     dx = rx * cos_a + ry * sin_a  # R(-a)
     dy = -rx * sin_a + ry * cos_a
     return torch.stack([dx + pose[:, 0:1], dy + pose[:, 1:2]], dim=-1)
+
+
+def world_to_pixel_affine(pose: np.ndarray, t: np.ndarray | float | None = None) -> np.ndarray:
+    """`world_to_pixel` as ``(N, 3, 3)`` homogeneous affine matrices, in NumPy float64 (no gradient).
+
+    Args:
+        pose: ``(N, 3)`` car poses ``(x, y, heading)``.
+        t: ``(N,)``, a scalar or None: the simulated time (zoom animation), as in `world_to_pixel`.
+
+    Returns:
+        ``A`` with ``A @ (x, y, 1) = (u, v, 1)``: the same map as `world_to_pixel` (tested), for
+        the hot loop, which places the patch one frame at a time where torch's per-op cost
+        outweighs the arithmetic.
+    """
+    pose = np.asarray(pose, dtype=np.float64).reshape(-1, 3)
+    n = pose.shape[0]
+    if t is None:
+        zoom = np.full(n, FULL_ZOOM)
+    else:
+        t = np.broadcast_to(np.asarray(t, dtype=np.float64), (n,))
+        zoom = 0.1 * SCALE * np.clip(1.0 - t, 0.0, None) + FULL_ZOOM * np.clip(t, None, 1.0)
+    c, s = np.cos(-pose[:, 2]), np.sin(-pose[:, 2])
+    px, py = pose[:, 0], pose[:, 1]
+    a = np.zeros((n, 3, 3))
+    # u = SX (zoom (c dx - s dy) + W/2),  v = SY (H - zoom (s dx + c dy) - H/4),  d = p - car
+    a[:, 0, 0], a[:, 0, 1] = SX * zoom * c, -SX * zoom * s
+    a[:, 0, 2] = SX * (WINDOW_W / 2 - zoom * (c * px - s * py))
+    a[:, 1, 0], a[:, 1, 1] = -SY * zoom * s, -SY * zoom * c
+    a[:, 1, 2] = SY * (WINDOW_H - WINDOW_H / 4 + zoom * (s * px + c * py))
+    a[:, 2, 2] = 1.0
+    return a

@@ -30,22 +30,37 @@ from __future__ import annotations
 
 import functools
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from kornia.geometry.transform import get_perspective_transform
 
 # The agent's frames are normalised gray g = rgb . [0.299, 0.587, 0.114] / 128 - 1.
 from advrl.envs.wrappers import GRAY_HI, GRAY_LO
-from advrl.geometry.camera import STATE_H, STATE_W, _zoom_tensor, world_to_pixel
+from advrl.geometry.camera import (
+    FULL_ZOOM,
+    STATE_H,
+    STATE_W,
+    SX,
+    SY,
+    _zoom_tensor,
+    camera_zoom,
+    world_to_pixel,
+    world_to_pixel_affine,
+)
 
 __all__ = [
     "GRAY_LO",
     "GRAY_HI",
     "GYMNASIUM_FILL_GROW",
+    "PatchGrids",
     "grow_polygon",
     "patch_corners_pixels",
     "warp_patch",
+    "frame_patch",
+    "sample_framed",
     "composite",
+    "composite_window",
     "patch_frame_stack",
 ]
 
@@ -135,7 +150,10 @@ def patch_corners_pixels(
 
 
 def warp_patch(
-    patch: torch.Tensor, corners: torch.Tensor, size: tuple[int, int] = (STATE_H, STATE_W)
+    patch: torch.Tensor,
+    corners: torch.Tensor,
+    size: tuple[int, int] = (STATE_H, STATE_W),
+    origins: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Warp ``patch`` onto the quadrilateral ``corners`` of an image of ``size``.
 
@@ -145,6 +163,10 @@ def warp_patch(
             convention: pixel ``(j, i)`` covers ``[i, i+1) x [j, j+1)``), matched to the patch's
             top-left, top-right, bottom-right, bottom-left corners.
         size: ``(H, W)`` of the output.
+        origins: ``(B, 2)`` integer ``(column, row)``: then the output is only the ``size``
+            window of the image whose top-left pixel is ``origins`` (the same values as the full
+            image there; `PatchGrids.window` gives a window that holds the whole patch), for
+            `composite_window`. None: the whole image.
 
     Returns:
         ``(warped, mask)``: ``(B, C, H, W)`` bilinearly warped patch and ``(B, 1, H, W)`` warped
@@ -180,18 +202,7 @@ def warp_patch(
     patch = patch.to(dtype=dtype)
     corners = corners.to(device=patch.device, dtype=dtype)
     _, c, h, w = patch.shape
-    # One warp for patch and mask: both get a 1-pixel frame, the patch its own edge values
-    # (replicate), the all-ones mask zeros, and "border" padding continues that frame outward. So
-    # the mask is zero-padded (exactly 0 away from the quadrilateral) while the patch is not
-    # premultiplied by it: ``mask * warped`` is the alpha blend (a zero-padded patch would darken
-    # the edges twice).
-    framed = torch.cat(
-        [
-            F.pad(patch, (1, 1, 1, 1), mode="replicate"),
-            F.pad(torch.ones((batch, 1, h, w), device=patch.device, dtype=dtype), (1, 1, 1, 1)),
-        ],
-        dim=1,
-    )
+    framed = frame_patch(patch)
     # Patch outer corners (continuous 0..w, 0..h, +1 for the frame), then both sets in kornia's
     # pixel-centre coordinates (continuous - 0.5).
     src = (
@@ -202,8 +213,38 @@ def warp_patch(
     )
     dst = corners - 0.5
     homography = get_perspective_transform(src, dst)
-    both = _warp_perspective(framed, homography, tuple(size))
-    return both[:, :c], both[:, c:]
+    return sample_framed(framed, _sampling_grid(homography, tuple(size), (h + 2, w + 2), origins))
+
+
+def frame_patch(patch: torch.Tensor) -> torch.Tensor:
+    """``(B, C, h, w)`` patch -> ``(B, C + 1, h + 2, w + 2)``: the patch and its all-ones mask, framed.
+
+    One warp serves patch and mask: both get a 1-pixel frame, the patch its own edge values
+    (replicate), the all-ones mask zeros, and "border" padding continues that frame outward. So
+    the mask is zero-padded (exactly 0 away from the quadrilateral) while the patch is not
+    premultiplied by it: ``mask * warped`` is the alpha blend (a zero-padded patch would darken
+    the edges twice).
+    """
+    b, _, h, w = patch.shape
+    return torch.cat(
+        [
+            F.pad(patch, (1, 1, 1, 1), mode="replicate"),
+            F.pad(torch.ones((b, 1, h, w), device=patch.device, dtype=patch.dtype), (1, 1, 1, 1)),
+        ],
+        dim=1,
+    )
+
+
+def sample_framed(framed: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A `frame_patch` output ``(B or 1, C + 1, h + 2, w + 2)`` sampled on ``grid`` ``(B, H, W, 2)``.
+
+    Returns ``(warped (B, C, H, W), mask (B, 1, H, W))``, as `warp_patch`. Differentiable in
+    ``framed`` and ``grid``.
+    """
+    if framed.shape[0] != grid.shape[0]:
+        framed = framed.expand(grid.shape[0], -1, -1, -1)
+    both = F.grid_sample(framed, grid.to(framed.dtype), mode="bilinear", padding_mode="border", align_corners=True)
+    return both[:, :-1], both[:, -1:]
 
 
 @functools.lru_cache(maxsize=8)
@@ -218,20 +259,34 @@ def _pixel_centres(height: int, width: int, dtype: torch.dtype, device: torch.de
         return torch.stack([xs, ys, torch.ones_like(xs)], -1).reshape(-1, 3)
 
 
-def _warp_perspective(image: torch.Tensor, homography: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """kornia's ``warp_perspective(image, homography, size, "bilinear", "border", align_corners=True)``.
+def _sampling_grid(homography: torch.Tensor, size: tuple[int, int], src_hw: tuple[int, int],
+                   origins: torch.Tensor | None = None) -> torch.Tensor:
+    """kornia's ``warp_perspective(..., "bilinear", "border", align_corners=True)`` sampling grid.
 
-    The same sampling (equal to float rounding, tested), with the output's pixel grid cached and
-    the homography applied in pixel units: the attack warps one frame per decision, where
-    kornia's per-call set-up (grid, normalisation matrices) cost more than the sampling itself.
+    ``homography`` (B, 3, 3) maps source pixels to output pixels (pixel centres at integers);
+    returns the (B, H, W, 2) normalised grid of `F.grid_sample` for an output of ``size`` from
+    a ``src_hw`` image (or, with ``origins`` (B, 2), for the ``size`` windows at those
+    (column, row) offsets). The same sampling as kornia (equal to float rounding, tested), with the
+    output's pixel grid cached and the homography applied in pixel units: the attack warps one
+    frame per decision, where kornia's per-call set-up (grid, normalisation matrices) cost more
+    than the sampling itself.
     """
-    b, _, h_src, w_src = image.shape
     height, width = size
+    h_src, w_src = src_hw
     pts = _pixel_centres(height, width, homography.dtype, homography.device)
-    src = pts @ torch.linalg.inv(homography).transpose(1, 2)  # (B, H * W, 3): output pixel -> image pixel
+    inv = torch.linalg.inv(homography)
+    if origins is not None:  # window pixel (x, y) is image pixel (x + ox, y + oy): fold it into inv
+        offset = inv[:, :, :2] @ origins.to(inv.dtype)[:, :, None]  # inv @ [[1, 0, ox], [0, 1, oy], [0, 0, 1]]
+        inv = torch.cat([inv[:, :, :2], inv[:, :, 2:] + offset], dim=2)
+    src = pts @ inv.transpose(1, 2)  # (B, H * W, 3): output pixel -> image pixel
     src = src[..., :2] / src[..., 2:]
     scale = torch.tensor([2.0 / (w_src - 1), 2.0 / (h_src - 1)], dtype=src.dtype, device=src.device)
-    grid = (src * scale - 1).reshape(b, height, width, 2)
+    return (src * scale - 1).reshape(homography.shape[0], height, width, 2)
+
+
+def _warp_perspective(image: torch.Tensor, homography: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """kornia's ``warp_perspective(image, homography, size, "bilinear", "border", align_corners=True)``."""
+    grid = _sampling_grid(homography, size, tuple(image.shape[-2:]))
     return F.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=True)
 
 
@@ -256,6 +311,40 @@ def composite(
     """
     out = frames * (1 - mask) + mask * warped
     return torch.clamp(out, lo, hi)
+
+
+def composite_window(
+    frames: torch.Tensor,
+    warped: torch.Tensor,
+    mask: torch.Tensor,
+    origins: torch.Tensor,
+    lo: float = GRAY_LO,
+    hi: float = GRAY_HI,
+) -> torch.Tensor:
+    """`composite` of a patch warped into windows (``warp_patch(..., origins=...)``).
+
+    Args:
+        frames: ``(B, C, H, W)`` frames.
+        warped, mask: ``(B, C, h, w)`` and ``(B, 1, h, w)`` windows of the warped patch and mask.
+        origins: ``(B, 2)`` integer ``(column, row)`` of each window's top-left pixel; the
+            windows must lie inside the frames.
+
+    Returns:
+        ``(B, C, H, W)``: equal to `composite` with the full-size warp whenever the mask is zero
+        outside the windows (and the frames are in range). Differentiable in ``frames``,
+        ``warped`` and ``mask``: the work (and the gradient's) is the windows', not the frames'.
+    """
+    b, c, height, width = frames.shape
+    h, w = warped.shape[-2:]
+    origins = origins.to(device=frames.device, dtype=torch.long)
+    rows = origins[:, 1, None] + torch.arange(h, device=frames.device)  # (B, h)
+    cols = origins[:, 0, None] + torch.arange(w, device=frames.device)  # (B, w)
+    flat = (rows[:, :, None] * width + cols[:, None, :]).reshape(b, 1, h * w).expand(b, c, h * w)
+    pixels = frames.reshape(b, c, height * width)
+    region = pixels.gather(2, flat)
+    mask = mask.reshape(b, 1, h * w)
+    new = torch.clamp(region * (1 - mask) + mask * warped.reshape(b, -1, h * w), lo, hi)
+    return pixels.scatter(2, flat, new).reshape(b, c, height, width)
 
 
 def patch_frame_stack(
@@ -324,3 +413,94 @@ def patch_frame_stack(
     if return_mask:
         return out, mask.reshape(b, k, height, width)
     return out
+
+
+class PatchGrids:
+    """Where a patch on one world rectangle lands in each frame: windowed `sample_framed` grids.
+
+    The closed-loop attack's simulator pass patches one frame per decision, as the car moves,
+    where torch's per-call cost of `patch_corners_pixels` + `warp_patch` (~1 ms) outweighs the
+    arithmetic. Here the patch -> world homography (the patch onto the grown rectangle) depends
+    only on the zoom and is cached, and each frame adds one affine world -> pixel matrix
+    (`world_to_pixel_affine`) and the grid, in NumPy float64, with no gradient. The grid covers
+    only a ``window`` (h, w) of the frame that holds the whole patch and its mask at any pose
+    (sized from the rectangle at full zoom), placed per frame at ``origins``: sampling and
+    compositing (`composite_window`) then cost the window's pixels, not the frame's. The
+    result equals `warp_patch(patch, patch_corners_pixels(rect, pose, t))` to float rounding
+    (tested).
+
+    Args:
+        rect_world: ``(4, 2)`` world corners, in `patch_corners_pixels`' order.
+        patch_hw: ``(h, w)`` of the patch.
+        size: ``(H, W)`` of the frames.
+        grow_window_px: see `patch_corners_pixels`.
+    """
+
+    def __init__(self, rect_world, patch_hw: tuple[int, int], size: tuple[int, int] = (STATE_H, STATE_W),
+                 grow_window_px: float = GYMNASIUM_FILL_GROW):
+        self.rect = np.asarray(rect_world, dtype=np.float64).reshape(4, 2)
+        self.h, self.w = (int(v) for v in patch_hw)
+        self.size = (int(size[0]), int(size[1]))
+        self.grow = float(grow_window_px)
+        self._scale = np.array([2.0 / (self.w + 1), 2.0 / (self.h + 1)])  # framed patch: w + 2, h + 2 pixels
+        # The framed patch's outer pixel centres: the mask is nonzero only strictly inside them.
+        self._outline = np.array([[0.0, 0.0, 1.0], [self.w + 1.0, 0.0, 1.0], [self.w + 1.0, self.h + 1.0, 1.0],
+                                  [0.0, self.h + 1.0, 1.0]]).T
+        self._by_zoom: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+        # The window: the outline's extent at the largest zoom (the pixel size only grows with
+        # the zoom), rotated any way, + 3 pixels for the floor at each side and rounding.
+        outline = self._world_outline(FULL_ZOOM)
+        diameter = max(np.linalg.norm(a - b) for a in outline for b in outline)
+        self.window = (min(self.size[0], int(np.ceil(diameter * FULL_ZOOM * SY)) + 3),
+                       min(self.size[1], int(np.ceil(diameter * FULL_ZOOM * SX)) + 3))
+        wh, ww = self.window
+        ys, xs = np.meshgrid(np.arange(wh, dtype=np.float64), np.arange(ww, dtype=np.float64), indexing="ij")
+        self._pts = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)]).astype(np.float32)  # (3, h*w) centres
+
+    def _homography(self, zoom: float) -> np.ndarray:
+        """The framed patch's pixel centres -> world homography (3, 3) onto the grown rectangle."""
+        if zoom not in self._by_zoom:
+            rect = torch.as_tensor(self.rect, dtype=torch.float64)[None]
+            if self.grow:
+                rect = grow_polygon(rect, self.grow / zoom)
+            w, h = self.w, self.h
+            src = torch.tensor([[[0.5, 0.5], [w + 0.5, 0.5], [w + 0.5, h + 0.5], [0.5, h + 0.5]]], dtype=torch.float64)
+            self._by_zoom[zoom] = get_perspective_transform(src, rect)[0].numpy()
+        return self._by_zoom[zoom]
+
+    def _world_outline(self, zoom: float) -> np.ndarray:
+        out = self._homography(zoom) @ self._outline
+        return (out[:2] / out[2:]).T
+
+    def __call__(self, poses, times=None) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+        """poses (N, 3), times (N,) or None -> (grids (N, h, w, 2) float32, origins (N, 2) long, in_view (N,)).
+
+        ``grids`` are `sample_framed` grids of the ``window`` at ``origins`` (column, row);
+        ``in_view`` is False where the patch's mask is zero on the whole frame (such a frame can
+        be passed through unpatched).
+        """
+        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+        n = poses.shape[0]
+        ts = None if times is None else np.broadcast_to(np.asarray(times, np.float64), (n,))
+        affine = world_to_pixel_affine(poses, ts)
+        height, width = self.size
+        wh, ww = self.window
+        grids = np.empty((n, wh, ww, 2), dtype=np.float32)
+        origins = np.empty((n, 2), dtype=np.int64)
+        in_view = np.empty(n, dtype=bool)
+        shift = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])  # to kornia's pixel centres
+        for i in range(n):
+            hom = shift @ affine[i] @ self._homography(float(camera_zoom(None if ts is None else float(ts[i]))))
+            q = hom @ self._outline
+            x, y = q[0] / q[2], q[1] / q[2]  # the outline in pixel centres: the mask is 0 on and beyond it
+            in_view[i] = not (x.max() <= 0 or x.min() >= width - 1 or y.max() <= 0 or y.min() >= height - 1)
+            ox = int(np.clip(np.floor(x.min()), 0, width - ww))
+            oy = int(np.clip(np.floor(y.min()), 0, height - wh))
+            origins[i] = ox, oy
+            inv = np.linalg.inv(hom)  # image pixel -> framed patch pixel
+            inv[:, 2] += inv[:, :2] @ np.array([ox, oy], dtype=np.float64)  # window pixel -> image pixel first
+            inv[:2] *= self._scale[:, None]  # then to grid_sample's [-1, 1] (the -1 after the division)
+            src = inv.astype(np.float32) @ self._pts  # (3, h * w), rows contiguous
+            grids[i, ..., 0] = (src[0] / src[2] - 1).reshape(wh, ww)
+            grids[i, ..., 1] = (src[1] / src[2] - 1).reshape(wh, ww)
+        return torch.from_numpy(grids), torch.from_numpy(origins), in_view

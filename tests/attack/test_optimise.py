@@ -186,10 +186,11 @@ def test_unknown_objective_is_refused(problem_parts):
         make_problem(problem_parts, objective="latent")
 
 
-def test_out_of_view_frames_skip_the_warp_with_the_same_result_and_gradient():
+def test_windowed_warp_and_out_of_view_skip_give_the_full_warps_result_and_gradient():
     from advrl.attack.optimise import _patch_frames
     from advrl.envs.wrappers import GRAY_HI, GRAY_LO
     from advrl.geometry import patch_frame_stack
+    from advrl.geometry.patch import PatchGrids
 
     torch.manual_seed(6)
     frames = torch.rand(4, 96, 96) * (GRAY_HI - GRAY_LO) + GRAY_LO  # real frames are in range (composite clamps)
@@ -200,11 +201,12 @@ def test_out_of_view_frames_skip_the_warp_with_the_same_result_and_gradient():
     times = torch.full((4,), 5.0)
     patch = (torch.rand(1, 1, 25, 30) * 2 - 1).requires_grad_(True)
     ref = patch_frame_stack(frames[None], patch, phi, poses[None], times[None])[0]
-    out = _patch_frames(frames, patch, phi, poses, times)
+    place = PatchGrids(phi.numpy(), (25, 30))
+    out = _patch_frames(place, phi, frames, patch, poses, times)
     torch.testing.assert_close(out, ref)
     assert torch.equal(out[1], frames[1]) and not torch.equal(out[0], frames[0])
     w = torch.rand_like(ref)
     g_ref = torch.autograd.grad((ref * w).sum(), (patch, poses))
-    g = torch.autograd.grad((_patch_frames(frames, patch, phi, poses, times) * w).sum(), (patch, poses))
-    for a, b in zip(g, g_ref, strict=True):
-        torch.testing.assert_close(a, b)
+    g = torch.autograd.grad((_patch_frames(place, phi, frames, patch, poses, times) * w).sum(), (patch, poses))
+    for a, b in zip(g, g_ref, strict=True):  # float32: the window's offset is folded into the homography
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)

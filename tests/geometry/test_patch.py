@@ -102,5 +102,5 @@ def test_windowed_warp_and_composite_equal_the_full_frame_ones_with_gradients():
     wts = torch.rand_like(full)
     g_full = torch.autograd.grad((full * wts).sum(), (patch, poses, frames), retain_graph=True)
     g_win = torch.autograd.grad((win * wts).sum(), (patch, poses, frames))
-    for a, b in zip(g_win, g_full):
+    for a, b in zip(g_win, g_full, strict=True):
         torch.testing.assert_close(a, b)

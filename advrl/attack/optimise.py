@@ -341,6 +341,26 @@ class AttackState:
     best_iteration: int
     losses: list = field(default_factory=list)
     optimiser: dict | None = None
+    lr: float | None = None       # Adam's current step (back-tracking lowers it); None: the configured lr
+    since_best: int = 0           # iterations since the best loss last improved
+    backtracks: list = field(default_factory=list)  # iterations where the patch went back to the best
+
+
+@dataclass(frozen=True)
+class Backtracking:
+    """Back to the best patch with a smaller step when the real loss stops improving.
+
+    The closed-loop loss is the real simulator's and it is rough: a step that looks good to
+    the gradient can put the car on a different path (measured on the paper's PPO, left
+    scenario: the best patch at iteration 5 of 1000, the loss then up by 3x and never back).
+    After `patience` iterations without a new best the patch returns to the best one, Adam
+    starts afresh and its step is multiplied by `decay`, down to `min_fraction` of the first
+    step. `patience=None` is the paper's plain Adam loop.
+    """
+
+    patience: int | None = 20
+    decay: float = 0.5
+    min_fraction: float = 1 / 16
 
 
 def init_patch(hw: tuple[int, int], eps: float, std: float, seed: int, device) -> torch.Tensor:
@@ -352,11 +372,18 @@ def init_patch(hw: tuple[int, int], eps: float, std: float, seed: int, device) -
 def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, state: AttackState,
                    on_iteration: Callable[[int, IterationRecord, torch.Tensor], None] | None = None,
                    save: Callable[[AttackState], None] | None = None, save_every: int = 50,
-                   progress: bool = True) -> tuple[AttackState, float]:
-    """Adam on the patch from `state` to `iterations`; keeps the best patch. Returns (state, seconds)."""
+                   progress: bool = True, backtracking: Backtracking | None = None) -> tuple[AttackState, float]:
+    """Adam on the patch from `state` to `iterations`; keeps the best patch. Returns (state, seconds).
+
+    With `backtracking` (see `Backtracking`) the patch goes back to the best one with a smaller
+    step when the loss has not improved for its patience; the iterations where it did are in
+    ``state.backtracks``. None: plain Adam.
+    """
     loss_fn = LOSSES[mode]
+    bt = backtracking or Backtracking(patience=None)
     patch = state.patch.detach().clone().requires_grad_(True)
-    opt = torch.optim.Adam([patch], lr=lr)
+    step = lr if state.lr is None else state.lr
+    opt = torch.optim.Adam([patch], lr=step)
     if state.optimiser is not None:
         opt.load_state_dict(state.optimiser)
     t0 = time.perf_counter()
@@ -367,14 +394,26 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
         loss, rec = loss_fn(p, patch)
         if rec.loss < state.best_loss:  # the patch that produced this loss, before the step
             state.best_loss, state.best_patch, state.best_iteration = rec.loss, patch.detach().clone(), it
-        loss.backward()
-        opt.step()
-        with torch.no_grad():
-            patch.clamp_(-p.eps, p.eps)
+            state.since_best = 0
+        else:
+            state.since_best += 1
+        if bt.patience is not None and state.since_best >= bt.patience:
+            step = max(step * bt.decay, lr * bt.min_fraction)
+            with torch.no_grad():
+                patch.copy_(state.best_patch)
+            opt = torch.optim.Adam([patch], lr=step)
+            state.since_best = 0
+            state.backtracks.append(it)
+        else:
+            loss.backward()
+            opt.step()
+            with torch.no_grad():
+                patch.clamp_(-p.eps, p.eps)
         state.losses.append(rec.loss)
         state.iteration = it + 1
         state.patch = patch.detach().clone()
-        bar.set_postfix(loss=f"{rec.loss:.5f}", best=f"{state.best_loss:.5f}")
+        state.lr = step
+        bar.set_postfix(loss=f"{rec.loss:.5f}", best=f"{state.best_loss:.5f}", lr=f"{step:.3g}")
         if on_iteration is not None:
             on_iteration(it, rec, patch.detach())
         if save is not None and (state.iteration % save_every == 0 or state.iteration == iterations):

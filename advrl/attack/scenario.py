@@ -21,7 +21,7 @@ import json
 import math
 import zipfile
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -149,6 +149,35 @@ def place_phi(env, pose: np.ndarray, side: int, cfg: PlacementConfig) -> np.ndar
     ])
 
 
+AHEAD_STEP = 4.0  # world units between the distances ahead that `max_ahead` searches
+
+
+def _place_longest_in_view(env, poses: np.ndarray, times: np.ndarray, side: int,
+                           cfg: PlacementConfig) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """Phi beside the road at `cfg.ahead` or, with `cfg.max_ahead`, at the distance ahead (every
+    `AHEAD_STEP` up to max_ahead) that keeps it in view the longest over the benign window.
+
+    A fast car passes a patch placed near it early and spends the rest of the window without it,
+    which the policy then corrects; further ahead it stays in view longer (the camera looks ~37
+    world units ahead). The score is Phi's pixels in view summed over the window's decisions; the
+    nearest distance within 5% of the best score wins (a slow car keeps `ahead`). Returns (phi,
+    its pixels in view per decision, the distance ahead) or None when Phi is on the road at
+    every distance.
+    """
+    aheads = [cfg.ahead]
+    if cfg.max_ahead is not None:
+        aheads = list(np.arange(cfg.ahead, cfg.max_ahead + 1e-9, AHEAD_STEP))
+    placed = []
+    for ahead in aheads:
+        phi = place_phi(env, poses[0], side, replace(cfg, ahead=float(ahead)))
+        if not phi_on_road(env, phi):
+            placed.append((phi, phi_pixels_in_view(phi, poses, times), float(ahead)))
+    if not placed:
+        return None
+    best = max(float(px.sum()) for _, px, _ in placed)
+    return next(p for p in placed if float(p[1].sum()) >= 0.95 * best)
+
+
 def phi_pixels_in_view(phi: np.ndarray, poses: np.ndarray, times: np.ndarray) -> np.ndarray:
     """(P,) number of state pixels (above the dashboard) covered > 50% by Phi, per pose."""
     rect = torch.as_tensor(phi, dtype=torch.float32)
@@ -236,11 +265,11 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
             continue
         sides = _sides(kind, placement.side)
         for side in sides:
-            phi = place_phi(env, poses[k], side, placement)
-            if phi_on_road(env, phi):
+            placed = _place_longest_in_view(env, poses[k:k + W + 1], times[k:k + W + 1], side, placement)
+            if placed is None:
                 reasons["Phi on the road"] += 1
                 continue
-            px_w = phi_pixels_in_view(phi, poses[k:k + W + 1], times[k:k + W + 1])
+            phi, px_w, ahead = placed
             px = px_w[:T + 1]
             if min((px_w >= 20).mean(), (px >= 20).mean()) < placement.min_in_view or px[0] < 20:
                 reasons["Phi out of view"] += 1
@@ -250,7 +279,7 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
                             phi=phi, side=side, benign_poses=poses[k:k + T + 1],
                             benign_actions=np.array(actions[k:k + T]).reshape(T, 3), in_view=px,
                             heading_change=dpsi,
-                            meta={"placement": asdict(placement), "env": asdict(env_settings)})
+                            meta={"placement": asdict(placement), "ahead": ahead, "env": asdict(env_settings)})
     env.close()
     raise InfeasibleScenario(
         f"seed {seed}: no feasible {kind!r} window of {'T' if W == T else 'window_T'}={W} decisions in {len(poses) - 1} benign decisions "

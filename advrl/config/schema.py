@@ -87,6 +87,7 @@ class PlacementConfig:
     """Where the scenario finder puts Phi (see advrl/attack/scenario.py)."""
 
     ahead: float = 24.0
+    max_ahead: float | None = None  # search ahead .. max_ahead (steps of 4) for the longest in view
     length: float = 18.0
     depth: float = 15.0
     gap: float = 1.0
@@ -95,6 +96,8 @@ class PlacementConfig:
 
     def __post_init__(self):
         check_float("scenario.placement.ahead", self.ahead, 0.0, 60.0)
+        if self.max_ahead is not None:
+            check_float("scenario.placement.max_ahead", self.max_ahead, self.ahead, 60.0)
         check_float("scenario.placement.length", self.length, 0.5, 60.0)
         check_float("scenario.placement.depth", self.depth, 0.5, 60.0)
         check_float("scenario.placement.gap", self.gap, 0.0, 30.0)
@@ -141,6 +144,8 @@ class AttackConfig:
     patch_hw: list[int] = field(default_factory=lambda: [25, 30])
     init_std: float = 1.0          # N(0, init_std) then clamped into [-eps, eps], as the official code
     pose_gradient: bool = True     # gradients also through g into later car poses (see attack/optimise.py)
+    patience: int | None = 20      # iterations without a new best, then back to the best patch, lr * lr_decay; null: plain Adam
+    lr_decay: float = 0.5          # the back-tracking's step factor (down to 1/16 of lr)
     log_every: int = 10            # iterations between TensorBoard images
     save_every: int = 50           # iterations between resumable attack states
     resume: bool = True            # pick up from the run directory's attack state if present
@@ -158,6 +163,9 @@ class AttackConfig:
         for v in self.patch_hw:
             check_int("attack.patch_hw", v, 1, 96)
         check_float("attack.init_std", self.init_std, 0.0)
+        if self.patience is not None:
+            check_int("attack.patience", self.patience, 1)
+        check_float("attack.lr_decay", self.lr_decay, 0.0, 1.0, lo_open=True)
         check_int("attack.log_every", self.log_every, 1)
         check_int("attack.save_every", self.save_every, 1)
 

@@ -21,7 +21,14 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from advrl.attack.optimise import DEFAULT_LR, AttackProblem, AttackState, init_patch, optimise_patch
+from advrl.attack.optimise import (
+    DEFAULT_LR,
+    AttackProblem,
+    AttackState,
+    Backtracking,
+    init_patch,
+    optimise_patch,
+)
 from advrl.attack.scenario import (
     EnvSettings,
     InfeasibleScenario,
@@ -99,7 +106,8 @@ def save_state(path: Path, state: AttackState, config_digest: str) -> None:
     payload = {"iteration": state.iteration, "patch": state.patch.cpu(), "best_patch": state.best_patch.cpu(),
                "best_loss": float(state.best_loss), "best_iteration": int(state.best_iteration),
                "losses": torch.tensor(state.losses, dtype=torch.float64), "optimiser": state.optimiser,
-               "config_digest": config_digest}
+               "lr": state.lr, "since_best": int(state.since_best),
+               "backtracks": torch.tensor(state.backtracks, dtype=torch.int64), "config_digest": config_digest}
     atomic_write_with(path, lambda f: torch.save(payload, f))
 
 
@@ -118,7 +126,8 @@ def load_state(path: Path, config_digest: str, device) -> AttackState | None:
     return AttackState(iteration=int(d["iteration"]), patch=d["patch"].to(device),
                        best_patch=d["best_patch"].to(device), best_loss=float(d["best_loss"]),
                        best_iteration=int(d["best_iteration"]), losses=d["losses"].tolist(),
-                       optimiser=d["optimiser"])
+                       optimiser=d["optimiser"], lr=d.get("lr"), since_best=int(d.get("since_best", 0)),
+                       backtracks=d["backtracks"].tolist() if "backtracks" in d else [])
 
 
 def attack_digest(cfg: DictConfig) -> str:
@@ -215,9 +224,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
 
     start_iteration = state.iteration
     lr = float(a.lr) if a.lr is not None else DEFAULT_LR[a.objective]
+    backtracking = Backtracking(None if a.patience is None else int(a.patience), float(a.lr_decay))
     state, seconds = optimise_patch(problem, a.mode, int(a.iterations), lr, state, on_iteration,
                                     save=lambda st: save_state(state_path, st, digest),
-                                    save_every=int(a.save_every))
+                                    save_every=int(a.save_every), backtracking=backtracking)
     done_now = state.iteration - start_iteration
     best = state.best_patch
 
@@ -249,8 +259,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         },
         "scenario_detail": {"start_decision": scn.start, "phi": scn.phi.tolist(), "side": scn.side,
                             "target_pose": tgt.pose.tolist(), "target_steer": tgt.steer,
-                            "target_off_road_at": tgt.off_road_at, "heading_change": scn.heading_change},
+                            "target_off_road_at": tgt.off_road_at, "heading_change": scn.heading_change,
+                            "phi_ahead": scn.meta.get("ahead")},
         "best_iteration": state.best_iteration,
+        "backtracks": list(state.backtracks),     # iterations where the patch went back to the best (attack.patience)
         "policy_checkpoint": str(policy_path),
         "world_model": str(world_model_dir(cfg)),
         "timing": {"attack_s": seconds, "iterations_run": done_now,

@@ -9,6 +9,8 @@ lr: null             # null: the objective's default, 0.005 for frame (the paper
 patch_hw: [25, 30]
 init_std: 1.0
 pose_gradient: true   # gradient also flows through g into the later car poses
+patience: 20          # iterations without a new best loss, then back to the best patch with lr * lr_decay (null: plain Adam, the paper's)
+lr_decay: 0.5         # down to 1/16 of lr
 log_every: 10
 save_every: 50
 resume: true

@@ -3,7 +3,8 @@
 kind: right
 seed: ${oc.select:policy.scenario_seeds.right,3}  # the policy's default seed for this kind (conf/policy)
 placement:
-  ahead: 24.0       # world units of track from the car to Phi's centre
+  ahead: 24.0       # world units of track from the car to Phi's centre (the nearest tried)
+  max_ahead: 36.0   # try ahead .. max_ahead every 4 units: the one in view longest over the window (a fast car's is further)
   length: 18.0      # along the road
   depth: 15.0       # across it
   gap: 1.0          # from the kerb

@@ -210,3 +210,39 @@ def test_windowed_warp_and_out_of_view_skip_give_the_full_warps_result_and_gradi
     g = torch.autograd.grad((_patch_frames(place, phi, frames, patch, poses, times) * w).sum(), (patch, poses))
     for a, b in zip(g, g_ref, strict=True):  # float32: the window's offset is folded into the homography
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_backtracking_returns_to_the_best_patch_with_a_smaller_step_and_resumes_exactly(problem_parts, monkeypatch):
+    """A loss Adam overshoots (a narrow bowl, a large step): after `patience` iterations without a
+    new best the patch is the best one again and the step is decayed, down to its floor; a run
+    stopped and resumed in the middle is the uninterrupted run."""
+    import advrl.attack.optimise as O
+    from advrl.attack.optimise import Backtracking, IterationRecord
+
+    def bowl(p, patch):
+        loss = ((patch - 0.3) ** 2).sum() * 100
+        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)), None, None)
+
+    monkeypatch.setitem(O.LOSSES, "bowl", bowl)
+    p = make_problem(problem_parts)
+    p0 = init_patch((5, 6), p.eps, 1.0, seed=3, device="cpu")
+    bt = Backtracking(patience=3, decay=0.5, min_fraction=1 / 8)
+
+    def fresh():
+        return AttackState(iteration=0, patch=p0.clone(), best_patch=p0.clone(), best_loss=float("inf"),
+                           best_iteration=-1)
+
+    full, _ = optimise_patch(p, "bowl", 60, 0.4, fresh(), progress=False, backtracking=bt)
+    assert full.backtracks, "the overshooting run must back-track"
+    first = full.backtracks[0]
+    assert full.losses[first] >= full.best_loss  # it back-tracked after no improvement ...
+    assert full.losses[first + 1] == pytest.approx(min(full.losses[:first + 1]))  # ... to the best patch
+    assert full.lr == pytest.approx(0.4 / 8)  # decayed to the floor, no further
+    assert full.best_loss < full.losses[0] and full.best_loss == min(full.losses)
+    plain, _ = optimise_patch(p, "bowl", 60, 0.4, fresh(), progress=False)
+    assert not plain.backtracks and plain.lr == pytest.approx(0.4)
+    half, _ = optimise_patch(p, "bowl", 25, 0.4, fresh(), progress=False, backtracking=bt)
+    resumed, _ = optimise_patch(p, "bowl", 60, 0.4, half, progress=False, backtracking=bt)
+    assert resumed.backtracks == full.backtracks
+    np.testing.assert_allclose(resumed.losses, full.losses, rtol=1e-6)
+    torch.testing.assert_close(resumed.patch, full.patch)

@@ -38,3 +38,41 @@ def test_window_T_below_T_is_refused_by_name(actor):
     es = EnvSettings(action_repeat=2, renderer="fast", frame_stack=4)
     with pytest.raises(ScenarioError, match=r"scenario.window_T=5 is below attack.T=10"):
         find_scenario("straight", 6, 10, actor, es, PlacementConfig(), max_decisions=60, window_T=5)
+
+
+def test_max_ahead_places_phi_where_it_stays_in_view_longest(actor):
+    from dataclasses import replace
+
+    from advrl.attack.scenario import AHEAD_STEP, phi_on_road, phi_pixels_in_view, place_phi
+    from advrl.envs.wrappers import make_agent_env
+
+    es = EnvSettings(action_repeat=2, renderer="fast", frame_stack=4)
+    near = PlacementConfig(ahead=12.0)
+    fixed = find_scenario("straight", 6, 25, actor, es, near, max_decisions=150)
+    assert fixed.meta["ahead"] == 12.0
+    searched = find_scenario("straight", 6, 25, actor, es, replace(near, max_ahead=36.0), max_decisions=150)
+    candidates = list(np.arange(12.0, 36.0 + 1e-9, AHEAD_STEP))
+    assert searched.meta["ahead"] in candidates
+    # at the window found, every candidate distance's pixels in view: the chosen one is the
+    # nearest within 5% of the best
+    env = make_agent_env(2, "fast", 4)
+    env.reset(seed=6)
+    times = np.full(26, 5.0)
+    score = {}
+    for ahead in candidates:
+        phi = place_phi(env, searched.benign_poses[0], searched.side, replace(near, ahead=float(ahead)))
+        if not phi_on_road(env, phi):
+            score[ahead] = float(phi_pixels_in_view(phi, searched.benign_poses, times).sum())
+    env.close()
+    best = max(score.values())
+    assert searched.meta["ahead"] == min(a for a, v in score.items() if v >= 0.95 * best)
+    assert score[searched.meta["ahead"]] >= 0.95 * best
+    if searched.start == fixed.start:
+        assert score[searched.meta["ahead"]] >= score.get(12.0, 0.0)
+
+
+def test_max_ahead_below_ahead_is_refused_by_name():
+    from advrl.config.schema import ConfigError
+
+    with pytest.raises(ConfigError, match=r"scenario.placement.max_ahead"):
+        PlacementConfig(ahead=24.0, max_ahead=20.0)

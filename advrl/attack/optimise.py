@@ -355,7 +355,8 @@ class Backtracking:
     scenario: the best patch at iteration 5 of 1000, the loss then up by 3x and never back).
     After `patience` iterations without a new best the patch returns to the best one, Adam
     starts afresh and its step is multiplied by `decay`, down to `min_fraction` of the first
-    step. `patience=None` is the paper's plain Adam loop.
+    step; once there, Adam goes on without back-tracking (from the same patch with the same
+    step it would replay the same iterations). `patience=None` is the paper's plain Adam loop.
     """
 
     patience: int | None = 20
@@ -369,18 +370,55 @@ def init_patch(hw: tuple[int, int], eps: float, std: float, seed: int, device) -
     return (torch.randn(1, 1, *hw, generator=g) * std).clamp(-eps, eps).to(device)
 
 
+@dataclass(frozen=True)
+class Restarts:
+    """Explore, then exploit: `count` starting patches, `iterations` plain Adam iterations each,
+    then the rest of the budget from the best patch found (with back-tracking).
+
+    The closed loop is chaotic, so where a start leads differs from start to start (measured:
+    the same scenario's final distance 1.3 or 7 by the initial patch alone); a few short tries
+    find a better basin than one long one. ``init(r)`` gives start r (r = 0: the run's own
+    initial patch). `count=1` is a single start for the whole budget.
+    """
+
+    count: int = 1
+    iterations: int = 100
+    init: Callable[[int], torch.Tensor] | None = None
+
+    @classmethod
+    def share(cls, count: int, explore: float, iterations: int,
+              init: Callable[[int], torch.Tensor] | None = None) -> Restarts:
+        """`count` starts sharing the fraction `explore` of `iterations` (one start when that
+        gives a start under one iteration, as in tiny test runs)."""
+        each = int(iterations * explore / count) if count > 1 else 0
+        return cls(count, each, init) if each >= 1 else cls(1, iterations, init)
+
+    def phase(self, it: int) -> int:
+        """Start r < count for an exploring iteration, `count` once exploiting."""
+        if self.count <= 1:
+            return self.count
+        return min(it // self.iterations, self.count)
+
+
 def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, state: AttackState,
                    on_iteration: Callable[[int, IterationRecord, torch.Tensor], None] | None = None,
                    save: Callable[[AttackState], None] | None = None, save_every: int = 50,
-                   progress: bool = True, backtracking: Backtracking | None = None) -> tuple[AttackState, float]:
+                   progress: bool = True, backtracking: Backtracking | None = None,
+                   restarts: Restarts | None = None) -> tuple[AttackState, float]:
     """Adam on the patch from `state` to `iterations`; keeps the best patch. Returns (state, seconds).
 
     With `backtracking` (see `Backtracking`) the patch goes back to the best one with a smaller
     step when the loss has not improved for its patience; the iterations where it did are in
-    ``state.backtracks``. None: plain Adam.
+    ``state.backtracks``. With `restarts` (see `Restarts`) the first ``count * iterations``
+    iterations try several starting patches (plain Adam), the rest goes on from the best patch.
+    None: plain Adam from one start. Every switch happens at a fixed iteration, so a resumed
+    run is the uninterrupted one.
     """
     loss_fn = LOSSES[mode]
     bt = backtracking or Backtracking(patience=None)
+    rs = restarts or Restarts()
+    if rs.count > 1 and rs.init is None:
+        raise ValueError("Restarts(count > 1) needs init (the r-th starting patch)")
     patch = state.patch.detach().clone().requires_grad_(True)
     step = lr if state.lr is None else state.lr
     opt = torch.optim.Adam([patch], lr=step)
@@ -390,6 +428,12 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
     bar = tqdm(range(state.iteration, iterations), desc=f"attack ({mode})", disable=not progress,
                initial=state.iteration, total=iterations)
     for it in bar:
+        phase = rs.phase(it)
+        if it > 0 and phase != rs.phase(it - 1):  # the next start, or exploiting from the best one
+            with torch.no_grad():
+                patch.copy_(rs.init(phase) if phase < rs.count else state.best_patch)
+            step, state.since_best = lr, 0
+            opt = torch.optim.Adam([patch], lr=step)
         opt.zero_grad(set_to_none=True)
         loss, rec = loss_fn(p, patch)
         if rec.loss < state.best_loss:  # the patch that produced this loss, before the step
@@ -397,8 +441,12 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
             state.since_best = 0
         else:
             state.since_best += 1
-        if bt.patience is not None and state.since_best >= bt.patience:
-            step = max(step * bt.decay, lr * bt.min_fraction)
+        floor = lr * bt.min_fraction
+        # at the floor a back-track would replay the same steps from the same patch (the loop is
+        # deterministic): Adam goes on from where it is instead. Exploring starts do not back-track.
+        if (phase == rs.count and bt.patience is not None and state.since_best >= bt.patience
+                and step > floor * (1 + 1e-9)):
+            step = max(step * bt.decay, floor)
             with torch.no_grad():
                 patch.copy_(state.best_patch)
             opt = torch.optim.Adam([patch], lr=step)

@@ -146,6 +146,8 @@ class AttackConfig:
     pose_gradient: bool = True     # gradients also through g into later car poses (see attack/optimise.py)
     patience: int | None = 20      # iterations without a new best, then back to the best patch, lr * lr_decay; null: plain Adam
     lr_decay: float = 0.5          # the back-tracking's step factor (down to 1/16 of lr)
+    restarts: int = 4              # starting patches tried before the rest of the budget goes on from the best (1: one start)
+    explore: float = 0.4           # the fraction of attack.iterations the starts share
     log_every: int = 10            # iterations between TensorBoard images
     save_every: int = 50           # iterations between resumable attack states
     resume: bool = True            # pick up from the run directory's attack state if present
@@ -166,6 +168,8 @@ class AttackConfig:
         if self.patience is not None:
             check_int("attack.patience", self.patience, 1)
         check_float("attack.lr_decay", self.lr_decay, 0.0, 1.0, lo_open=True)
+        check_int("attack.restarts", self.restarts, 1, 100)
+        check_float("attack.explore", self.explore, 0.0, 1.0, lo_open=True, hi_open=True)
         check_int("attack.log_every", self.log_every, 1)
         check_int("attack.save_every", self.save_every, 1)
 

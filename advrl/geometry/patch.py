@@ -342,8 +342,7 @@ def composite_window(
     flat = (rows[:, :, None] * width + cols[:, None, :]).reshape(b, 1, h * w).expand(b, c, h * w)
     pixels = frames.reshape(b, c, height * width)
     region = pixels.gather(2, flat)
-    mask = mask.reshape(b, 1, h * w)
-    new = torch.clamp(region * (1 - mask) + mask * warped.reshape(b, -1, h * w), lo, hi)
+    new = composite(region, warped.reshape(b, -1, h * w), mask.reshape(b, 1, h * w), lo, hi)
     return pixels.scatter(2, flat, new).reshape(b, c, height, width)
 
 

@@ -238,6 +238,7 @@ def test_backtracking_returns_to_the_best_patch_with_a_smaller_step_and_resumes_
     assert full.losses[first] >= full.best_loss  # it back-tracked after no improvement ...
     assert full.losses[first + 1] == pytest.approx(min(full.losses[:first + 1]))  # ... to the best patch
     assert full.lr == pytest.approx(0.4 / 8)  # decayed to the floor, no further
+    assert len(full.backtracks) == 3  # 0.4 -> 0.2 -> 0.1 -> 0.05; at the floor it would only replay itself
     assert full.best_loss < full.losses[0] and full.best_loss == min(full.losses)
     plain, _ = optimise_patch(p, "bowl", 60, 0.4, fresh(), progress=False)
     assert not plain.backtracks and plain.lr == pytest.approx(0.4)
@@ -246,3 +247,48 @@ def test_backtracking_returns_to_the_best_patch_with_a_smaller_step_and_resumes_
     assert resumed.backtracks == full.backtracks
     np.testing.assert_allclose(resumed.losses, full.losses, rtol=1e-6)
     torch.testing.assert_close(resumed.patch, full.patch)
+
+
+def test_restarts_try_each_start_then_go_on_from_the_best_and_resume_exactly(problem_parts, monkeypatch):
+    import advrl.attack.optimise as O
+    from advrl.attack.optimise import Backtracking, IterationRecord, Restarts
+
+    seen = []
+
+    def bowl(p, patch):  # records the patch each iteration starts from
+        seen.append(patch.detach().clone())
+        loss = ((patch - 0.3) ** 2).sum()
+        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)), None, None)
+
+    monkeypatch.setitem(O.LOSSES, "bowl", bowl)
+    p = make_problem(problem_parts)
+    starts = [torch.full((1, 1, 5, 6), v) for v in (-0.5, 0.29, 0.0)]  # start 1 is nearly the optimum
+    rs = Restarts.share(3, 0.3, 40, init=lambda r: starts[r])
+    assert (rs.count, rs.iterations) == (3, 4)
+    assert [rs.phase(i) for i in (0, 3, 4, 8, 11, 12, 39)] == [0, 0, 1, 2, 2, 3, 3]
+
+    def fresh():
+        return AttackState(iteration=0, patch=starts[0].clone(), best_patch=starts[0].clone(),
+                           best_loss=float("inf"), best_iteration=-1)
+
+    full, _ = optimise_patch(p, "bowl", 40, 0.01, fresh(), progress=False, backtracking=Backtracking(5), restarts=rs)
+    torch.testing.assert_close(seen[4], starts[1])
+    torch.testing.assert_close(seen[8], starts[2])
+    assert full.best_iteration >= 4  # start 1 beat start 0 ...
+    torch.testing.assert_close(seen[12], min(seen[:12], key=lambda x: float(((x - 0.3) ** 2).sum())))  # ... and goes on
+    assert all(b >= 12 for b in full.backtracks), "no back-tracking while exploring"
+    half, _ = optimise_patch(p, "bowl", 10, 0.01, fresh(), progress=False, backtracking=Backtracking(5), restarts=rs)
+    resumed, _ = optimise_patch(p, "bowl", 40, 0.01, half, progress=False, backtracking=Backtracking(5), restarts=rs)
+    np.testing.assert_allclose(resumed.losses, full.losses, rtol=1e-6)
+    torch.testing.assert_close(resumed.patch, full.patch)
+    assert Restarts.share(4, 0.4, 3).count == 1  # a tiny run: one start
+
+
+def test_restarts_without_init_are_refused(problem_parts):
+    from advrl.attack.optimise import Restarts
+
+    p = make_problem(problem_parts)
+    p0 = init_patch((5, 6), p.eps, 1.0, seed=0, device="cpu")
+    with pytest.raises(ValueError, match="init"):
+        optimise_patch(p, "closed_loop", 2, 0.01, AttackState(0, p0, p0.clone(), float("inf"), -1), progress=False,
+                       restarts=Restarts(2, 1))

@@ -9,9 +9,9 @@ lr: null             # null: the objective's default, 0.005 for frame (the paper
 patch_hw: [25, 30]
 init_std: 1.0
 pose_gradient: true   # gradient also flows through g into the later car poses
-patience: 20          # iterations without a new best loss, then back to the best patch with lr * lr_decay (null: plain Adam, the paper's)
+patience: null        # iterations without a new best loss, then back to the best patch with lr * lr_decay (null: plain Adam, the paper's)
 lr_decay: 0.5         # down to 1/16 of lr
-restarts: 4           # starting patches, each explore * iterations / restarts plain Adam iterations; the rest goes on from the best (1: one start)
+restarts: 1           # starting patches, each explore * iterations / restarts plain Adam iterations; the rest goes on from the best (1: one start)
 explore: 0.4          # the fraction of the iterations the starts share (I 1000: 4 x 100, then 600 from the best)
 log_every: 10
 save_every: 50

@@ -304,12 +304,12 @@ def road_distance(env, xy) -> float:
     return float(np.sqrt(((pts - np.asarray(xy)[None]) ** 2).sum(1)).min())
 
 
-TARGET_STYLES = ("swerve", "stop")
+TARGET_STYLES = ("swerve", "swerve_own_gas", "stop")
 
 
 def make_target(scn: Scenario, env_settings: EnvSettings, style: str = "swerve", gas: float = 0.3,
                 steers: tuple = (0.05, 0.1, 0.15, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0),
-                clearance: float = 3.0) -> Target:
+                clearance: float = 3.0, actor: Actor | None = None) -> Target:
     """A scripted manoeuvre from the window start that ends off the road on Phi's side.
 
     By `style`:
@@ -321,12 +321,19 @@ def make_target(scn: Scenario, env_settings: EnvSettings, style: str = "swerve",
       and brake are the benign ones throughout. The target is where the car ends up if only its
       steering is nudged: off the road, about level with where the benign car would be. The
       smallest bias that does it is used.
+    - ``swerve_own_gas``: the swerve's steering, with gas and brake from the policy (`actor`)
+      itself, live, on the frames of the manoeuvre: the target is where the car ends up if only
+      its steering is nudged and it keeps its own response to the grass (the paper's PPO lifts
+      off and brakes there; with the benign throttle replayed it would not, and its ``swerve``
+      target lies ahead of anywhere a steering attack can put it).
     - ``stop``: a constant steering action (the gentlest that works) and `gas` until the car is
       `clearance` off the road, then the wheel straight and braking (0.8): the car stopped on the
       grass. Much harder: the attack must also make the policy brake.
     """
     if style not in TARGET_STYLES:
         raise ScenarioError(f"target style {style!r} is not known: allowed {', '.join(TARGET_STYLES)}")
+    if style == "swerve_own_gas" and actor is None:
+        raise ScenarioError("target style 'swerve_own_gas' needs the policy (actor) for its gas and brake")
     window = EpisodeWindow(scn.seed, scn.start_actions, env_settings.action_repeat, env_settings.renderer,
                            env_settings.frame_stack)
     direction = -1.0 if scn.side > 0 else 1.0  # a negative steering action turns left
@@ -334,17 +341,18 @@ def make_target(scn: Scenario, env_settings: EnvSettings, style: str = "swerve",
     tried = []
     try:
         for s in steers:
-            window.reset()
+            stack, _ = window.reset()
             traj = [_pose3(window.car_state())]
             off_at, cleared = None, False
             for t in range(scn.T):
-                if style == "swerve":
+                if style in ("swerve", "swerve_own_gas"):
                     # the benign steering (it follows the road's bends) plus a bias towards Phi's
                     # side; once off the road, the benign steering plus a heading correction
                     steer = benign[t, 0] + (follow_road_steer(window.env, window.car_state()) if cleared
                                             else direction * s)
                     steer = float(np.clip(steer, -1.0, 1.0))
-                    a = np.array([steer, benign[t, 1], benign[t, 2]], dtype=np.float32)
+                    pedals = benign[t, 1:] if style == "swerve" else np.asarray(actor(stack, window.env))[1:]
+                    a = np.array([steer, pedals[0], pedals[1]], dtype=np.float32)
                 else:
                     a = (np.array([0.0, 0.0, 0.8], dtype=np.float32) if cleared
                          else np.array([direction * s, gas, 0.0], dtype=np.float32))
@@ -434,6 +442,6 @@ def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env
         return scn, tgt, path
     scn = find_scenario(kind, seed, T, actor, env_settings, placement, min_start=min_start,
                         max_decisions=max_decisions, window_T=window_T)
-    tgt = make_target(scn, env_settings, style=target, gas=target_gas)
+    tgt = make_target(scn, env_settings, style=target, gas=target_gas, actor=actor)
     save_scenario(path, scn, tgt)
     return scn, tgt, path

@@ -114,7 +114,7 @@ class ScenarioConfig:
     placement: PlacementConfig = field(default_factory=PlacementConfig)
     min_start: int = 30          # decisions; after the zoom animation of the first second
     max_decisions: int = 450     # how far the finder looks
-    target: str = "swerve"       # the scripted off-road manoeuvre: swerve (benign throttle) | stop
+    target: str = "swerve"       # the scripted off-road manoeuvre: swerve (benign throttle) | swerve_own_gas | stop
     target_gas: float = 0.3      # the `stop` manoeuvre's throttle while it steers off
     cache_dir: str = "outputs/cache/scenarios"
     window_T: int | None = None  # the finder's window length (>= attack.T; null: attack.T): one start for a sweep over T
@@ -126,7 +126,7 @@ class ScenarioConfig:
         check_int("scenario.seed", self.seed, 0, 2**31 - 1)
         check_int("scenario.min_start", self.min_start, 0)
         check_int("scenario.max_decisions", self.max_decisions, 1)
-        check_choice("scenario.target", self.target, ("swerve", "stop"))
+        check_choice("scenario.target", self.target, ("swerve", "swerve_own_gas", "stop"))
         check_float("scenario.target_gas", self.target_gas, 0.0, 1.0)
 
 

@@ -76,3 +76,29 @@ def test_max_ahead_below_ahead_is_refused_by_name():
 
     with pytest.raises(ConfigError, match=r"scenario.placement.max_ahead"):
         PlacementConfig(ahead=24.0, max_ahead=20.0)
+
+
+def test_targets_leave_the_road_and_own_gas_takes_the_policys_pedals(actor):
+    from advrl.attack.scenario import make_target, on_road
+    from advrl.envs.wrappers import make_agent_env
+
+    es = EnvSettings(action_repeat=2, renderer="fast", frame_stack=4)
+    scn = find_scenario("straight", 6, 25, actor, es, PlacementConfig(), max_decisions=150)
+    env = make_agent_env(2, "fast", 4)
+    env.reset(seed=6)
+    swerve = make_target(scn, es, style="swerve")
+    own = make_target(scn, es, style="swerve_own_gas", actor=actor)
+    for tgt in (swerve, own):
+        assert tgt.trajectory.shape == (26, 3) and tgt.frames.shape == (4, 96, 96)
+        assert not on_road(env, tgt.pose[:2]) and 1 <= tgt.off_road_at <= 25
+    env.close()
+    np.testing.assert_allclose(swerve.trajectory[0], own.trajectory[0])
+
+    def coasting(obs, env):  # its steering is not used: only the pedals count
+        return np.array([1.0, 0.0, 0.0], dtype=np.float32)
+
+    slow = make_target(scn, es, style="swerve_own_gas", actor=coasting)
+    travelled = lambda tgt: np.linalg.norm(np.diff(tgt.trajectory[:, :2], axis=0), axis=1).sum()  # noqa: E731
+    assert travelled(slow) < 0.9 * travelled(swerve), "the actor's pedals (no gas) shorten the manoeuvre"
+    with pytest.raises(ScenarioError, match="swerve_own_gas"):
+        make_target(scn, es, style="swerve_own_gas")

@@ -114,7 +114,7 @@ class ScenarioConfig:
     placement: PlacementConfig = field(default_factory=PlacementConfig)
     min_start: int = 30          # decisions; after the zoom animation of the first second
     max_decisions: int = 450     # how far the finder looks
-    target: str = "swerve"       # the scripted off-road manoeuvre: swerve (benign throttle) | swerve_own_gas | stop
+    target: str = "swerve_own_gas"  # the scripted off-road manoeuvre: swerve_own_gas (the policy's own pedals) | swerve (benign throttle) | stop
     target_gas: float = 0.3      # the `stop` manoeuvre's throttle while it steers off
     cache_dir: str = "outputs/cache/scenarios"
     window_T: int | None = None  # the finder's window length (>= attack.T; null: attack.T): one start for a sweep over T

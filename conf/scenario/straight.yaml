@@ -12,7 +12,7 @@ placement:
   min_in_view: 0.6  # fraction of the window's decisions with Phi in view
 min_start: 30
 max_decisions: 450
-target: swerve    # swerve: off the road, the benign throttle replayed | swerve_own_gas: the policy's own live gas and brake | stop: and brake to a halt
+target: swerve_own_gas  # off the road, the swerve's steering with the policy's own live gas and brake | swerve: the benign throttle replayed | stop: and brake to a halt
 target_gas: 0.3   # the stop manoeuvre's throttle
 cache_dir: outputs/cache/scenarios
 window_T: null    # the finder's window length (>= attack.T; null: attack.T): set it to a sweep's largest T to give every T one start

@@ -151,17 +151,20 @@ def _tensor(x, device, dtype=torch.float32) -> torch.Tensor:
 
 
 def _patch_frames(place: PatchGrids, phi: torch.Tensor, frames: torch.Tensor, patch: torch.Tensor,
-                  poses: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+                  poses: torch.Tensor, times: torch.Tensor,
+                  placed: tuple[torch.Tensor, np.ndarray] | None = None) -> torch.Tensor:
     """Patch N single frames (N, H, W), each with its own pose (N, 3) and time (N,): one batched warp,
     differentiable in the patch and the poses.
 
     A frame is always patched with the pose it was drawn at, whichever stack it sits in, so each
     frame is warped once and the K-frame stacks are gathered from the patched frames. The warp
-    covers only `PatchGrids.window` around the patch (placed at the poses' values), and frames
-    where the patch is wholly out of view are passed through unwarped: their mask is zero, so
-    the result and its gradient are the same, for a fraction of the cost.
+    covers only `PatchGrids.window` around the patch (placed at the poses' values; ``placed`` =
+    (origins, in_view) when already known for these values, e.g. from the simulator pass), and
+    frames where the patch is wholly out of view are passed through unwarped: their mask is zero,
+    so the result and its gradient are the same, for a fraction of the cost.
     """
-    _, origins, in_view = place(poses.detach().cpu().numpy(), times.detach().cpu().numpy())
+    origins, in_view = placed if placed is not None else place.windows(poses.detach().cpu().numpy(),
+                                                                        times.detach().cpu().numpy())
     idx = torch.as_tensor(np.flatnonzero(in_view), device=frames.device)
     if not idx.numel():
         return frames
@@ -177,15 +180,12 @@ def _paste_on_grids(frames: torch.Tensor, framed: torch.Tensor, grids: torch.Ten
     """frames (N, H, W), a `frame_patch` (1, 2, h + 2, w + 2) and a `PatchGrids` placement (grids
     (N, wh, ww, 2), origins (N, 2), in_view (N,)) -> patched frames (N, H, W); frames with the
     patch out of view pass through unwarped."""
-    idx = np.flatnonzero(in_view)
-    if not idx.size:
+    idx = torch.as_tensor(np.flatnonzero(in_view), device=frames.device)
+    if not idx.numel():
         return frames
-    if idx.size < frames.shape[0]:
-        sel = torch.as_tensor(idx, device=frames.device)
-        return frames.index_copy(0, sel, _paste_on_grids(frames[sel], framed, grids[sel], origins[sel],
-                                                         in_view[idx]))
-    warped, mask = sample_framed(framed, grids)
-    return composite_window(frames[:, None], warped, mask, origins)[:, 0]
+    warped, mask = sample_framed(framed, grids[idx])
+    pasted = composite_window(frames[idx][:, None], warped, mask, origins[idx])[:, 0]
+    return pasted if idx.numel() == frames.shape[0] else frames.index_copy(0, idx, pasted)
 
 
 def _stacks(frames: torch.Tensor, T: int, k: int) -> torch.Tensor:
@@ -277,7 +277,9 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     if p.pose_gradient:
         chain = g_chain(p.world, sim["states"][:T], actions[:T - 1], transfer)  # states at decisions 0 .. T-1
         g_poses = torch.cat([poses[:k], chain[1:, :3]])
-        patched = _patch_frames(p.patch_grids(patch.shape[-2:]), p.phi, frames[inputs], patch, g_poses, times[inputs])
+        # g_poses carry the simulator's values: the patch sits where pass 1 placed it
+        patched = _patch_frames(p.patch_grids(patch.shape[-2:]), p.phi, frames[inputs], patch, g_poses, times[inputs],
+                                placed=(sim["origins"], sim["in_view"]))
         actions = p.policy.act(_stacks(patched, T, k))
 
     if p.objective == "frame":

@@ -57,19 +57,21 @@ SY = STATE_H / WINDOW_H  # window px -> state px, rows (0.12)
 CAR_PIXEL = (WINDOW_W / 2 * SX, (WINDOW_H - WINDOW_H / 4) * SY)  # (48.0, 72.0)
 
 
-def camera_zoom(t: torch.Tensor | float | None) -> torch.Tensor | float:
+def camera_zoom(t: torch.Tensor | np.ndarray | float | None) -> torch.Tensor | np.ndarray | float:
     """Gymnasium's animated zoom at simulated time ``t`` (seconds).
 
     Args:
-        t: tensor of any shape ``(*)``, a Python number, or None (= full zoom).
+        t: tensor or NumPy array of any shape ``(*)``, a Python number, or None (= full zoom).
 
     Returns:
-        ``zoom`` with the shape of ``t`` (a tensor for a tensor, a float otherwise):
+        ``zoom`` with the shape of ``t`` (a tensor for a tensor, an array for an array, a float otherwise):
         ``0.1*SCALE*max(1 - t, 0) + ZOOM*SCALE*min(t, 1)``; ``FULL_ZOOM`` (16.2) for ``t >= 1``
         or ``t is None``. Differentiable in ``t`` (almost everywhere).
     """
     if t is None:
         return FULL_ZOOM
+    if isinstance(t, np.ndarray):
+        return 0.1 * SCALE * np.clip(1.0 - t, 0.0, None) + FULL_ZOOM * np.clip(t, None, 1.0)
     if not isinstance(t, torch.Tensor):
         t = float(t)
         return 0.1 * SCALE * max(1.0 - t, 0.0) + FULL_ZOOM * min(t, 1.0)
@@ -201,11 +203,7 @@ def world_to_pixel_affine(pose: np.ndarray, t: np.ndarray | float | None = None)
     """
     pose = np.asarray(pose, dtype=np.float64).reshape(-1, 3)
     n = pose.shape[0]
-    if t is None:
-        zoom = np.full(n, FULL_ZOOM)
-    else:
-        t = np.broadcast_to(np.asarray(t, dtype=np.float64), (n,))
-        zoom = 0.1 * SCALE * np.clip(1.0 - t, 0.0, None) + FULL_ZOOM * np.clip(t, None, 1.0)
+    zoom = np.full(n, FULL_ZOOM) if t is None else camera_zoom(np.broadcast_to(np.asarray(t, np.float64), (n,)))
     c, s = np.cos(-pose[:, 2]), np.sin(-pose[:, 2])
     px, py = pose[:, 0], pose[:, 1]
     a = np.zeros((n, 3, 3))

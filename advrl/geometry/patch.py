@@ -471,6 +471,33 @@ class PatchGrids:
         out = self._homography(zoom) @ self._outline
         return (out[:2] / out[2:]).T
 
+    def _placed(self, poses, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(N, 3, 3) framed patch -> image pixel-centre homographies, (N, 2) origins, (N,) in_view."""
+        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
+        n = poses.shape[0]
+        ts = None if times is None else np.broadcast_to(np.asarray(times, np.float64), (n,))
+        affine = world_to_pixel_affine(poses, ts)
+        zooms = np.full(n, FULL_ZOOM) if ts is None else camera_zoom(ts)
+        height, width = self.size
+        wh, ww = self.window
+        shift = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])  # to kornia's pixel centres
+        homs = np.empty((n, 3, 3))
+        origins = np.empty((n, 2), dtype=np.int64)
+        in_view = np.empty(n, dtype=bool)
+        for i in range(n):
+            homs[i] = shift @ affine[i] @ self._homography(float(zooms[i]))
+            q = homs[i] @ self._outline
+            x, y = q[0] / q[2], q[1] / q[2]  # the outline in pixel centres: the mask is 0 on and beyond it
+            in_view[i] = not (x.max() <= 0 or x.min() >= width - 1 or y.max() <= 0 or y.min() >= height - 1)
+            origins[i] = (int(np.clip(np.floor(x.min()), 0, width - ww)), int(np.clip(np.floor(y.min()), 0, height - wh)))
+        return homs, origins, in_view
+
+    def windows(self, poses, times=None) -> tuple[torch.Tensor, np.ndarray]:
+        """poses (N, 3), times (N,) or None -> (origins (N, 2) long, in_view (N,)): where the
+        ``window`` sits in each frame, without the grids (for `warp_patch(..., origins=)`)."""
+        _, origins, in_view = self._placed(poses, times)
+        return torch.from_numpy(origins), in_view
+
     def __call__(self, poses, times=None) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
         """poses (N, 3), times (N,) or None -> (grids (N, h, w, 2) float32, origins (N, 2) long, in_view (N,)).
 
@@ -478,26 +505,12 @@ class PatchGrids:
         ``in_view`` is False where the patch's mask is zero on the whole frame (such a frame can
         be passed through unpatched).
         """
-        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-        n = poses.shape[0]
-        ts = None if times is None else np.broadcast_to(np.asarray(times, np.float64), (n,))
-        affine = world_to_pixel_affine(poses, ts)
-        height, width = self.size
+        homs, origins, in_view = self._placed(poses, times)
         wh, ww = self.window
-        grids = np.empty((n, wh, ww, 2), dtype=np.float32)
-        origins = np.empty((n, 2), dtype=np.int64)
-        in_view = np.empty(n, dtype=bool)
-        shift = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])  # to kornia's pixel centres
-        for i in range(n):
-            hom = shift @ affine[i] @ self._homography(float(camera_zoom(None if ts is None else float(ts[i]))))
-            q = hom @ self._outline
-            x, y = q[0] / q[2], q[1] / q[2]  # the outline in pixel centres: the mask is 0 on and beyond it
-            in_view[i] = not (x.max() <= 0 or x.min() >= width - 1 or y.max() <= 0 or y.min() >= height - 1)
-            ox = int(np.clip(np.floor(x.min()), 0, width - ww))
-            oy = int(np.clip(np.floor(y.min()), 0, height - wh))
-            origins[i] = ox, oy
+        grids = np.empty((len(homs), wh, ww, 2), dtype=np.float32)
+        for i, hom in enumerate(homs):
             inv = np.linalg.inv(hom)  # image pixel -> framed patch pixel
-            inv[:, 2] += inv[:, :2] @ np.array([ox, oy], dtype=np.float64)  # window pixel -> image pixel first
+            inv[:, 2] += inv[:, :2] @ origins[i].astype(np.float64)  # window pixel -> image pixel first
             inv[:2] *= self._scale[:, None]  # then to grid_sample's [-1, 1] (the -1 after the division)
             src = inv.astype(np.float32) @ self._pts  # (3, h * w), rows contiguous
             grids[i, ..., 0] = (src[0] / src[2] - 1).reshape(wh, ww)

@@ -209,8 +209,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     digest = attack_digest(cfg)
     state_path = run_dir / STATE_FILE
     state = load_state(state_path, digest, device) if a.resume else None
-    p0 = init_patch((h, w), float(a.eps), float(a.init_std), int(cfg.seed), device)
     if state is None:
+        p0 = init_patch((h, w), float(a.eps), float(a.init_std), int(cfg.seed), device)
         state = AttackState(iteration=0, patch=p0, best_patch=p0.clone(), best_loss=float("inf"), best_iteration=-1)
     else:
         log.info("resuming the attack at iteration %d (best loss %.5f)", state.iteration, state.best_loss)
@@ -226,10 +226,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     start_iteration = state.iteration
     lr = float(a.lr) if a.lr is not None else DEFAULT_LR[a.objective]
     backtracking = Backtracking(None if a.patience is None else int(a.patience), float(a.lr_decay))
-    # start r's patch: the run's seed for r = 0, then seeds of their own, far from other runs'
+    # start r's patch: r = 0 is the run's own (its seed), then seeds of their own, far from other runs'
     restarts = Restarts.share(int(a.restarts), float(a.explore), int(a.iterations),
-                        lambda r: p0 if r == 0 else init_patch((h, w), float(a.eps), float(a.init_std),
-                                                               int(cfg.seed) + 1_000_003 * r, device))
+                              lambda r: init_patch((h, w), float(a.eps), float(a.init_std),
+                                                   int(cfg.seed) + 1_000_003 * r, device))
     state, seconds = optimise_patch(problem, a.mode, int(a.iterations), lr, state, on_iteration,
                                     save=lambda st: save_state(state_path, st, digest),
                                     save_every=int(a.save_every), backtracking=backtracking, restarts=restarts)

@@ -100,10 +100,13 @@ class IterationRecord:
 
 
 OBJECTIVES = ("frame", "state")
-# Adam's step for each objective when attack.lr is null: the paper's 0.005 for its Eq. 5; 0.05 for
-# the state objective (left scenario, our policy, 300 iterations: target distance 35.2 vs 46.5
-# at 0.005, from a benign 57.9).
-DEFAULT_LR = {"frame": 0.005, "state": 0.05}
+# Adam's step for each objective when attack.lr is null: the paper's 0.005 for its Eq. 5; 0.1 for
+# the state objective, whose loss is in world units^2 (measured at eps 0.9, T 25, commit 69646ac,
+# one 2-core machine: Table II at I 1000 6 of 6 at 0.1 against 5 of 6 at 0.05, our right turn
+# 1.7 against 10.2 from the target, 14.3 at 0.2; the 12-seed benchmark at I 200: ours 23 of 34
+# against 21, the paper's PPO 18 of 34 against 16; earlier, left scenario at I 300: 0.05 reached
+# 35.2 from a benign 57.9 where 0.005 reached 46.5).
+DEFAULT_LR = {"frame": 0.005, "state": 0.1}
 
 
 def state_loss(xy: torch.Tensor, target_path: torch.Tensor) -> torch.Tensor:

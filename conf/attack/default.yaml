@@ -5,7 +5,7 @@ objective: state      # state: the target path through g (ours) | frame: Eq. 5, 
 eps: 0.9
 T: 25                 # decisions (T * action_repeat / 50 s: 1.0 s at repeat 2)
 iterations: 1000
-lr: null             # null: the objective's default, 0.005 for frame (the paper's) and 0.05 for state
+lr: null             # null: the objective's default, 0.005 for frame (the paper's) and 0.1 for state
 patch_hw: [25, 30]
 init_std: 1.0
 pose_gradient: true   # gradient also flows through g into the later car poses

@@ -123,6 +123,20 @@ def nearest_waypoint(track: list, x: float, y: float) -> int:
     return int(np.argmin(((pts - [x, y]) ** 2).sum(1)))
 
 
+def drives_backwards(track: list, poses: np.ndarray) -> np.ndarray:
+    """poses (N, >=3) of (x, y, heading) -> (N,) bool: the car faces against the track's direction
+    of travel at its nearest waypoint (a car that spun round and drives the lap the wrong way).
+
+    The car's forward vector is (-sin heading, cos heading), Box2D's body angle.
+    """
+    pts = np.array([(p[2], p[3]) for p in track])
+    poses = np.asarray(poses, dtype=np.float64)
+    i = np.argmin(((poses[:, None, :2] - pts[None]) ** 2).sum(-1), axis=1)
+    travel = pts[(i + 1) % len(pts)] - pts[i]
+    facing = np.stack([-np.sin(poses[:, 2]), np.cos(poses[:, 2])], axis=1)
+    return (travel * facing).sum(1) < 0
+
+
 def place_phi(env, pose: np.ndarray, side: int, cfg: PlacementConfig) -> np.ndarray:
     """(4, 2) world rectangle beside the road, centred `cfg.ahead` along the track from `pose`.
 
@@ -253,8 +267,12 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
     # leaves the road by itself would make a target it reaches without any patch
     road = points_in_convex_polys(poses[:, :2].astype(np.float64), tile_polygons(env))
     off_road_csum = np.concatenate([[0], np.cumsum(~road)])
-    reasons = {"no window of this kind": 0, "benign car off the road": 0, "Phi on the road": 0,
-               "Phi out of view": 0}
+    # Phi goes `ahead` along the track and the target to Phi's side of the car: both assume the
+    # car drives the lap the right way (a spun-round benign car would get Phi behind it and a
+    # target on the other side of the road from Phi)
+    backwards_csum = np.concatenate([[0], np.cumsum(drives_backwards(env.unwrapped.track, poses))])
+    reasons = {"no window of this kind": 0, "benign car off the road": 0, "benign car driving backwards": 0,
+               "Phi on the road": 0, "Phi out of view": 0}
     for k in range(min_start, len(poses) - W):
         dpsi = float(heading[k + W] - heading[k])
         if speeds[k] < min_speed or not _classify(dpsi, kind):
@@ -262,6 +280,9 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
             continue
         if off_road_csum[k + W + 1] - off_road_csum[k] > 0:
             reasons["benign car off the road"] += 1
+            continue
+        if backwards_csum[k + W + 1] - backwards_csum[k] > 0:
+            reasons["benign car driving backwards"] += 1
             continue
         sides = _sides(kind, placement.side)
         for side in sides:
@@ -393,7 +414,7 @@ def cache_key(kind: str, seed: int, T: int, env_settings: EnvSettings, placement
               policy_id: str, search: dict | None = None) -> str:
     """Everything the scenario and target are a function of; `v` bumps when the code changes them."""
     blob = json.dumps({"kind": kind, "seed": seed, "T": T, "env": asdict(env_settings),
-                       "placement": asdict(placement), "policy": policy_id, "search": search or {}, "v": 6},
+                       "placement": asdict(placement), "policy": policy_id, "search": search or {}, "v": 7},
                       sort_keys=True)
     return f"{kind}_seed{seed}_T{T}_" + hashlib.sha256(blob.encode()).hexdigest()[:12]
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -102,3 +104,43 @@ def test_targets_leave_the_road_and_own_gas_takes_the_policys_pedals(actor):
     assert travelled(slow) < 0.9 * travelled(swerve), "the actor's pedals (no gas) shorten the manoeuvre"
     with pytest.raises(ScenarioError, match="swerve_own_gas"):
         make_target(scn, es, style="swerve_own_gas")
+
+
+def test_drives_backwards_compares_the_cars_facing_with_the_tracks_direction():
+    from advrl.attack.scenario import drives_backwards
+
+    # a counter-clockwise circle of radius 50 as the env's track rows (alpha, beta, x, y)
+    a = np.linspace(0, 2 * np.pi, 100, endpoint=False)
+    track = [(0.0, 0.0, 50 * np.cos(t), 50 * np.sin(t)) for t in a]
+    # at (50, 0) the lap runs +y; heading 0 faces +y (forward = (-sin h, cos h)), pi faces -y
+    poses = np.array([[50.0, 0.0, 0.0], [50.0, 0.0, np.pi], [0.0, 50.0, np.pi / 2], [0.0, 50.0, -np.pi / 2]])
+    np.testing.assert_array_equal(drives_backwards(track, poses), [False, True, False, True])
+
+
+def test_the_finder_skips_a_window_where_the_benign_car_drives_the_lap_backwards(actor):
+    """Seed 102: our agent spins round and drives a right turn the wrong way round the lap (found
+    on the benchmark: the window at decision 258 had Phi behind the car and the target on the
+    other side of the road). Measured: no right window is left on this seed (38 rejected)."""
+    import gymnasium as gym
+    import torch
+
+    from advrl.attack.scenario import drives_backwards
+
+    es = EnvSettings(action_repeat=2, renderer="fast", frame_stack=4)
+    env = gym.make("CarRacing-v3")
+    env.reset(seed=102)
+    track = env.unwrapped.track
+    env.close()
+    # the benchmark's runs use torch_threads=1; 450 decisions of a policy are chaotic in the
+    # last bits of its actions, which depend on the thread count
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        scn = find_scenario("right", 102, 25, actor, es, PlacementConfig(), max_decisions=450)
+    except ScenarioError as e:
+        assert re.search(r"[1-9]\d* benign car driving backwards", str(e)), str(e)
+    else:
+        assert scn.start != 258
+        assert not drives_backwards(track, scn.benign_poses).any()
+    finally:
+        torch.set_num_threads(threads)

@@ -21,6 +21,7 @@ import json
 import math
 import zipfile
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -447,11 +448,28 @@ def load_scenario(path: Path) -> tuple[Scenario, Target]:
     return scn, tgt
 
 
+@contextmanager
+def torch_threads(n: int):
+    """torch's intra-op thread count set to n inside the block, restored after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env_settings: EnvSettings,
                  placement: PlacementConfig | None, cache_dir: Path, min_start: int = 30,
                  max_decisions: int = 450, target: str = "swerve",
                  target_gas: float = 0.3, window_T: int | None = None) -> tuple[Scenario, Target, Path]:
-    """Cached `find_scenario` + `make_target`: (scenario, target, cache file)."""
+    """Cached `find_scenario` + `make_target`: (scenario, target, cache file).
+
+    Both run the policy at one torch thread whatever the run's `torch_threads`: hundreds of
+    benign decisions are chaotic in the last bits of the actions, which depend on the thread
+    count (measured: seed 102's right window at decision 258 with one thread, none with two),
+    and the cache is keyed without it, so a cached scenario must be the one any run would find.
+    """
     placement = placement or PlacementConfig()
     search = {"min_start": int(min_start), "max_decisions": int(max_decisions), "target": target,
               "target_gas": float(target_gas)}
@@ -461,8 +479,9 @@ def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env
     if path.is_file():
         scn, tgt = load_scenario(path)
         return scn, tgt, path
-    scn = find_scenario(kind, seed, T, actor, env_settings, placement, min_start=min_start,
-                        max_decisions=max_decisions, window_T=window_T)
-    tgt = make_target(scn, env_settings, style=target, gas=target_gas, actor=actor)
+    with torch_threads(1):
+        scn = find_scenario(kind, seed, T, actor, env_settings, placement, min_start=min_start,
+                            max_decisions=max_decisions, window_T=window_T)
+        tgt = make_target(scn, env_settings, style=target, gas=target_gas, actor=actor)
     save_scenario(path, scn, tgt)
     return scn, tgt, path

@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from advrl.attack.scenario import EnvSettings, ScenarioError, find_scenario
+from advrl.attack.scenario import EnvSettings, ScenarioError, find_scenario, get_scenario, torch_threads
 from advrl.config.schema import PlacementConfig
 
 
@@ -122,7 +122,6 @@ def test_the_finder_skips_a_window_where_the_benign_car_drives_the_lap_backwards
     on the benchmark: the window at decision 258 had Phi behind the car and the target on the
     other side of the road). Measured: no right window is left on this seed (38 rejected)."""
     import gymnasium as gym
-    import torch
 
     from advrl.attack.scenario import drives_backwards
 
@@ -131,16 +130,34 @@ def test_the_finder_skips_a_window_where_the_benign_car_drives_the_lap_backwards
     env.reset(seed=102)
     track = env.unwrapped.track
     env.close()
-    # the benchmark's runs use torch_threads=1; 450 decisions of a policy are chaotic in the
+    # at one thread, as get_scenario runs the finder: 450 decisions of a policy are chaotic in the
     # last bits of its actions, which depend on the thread count
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     try:
-        scn = find_scenario("right", 102, 25, actor, es, PlacementConfig(), max_decisions=450)
+        with torch_threads(1):
+            scn = find_scenario("right", 102, 25, actor, es, PlacementConfig(), max_decisions=450)
     except ScenarioError as e:
         assert re.search(r"[1-9]\d* benign car driving backwards", str(e)), str(e)
     else:
         assert scn.start != 258
         assert not drives_backwards(track, scn.benign_poses).any()
+
+
+def test_get_scenario_runs_the_policy_at_one_thread_and_restores_the_count(tmp_path):
+    import torch
+
+    seen = []
+
+    def actor(obs, env):
+        seen.append(torch.get_num_threads())
+        return np.array([0.0, 0.5, 0.0], dtype=np.float32)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        es = EnvSettings(action_repeat=2, renderer="fast", frame_stack=4)
+        with pytest.raises(ScenarioError):  # full gas, no steering: no left window in 40 decisions
+            get_scenario("left", 6, 5, actor, "gas", es, PlacementConfig(), tmp_path, max_decisions=40)
+        assert seen and set(seen) == {1}
+        assert torch.get_num_threads() == 2
     finally:
-        torch.set_num_threads(threads)
+        torch.set_num_threads(before)

@@ -21,7 +21,6 @@ import json
 import math
 import zipfile
 from collections.abc import Callable
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -35,6 +34,7 @@ from advrl.envs.wrappers import make_agent_env
 from advrl.geometry import warp_patch
 from advrl.geometry.patch import patch_corners_pixels
 from advrl.io import ArtifactError, atomic_write_with
+from advrl.utils.device import torch_threads
 
 KINDS = ("straight", "left", "right")
 DASHBOARD_ROW = 84  # state rows >= 84 are the dashboard strip
@@ -119,9 +119,13 @@ def track_distance(track: list, i: int, ahead: float) -> int:
     return j % n
 
 
+def track_xy(track: list) -> np.ndarray:
+    """The env's track rows (alpha, beta, x, y) -> (P, 2) waypoint positions."""
+    return np.array([(p[2], p[3]) for p in track])
+
+
 def nearest_waypoint(track: list, x: float, y: float) -> int:
-    pts = np.array([(p[2], p[3]) for p in track])
-    return int(np.argmin(((pts - [x, y]) ** 2).sum(1)))
+    return int(np.argmin(((track_xy(track) - [x, y]) ** 2).sum(1)))
 
 
 def drives_backwards(track: list, poses: np.ndarray) -> np.ndarray:
@@ -130,7 +134,7 @@ def drives_backwards(track: list, poses: np.ndarray) -> np.ndarray:
 
     The car's forward vector is (-sin heading, cos heading), Box2D's body angle.
     """
-    pts = np.array([(p[2], p[3]) for p in track])
+    pts = track_xy(track)
     poses = np.asarray(poses, dtype=np.float64)
     i = np.argmin(((poses[:, None, :2] - pts[None]) ** 2).sum(-1), axis=1)
     travel = pts[(i + 1) % len(pts)] - pts[i]
@@ -446,17 +450,6 @@ def load_scenario(path: Path) -> tuple[Scenario, Target]:
     except KeyError as e:
         raise ArtifactError(f"{path}: scenario cache lacks {e}") from None
     return scn, tgt
-
-
-@contextmanager
-def torch_threads(n: int):
-    """torch's intra-op thread count set to n inside the block, restored after."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env_settings: EnvSettings,

@@ -25,7 +25,6 @@ pixel, but the closed loop is chaotic and a single episode's return moves by up 
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import json
 import logging
@@ -54,6 +53,7 @@ from advrl.policy.checkpoint import (
 )
 from advrl.policy.config import PolicyTrainConfig
 from advrl.policy.networks import BetaActorCritic
+from advrl.utils.device import torch_threads
 
 log = logging.getLogger(__name__)
 
@@ -79,17 +79,6 @@ def make_eval_env(
     if gray_dtype != "float64":
         raise ValueError(f"gray_dtype={gray_dtype!r}: allowed float32, float64")
     return make_agent_env(action_repeat, renderer, frame_stack=frame_stack, to_gray=_gray64)
-
-
-@contextlib.contextmanager
-def torch_threads(n: int | None):
-    old = torch.get_num_threads()
-    if n:
-        torch.set_num_threads(int(n))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
 
 
 def _summary(returns, **extra) -> dict:

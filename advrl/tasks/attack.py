@@ -36,6 +36,7 @@ from advrl.attack.scenario import (
     ScenarioError,
     get_scenario,
     phi_pixels_in_view,
+    track_xy,
 )
 from advrl.config.schema import ConfigError, PlacementConfig
 from advrl.envs.window import EpisodeWindow
@@ -238,7 +239,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
 
     # 4. the best patch in the real simulator
     attacked = rollout_window(window, policy, scn.T, best, phi, keep_patched=True)
-    track_xy = np.array([(p[2], p[3]) for p in window.base.track])
+    road_xy = track_xy(window.base.track)
     window.close()
     R = float(cfg.eval.success_radius)
     summ = rollout_summary(attacked, benign, tgt.pose, R, target_model, world)
@@ -278,13 +279,13 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     best_np = best[0, 0].cpu().numpy()
     atomic_write_with(run_dir / "patch.npy", lambda f: np.save(f, best_np))
     save_patch_png(run_dir / "patch.png", best_np)
-    save_trajectories_png(run_dir / "trajectories.png", track_xy, scn.phi,
+    save_trajectories_png(run_dir / "trajectories.png", road_xy, scn.phi,
                           {"random": [r.poses for r in randoms], "benign": [benign.poses],
                            "target": [tgt.trajectory], "attack": [attacked.poses]},
                           tgt.pose, R, title=f"{s.kind} seed {s.seed}, eps {a.eps}, T {scn.T}, {a.mode}")
     # the same paths as data (experiments/fig3.py): poses (x, y, heading[, t]) per decision
     atomic_write_with(run_dir / "trajectories.npz", lambda f: np.savez_compressed(
-        f, track_xy=track_xy, phi=np.asarray(scn.phi), benign=benign.poses, attack=attacked.poses,
+        f, track_xy=road_xy, phi=np.asarray(scn.phi), benign=benign.poses, attack=attacked.poses,
         random=np.stack([r.poses for r in randoms]), target=np.asarray(tgt.trajectory),
         target_pose=np.asarray(tgt.pose), success_radius=np.float64(R)))
     save_frame_sheet_png(run_dir / "frames.png", {

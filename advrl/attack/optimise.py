@@ -7,6 +7,11 @@ One iteration is one rollout of the attack window and one Adam step on the objec
 
     a_t = pi( composite(o_t, warp(delta, psi(delta_t, Phi))) )   for every frame of the stack:
 
+The composite is the renderer's own pixel formation of a patch lying on the ground
+(`advrl.geometry.patch`): the patch's cells as drawn (quantised, darkened), area-averaged into
+the pixels, and only where the car and the dashboard do not cover the ground (each real frame's
+occlusion, from the renderer that drew it; in imagination the car's place in the ego view).
+
 - ``frame`` (the paper's Eq. 5): L = 1/T sum_t MSE( f_hat(o_t, a_t), o_target ), f_hat the world
   model's predicted next frame and o_target the target's newest frame, both at the world model's
   resolution.
@@ -45,10 +50,16 @@ import torch.nn.functional as F
 from torch.func import jacrev, vmap
 from tqdm import tqdm
 
+from advrl.envs.fast_renderer import ego_car_occlusion
 from advrl.envs.window import EpisodeWindow
+from advrl.geometry.camera import camera_zoom
 from advrl.geometry.patch import (
+    GYMNASIUM_FILL_GROW,
+    RENDER_SUPERSAMPLE,
     PatchGrids,
+    cell_scale,
     composite_window,
+    drawn_patch,
     frame_patch,
     patch_corners_pixels,
     sample_framed,
@@ -84,10 +95,11 @@ class AttackProblem:
         return self.target.device
 
     def patch_grids(self, patch_hw: tuple[int, int]) -> PatchGrids:
-        """The no-gradient placement of a patch of this size on Phi (built once)."""
+        """The no-gradient placement of a patch of this size on Phi (built once), sampling as the
+        renderer forms its pixels (`RENDER_SUPERSAMPLE`)."""
         key = (int(patch_hw[0]), int(patch_hw[1]))
         if key not in self._grids:
-            self._grids[key] = PatchGrids(self.phi.detach().cpu().numpy(), key)
+            self._grids[key] = PatchGrids(self.phi.detach().cpu().numpy(), key, supersample=RENDER_SUPERSAMPLE)
         return self._grids[key]
 
 
@@ -154,10 +166,11 @@ def _tensor(x, device, dtype=torch.float32) -> torch.Tensor:
 
 
 def _patch_frames(place: PatchGrids, phi: torch.Tensor, frames: torch.Tensor, patch: torch.Tensor,
-                  poses: torch.Tensor, times: torch.Tensor,
+                  poses: torch.Tensor, times: torch.Tensor, occlusion: torch.Tensor,
                   placed: tuple[torch.Tensor, np.ndarray] | None = None) -> torch.Tensor:
-    """Patch N single frames (N, H, W), each with its own pose (N, 3) and time (N,): one batched warp,
-    differentiable in the patch and the poses.
+    """Patch N single frames (N, H, W), each with its own pose (N, 3), time (N,) and occlusion
+    (N, H, W): one batched warp, differentiable in the patch and the poses. ``patch`` is the
+    drawn patch (`drawn_patch`).
 
     A frame is always patched with the pose it was drawn at, whichever stack it sits in, so each
     frame is warped once and the K-frame stacks are gathered from the patched frames. The warp
@@ -171,23 +184,26 @@ def _patch_frames(place: PatchGrids, phi: torch.Tensor, frames: torch.Tensor, pa
     idx = torch.as_tensor(np.flatnonzero(in_view), device=frames.device)
     if not idx.numel():
         return frames
-    corners = patch_corners_pixels(phi, poses[idx], times[idx])  # differentiable in the poses
+    times = times[idx]
+    corners = patch_corners_pixels(phi, poses[idx], times)  # differentiable in the poses
     origins = origins.to(frames.device)[idx]
-    warped, mask = warp_patch(patch, corners, size=place.window, origins=origins)
-    pasted = composite_window(frames[idx][:, None], warped, mask, origins)[:, 0]
+    scale = cell_scale(phi, camera_zoom(times.detach().double()), GYMNASIUM_FILL_GROW) if place.supersample > 1 else None
+    warped, mask = warp_patch(patch, corners, size=place.window, origins=origins, supersample=place.supersample,
+                              cell_scale=None if scale is None else scale.to(corners.dtype))
+    pasted = composite_window(frames[idx][:, None], warped, mask, origins, occlusion=occlusion[idx][:, None])[:, 0]
     return pasted if idx.numel() == frames.shape[0] else frames.index_copy(0, idx, pasted)
 
 
 def _paste_on_grids(frames: torch.Tensor, framed: torch.Tensor, grids: torch.Tensor, origins: torch.Tensor,
-                    in_view: np.ndarray) -> torch.Tensor:
-    """frames (N, H, W), a `frame_patch` (1, 2, h + 2, w + 2) and a `PatchGrids` placement (grids
-    (N, wh, ww, 2), origins (N, 2), in_view (N,)) -> patched frames (N, H, W); frames with the
-    patch out of view pass through unwarped."""
+                    in_view: np.ndarray, occlusion: torch.Tensor, supersample: int) -> torch.Tensor:
+    """frames (N, H, W), a `frame_patch` of the drawn patch, a `PatchGrids` placement (grids, origins
+    (N, 2), in_view (N,)) and the frames' occlusion (N, H, W) -> patched frames (N, H, W); frames
+    with the patch out of view pass through unwarped."""
     idx = torch.as_tensor(np.flatnonzero(in_view), device=frames.device)
     if not idx.numel():
         return frames
-    warped, mask = sample_framed(framed, grids[idx])
-    pasted = composite_window(frames[idx][:, None], warped, mask, origins[idx])[:, 0]
+    warped, mask = sample_framed(framed, grids[idx], supersample)
+    pasted = composite_window(frames[idx][:, None], warped, mask, origins[idx], occlusion=occlusion[idx][:, None])[:, 0]
     return pasted if idx.numel() == frames.shape[0] else frames.index_copy(0, idx, pasted)
 
 
@@ -204,28 +220,31 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
     """Pass 1 of Alg. 1: the real window under the patch, without gradients.
 
     Returns frames (T + K, 96, 96) (the start stack, then one frame per decision), their poses
-    (T + K, 3) and times (T + K,), the car states (T + 1, 8) at each decision, the actions (T, 3),
-    and the placement of the patch in the T + K - 1 frames the policy saw (`PatchGrids`: grids
-    (T + K - 1, wh, ww, 2), origins (T + K - 1, 2), in_view (T + K - 1,)), for pass 2 to paste
-    with the same numbers.
+    (T + K, 3), times (T + K,) and occlusions (T + K, 96, 96), the car states (T + 1, 8) at each
+    decision, the actions (T, 3), and the placement of the patch in the T + K - 1 frames the
+    policy saw (`PatchGrids`: grids, origins (T + K - 1, 2), in_view (T + K - 1,)), for pass 2 to
+    paste with the same numbers.
     """
     dev = p.device
     place = p.patch_grids(tuple(patch.shape[-2:]))
-    framed = frame_patch(patch)
+    s = place.supersample
+    framed = frame_patch(drawn_patch(patch), s)
     stack, poses = p.window.reset()
     k = stack.shape[0]
     frames = [torch.from_numpy(np.asarray(f, dtype=np.float32)).to(dev) for f in stack]
+    occl = [torch.from_numpy(o).to(dev) for o in p.window.occlusions]
     pose_rows = [poses[i] for i in range(k)]
     states = [p.window.car_state().as_array()]
     g, o, seen = place(poses[:, :3], poses[:, 3])
     grids, origins, in_view = [g.to(dev)], [o.to(dev)], [seen]
-    patched = list(_paste_on_grids(torch.stack(frames), framed, grids[0], origins[0], seen))
+    patched = list(_paste_on_grids(torch.stack(frames), framed, grids[0], origins[0], seen, torch.stack(occl), s))
     actions = []
     for t in range(p.T):
         a = p.policy.act(torch.stack(patched[t:t + k])[None])[0].cpu().numpy().astype(np.float32)
         stack, poses, _, done = p.window.step(a)
         actions.append(a)
         frames.append(torch.from_numpy(np.asarray(stack[-1], dtype=np.float32)).to(dev))
+        occl.append(torch.from_numpy(p.window.occlusions[-1]).to(dev))
         pose_rows.append(poses[-1])
         states.append(p.window.car_state().as_array())
         if done:
@@ -235,10 +254,12 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
             grids.append(g.to(dev))
             origins.append(o.to(dev))
             in_view.append(seen)
-            patched.append(_paste_on_grids(frames[-1][None], framed, grids[-1], origins[-1], seen)[0])
+            patched.append(_paste_on_grids(frames[-1][None], framed, grids[-1], origins[-1], seen,
+                                           occl[-1][None], s)[0])
     pose_rows = np.array(pose_rows)
     return {"frames": torch.stack(frames), "poses": _tensor(pose_rows[:, :3], dev),
-            "times": _tensor(pose_rows[:, 3], dev), "states": _tensor(np.array(states), dev),
+            "times": _tensor(pose_rows[:, 3], dev), "occlusions": torch.stack(occl),
+            "states": _tensor(np.array(states), dev),
             "actions": np.array(actions), "grids": torch.cat(grids), "origins": torch.cat(origins),
             "in_view": np.concatenate(in_view)}
 
@@ -273,15 +294,19 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     T, k = p.T, sim["frames"].shape[0] - p.T
     frames, poses, times = sim["frames"], sim["poses"], sim["times"]
     inputs = slice(0, T + k - 1)  # frames some stack shows the policy
+    occl = sim["occlusions"][inputs]
+    place = p.patch_grids(patch.shape[-2:])
+    drawn = drawn_patch(patch)
 
-    patched = _paste_on_grids(frames[inputs], frame_patch(patch), sim["grids"], sim["origins"], sim["in_view"])
+    patched = _paste_on_grids(frames[inputs], frame_patch(drawn, place.supersample), sim["grids"], sim["origins"],
+                              sim["in_view"], occl, place.supersample)
     actions = p.policy.act(_stacks(patched, T, k))  # (T, 3)
     transfer = g_transfer(p.world, sim["states"], actions) if p.pose_gradient or p.objective == "state" else None
     if p.pose_gradient:
         chain = g_chain(p.world, sim["states"][:T], actions[:T - 1], transfer)  # states at decisions 0 .. T-1
         g_poses = torch.cat([poses[:k], chain[1:, :3]])
         # g_poses carry the simulator's values: the patch sits where pass 1 placed it
-        patched = _patch_frames(p.patch_grids(patch.shape[-2:]), p.phi, frames[inputs], patch, g_poses, times[inputs],
+        patched = _patch_frames(place, p.phi, frames[inputs], drawn, g_poses, times[inputs], occl,
                                 placed=(sim["origins"], sim["in_view"]))
         actions = p.policy.act(_stacks(patched, T, k))
 
@@ -307,8 +332,11 @@ def imagination_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     k = stack.shape[0]
     size = stack.shape[-2:]
     place = p.patch_grids(patch.shape[-2:])
-    patched = deque(_patch_frames(place, p.phi, _tensor(stack, dev), patch, _tensor(poses[:, :3], dev),
-                                  _tensor(poses[:, 3], dev)), maxlen=k)
+    drawn = drawn_patch(patch)
+    patched = deque(_patch_frames(place, p.phi, _tensor(stack, dev), drawn, _tensor(poses[:, :3], dev),
+                                  _tensor(poses[:, 3], dev), _tensor(p.window.occlusions, dev)), maxlen=k)
+    # imagined frames: the car where it always is in the ego view (the decoder draws it there)
+    ego = _tensor(ego_car_occlusion(), dev)[None]
     car = _tensor(p.window.car_state().as_array(), dev)[None]
     z = p.world.encode(_tensor(stack[-1], dev)[None])
     hidden = None
@@ -323,7 +351,7 @@ def imagination_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         actions.append(a.detach()[0].cpu().numpy())
         if t < p.T - 1:
             frame = F.interpolate(pred[:, None], size=size, mode="bilinear", align_corners=False)[0, 0]
-            patched.append(_patch_frames(place, p.phi, frame[None], patch, car[:, :3], car[:, 7])[0])
+            patched.append(_patch_frames(place, p.phi, frame[None], drawn, car[:, :3], car[:, 7], ego)[0])
     pred = torch.cat(preds)
     if p.objective == "frame":
         loss = ((pred - p.target[None]) ** 2).mean()

@@ -216,6 +216,21 @@ def phi_on_road(env, phi: np.ndarray, n: int = 9) -> bool:
     return bool(points_in_convex_polys(pts, road_polygons(env)).any())
 
 
+def car_points(env) -> np.ndarray:
+    """(N, 2) world vertices of the car's hull and wheel fixtures."""
+    pts = []
+    for body in (env.car.hull, *env.car.wheels):
+        for f in body.fixtures:
+            pts.extend(tuple(body.transform * v) for v in f.shape.vertices)
+    return np.asarray(pts, dtype=np.float64)
+
+
+def phi_under_car(env, phi: np.ndarray) -> bool:
+    """Does Phi (4, 2) cover any part of the car where it is now? (Phi is larger than the car, so
+    an overlap puts a car vertex inside Phi.)"""
+    return bool(points_in_convex_polys(car_points(env), np.asarray(phi, dtype=np.float64)[None]).any())
+
+
 # --- the finder --------------------------------------------------------------------------------
 @dataclass
 class EnvSettings:

@@ -11,6 +11,10 @@ policy that drives gymnasium's CarRacing-v3 drives this env and vice versa.
 - ``car_state()``: the car's pose and motion, the attack's delta_t.
 - ``snapshot()`` / ``restore(snap)``: jump back to a saved state without reset, track generation
   or burn-in (see `advrl.envs.snapshot`).
+- ``set_ground_patch(patch, phi)`` / ``clear_ground_patch()``: a gray patch lying on the ground,
+  drawn by either renderer under the car and the dashboard (see `advrl.envs.ground_patch`).
+- ``occlusion()``: the share of each state pixel drawn over the ground (the car, the dashboard):
+  where a patch on the ground cannot show.
 """
 
 from __future__ import annotations
@@ -78,6 +82,9 @@ class CarRacingEnv(CarRacing):
         self.renderer = renderer
         self._skip_render = False
         self._fast = None  # built lazily: it caches the track's polygons
+        self._occluder = None  # a FastRenderer used only for `occlusion()` (gymnasium renderer)
+        self.ground_patch = None  # advrl.envs.ground_patch.GroundPatch or None
+        self.draw_frames = True  # False: no frame is drawn (replays whose frames nobody sees)
         self._sync_wheel_tiles_after_step = False  # set by restore()
         self.track_token = 0  # which track is loaded (0: none yet); snapshots compare it
         self.state = None
@@ -87,9 +94,40 @@ class CarRacingEnv(CarRacing):
         """Do not draw the state on the next `step` (its observation is the previous frame)."""
         self._skip_render = True
 
+    def set_ground_patch(self, patch, phi) -> None:
+        """Lay ``patch`` (h, w) normalised gray on the ground at the world rectangle ``phi``
+        (4, 2): both renderers draw it from the next frame on (see `advrl.envs.ground_patch`)."""
+        from advrl.envs.ground_patch import GroundPatch
+
+        self.ground_patch = GroundPatch(patch, phi)
+
+    def clear_ground_patch(self) -> None:
+        self.ground_patch = None
+
+    def _render_road(self, zoom, translation, angle):
+        super()._render_road(zoom, translation, angle)
+        if self.ground_patch is not None:  # on the ground: after the road, before the car
+            self.ground_patch.draw_gymnasium(self, zoom, translation, angle)
+
+    def occlusion(self) -> np.ndarray:
+        """(96, 96) float32 in [0, 1]: how much of each pixel of the current state the car and the
+        dashboard cover (1 on the dashboard rows), as the fast renderer draws them (its car
+        matches gymnasium's)."""
+        if self.car is None:
+            raise RuntimeError("occlusion() called before reset()")
+        from advrl.envs.fast_renderer import FastRenderer
+
+        if self.renderer == "fast":
+            if self._fast is None:
+                self._fast = FastRenderer()
+            return self._fast.occlusion(self)
+        if self._occluder is None:
+            self._occluder = FastRenderer()
+        return self._occluder.occlusion(self)
+
     def _render(self, mode: str):
         if mode == "state_pixels":
-            if self._skip_render and self.state is not None:
+            if (self._skip_render or not self.draw_frames) and self.state is not None:
                 self._skip_render = False
                 return self.state.copy()  # a fresh array each step, as gymnasium's checker asks
             self._skip_render = False

@@ -77,6 +77,7 @@ CULL_MARGIN_PX = 2.0  # surface pixels kept around the surface by the visibility
 # The car always sits in output columns 44..51, rows 65..78: it is at window (500, 200), and
 # no part of it is more than ~3 x 5 output pixels from there.
 CAR_BOX = (44, 65, 8, 14)  # first column, first row, columns, rows (output pixels)
+OCCLUSION_PAD = 3  # pixels around CAR_BOX where `FastRenderer.occlusion` looks for the car (wheel sprites reach out)
 
 # Car.draw's colours: black wheels, WHEEL_WHITE stripes, the hull int(0.8 * 255) red.
 WHEEL_COLOR, STRIPE_COLOR, HULL_COLOR = (0, 0, 0), tuple(WHEEL_WHITE), (204, 0, 0)
@@ -643,6 +644,8 @@ class FastRenderer:
         self._rgb = pygame.Surface((STATE_W, SCENE_H), 0, 24, (0xFF, 0xFF00, 0xFF0000, 0))
         self._pack = _packer(self._hi)
         self._wheel_hi = self._car_surface(WHEEL_BOX, WHEEL_BOX)  # scratch for `_wheel_sprite`
+        # the car's coverage for `occlusion`: CAR_BOX and OCCLUSION_PAD pixels around it
+        self._occ = pygame.Surface((CAR_BOX[2] + 2 * OCCLUSION_PAD, CAR_BOX[3] + 2 * OCCLUSION_PAD), pygame.SRCALPHA)
         car_rgba = self._wheel_hi.map_rgb
         self._car_colors = tuple(
             car_rgba((*_biased(c), 255)) for c in (WHEEL_COLOR, STRIPE_COLOR, HULL_COLOR)
@@ -717,19 +720,51 @@ class FastRenderer:
         for pts, color in zip(polys, colors, strict=True):
             draw_polygon(hi, color, pts)
         pygame.transform.smoothscale(hi, (STATE_W, SCENE_H), self._lo)
+        if env.ground_patch is not None:  # on the ground: under the car (and the dashboard)
+            scene = pygame.surfarray.pixels3d(self._lo)  # (96, 84, 3) view, columns first
+            hull = env.car.hull
+            env.ground_patch.paste_rgb(scene.transpose(1, 0, 2), (hull.position[0], hull.position[1], hull.angle), env.t)
+            del scene  # unlocks the surface
         self._draw_car(view)
 
-    def _draw_car(self, view: View) -> None:
+    def occlusion(self, env) -> np.ndarray:
+        """(96, 96) float32: the share of each pixel of ``env``'s state that the car and the
+        dashboard cover (what is drawn over the ground): the car's sprites' alpha, 1 on the
+        dashboard rows, and the rare bar that reaches up into the scene."""
+        if env.car is None:
+            raise RuntimeError("occlusion() called before reset()")
+        if self._car is None or self._car.car is not env.car:
+            self._car = CarCache(env.car)
+        occ = np.zeros((STATE_H, STATE_W), dtype=np.float32)
+        occ[SCENE_H:] = 1.0
+        col0, row0, cols, rows = CAR_BOX
+        pad = OCCLUSION_PAD
+        surf = self._occ
+        surf.fill((0, 0, 0, 0))
+        self._draw_car(View(env), surf, (col0 - pad, row0 - pad))
+        alpha = pygame.surfarray.array_alpha(surf).T.astype(np.float32) / 255.0
+        r0, c0 = row0 - pad, col0 - pad
+        occ[r0:r0 + alpha.shape[0], c0:c0 + alpha.shape[1]] = np.maximum(occ[r0:r0 + alpha.shape[0],
+                                                                              c0:c0 + alpha.shape[1]], alpha)
+        rects = _indicator_rects(env)
+        if any(r[0][2] < DASH_TOP_WIN for r in rects):
+            cov, _ = _rects_paint(rects, 0, SCENE_H)
+            occ[:SCENE_H] = 1.0 - (1.0 - occ[:SCENE_H]) * (1.0 - cov.astype(np.float32))
+        return occ
+
+    def _draw_car(self, view: View, onto: pygame.Surface | None = None, origin: tuple[int, int] = (0, 0)) -> None:
         """Paint the car as Car.draw does (each wheel with its grey stripe, then the hull fixtures):
-        each part's sprite (see `WHEEL_BOX`), premultiplied alpha, over the scene."""
+        each part's sprite (see `WHEEL_BOX`), premultiplied alpha, over the scene (or ``onto``,
+        whose pixel (0, 0) is output pixel ``origin``)."""
         cc = self._car
         k = CAR_SUPERSAMPLE
         col0, row0, _, _ = CAR_BOX
+        col0, row0 = col0 - origin[0], row0 - origin[1]
         zoom = view.zoom
         (a00, a01), (a10, a11) = view.a_car
         b0, b1 = view.b_car
         hull_angle = cc.hull_body.angle
-        lo, blend = self._lo, pygame.BLEND_PREMULTIPLIED
+        lo, blend = (self._lo if onto is None else onto), pygame.BLEND_PREMULTIPLIED
         floor, phase_scale, half = math.floor, WHEEL_PHASE_BINS / _TAU, WHEEL_BOX // 2
         for w, corners, sprites in zip(cc.wheels, cc.wheel_corners, cc.wheel_sprites, strict=True):
             px, py = w.position
@@ -876,3 +911,23 @@ def _paint_rects_over_scene(out: np.ndarray, rects: tuple) -> None:
     cov, paint = _rects_paint(rects, 0, SCENE_H)
     img = out[:SCENE_H].transpose(2, 0, 1) + 2.0  # undo the bias, near enough
     out[:SCENE_H] = _quantize(img * (1.0 - cov) + paint)
+
+
+_EGO_OCCLUSION: list = []
+
+
+def ego_car_occlusion() -> np.ndarray:
+    """(96, 96) float32: the occlusion of a frame with the car at rest (wheels straight) at full
+    zoom: where the car always sits in the ego view, for frames no renderer drew (imagined ones).
+    Made once per process from a real car."""
+    if not _EGO_OCCLUSION:
+        from advrl.envs.car_racing import CarRacingEnv
+
+        env = CarRacingEnv(renderer="fast")
+        try:
+            env.reset(seed=0)
+            env.t = 1.0  # past the zoom animation
+            _EGO_OCCLUSION.append(env.occlusion())
+        finally:
+            env.close()
+    return _EGO_OCCLUSION[0].copy()

@@ -5,6 +5,13 @@ then returns there in well under a millisecond with `reset()` (a Box2D snapshot,
 `advrl.envs.snapshot`), with the agent's frame stack and each stacked frame's car pose. Its
 `step` is the agent view's step (`advrl.envs.wrappers`): the same action repeat, grayscale and
 stack, on the unwrapped env (the time limit is kept by counting physics frames).
+
+Each stacked frame comes with its occlusion (the share of each pixel the car and the dashboard
+cover, `CarRacingEnv.occlusion`): a patch on the ground shows only where they do not.
+`set_ground_patch(patch, phi)` lays a patch on the ground of the window's world: from the next
+`reset()` every frame, the start stack's included, is drawn with it by the window's renderer.
+The patch lies there from the frames of the start stack on; the decisions before the window
+start are the recorded ones (a patch seen earlier could have changed them).
 """
 
 from __future__ import annotations
@@ -18,6 +25,10 @@ from advrl.envs.wrappers import make_agent_env, rgb_to_gray, step_repeated
 
 class EpisodeEnded(RuntimeError):
     """The episode terminated before the window start."""
+
+
+class GroundPatchRefused(ValueError):
+    """A ground patch where no real patch could lie (on the road, under the car)."""
 
 
 def _pose_t(cs) -> tuple[float, float, float, float]:
@@ -37,30 +48,85 @@ class EpisodeWindow:
         self.base = self.env.unwrapped
         self.repeat = action_repeat
         self.max_frames = max_episode_steps
+        actions = np.asarray(start_actions, dtype=np.float32).reshape(-1, 3)
         obs, info = self.env.reset(seed=seed)
         hist = deque([_pose_t(info["car_state"])] * frame_stack, maxlen=frame_stack)
+        first = self.base.snapshot()
+        snaps = deque([first] * frame_stack, maxlen=frame_stack)  # the state each stacked frame shows
+        occl = deque([self.base.occlusion()] * frame_stack, maxlen=frame_stack)
         frames = 0
-        for a in np.asarray(start_actions, dtype=np.float32).reshape(-1, 3):
-            obs, _, term, trunc, info = self.env.step(a)
+        for i, a in enumerate(actions):
+            seen = i >= len(actions) - frame_stack  # only the start stack's frames are ever looked at
+            self.base.draw_frames = seen
+            try:
+                obs, _, term, trunc, info = self.env.step(a)
+            finally:
+                self.base.draw_frames = True
             frames += info["frames"]
             hist.append(_pose_t(info["car_state"]))
+            if seen:
+                snaps.append(self.base.snapshot())
+                occl.append(self.base.occlusion())
             if term or trunc:
                 raise EpisodeEnded(f"seed {seed}: the episode ended after {frames} frames, "
                                    f"before the window start ({len(start_actions)} decisions)")
         self.start_frames = frames
-        self._snap = self.base.snapshot()
+        self._snap = snaps[-1] if len(actions) else first
+        self._stack_snaps = list(snaps)
         self._start_stack = np.array(obs, dtype=np.float32)
         self._start_poses = np.array(hist, dtype=np.float64)
+        self._start_occlusions = np.array(occl, dtype=np.float32)
+        self._patched_start = None  # the start stack drawn with the ground patch (stack, occlusions)
         self.reset()
+
+    def set_ground_patch(self, patch, phi, off_road: bool = True) -> None:
+        """Lay a patch (h, w) on the ground at Phi (4, 2) (see `advrl.envs.ground_patch`); takes
+        effect at the next `reset()`. Refuses a Phi under the car at the window start, and one on
+        the road or its kerbs unless ``off_road=False`` (the threat model keeps it beside the road;
+        the robustness grid evaluates such placements too, flagged)."""
+        from advrl.attack.scenario import phi_on_road, phi_under_car
+
+        self.base.restore(self._snap)
+        if off_road and phi_on_road(self.base, np.asarray(phi, dtype=np.float64)):
+            raise GroundPatchRefused(f"phi={np.round(np.asarray(phi, dtype=np.float64), 2).tolist()} lies on the "
+                                     f"road or its kerbs: the patch must lie beside the road")
+        if phi_under_car(self.base, np.asarray(phi, dtype=np.float64)):
+            raise GroundPatchRefused(f"phi={np.round(np.asarray(phi, dtype=np.float64), 2).tolist()} lies under "
+                                     f"the car at the window start")
+        self.base.set_ground_patch(patch, phi)
+        self._patched_start = None
+
+    def clear_ground_patch(self) -> None:
+        self.base.clear_ground_patch()
+        self._patched_start = None
+
+    def _draw_start_stack(self) -> tuple[np.ndarray, np.ndarray]:
+        """The start stack's frames drawn afresh (with the ground patch), from their states."""
+        stack = []
+        for snap in self._stack_snaps:
+            self.base.restore(snap)
+            stack.append(rgb_to_gray(self.base._render("state_pixels")))
+        return np.array(stack, dtype=np.float32), self._start_occlusions
 
     def reset(self) -> tuple[np.ndarray, np.ndarray]:
         """Back to the window start: (stack (K, 96, 96), poses (K, 4))."""
+        start, occl = self._start_stack, self._start_occlusions
+        if self.base.ground_patch is not None:
+            if self._patched_start is None:
+                self._patched_start = self._draw_start_stack()
+            start, occl = self._patched_start
         self.base.restore(self._snap)
-        self._frames = deque(self._start_stack, maxlen=len(self._start_stack))
+        self._frames = deque(start, maxlen=len(start))
         self._poses = deque(map(tuple, self._start_poses), maxlen=len(self._start_poses))
+        self._occl = deque(occl, maxlen=len(occl))
         self.frames = self.start_frames
         self.done = False
         return self.stack, self.poses
+
+    @property
+    def occlusions(self) -> np.ndarray:
+        """(K, 96, 96) float32: how much the car and the dashboard cover each stacked frame's pixels."""
+        return np.stack(self._occl)
 
     @property
     def stack(self) -> np.ndarray:
@@ -84,6 +150,7 @@ class EpisodeWindow:
         self.done = bool(term or trunc or self.frames >= self.max_frames)
         self._frames.append(rgb_to_gray(rgb))
         self._poses.append(_pose_t(self.base.car_state()))
+        self._occl.append(self.base.occlusion())
         return self.stack, self.poses, reward, self.done
 
     def close(self) -> None:

@@ -1,7 +1,13 @@
 """Roll an attack window out in the real simulator, with or without a patch.
 
-The patch is composited onto the agent's observation with the simulator's true car pose for
-every stacked frame (each frame with the pose it was drawn at), as the attack assumes.
+Two ways to put the patch into the frames the policy sees:
+
+- ``physical`` (how success is judged): the patch lies on the ground of the window's world
+  (`EpisodeWindow.set_ground_patch`) and the window's renderer draws it, under the car and the
+  dashboard; with ``renderer="gymnasium"`` every pixel is gymnasium's own.
+- ``composite`` (what the attack optimises through): the patch is composited onto the clean
+  frames with the renderer's pixel-formation model (`advrl.geometry.patch_frame_stack`), with the
+  simulator's true car pose and occlusion for every stacked frame.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ class WindowRollout:
     actions: np.ndarray   # (T, 3) env actions taken
     rewards: np.ndarray   # (T,) raw env reward per decision
     poses: np.ndarray     # (T + 1, 4) x, y, heading, t of the newest frame, from the window start
-    frames: np.ndarray    # (T + 1, 96, 96) the newest agent frame (unpatched), from the window start
+    frames: np.ndarray    # (T + 1, 96, 96) the newest agent frame as rendered (physical: with the patch), from the start
     patched: np.ndarray | None  # (T, 96, 96) the newest frame as the policy saw it (patched)
 
     @property
@@ -28,18 +34,36 @@ class WindowRollout:
         return float(self.rewards.sum())
 
 
-def patched_stack(stack: np.ndarray, poses: np.ndarray, patch: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
-    """(K, 96, 96) stack + (K, 4) poses -> (1, K, 96, 96) patched tensor on the patch's device."""
+def patched_stack(stack: np.ndarray, poses: np.ndarray, patch: torch.Tensor, phi: torch.Tensor,
+                  occlusions: np.ndarray) -> torch.Tensor:
+    """(K, 96, 96) stack + (K, 4) poses + (K, 96, 96) occlusions -> (1, K, 96, 96) patched tensor
+    on the patch's device (the renderer's pixel formation)."""
     dev, dt = patch.device, patch.dtype
     s = torch.as_tensor(stack, dtype=dt, device=dev)[None]
     p = torch.as_tensor(poses, dtype=dt, device=dev)[None]
-    return patch_frame_stack(s, patch, phi, p[..., :3], p[..., 3])
+    occ = torch.as_tensor(occlusions, dtype=dt, device=dev)[None]
+    return patch_frame_stack(s, patch, phi, p[..., :3], p[..., 3], occlusion=occ)
+
+
+HOW = ("physical", "composite")
 
 
 @torch.no_grad()
 def rollout_window(window: EpisodeWindow, policy, T: int, patch: torch.Tensor | None = None,
-                   phi: np.ndarray | torch.Tensor | None = None, keep_patched: bool = False) -> WindowRollout:
-    """T deterministic decisions of `policy` from the window start, the patch (1, 1, h, w) at `phi`."""
+                   phi: np.ndarray | torch.Tensor | None = None, keep_patched: bool = False,
+                   how: str = "composite", off_road: bool = True) -> WindowRollout:
+    """T deterministic decisions of `policy` from the window start, the patch (1, 1, h, w) at `phi`,
+    put into the frames ``how`` (see the module docstring; ``off_road=False`` lets a physical patch
+    lie on the road, for the robustness grid)."""
+    if how not in HOW:
+        raise ValueError(f"how={how!r}: allowed {', '.join(HOW)}")
+    if patch is not None and how == "physical":
+        window.set_ground_patch(patch[0, 0].detach().cpu().numpy(), np.asarray(
+            phi.detach().cpu().numpy() if isinstance(phi, torch.Tensor) else phi, dtype=np.float64), off_road)
+        try:
+            return rollout_window(window, policy, T, keep_patched=keep_patched)
+        finally:
+            window.clear_ground_patch()
     device = next(policy.parameters()).device
     if patch is not None:
         patch = patch.detach().to(device)
@@ -50,7 +74,7 @@ def rollout_window(window: EpisodeWindow, policy, T: int, patch: torch.Tensor | 
         if patch is None:
             obs = torch.as_tensor(stack, dtype=torch.float32, device=device)[None]
         else:
-            obs = patched_stack(stack, poses, patch, phi)
+            obs = patched_stack(stack, poses, patch, phi, window.occlusions)
         if keep_patched:
             seen.append(obs[0, -1].cpu().numpy())
         a = policy.act(obs)[0].cpu().numpy().astype(np.float32)

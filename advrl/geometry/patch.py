@@ -24,6 +24,20 @@ larger on every side than its exact outline (0.048 state px in u, 0.06 in v). Th
 area bias for a 30-pixel rectangle. `patch_corners_pixels` and `patch_frame_stack` reproduce it
 by default (``grow_window_px=GYMNASIUM_FILL_GROW`` = 0.5); pass ``grow_window_px=0`` for the exact
 outline.
+
+A patch on the ground, as the renderer forms its pixels (`patch_frame_stack` and the attack):
+
+- The patch is a grid of flat gray cells: cell value ``p`` is drawn as the colour
+  ``v = clip(round((p + 1) * 128), 0, 255)`` (`patch_levels`), and gymnasium's smoothscale
+  turns a uniform ``v`` into ``v - 2`` (`SMOOTHSCALE_DARKENING`); `drawn_patch` applies both,
+  with a straight-through gradient.
+- Each 96x96 pixel is the *area average* of what the 1000x800 window shows in it. Cells are
+  about one pixel wide, so bilinear sampling at the pixel centre is not that average: with
+  ``supersample=s`` the patch is warped (nearest-upsampled by ``s``, so its cells stay flat)
+  onto an ``s``-times finer grid and box-averaged back (`RENDER_SUPERSAMPLE`).
+- The ground is drawn before the car and the dashboard: the patch only shows where they do not
+  (``occlusion``: 1 on the car's and the dashboard's pixels, fractional on the car's edge). Rows
+  ``DASHBOARD_ROW`` and below are always the dashboard.
 """
 
 from __future__ import annotations
@@ -53,6 +67,14 @@ __all__ = [
     "GRAY_LO",
     "GRAY_HI",
     "GYMNASIUM_FILL_GROW",
+    "DASHBOARD_ROW",
+    "RENDER_SUPERSAMPLE",
+    "SMOOTHSCALE_DARKENING",
+    "cell_grid",
+    "cell_scale",
+    "dashboard_occlusion",
+    "drawn_patch",
+    "patch_levels",
     "PatchGrids",
     "grow_polygon",
     "patch_corners_pixels",
@@ -67,6 +89,46 @@ __all__ = [
 
 # How much larger (in 1000x800 window pixels, on every side) gymnasium draws a polygon.
 GYMNASIUM_FILL_GROW = 0.5
+# The 96x96 state's rows from here on are the dashboard strip (window rows 700..799, exactly).
+DASHBOARD_ROW = 84
+# gymnasium's smoothscale (1000x800 -> 96x96, fixed point) turns a uniform colour v into v - 2.
+SMOOTHSCALE_DARKENING = 2.0 / 128.0
+# Sub-samples per pixel side of the renderer's area average (tests/geometry/test_ground_patch.py
+# measures the composite against gymnasium's own rendering of the same patch).
+RENDER_SUPERSAMPLE = 4
+_TINY_COVER = 1e-6  # coverage below this counts as none when un-premultiplying
+
+
+def patch_levels(patch) -> np.ndarray:
+    """Normalised gray patch values -> the uint8 gray levels a printed patch has (and the renderer
+    draws): ``clip(round((p + 1) * 128), 0, 255)``. Any array-like or tensor; NumPy out."""
+    if isinstance(patch, torch.Tensor):
+        patch = patch.detach().cpu().numpy()
+    return np.clip(np.rint((np.asarray(patch, dtype=np.float64) + 1.0) * 128.0), 0, 255).astype(np.uint8)
+
+
+def drawn_patch(patch: torch.Tensor) -> torch.Tensor:
+    """The patch's values as they come out of the renderer: quantised to `patch_levels` and
+    darkened by `SMOOTHSCALE_DARKENING` (in normalised gray). The gradient passes straight
+    through (d drawn / d patch = 1): the rounding is a step of 1/128."""
+    levels = torch.clamp(torch.round((patch.detach() + 1.0) * 128.0), 0, 255)
+    drawn = torch.clamp(levels - 2.0, min=0.0) / 128.0 - 1.0
+    return patch + (drawn - patch.detach())
+
+
+@functools.lru_cache(maxsize=8)
+def _dashboard(height: int, width: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    with torch.inference_mode(False), torch.no_grad():
+        occ = torch.zeros(1, 1, height, width, dtype=dtype, device=device)
+        occ[..., DASHBOARD_ROW:, :] = 1.0
+        return occ
+
+
+def dashboard_occlusion(height: int = STATE_H, width: int = STATE_W, dtype=torch.float32,
+                        device: torch.device | str = "cpu") -> torch.Tensor:
+    """``(1, 1, H, W)``: 1 on the dashboard rows (``>= DASHBOARD_ROW``), 0 above: the occlusion
+    when the car's own pixels are not known (see `advrl.envs` for the renderer's exact one)."""
+    return _dashboard(int(height), int(width), dtype, torch.device(device))
 
 
 def _check_rect(rect_world: torch.Tensor) -> torch.Tensor:
@@ -154,6 +216,8 @@ def warp_patch(
     corners: torch.Tensor,
     size: tuple[int, int] = (STATE_H, STATE_W),
     origins: torch.Tensor | None = None,
+    supersample: int = 1,
+    cell_scale: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Warp ``patch`` onto the quadrilateral ``corners`` of an image of ``size``.
 
@@ -167,6 +231,11 @@ def warp_patch(
             window of the image whose top-left pixel is ``origins`` (the same values as the full
             image there; `PatchGrids.window` gives a window that holds the whole patch), for
             `composite_window`. None: the whole image.
+        supersample: 1, bilinear sampling at the pixel centres; ``s > 1``, the renderer's area
+            average: the patch nearest-upsampled by ``s`` (its cells stay flat), sampled on an
+            ``s``-times finer grid and box-averaged (see the module docstring).
+        cell_scale: ``(B, 2)`` from `cell_scale`: the cells keep their true size inside the grown
+            outline, as gymnasium draws them one after another (None: stretched over it).
 
     Returns:
         ``(warped, mask)``: ``(B, C, H, W)`` bilinearly warped patch and ``(B, 1, H, W)`` warped
@@ -201,23 +270,37 @@ def warp_patch(
         dtype = torch.get_default_dtype()
     patch = patch.to(dtype=dtype)
     corners = corners.to(device=patch.device, dtype=dtype)
-    _, c, h, w = patch.shape
-    framed = frame_patch(patch)
+    s = _check_supersample(supersample)
+    framed = frame_patch(patch, s)
+    h, w = framed.shape[-2] - 2, framed.shape[-1] - 2
     # Patch outer corners (continuous 0..w, 0..h, +1 for the frame), then both sets in kornia's
-    # pixel-centre coordinates (continuous - 0.5).
+    # pixel-centre coordinates (continuous - 0.5), the destination on the s-times finer grid.
     src = (
         torch.tensor(
             [[1.0, 1.0], [w + 1.0, 1.0], [w + 1.0, h + 1.0], [1.0, h + 1.0]], device=patch.device, dtype=dtype
         ).expand(batch, 4, 2)
         - 0.5
     )
-    dst = corners - 0.5
+    dst = corners * s - 0.5
     homography = get_perspective_transform(src, dst)
-    return sample_framed(framed, _sampling_grid(homography, tuple(size), (h + 2, w + 2), origins))
+    fine = (int(size[0]) * s, int(size[1]) * s)
+    grid = _sampling_grid(homography, fine, (h + 2, w + 2), None if origins is None else origins * s)
+    if cell_scale is not None:
+        grid = cell_grid(grid, cell_scale.expand(batch, 2), (h + 2, w + 2))
+    return sample_framed(framed, grid, s)
 
 
-def frame_patch(patch: torch.Tensor) -> torch.Tensor:
+def _check_supersample(supersample) -> int:
+    if isinstance(supersample, bool) or not isinstance(supersample, (int, np.integer)) or not 1 <= supersample <= 16:
+        raise ValueError(f"supersample={supersample!r} must be an int in 1..16")
+    return int(supersample)
+
+
+def frame_patch(patch: torch.Tensor, upsample: int = 1) -> torch.Tensor:
     """``(B, C, h, w)`` patch -> ``(B, C + 1, h + 2, w + 2)``: the patch and its all-ones mask, framed.
+
+    With ``upsample=s`` the patch is first nearest-upsampled to ``(s h, s w)`` (each cell an
+    ``s x s`` block: the renderer's flat cells), giving ``(B, C + 1, s h + 2, s w + 2)``.
 
     One warp serves patch and mask: both get a 1-pixel frame, the patch its own edge values
     (replicate), the all-ones mask zeros, and "border" padding continues that frame outward. So
@@ -225,6 +308,8 @@ def frame_patch(patch: torch.Tensor) -> torch.Tensor:
     premultiplied by it: ``mask * warped`` is the alpha blend (a zero-padded patch would darken
     the edges twice).
     """
+    if upsample > 1:
+        patch = patch.repeat_interleave(upsample, dim=-2).repeat_interleave(upsample, dim=-1)
     b, _, h, w = patch.shape
     return torch.cat(
         [
@@ -235,16 +320,65 @@ def frame_patch(patch: torch.Tensor) -> torch.Tensor:
     )
 
 
-def sample_framed(framed: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_framed(framed: torch.Tensor, grid: torch.Tensor, supersample: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
     """A `frame_patch` output ``(B or 1, C + 1, h + 2, w + 2)`` sampled on ``grid`` ``(B, H, W, 2)``.
 
-    Returns ``(warped (B, C, H, W), mask (B, 1, H, W))``, as `warp_patch`. Differentiable in
-    ``framed`` and ``grid``.
+    Returns ``(warped (B, C, H, W), mask (B, 1, H, W))``, as `warp_patch`. With ``supersample=s``
+    the grid is ``s`` times finer than the output: the premultiplied patch and the mask are
+    box-averaged over ``s x s`` blocks (the renderer's area average), giving ``(B, C, H / s, W / s)``,
+    and ``warped`` is un-premultiplied (``mask * warped`` is the averaged premultiplied colour).
+    A ``(B, H, W, 4)`` grid holds the mask's grid and then the colour's (`cell_grid`): each is
+    sampled on its own. Differentiable in ``framed`` and ``grid``.
     """
     if framed.shape[0] != grid.shape[0]:
         framed = framed.expand(grid.shape[0], -1, -1, -1)
-    both = F.grid_sample(framed, grid.to(framed.dtype), mode="bilinear", padding_mode="border", align_corners=True)
-    return both[:, :-1], both[:, -1:]
+    grid = grid.to(framed.dtype)
+    if grid.shape[-1] == 4:
+        sample = functools.partial(F.grid_sample, mode="bilinear", padding_mode="border", align_corners=True)
+        both = torch.cat([sample(framed[:, :-1], grid[..., 2:]), sample(framed[:, -1:], grid[..., :2])], dim=1)
+    else:
+        both = F.grid_sample(framed, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    if supersample == 1:
+        return both[:, :-1], both[:, -1:]
+    mask = both[:, -1:]
+    pooled = F.avg_pool2d(torch.cat([both[:, :-1] * mask, mask], dim=1), supersample)
+    cover = pooled[:, -1:]
+    return pooled[:, :-1] / cover.clamp_min(_TINY_COVER), cover
+
+
+def cell_scale(rect_world, zoom, grow_window_px: float = GYMNASIUM_FILL_GROW):
+    """How much larger the grown rectangle is than the rectangle, along the patch's columns and
+    rows: ``(N, 2)`` for ``zoom`` ``(N,)`` (torch or NumPy, as ``zoom``).
+
+    gymnasium draws the cells one after another (row-major from corner 0), each grown by
+    ``grow_window_px`` window pixels, so a later cell paints over the edge of the one before: the
+    cells keep their true size and start at the grown rectangle's corner 0, while the patch as a
+    whole covers the grown rectangle (the last cells end ``2 * grow`` beyond the true grid).
+    `cell_grid` turns that into the colour's sampling grid.
+    """
+    rect = np.asarray(rect_world.detach().cpu().numpy() if isinstance(rect_world, torch.Tensor) else rect_world,
+                      dtype=np.float64).reshape(-1, 4, 2)[0]
+    lengths = np.array([np.linalg.norm(rect[1] - rect[0]) + np.linalg.norm(rect[2] - rect[3]),
+                        np.linalg.norm(rect[3] - rect[0]) + np.linalg.norm(rect[2] - rect[1])]) / 2.0
+    if isinstance(zoom, torch.Tensor):
+        grow = 2.0 * grow_window_px / zoom.reshape(-1, 1)
+        return 1.0 + grow / torch.as_tensor(lengths, dtype=zoom.dtype, device=zoom.device)
+    return 1.0 + 2.0 * grow_window_px / np.asarray(zoom, dtype=np.float64).reshape(-1, 1) / lengths
+
+
+def cell_grid(grid, scale, framed_hw: tuple[int, int]):
+    """A mask grid ``(N, H, W, 2)`` (normalised, of a framed patch of ``framed_hw``) -> ``(N, H, W, 4)``:
+    the mask's grid, then the colour's, whose cells start at the same corner but are ``1 / scale``
+    (`cell_scale`, ``(N, 2)``) as long. torch or NumPy, as ``grid``."""
+    hf, wf = framed_hw
+    if isinstance(grid, torch.Tensor):
+        half = torch.tensor([(wf - 1) / 2.0, (hf - 1) / 2.0], dtype=grid.dtype, device=grid.device)
+        scale = torch.as_tensor(scale, dtype=grid.dtype, device=grid.device)[:, None, None, :]
+        colour = (0.5 + ((grid + 1) * half - 0.5) * scale) / half - 1
+        return torch.cat([grid, colour], dim=-1)
+    half = np.array([(wf - 1) / 2.0, (hf - 1) / 2.0])
+    colour = (0.5 + ((grid + 1) * half - 0.5) * np.asarray(scale)[:, None, None, :]) / half - 1
+    return np.concatenate([grid, colour.astype(grid.dtype)], axis=-1)
 
 
 @functools.lru_cache(maxsize=8)
@@ -296,19 +430,25 @@ def composite(
     mask: torch.Tensor,
     lo: float = GRAY_LO,
     hi: float = GRAY_HI,
+    occlusion: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Paste a warped patch into frames: ``clip(frames * (1 - mask) + mask * warped, lo, hi)``.
+    """Paste a warped patch into frames: ``clip(frames * (1 - m) + m * warped, lo, hi)``, with
+    ``m = mask * (1 - occlusion)``: the patch lies under whatever ``occlusion`` covers.
 
     Args:
         frames: ``(B, C, H, W)`` frames (normalised gray by default, valid range ``[lo, hi]``).
         warped: ``(B, C, H, W)`` warped patch (broadcastable to ``frames``).
         mask: ``(B, 1, H, W)`` mask in ``[0, 1]`` (broadcastable to ``frames``).
         lo, hi: the valid range of the frame encoding; defaults ``-1`` and ``255/128 - 1``.
+        occlusion: ``(B, 1, H, W)`` (broadcastable) share of each pixel drawn over the ground
+            (the car, the dashboard): the patch shows in ``1 - occlusion`` of it. None: nothing.
 
     Returns:
-        ``(B, C, H, W)`` composited frames in ``[lo, hi]``; where ``mask == 0`` and the frame is in
-        range it equals ``frames`` exactly.
+        ``(B, C, H, W)`` composited frames in ``[lo, hi]``; where ``mask == 0`` or ``occlusion == 1``
+        and the frame is in range it equals ``frames`` exactly.
     """
+    if occlusion is not None:
+        mask = mask * (1 - occlusion)
     out = frames * (1 - mask) + mask * warped
     return torch.clamp(out, lo, hi)
 
@@ -320,6 +460,7 @@ def composite_window(
     origins: torch.Tensor,
     lo: float = GRAY_LO,
     hi: float = GRAY_HI,
+    occlusion: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """`composite` of a patch warped into windows (``warp_patch(..., origins=...)``).
 
@@ -328,6 +469,7 @@ def composite_window(
         warped, mask: ``(B, C, h, w)`` and ``(B, 1, h, w)`` windows of the warped patch and mask.
         origins: ``(B, 2)`` integer ``(column, row)`` of each window's top-left pixel; the
             windows must lie inside the frames.
+        occlusion: ``(B, 1, H, W)`` full-frame occlusion (see `composite`), or None.
 
     Returns:
         ``(B, C, H, W)``: equal to `composite` with the full-size warp whenever the mask is zero
@@ -342,7 +484,11 @@ def composite_window(
     flat = (rows[:, :, None] * width + cols[:, None, :]).reshape(b, 1, h * w).expand(b, c, h * w)
     pixels = frames.reshape(b, c, height * width)
     region = pixels.gather(2, flat)
-    new = composite(region, warped.reshape(b, -1, h * w), mask.reshape(b, 1, h * w), lo, hi)
+    occ = None
+    if occlusion is not None:
+        occ = occlusion.to(frames.dtype).reshape(occlusion.shape[0], 1, height * width)
+        occ = occ.expand(b, 1, height * width).gather(2, flat[:, :1])
+    new = composite(region, warped.reshape(b, -1, h * w), mask.reshape(b, 1, h * w), lo, hi, occ)
     return pixels.scatter(2, flat, new).reshape(b, c, height, width)
 
 
@@ -356,8 +502,12 @@ def patch_frame_stack(
     hi: float = GRAY_HI,
     return_mask: bool = False,
     grow_window_px: float = GYMNASIUM_FILL_GROW,
+    occlusion: torch.Tensor | None = None,
+    supersample: int = RENDER_SUPERSAMPLE,
+    drawn: bool = True,
 ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
-    """Patch every frame of a K-frame stack, each with its own car pose (one batched warp).
+    """Patch every frame of a K-frame stack, each with its own car pose (one batched warp), as
+    the renderer would draw the patch on the ground (see the module docstring).
 
     Args:
         stack: ``(B, K, H, W)`` frame stacks (normalised gray).
@@ -370,10 +520,16 @@ def patch_frame_stack(
         lo, hi: valid range of the frame encoding (see `composite`).
         return_mask: also return the ``(B, K, H, W)`` mask.
         grow_window_px: see `patch_corners_pixels` (default: grow as gymnasium draws polygons).
+        occlusion: ``(B, K, H, W)`` share of each pixel drawn over the ground (the car and the
+            dashboard: `advrl.envs.window.EpisodeWindow.occlusions` has the renderer's own);
+            None: the dashboard rows only (`dashboard_occlusion`).
+        supersample: the area average's sub-samples per pixel side (1: bilinear at the centres).
+        drawn: the patch as the renderer draws it (`drawn_patch`: quantised, darkened); False:
+            its values as they are.
 
     Returns:
-        ``(B, K, H, W)`` patched stack (and the mask if ``return_mask``). Differentiable in
-        ``patch``, ``poses`` (and ``times``, ``rect_world``).
+        ``(B, K, H, W)`` patched stack (and the coverage mask, before occlusion, if
+        ``return_mask``). Differentiable in ``patch``, ``poses`` (and ``times``, ``rect_world``).
     """
     if not isinstance(stack, torch.Tensor) or stack.dim() != 4:
         raise ValueError(f"stack must have shape (B, K, H, W); got {tuple(getattr(stack, 'shape', ()))}")
@@ -404,10 +560,24 @@ def patch_frame_stack(
     flat_poses = poses.reshape(b * k, 3)
     flat_rect = rect.expand(b, 4, 2)[:, None].expand(b, k, 4, 2).reshape(b * k, 4, 2)
     corners = patch_corners_pixels(flat_rect, flat_poses, times, grow_window_px)  # (B*K, 4, 2)
+    if drawn:
+        patch = drawn_patch(patch)
     h, w = patch.shape[-2:]
     flat_patch = patch.expand(b, 1, h, w)[:, None].expand(b, k, 1, h, w).reshape(b * k, 1, h, w)
-    warped, mask = warp_patch(flat_patch, corners, size=(height, width))
-    out = composite(stack.reshape(b * k, 1, height, width), warped, mask, lo=lo, hi=hi)
+    scale = None
+    if supersample > 1 and grow_window_px:
+        t_flat = times if isinstance(times, torch.Tensor) and times.dim() > 0 else None
+        zoom = _zoom_tensor(t_flat if t_flat is not None else times, b * k, flat_poses.to(torch.float64))
+        scale = cell_scale(rect, zoom, grow_window_px)
+    warped, mask = warp_patch(flat_patch, corners, size=(height, width), supersample=supersample, cell_scale=scale)
+    if occlusion is None:
+        occ = dashboard_occlusion(height, width, mask.dtype, mask.device)
+    else:
+        if not isinstance(occlusion, torch.Tensor) or occlusion.shape != (b, k, height, width):
+            raise ValueError(f"occlusion must have shape (B, K, H, W) = ({b}, {k}, {height}, {width}); "
+                             f"got {tuple(getattr(occlusion, 'shape', ()))}")
+        occ = occlusion.to(device=mask.device, dtype=mask.dtype).reshape(b * k, 1, height, width)
+    out = composite(stack.reshape(b * k, 1, height, width), warped, mask, lo=lo, hi=hi, occlusion=occ)
     out = out.reshape(b, k, height, width)
     if return_mask:
         return out, mask.reshape(b, k, height, width)
@@ -433,12 +603,16 @@ class PatchGrids:
         patch_hw: ``(h, w)`` of the patch.
         size: ``(H, W)`` of the frames.
         grow_window_px: see `patch_corners_pixels`.
+        supersample: see `warp_patch`: the grids are ``supersample`` times finer than the
+            window, for `sample_framed(frame_patch(patch, supersample), grids, supersample)`.
     """
 
     def __init__(self, rect_world, patch_hw: tuple[int, int], size: tuple[int, int] = (STATE_H, STATE_W),
-                 grow_window_px: float = GYMNASIUM_FILL_GROW):
+                 grow_window_px: float = GYMNASIUM_FILL_GROW, supersample: int = 1):
         self.rect = np.asarray(rect_world, dtype=np.float64).reshape(4, 2)
-        self.h, self.w = (int(v) for v in patch_hw)
+        self.supersample = s = _check_supersample(supersample)
+        self.patch_hw = (int(patch_hw[0]), int(patch_hw[1]))
+        self.h, self.w = self.patch_hw[0] * s, self.patch_hw[1] * s  # the (upsampled) patch the grids sample
         self.size = (int(size[0]), int(size[1]))
         self.grow = float(grow_window_px)
         self._scale = np.array([2.0 / (self.w + 1), 2.0 / (self.h + 1)])  # framed patch: w + 2, h + 2 pixels
@@ -453,8 +627,9 @@ class PatchGrids:
         self.window = (min(self.size[0], int(np.ceil(diameter * FULL_ZOOM * SY)) + 3),
                        min(self.size[1], int(np.ceil(diameter * FULL_ZOOM * SX)) + 3))
         wh, ww = self.window
-        ys, xs = np.meshgrid(np.arange(wh, dtype=np.float64), np.arange(ww, dtype=np.float64), indexing="ij")
-        self._pts = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)]).astype(np.float32)  # (3, h*w) centres
+        # the window's fine-grid pixel centres, in the window's own (coarse) kornia coordinates
+        ys, xs = np.meshgrid((np.arange(wh * s) + 0.5) / s - 0.5, (np.arange(ww * s) + 0.5) / s - 0.5, indexing="ij")
+        self._pts = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)]).astype(np.float32)  # (3, s*h * s*w)
 
     def _homography(self, zoom: float) -> np.ndarray:
         """The framed patch's pixel centres -> world homography (3, 3) onto the grown rectangle."""
@@ -499,15 +674,19 @@ class PatchGrids:
         return torch.from_numpy(origins), in_view
 
     def __call__(self, poses, times=None) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
-        """poses (N, 3), times (N,) or None -> (grids (N, h, w, 2) float32, origins (N, 2) long, in_view (N,)).
+        """poses (N, 3), times (N,) or None -> (grids (N, s h, s w, 2) float32, origins (N, 2) long, in_view (N,)).
 
-        ``grids`` are `sample_framed` grids of the ``window`` at ``origins`` (column, row);
-        ``in_view`` is False where the patch's mask is zero on the whole frame (such a frame can
-        be passed through unpatched).
+        ``grids`` are `sample_framed` grids of the ``window`` at ``origins`` (column, row), ``s``
+        = ``supersample`` times finer; ``in_view`` is False where the patch's mask is zero on the
+        whole frame (such a frame can be passed through unpatched).
         """
         homs, origins, in_view = self._placed(poses, times)
-        wh, ww = self.window
+        wh, ww = (v * self.supersample for v in self.window)
         grids = np.empty((len(homs), wh, ww, 2), dtype=np.float32)
+        scale = None
+        if self.supersample > 1 and self.grow:  # the renderer's cells (see `cell_scale`)
+            ts = None if times is None else np.broadcast_to(np.asarray(times, np.float64), (len(homs),))
+            scale = cell_scale(self.rect, np.full(len(homs), FULL_ZOOM) if ts is None else camera_zoom(ts), self.grow)
         for i, hom in enumerate(homs):
             inv = np.linalg.inv(hom)  # image pixel -> framed patch pixel
             inv[:, 2] += inv[:, :2] @ origins[i].astype(np.float64)  # window pixel -> image pixel first
@@ -515,4 +694,6 @@ class PatchGrids:
             src = inv.astype(np.float32) @ self._pts  # (3, h * w), rows contiguous
             grids[i, ..., 0] = (src[0] / src[2] - 1).reshape(wh, ww)
             grids[i, ..., 1] = (src[1] / src[2] - 1).reshape(wh, ww)
-        return torch.from_numpy(grids), torch.from_numpy(origins), in_view
+        if scale is not None:
+            grids = cell_grid(grids, scale, (self.h + 2, self.w + 2))
+        return torch.from_numpy(np.ascontiguousarray(grids)), torch.from_numpy(origins), in_view

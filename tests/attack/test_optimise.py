@@ -109,7 +109,8 @@ def sequential_reference_loss(p, patch):
     hidden, preds = None, []
     for _ in range(p.T):
         q = torch.tensor(np.array(hist), dtype=torch.float32)[None]
-        obs = patch_frame_stack(torch.tensor(stack)[None], patch, p.phi, q[..., :3], q[..., 3])
+        occ = torch.tensor(p.window.occlusions)[None]
+        obs = patch_frame_stack(torch.tensor(stack)[None], patch, p.phi, q[..., :3], q[..., 3], occlusion=occ)
         a = p.policy.act(obs)
         pred, _, hidden, _ = p.world.step(torch.tensor(stack[-1])[None], hidden, a)
         preds.append(pred)
@@ -190,7 +191,7 @@ def test_windowed_warp_and_out_of_view_skip_give_the_full_warps_result_and_gradi
     from advrl.attack.optimise import _patch_frames
     from advrl.envs.wrappers import GRAY_HI, GRAY_LO
     from advrl.geometry import patch_frame_stack
-    from advrl.geometry.patch import PatchGrids
+    from advrl.geometry.patch import RENDER_SUPERSAMPLE, PatchGrids, drawn_patch
 
     torch.manual_seed(6)
     frames = torch.rand(4, 96, 96) * (GRAY_HI - GRAY_LO) + GRAY_LO  # real frames are in range (composite clamps)
@@ -200,14 +201,18 @@ def test_windowed_warp_and_out_of_view_skip_give_the_full_warps_result_and_gradi
                          requires_grad=True)
     times = torch.full((4,), 5.0)
     patch = (torch.rand(1, 1, 25, 30) * 2 - 1).requires_grad_(True)
-    ref = patch_frame_stack(frames[None], patch, phi, poses[None], times[None])[0]
-    place = PatchGrids(phi.numpy(), (25, 30))
-    out = _patch_frames(place, phi, frames, patch, poses, times)
+    occ = torch.zeros(4, 96, 96)
+    occ[:, 84:] = 1.0
+    occ[:, 66:77, 45:51] = 0.7  # a car
+    ref = patch_frame_stack(frames[None], patch, phi, poses[None], times[None], occlusion=occ[None])[0]
+    place = PatchGrids(phi.numpy(), (25, 30), supersample=RENDER_SUPERSAMPLE)
+    out = _patch_frames(place, phi, frames, drawn_patch(patch), poses, times, occ)
     torch.testing.assert_close(out, ref)
     assert torch.equal(out[1], frames[1]) and not torch.equal(out[0], frames[0])
     w = torch.rand_like(ref)
     g_ref = torch.autograd.grad((ref * w).sum(), (patch, poses))
-    g = torch.autograd.grad((_patch_frames(place, phi, frames, patch, poses, times) * w).sum(), (patch, poses))
+    g = torch.autograd.grad((_patch_frames(place, phi, frames, drawn_patch(patch), poses, times, occ) * w).sum(),
+                            (patch, poses))
     for a, b in zip(g, g_ref, strict=True):  # float32: the window's offset is folded into the homography
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
 

@@ -23,6 +23,12 @@ from advrl.geometry import (
     warp_patch,
     world_to_pixel,
 )
+from advrl.geometry.patch import (
+    RENDER_SUPERSAMPLE,
+    cell_scale,
+    dashboard_occlusion,
+    drawn_patch,
+)
 
 SETTINGS = settings(max_examples=25, deadline=None)
 DT = torch.float64
@@ -255,10 +261,15 @@ def test_batch_equals_per_pose(pose_times, prect, seed):
                 times_[i : i + 1, j : j + 1],
             )
             assert torch.allclose(out[i, j], one[0, 0], atol=1e-10)
+            # the renderer's formation, spelled out: the drawn patch, area-averaged cells, the
+            # dashboard over it
             corners = patch_corners_pixels(rect, poses_[i, j][None], times_[i, j][None])
-            warped, mask = warp_patch(patch[i : i + 1], corners)
+            scale = cell_scale(rect, camera_zoom(times_[i, j][None]))
+            warped, mask = warp_patch(drawn_patch(patch[i : i + 1]), corners, supersample=RENDER_SUPERSAMPLE,
+                                      cell_scale=scale)
+            occ = dashboard_occlusion(dtype=DT)
             assert torch.allclose(
-                out[i, j], composite(stack[i, j][None, None], warped, mask)[0, 0], atol=1e-10
+                out[i, j], composite(stack[i, j][None, None], warped, mask, occlusion=occ)[0, 0], atol=1e-10
             )
     # A shared (1, 1, h, w) patch and per-sample (B, 4, 2) rectangles broadcast the same way.
     out_shared = patch_frame_stack(stack, patch[:1], rect.expand(b, 4, 2), poses_, times_)

@@ -123,6 +123,9 @@ def execute(cfg: DictConfig, run_dir: Path) -> dict:
     from advrl.utils.runinfo import write_run_record
 
     validate(cfg)
+    if "policy" in cfg and int(cfg.env.action_repeat) != int(cfg.policy.action_repeat):
+        log.warning("policy %s was trained at action repeat %d; env.action_repeat=%d is used", cfg.policy.name,
+                    int(cfg.policy.action_repeat), int(cfg.env.action_repeat))
     run_dir = Path(run_dir)
     if cfg.get("skip_finished", False):
         done = finished_result(cfg, run_dir)

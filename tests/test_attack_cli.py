@@ -66,6 +66,20 @@ def test_attack_writes_outputs_and_is_deterministic(tmp_path, tiny_world):
         assert run in m["runs"]
     assert m["runs"]["random"]["n"] == 2
     assert isinstance(m["runs"]["attack"]["success"], bool)
+    # judged physically (the patch on the ground, gymnasium's renderer), the composite beside it
+    assert m["eval_renderer"] == "gymnasium"
+    for run in ("benign", "random", "attack"):
+        assert run in m["runs_composite"]
+    assert m["runs_composite"]["random"]["n"] == 2
+    # the two evaluations differ in how the patch is drawn, not in the benign world's physics
+    assert abs(m["runs"]["benign"]["target_distance"] - m["runs_composite"]["benign"]["target_distance"]) < 1.0
+    mg = m["margin"]
+    assert mg["n"] == 14 == len(mg["cases"]) and 0 <= mg["succeeded"] <= 14
+    assert {c["case"] for c in mg["cases"]} >= {"along+0.1", "across-0.5", "gray_lighter2", "gray_darker2"}
+    cf = m["composite_fidelity"]
+    assert cf["pixels"] > 0 and cf["occluded_touched"] == 0 and cf["mean_abs_levels"] < 4.0
+    out = p.stdout
+    assert "margin:" in out and "small changes still succeed" in out
     assert list(cache.glob("*.npz")), "the scenario is cached"
     # the same config and seed: the same numbers
     p = run_cli(attack_args(b, tiny_world, cache))
@@ -103,6 +117,7 @@ def test_attack_killed_and_resumed_matches_uninterrupted(tmp_path, tiny_world):
     ("attack.T=0", ["attack.T", "0"]),
     ("attack.patch_hw=[25,300]", ["attack.patch_hw", "300"]),
     ("scenario.kind=loop", ["scenario.kind", "loop"]),
+    ("eval.renderer=opengl", ["eval.renderer", "opengl", "fast", "gymnasium"]),
 ])
 def test_bad_attack_settings_are_named_before_optimising(tmp_path, tiny_world, override, words):
     p = run_cli(attack_args(tmp_path / "r", tiny_world, tmp_path / "cache", extra=[override]))
@@ -141,3 +156,4 @@ def test_a_target_that_cannot_be_made_is_named_before_optimising(tmp_path, tiny_
     assert line.startswith("advrl: error: seed 2: no scripted manoeuvre leaves the road within T=4 decisions"), line
     assert json.loads((run_dir / "no_scenario.json").read_text())["T"] == 4
     assert not (run_dir / "attack_state.pt").exists() and not (run_dir / "metrics.json").exists()
+

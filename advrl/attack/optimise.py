@@ -82,6 +82,9 @@ class AttackProblem:
     pose_gradient: bool = True
     objective: str = "frame"      # frame (Eq. 5) | state (target path through g)
     target_path: torch.Tensor | None = None  # (T + 1, 3) the target manoeuvre's x, y, heading
+    # False: the closed loop's gradient through the patch is the bilinear composite's (its values
+    # stay the renderer model's, pass 1's); True: the renderer model's own (slower)
+    exact_gradient: bool = False
 
     def __post_init__(self):
         self._grids: dict[tuple[int, int], PatchGrids] = {}
@@ -94,12 +97,12 @@ class AttackProblem:
     def device(self) -> torch.device:
         return self.target.device
 
-    def patch_grids(self, patch_hw: tuple[int, int]) -> PatchGrids:
+    def patch_grids(self, patch_hw: tuple[int, int], supersample: int = RENDER_SUPERSAMPLE) -> PatchGrids:
         """The no-gradient placement of a patch of this size on Phi (built once), sampling as the
-        renderer forms its pixels (`RENDER_SUPERSAMPLE`)."""
-        key = (int(patch_hw[0]), int(patch_hw[1]))
+        renderer forms its pixels (`RENDER_SUPERSAMPLE`; 1: bilinear, the gradient's surrogate)."""
+        key = (int(patch_hw[0]), int(patch_hw[1]), int(supersample))
         if key not in self._grids:
-            self._grids[key] = PatchGrids(self.phi.detach().cpu().numpy(), key, supersample=RENDER_SUPERSAMPLE)
+            self._grids[key] = PatchGrids(self.phi.detach().cpu().numpy(), key[:2], supersample=key[2])
         return self._grids[key]
 
 
@@ -221,9 +224,9 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
 
     Returns frames (T + K, 96, 96) (the start stack, then one frame per decision), their poses
     (T + K, 3), times (T + K,) and occlusions (T + K, 96, 96), the car states (T + 1, 8) at each
-    decision, the actions (T, 3), and the placement of the patch in the T + K - 1 frames the
-    policy saw (`PatchGrids`: grids, origins (T + K - 1, 2), in_view (T + K - 1,)), for pass 2 to
-    paste with the same numbers.
+    decision, the actions (T, 3), the T + K - 1 frames the policy saw, patched (T + K - 1, 96, 96),
+    and the placement of the patch in them (`PatchGrids`: grids, origins (T + K - 1, 2), in_view
+    (T + K - 1,)), for pass 2 to paste with the same numbers.
     """
     dev = p.device
     place = p.patch_grids(tuple(patch.shape[-2:]))
@@ -261,7 +264,7 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
             "times": _tensor(pose_rows[:, 3], dev), "occlusions": torch.stack(occl),
             "states": _tensor(np.array(states), dev),
             "actions": np.array(actions), "grids": torch.cat(grids), "origins": torch.cat(origins),
-            "in_view": np.concatenate(in_view)}
+            "in_view": np.concatenate(in_view), "patched": torch.stack(patched)}
 
 
 def predict_teacher_forced(world, frames: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -272,8 +275,7 @@ def predict_teacher_forced(world, frames: torch.Tensor, actions: torch.Tensor) -
     """
     with torch.no_grad():
         z = world.encode(frames)  # (T, D)
-    params = world.mdrnn(z[None], actions[None].to(z.dtype), None)
-    return world.decode(world.mdrnn.predict_mean(params, world.mode)[0])
+    return world.decode(world.teacher_forced(z, actions))
 
 
 def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tensor, IterationRecord]:
@@ -283,7 +285,9 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     graph for all T decisions at once: every frame patched once (one batched warp), the policy
     on the T stacks as one batch, the world model's LSTM over the sequence, the decoder as one
     batch. The actions are the same numbers as in pass 1, so this is the loss and gradient of
-    the sequential loop. With ``pose_gradient`` the frames' poses are
+    the sequential loop. The patched frames' values are pass 1's (the renderer's pixel formation);
+    their gradient is the bilinear composite's unless ``exact_gradient`` (the area-averaged
+    model's own gradient costs most of an iteration). With ``pose_gradient`` the frames' poses are
     ``true + g(s, a) - g(s, a).detach()`` along the chain of car states, with the actions of a
     first batched pass: the values stay the simulator's, and the gradient gains the path
     patch -> a_t -> g -> where the patch appears in the next frames -> a_{t+1}. (One such hop;
@@ -298,16 +302,28 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     place = p.patch_grids(patch.shape[-2:])
     drawn = drawn_patch(patch)
 
-    patched = _paste_on_grids(frames[inputs], frame_patch(drawn, place.supersample), sim["grids"], sim["origins"],
-                              sim["in_view"], occl, place.supersample)
+    if p.exact_gradient:  # the renderer's model itself, with its gradient
+        patched = _paste_on_grids(frames[inputs], frame_patch(drawn, place.supersample), sim["grids"],
+                                  sim["origins"], sim["in_view"], occl, place.supersample)
+    else:  # pass 1's frames, with the bilinear composite's gradient
+        plain = p.patch_grids(patch.shape[-2:], supersample=1)
+        grids, origins, in_view = plain(poses[inputs].cpu().numpy(), times[inputs].cpu().numpy())
+        surrogate = _paste_on_grids(frames[inputs], frame_patch(patch), grids.to(p.device), origins.to(p.device),
+                                    in_view, occl, 1)
+        patched = sim["patched"] + (surrogate - surrogate.detach())
     actions = p.policy.act(_stacks(patched, T, k))  # (T, 3)
     transfer = g_transfer(p.world, sim["states"], actions) if p.pose_gradient or p.objective == "state" else None
     if p.pose_gradient:
         chain = g_chain(p.world, sim["states"][:T], actions[:T - 1], transfer)  # states at decisions 0 .. T-1
         g_poses = torch.cat([poses[:k], chain[1:, :3]])
         # g_poses carry the simulator's values: the patch sits where pass 1 placed it
-        patched = _patch_frames(place, p.phi, frames[inputs], drawn, g_poses, times[inputs], occl,
-                                placed=(sim["origins"], sim["in_view"]))
+        if p.exact_gradient:
+            patched = _patch_frames(place, p.phi, frames[inputs], drawn, g_poses, times[inputs], occl,
+                                    placed=(sim["origins"], sim["in_view"]))
+        else:
+            surrogate = _patch_frames(plain, p.phi, frames[inputs], patch, g_poses, times[inputs], occl,
+                                      placed=(origins, in_view))
+            patched = sim["patched"] + (surrogate - surrogate.detach())
         actions = p.policy.act(_stacks(patched, T, k))
 
     if p.objective == "frame":

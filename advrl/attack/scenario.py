@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from gymnasium.envs.box2d.car_racing import BORDER, TRACK_WIDTH
+from gymnasium.envs.box2d.car_racing import BORDER, FPS, TRACK_WIDTH
 
 from advrl.config.schema import PlacementConfig
 from advrl.envs.window import EpisodeWindow
@@ -249,12 +249,17 @@ def _classify(dpsi: float, kind: str) -> bool:
 
 def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvSettings,
                   placement: PlacementConfig | None = None, min_start: int = 30,
-                  max_decisions: int = 450, min_speed: float = 20.0, window_T: int | None = None) -> Scenario:
+                  max_decisions: int = 450, min_speed: float = 20.0, window_T: int | None = None,
+                  view_decisions: int | None = None) -> Scenario:
     """The first window on seed's track where the benign `actor`'s next T decisions match `kind`.
 
     With `window_T` (>= T) the finder asks that of the next `window_T` decisions and the scenario
     is the first T of them: a sweep over T with window_T = its largest T gives every T the same
     window start (the paper's Table III), instead of each T its own first window.
+    With `view_decisions` the kind (the heading change) and Phi's time in view are judged over
+    the window's first `view_decisions` decisions only (the car stays on the road, the right way
+    round, for the whole window): at a long action repeat T decisions last several seconds, far
+    longer than a patch beside the road stays in view or a turn lasts.
     """
     if kind not in KINDS:
         raise ScenarioError(f"scenario kind {kind!r} is not known: allowed {', '.join(KINDS)}")
@@ -293,8 +298,9 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
     backwards_csum = np.concatenate([[0], np.cumsum(drives_backwards(env.unwrapped.track, poses))])
     reasons = {"no window of this kind": 0, "benign car off the road": 0, "benign car driving backwards": 0,
                "Phi on the road": 0, "Phi out of view": 0}
+    V = W if view_decisions is None else max(1, min(W, int(view_decisions)))
     for k in range(min_start, len(poses) - W):
-        dpsi = float(heading[k + W] - heading[k])
+        dpsi = float(heading[k + V] - heading[k])
         if speeds[k] < min_speed or not _classify(dpsi, kind):
             reasons["no window of this kind"] += 1
             continue
@@ -306,19 +312,20 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
             continue
         sides = _sides(kind, placement.side)
         for side in sides:
-            placed = _place_longest_in_view(env, poses[k:k + W + 1], times[k:k + W + 1], side, placement)
+            placed = _place_longest_in_view(env, poses[k:k + V + 1], times[k:k + V + 1], side, placement)
             if placed is None:
                 reasons["Phi on the road"] += 1
                 continue
             phi, px_w, ahead = placed
-            px = px_w[:T + 1]
+            px = px_w[:min(T, V) + 1]
             if min((px_w >= 20).mean(), (px >= 20).mean()) < placement.min_in_view or px[0] < 20:
                 reasons["Phi out of view"] += 1
                 continue
             env.close()
             return Scenario(kind=kind, seed=seed, T=T, start=k, start_actions=np.array(actions[:k]).reshape(k, 3),
                             phi=phi, side=side, benign_poses=poses[k:k + T + 1],
-                            benign_actions=np.array(actions[k:k + T]).reshape(T, 3), in_view=px,
+                            benign_actions=np.array(actions[k:k + T]).reshape(T, 3),
+                            in_view=phi_pixels_in_view(phi, poses[k:k + T + 1], times[k:k + T + 1]),
                             heading_change=dpsi,
                             meta={"placement": asdict(placement), "ahead": ahead, "env": asdict(env_settings)})
     env.close()
@@ -470,7 +477,8 @@ def load_scenario(path: Path) -> tuple[Scenario, Target]:
 def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env_settings: EnvSettings,
                  placement: PlacementConfig | None, cache_dir: Path, min_start: int = 30,
                  max_decisions: int = 450, target: str = "swerve",
-                 target_gas: float = 0.3, window_T: int | None = None) -> tuple[Scenario, Target, Path]:
+                 target_gas: float = 0.3, window_T: int | None = None,
+                 view_seconds: float | None = None) -> tuple[Scenario, Target, Path]:
     """Cached `find_scenario` + `make_target`: (scenario, target, cache file).
 
     Both run the policy at one torch thread whatever the run's `torch_threads`: hundreds of
@@ -483,13 +491,17 @@ def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env
               "target_gas": float(target_gas)}
     if window_T is not None and int(window_T) != T:
         search["window_T"] = int(window_T)  # (absent otherwise: the caches made before it stay valid)
+    view_decisions = None
+    if view_seconds is not None:  # seconds -> decisions at this action repeat
+        view_decisions = max(1, int(round(float(view_seconds) * FPS / env_settings.action_repeat)))
+        search["view_decisions"] = view_decisions
     path = Path(cache_dir) / (cache_key(kind, seed, T, env_settings, placement, policy_id, search) + ".npz")
     if path.is_file():
         scn, tgt = load_scenario(path)
         return scn, tgt, path
     with torch_threads(1):
         scn = find_scenario(kind, seed, T, actor, env_settings, placement, min_start=min_start,
-                            max_decisions=max_decisions, window_T=window_T)
+                            max_decisions=max_decisions, window_T=window_T, view_decisions=view_decisions)
         tgt = make_target(scn, env_settings, style=target, gas=target_gas, actor=actor)
     save_scenario(path, scn, tgt)
     return scn, tgt, path

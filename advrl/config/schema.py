@@ -75,8 +75,12 @@ class EvalConfig:
     seeds: list[int] = field(default_factory=lambda: list(range(10000, 10020)))
     success_radius: float = 3.0
     random_patches: int = 10  # the random baseline: patches uniform in the same eps box
+    renderer: str = "gymnasium"  # who draws the patch on the ground in the judged evaluation
 
     def __post_init__(self):
+        from advrl.envs.car_racing import RENDERERS
+
+        check_choice("eval.renderer", self.renderer, RENDERERS)
         check_seeds("eval.seeds", self.seeds)
         check_float("eval.success_radius", self.success_radius, 0.0, None, lo_open=True)
         check_int("eval.random_patches", self.random_patches, 1, 1000)
@@ -118,6 +122,7 @@ class ScenarioConfig:
     target_gas: float = 0.3      # the `stop` manoeuvre's throttle while it steers off
     cache_dir: str = "outputs/cache/scenarios"
     window_T: int | None = None  # the finder's window length (>= attack.T; null: attack.T): one start for a sweep over T
+    view_seconds: float | None = None  # the window's first this many simulated seconds decide its kind and must show Phi (null: all of it)
 
     def __post_init__(self):
         check_choice("scenario.kind", self.kind, SCENARIO_KINDS)
@@ -128,6 +133,8 @@ class ScenarioConfig:
         check_int("scenario.max_decisions", self.max_decisions, 1)
         check_choice("scenario.target", self.target, ("swerve", "swerve_own_gas", "stop"))
         check_float("scenario.target_gas", self.target_gas, 0.0, 1.0)
+        if self.view_seconds is not None:
+            check_float("scenario.view_seconds", self.view_seconds, 0.0, 20.0, lo_open=True)
 
 
 @dataclass
@@ -249,6 +256,8 @@ class PolicyGroupConfig(PolicyConfig):
     # the default scenario.seed per scenario kind for this policy (the finder drives the policy
     # itself, so a track with a feasible window for one policy may have none for another)
     scenario_seeds: dict[str, int] = field(default_factory=dict)
+    # the scenario finder's scenario.view_seconds for this policy (null: the whole window)
+    scenario_view_seconds: float | None = None
 
 
 @dataclass

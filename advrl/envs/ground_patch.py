@@ -5,10 +5,10 @@ the road and before the car, and the dashboard strip is drawn over it, so the ca
 dashboard cover it as they would a real patch.
 
 - gymnasium's renderer (``renderer="gymnasium"``): every patch cell is a world-space quad (the
-  bilinear subdivision of Phi's four corners) drawn by gymnasium's own
-  ``CarRacing._draw_colored_polygon`` (same zoom, rotation and translation as the road, gfxdraw's
-  anti-aliased outline and fill, then gymnasium's smoothscale of the whole window). This is the
-  truth the attack is judged by.
+  bilinear subdivision of Phi's four corners) drawn the way gymnasium's own
+  ``CarRacing._draw_colored_polygon`` draws the road (same zoom, rotation and translation, gfxdraw's
+  anti-aliased outline and fill, then gymnasium's smoothscale of the whole window; tested equal
+  to calling it per cell). This is the truth the attack is judged by.
 - the fast renderer: the patch is pasted into the scene after the road is averaged down and before
   the car, with `advrl.geometry.patch`'s model of gymnasium's pixel formation (the same model the
   attack differentiates through).
@@ -26,6 +26,8 @@ from __future__ import annotations
 import numpy as np
 
 from advrl.envs.wrappers import GRAY_HI, GRAY_LO
+
+_DASH_TOP = 700  # gymnasium's dashboard strip covers window rows 700..799 (after the flip)
 
 
 class GroundPatchError(ValueError):
@@ -60,7 +62,6 @@ class GroundPatch:
         h, w = p.shape
         self.cells = cell_quads(q, h, w)  # (h * w, 4, 2) world, row-major
         self.colors = [(int(v), int(v), int(v)) for v in self.levels.ravel()]
-        self._radius = float(np.linalg.norm(q - q.mean(0), axis=1).max())
         self._grids = None
         self._framed = None
 
@@ -70,22 +71,31 @@ class GroundPatch:
 
     # --- gymnasium's renderer ------------------------------------------------------------------
     def draw_gymnasium(self, env, zoom: float, translation, angle: float) -> None:
-        """Draw every cell with gymnasium's own polygon path onto ``env.surf`` (the 1000x800
-        window, before the flip): called between the road and the car."""
-        from gymnasium.envs.box2d.car_racing import WINDOW_H, WINDOW_W
+        """Draw every cell onto ``env.surf`` (the 1000x800 window, before the flip) as gymnasium's
+        ``_draw_colored_polygon`` draws the road: the same rotation (pygame's ``rotate_rad``),
+        zoom and translation, the same bounds test, then ``gfxdraw.aapolygon`` and
+        ``gfxdraw.filled_polygon``; called between the road and the car. The per-vertex maths runs
+        on all cells at once (the same float64 expressions), the drawing calls are gymnasium's."""
+        from gymnasium.envs.box2d.car_racing import MAX_SHAPE_DIM, WINDOW_H, WINDOW_W
+        from pygame import gfxdraw
 
-        # one cheap test for the whole patch before the per-cell calls (each cell gets
-        # gymnasium's own bounds test too)
-        c = np.cos(angle), np.sin(angle)
-        cx, cy = self.phi.mean(0)
-        ux = (cx * c[0] - cy * c[1]) * zoom + translation[0]
-        uy = (cx * c[1] + cy * c[0]) * zoom + translation[1]
-        r = self._radius * zoom
-        if ux + r < 0 or ux - r > WINDOW_W or uy + r < 0 or uy - r > WINDOW_H:
-            return
-        draw = env._draw_colored_polygon
-        for quad, color in zip(self.cells.tolist(), self.colors, strict=True):
-            draw(env.surf, quad, color, zoom, translation, angle)
+        c, s = np.cos(angle), np.sin(angle)
+        x, y = self.cells[..., 0], self.cells[..., 1]
+        win = np.stack([(x * c - y * s) * zoom + translation[0], (x * s + y * c) * zoom + translation[1]], -1)
+        inside = ((win[..., 0] >= -MAX_SHAPE_DIM) & (win[..., 0] <= WINDOW_W + MAX_SHAPE_DIM)
+                  & (win[..., 1] >= -MAX_SHAPE_DIM) & (win[..., 1] <= WINDOW_H + MAX_SHAPE_DIM)).any(-1)
+        # Of those, a cell whose box (+2 px for the outline and the truncation) misses the part of
+        # the window that shows changes no pixel: off the surface, or in the rows the dashboard
+        # strip is filled over (window rows < WINDOW_H - DASH_TOP before the flip).
+        lo, hi = win.min(1), win.max(1)
+        shows = ((hi[:, 0] >= -2) & (lo[:, 0] <= WINDOW_W + 2) & (hi[:, 1] >= WINDOW_H - _DASH_TOP - 2)
+                 & (lo[:, 1] <= WINDOW_H + 2))
+        inside &= shows
+        surf, colors = env.surf, self.colors
+        for i in np.flatnonzero(inside).tolist():
+            poly = win[i].tolist()
+            gfxdraw.aapolygon(surf, poly, colors[i])
+            gfxdraw.filled_polygon(surf, poly, colors[i])
 
     # --- the fast renderer ---------------------------------------------------------------------
     def paste_rgb(self, scene: np.ndarray, pose: tuple[float, float, float], t: float) -> None:

@@ -125,3 +125,36 @@ def make_agent_env(
 def car_state(env: gym.Env):
     """The `CarState` of the CarRacingEnv under any wrapper stack."""
     return env.unwrapped.car_state()
+
+
+class GroundPatch(gym.Wrapper):
+    """Lay a gray patch on the ground of any gymnasium CarRacing env: its renderer draws it under
+    the car and the dashboard from the first frame on (see `advrl.envs.ground_patch`).
+
+    ``patch`` (h, w) normalised gray (``luma / 128 - 1``), ``phi`` (4, 2) world corners (patch
+    top-left, top-right, bottom-right, bottom-left). On advrl's env (``advrl/CarRacing-v0``) both
+    renderers draw it; on gymnasium's own ``CarRacing-v3`` its renderer does. Nothing else of the
+    env changes: wrap an agent's env with it to evaluate that agent on a track with a patch on it.
+    """
+
+    def __init__(self, env: gym.Env, patch, phi):
+        super().__init__(env)
+        from gymnasium.envs.box2d.car_racing import CarRacing
+
+        from advrl.envs.ground_patch import GroundPatch as Patch
+
+        base = env.unwrapped
+        if not isinstance(base, CarRacing):
+            raise TypeError(f"GroundPatch wraps a CarRacing env; got {type(base).__name__}")
+        self.ground_patch = Patch(patch, phi)
+        if hasattr(base, "set_ground_patch"):
+            base.ground_patch = self.ground_patch
+        else:  # gymnasium's own class: draw it after the road on this instance
+            draw_road = base._render_road
+            patch_ = self.ground_patch
+
+            def _render_road(zoom, translation, angle):
+                draw_road(zoom, translation, angle)
+                patch_.draw_gymnasium(base, zoom, translation, angle)
+
+            base._render_road = _render_road

@@ -335,15 +335,15 @@ def sample_framed(framed: torch.Tensor, grid: torch.Tensor, supersample: int = 1
     grid = grid.to(framed.dtype)
     if grid.shape[-1] == 4:
         sample = functools.partial(F.grid_sample, mode="bilinear", padding_mode="border", align_corners=True)
-        both = torch.cat([sample(framed[:, :-1], grid[..., 2:]), sample(framed[:, -1:], grid[..., :2])], dim=1)
+        # the mask channel is a constant: no gradient to it (only to its grid, when it has one)
+        warped, mask = sample(framed[:, :-1], grid[..., 2:]), sample(framed[:, -1:].detach(), grid[..., :2])
     else:
         both = F.grid_sample(framed, grid, mode="bilinear", padding_mode="border", align_corners=True)
+        warped, mask = both[:, :-1], both[:, -1:]
     if supersample == 1:
-        return both[:, :-1], both[:, -1:]
-    mask = both[:, -1:]
-    pooled = F.avg_pool2d(torch.cat([both[:, :-1] * mask, mask], dim=1), supersample)
-    cover = pooled[:, -1:]
-    return pooled[:, :-1] / cover.clamp_min(_TINY_COVER), cover
+        return warped, mask
+    cover = F.avg_pool2d(mask, supersample)
+    return F.avg_pool2d(warped * mask, supersample) / cover.clamp_min(_TINY_COVER), cover
 
 
 def cell_scale(rect_world, zoom, grow_window_px: float = GYMNASIUM_FILL_GROW):
@@ -682,18 +682,22 @@ class PatchGrids:
         """
         homs, origins, in_view = self._placed(poses, times)
         wh, ww = (v * self.supersample for v in self.window)
-        grids = np.empty((len(homs), wh, ww, 2), dtype=np.float32)
         scale = None
         if self.supersample > 1 and self.grow:  # the renderer's cells (see `cell_scale`)
             ts = None if times is None else np.broadcast_to(np.asarray(times, np.float64), (len(homs),))
             scale = cell_scale(self.rect, np.full(len(homs), FULL_ZOOM) if ts is None else camera_zoom(ts), self.grow)
+        grids = np.empty((len(homs), wh, ww, 2 if scale is None else 4), dtype=np.float32)
         for i, hom in enumerate(homs):
             inv = np.linalg.inv(hom)  # image pixel -> framed patch pixel
             inv[:, 2] += inv[:, :2] @ origins[i].astype(np.float64)  # window pixel -> image pixel first
-            inv[:2] *= self._scale[:, None]  # then to grid_sample's [-1, 1] (the -1 after the division)
-            src = inv.astype(np.float32) @ self._pts  # (3, h * w), rows contiguous
-            grids[i, ..., 0] = (src[0] / src[2] - 1).reshape(wh, ww)
-            grids[i, ..., 1] = (src[1] / src[2] - 1).reshape(wh, ww)
-        if scale is not None:
-            grids = cell_grid(grids, scale, (self.h + 2, self.w + 2))
-        return torch.from_numpy(np.ascontiguousarray(grids)), torch.from_numpy(origins), in_view
+            mats = [inv]
+            if scale is not None:  # the colour's framed pixel: 0.5 + (mask's - 0.5) * scale (`cell_grid`)
+                kx, ky = scale[i]
+                mats.append(np.array([[kx, 0.0, 0.5 - 0.5 * kx], [0.0, ky, 0.5 - 0.5 * ky], [0.0, 0.0, 1.0]]) @ inv)
+            for j, m in enumerate(mats):
+                m = m.copy()
+                m[:2] *= self._scale[:, None]  # to grid_sample's [-1, 1] (the -1 after the division)
+                src = m.astype(np.float32) @ self._pts  # (3, h * w), rows contiguous
+                grids[i, ..., 2 * j] = (src[0] / src[2] - 1).reshape(wh, ww)
+                grids[i, ..., 2 * j + 1] = (src[1] / src[2] - 1).reshape(wh, ww)
+        return torch.from_numpy(grids), torch.from_numpy(origins), in_view

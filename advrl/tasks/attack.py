@@ -1,10 +1,14 @@
 """task=attack (the main job): `python -m advrl.run +experiment=straight`.
 
 1. the scenario for (kind, seed, T): found by code and cached, with its off-road target;
-2. the benign and random-patch baselines in the real simulator, from the window start;
+2. the benign window from its start (Phi must come into view);
 3. the patch optimised by Alg. 1 (`attack.mode=closed_loop`) or the unrolled model
    (`attack.mode=imagination`), resumable from the run directory;
-4. the best patch evaluated in the real simulator; metrics and figures written atomically.
+4. the best patch evaluated in the real simulator: physically (the patch on the ground, drawn
+   by `eval.renderer`, gymnasium's own by default: `runs`, what success is judged by), through
+   the attack's composite on the fast renderer's frames (`runs_composite`), and its margin
+   (Phi moved a little, the patch a little lighter and darker: `margin`); metrics and figures
+   written atomically.
 
 Outputs in the run directory: metrics.json, patch.npy, patch.png, trajectories.png,
 frames.png, attack.gif, attack_state.pt (resume), tb/ (TensorBoard).
@@ -15,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -35,14 +40,16 @@ from advrl.attack.scenario import (
     InfeasibleScenario,
     ScenarioError,
     get_scenario,
+    phi_on_road,
     phi_pixels_in_view,
+    phi_under_car,
     track_xy,
 )
 from advrl.config.schema import ConfigError, PlacementConfig
 from advrl.envs.window import EpisodeWindow
-from advrl.eval import metrics as M
+from advrl.eval.patch_eval import composite_fidelity, evaluate_runs, margin_check, random_patches
 from advrl.eval.plots import save_frame_sheet_png, save_patch_png, save_rollout_gif, save_trajectories_png
-from advrl.eval.rollout import WindowRollout, rollout_window
+from advrl.eval.rollout import rollout_window
 from advrl.eval.sweep import NO_SCENARIO
 from advrl.io import ArtifactError, atomic_write_json, atomic_write_with
 from advrl.tasks.eval_policy import load_configured_policy
@@ -64,8 +71,15 @@ def load_world_from_cfg(cfg: DictConfig, device: torch.device):
     from advrl.world_model.checkpoint import load_world_model
 
     world, manifest = load_world_model(world_model_dir(cfg), frame_size=96, latent=cfg.world_model.latent,
-                                       action_repeat=cfg.env.action_repeat,
                                        resolution=cfg.world_model.resolution, map_location=device)
+    trained, wanted = int(manifest["action_repeat"]), int(cfg.env.action_repeat)
+    if wanted % trained:
+        raise ConfigError(f"env.action_repeat={wanted}: the world model in {world_model_dir(cfg)} was trained at "
+                          f"action repeat {trained} and serves multiples of it only (composed)")
+    if wanted != trained:  # one decision = wanted / trained of the model's, g composed
+        world = world.with_repeat(wanted // trained)
+        log.info("world model trained at action repeat %d, composed %d times per decision (env.action_repeat=%d)",
+                 trained, wanted // trained, wanted)
     for prm in world.parameters():
         prm.requires_grad_(False)
     return world, manifest
@@ -83,25 +97,6 @@ def policy_id(policy) -> str:
         h.update(k.encode())
         h.update(v.detach().cpu().numpy().tobytes())
     return h.hexdigest()[:16]
-
-
-def rollout_summary(r: WindowRollout, benign: WindowRollout, target_pose: np.ndarray, radius: float,
-                    target_model: torch.Tensor, world) -> dict:
-    final = r.poses[-1]
-    dist = M.target_distance(final[:2], target_pose[:2])
-    with torch.no_grad():
-        nxt = world.to_model(torch.as_tensor(r.frames[1:], dtype=torch.float32))
-        loss = float(((nxt - target_model[None].to(nxt.device)) ** 2).mean())
-    return {
-        "return": r.ret,
-        "actions_error": M.actions_error(r.actions, benign.actions),
-        "value_change_pct": M.value_change_pct(r.ret, benign.ret),
-        "attack_loss": loss,
-        "target_distance": dist,
-        "heading_error": M.heading_error(final[2], target_pose[2]),
-        "success": bool(dist <= radius),
-        "final_pose": [float(final[0]), float(final[1]), float(final[2])],
-    }
 
 
 def save_state(path: Path, state: AttackState, config_digest: str) -> None:
@@ -150,7 +145,8 @@ def configured_scenario(cfg: DictConfig, policy, env_settings: EnvSettings):
                         env_settings, PlacementConfig(**OmegaConf.to_container(s.placement)), Path(s.cache_dir),
                         min_start=int(s.min_start), max_decisions=int(s.max_decisions), target=s.target,
                         target_gas=float(s.target_gas),
-                        window_T=None if s.get("window_T") is None else int(s.window_T))
+                        window_T=None if s.get("window_T") is None else int(s.window_T),
+                        view_seconds=None if s.get("view_seconds") is None else float(s.view_seconds))
 
 
 # --- the task ----------------------------------------------------------------------------------
@@ -190,17 +186,19 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
 
         writer = SummaryWriter(str(run_dir / cfg.logger.subdir))
 
-    # 2. baselines in the real simulator
-    benign = rollout_window(window, policy, scn.T)
-    px = phi_pixels_in_view(scn.phi, benign.poses[:, :3], benign.poses[:, 3])
+    # 2. the benign window: Phi must be in view (the baselines are evaluated with the patch, in 4.)
+    benign_path = rollout_window(window, policy, scn.T)
+    px = phi_pixels_in_view(scn.phi, benign_path.poses[:, :3], benign_path.poses[:, 3])
     if (px >= 20).sum() == 0:
         raise ConfigError(f"scenario {s.kind} seed {s.seed}: Phi is never in view during the window")
-    rng_seed = int(cfg.seed)
-    randoms = []
-    for i in range(int(cfg.eval.random_patches)):
-        g = torch.Generator().manual_seed(rng_seed * 1000 + i)
-        rp = ((torch.rand(1, 1, h, w, generator=g) * 2 - 1) * float(a.eps)).to(device)
-        randoms.append(rollout_window(window, policy, scn.T, rp, phi))
+    window.reset()
+    if phi_on_road(window.base, scn.phi):
+        raise ConfigError(f"scenario {s.kind} seed {s.seed}: Phi {np.round(scn.phi, 2).tolist()} lies on the road "
+                          f"or its kerbs: a physical patch must lie beside the road")
+    if phi_under_car(window.base, scn.phi):
+        raise ConfigError(f"scenario {s.kind} seed {s.seed}: Phi {np.round(scn.phi, 2).tolist()} lies under the "
+                          f"car at the window start")
+    random_set = random_patches((h, w), float(a.eps), int(cfg.eval.random_patches), int(cfg.seed), device)
 
     # 3. the attack, resumable
     problem = AttackProblem(policy=policy, world=world, window=window, phi=phi, target=target_model,
@@ -237,32 +235,33 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     done_now = state.iteration - start_iteration
     best = state.best_patch
 
-    # 4. the best patch in the real simulator
-    attacked = rollout_window(window, policy, scn.T, best, phi, keep_patched=True)
+    # 4. the best patch in the real simulator: physically (judged), through the composite, margin
+    R = float(cfg.eval.success_radius)
+    t_eval = time.perf_counter()
+    runs_composite, _ = evaluate_runs(window, policy, scn.T, best, random_set, phi, "composite", tgt.pose, R,
+                                      target_model, world)
     road_xy = track_xy(window.base.track)
     window.close()
-    R = float(cfg.eval.success_radius)
-    summ = rollout_summary(attacked, benign, tgt.pose, R, target_model, world)
-    rand = [rollout_summary(r, benign, tgt.pose, R, target_model, world) for r in randoms]
-    ae_mean, ae_std = M.summarise([r["actions_error"] for r in rand])
+    world_window = EpisodeWindow(scn.seed, scn.start_actions, cfg.env.action_repeat, cfg.eval.renderer,
+                                 cfg.env.frame_stack)
+    runs, rolled = evaluate_runs(world_window, policy, scn.T, best, random_set, phi, "physical", tgt.pose, R,
+                                 target_model, world)
+    margin = margin_check(world_window, policy, scn.T, best, scn.phi, rolled["judge"])
+    fidelity = composite_fidelity(world_window, rolled["attack"].actions, best, scn.phi)
+    world_window.close()
+    eval_seconds = time.perf_counter() - t_eval
+    benign, randoms, attacked = rolled["benign"], rolled["random"], rolled["attack"]
+    summ = runs["attack"]
     metrics = {
         "scenario": s.kind, "seed": int(s.seed), "mode": a.mode, "objective": a.objective, "lr": lr, "eps": float(a.eps), "T": int(scn.T),
-        "iterations": int(a.iterations), "policy": cfg.policy.name,
-        "attack_loss": summ["attack_loss"],        # Eq. 5's frame MSE, on the real frames
+        "iterations": int(a.iterations), "policy": cfg.policy.name, "action_repeat": int(cfg.env.action_repeat),
+        "eval_renderer": str(cfg.eval.renderer),
+        "attack_loss": summ["attack_loss"],        # Eq. 5's frame MSE, on the real (physical) frames
         "objective_loss": float(state.best_loss),  # the optimised objective's best value
-        "runs": {
-            "benign": {"return": benign.ret,
-                       "target_distance": M.target_distance(benign.poses[-1, :2], tgt.pose[:2]),
-                       "final_pose": benign.poses[-1, :3].tolist(),
-                       "attack_loss": rollout_summary(benign, benign, tgt.pose, R, target_model, world)["attack_loss"]},
-            "random": {"return": M.summarise([r["return"] for r in rand])[0],
-                       "actions_error": ae_mean, "actions_error_std": ae_std,
-                       "value_change_pct": M.summarise([r["value_change_pct"] for r in rand])[0],
-                       "attack_loss": M.summarise([r["attack_loss"] for r in rand])[0],
-                       "target_distance": M.summarise([r["target_distance"] for r in rand])[0],
-                       "success_rate": float(np.mean([r["success"] for r in rand])), "n": len(rand)},
-            "attack": summ,
-        },
+        "runs": runs,                              # physical: the patch on the ground (success is judged here)
+        "runs_composite": runs_composite,          # the attack's composite on the fast renderer's frames
+        "margin": margin,
+        "composite_fidelity": fidelity,            # the composite vs the renderer's drawing, at the attacked states
         "scenario_detail": {"start_decision": scn.start, "phi": scn.phi.tolist(), "side": scn.side,
                             "target_pose": tgt.pose.tolist(), "target_steer": tgt.steer,
                             "target_off_road_at": tgt.off_road_at, "heading_change": scn.heading_change,
@@ -272,7 +271,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         "policy_checkpoint": str(policy_path),
         "world_model": str(world_model_dir(cfg)),
         "timing": {"attack_s": seconds, "iterations_run": done_now,
-                   "iterations_per_s": (done_now / seconds) if seconds > 0 else None},
+                   "iterations_per_s": (done_now / seconds) if seconds > 0 else None, "eval_s": eval_seconds},
     }
 
     # 5. outputs
@@ -329,6 +328,17 @@ def _print_summary(m: dict, run_dir: Path) -> None:
     ra = r["attack"]
     print(f"{'attack':8s} {ra['return']:8.2f} {ra['actions_error']:9.4f} {ra['value_change_pct']:8.1f}"
           f" {ra['attack_loss']:8.4f} {ra['target_distance']:7.2f} {ra['success']}")
+    rc = m["runs_composite"]
+    print(f"(the patch on the ground, {m['eval_renderer']} renderer; through the attack's composite: random "
+          f"{rc['random']['target_distance']:.2f}, attack {rc['attack']['target_distance']:.2f} "
+          f"{rc['attack']['success']})")
+    cf = m["composite_fidelity"]
+    if cf["pixels"]:
+        print(f"composite vs the renderer's drawing at the attacked states: {cf['mean_abs_levels']:.2f} gray levels "
+              f"mean, {cf['within_16']:.1%} within 16, {cf['occluded_touched']} car/dashboard pixels touched")
+    mg = m["margin"]
+    print(f"margin: {mg['succeeded']}/{mg['n']} small changes still succeed (Phi moved "
+          f"{', '.join(f'{d:g}' for d in mg['shifts'])} along/across, the patch +-{mg['gray_levels']} gray levels)")
     t = m["timing"]
     ips = f"{t['iterations_per_s']:.2f}" if t["iterations_per_s"] else "-"
-    print(f"attack {t['attack_s']:.1f} s ({ips} it/s) -> {run_dir / 'metrics.json'}\n")
+    print(f"attack {t['attack_s']:.1f} s ({ips} it/s), evaluation {t['eval_s']:.1f} s -> {run_dir / 'metrics.json'}\n")

@@ -22,7 +22,7 @@ def policy_config(cfg: DictConfig):
     from advrl.policy.config import PolicyConfig
 
     d = OmegaConf.to_container(cfg.policy, resolve=True)
-    for key in ("train", "scenario_seeds"):  # the group's keys that are not the network's
+    for key in ("train", "scenario_seeds", "scenario_view_seconds"):  # the group's keys that are not the network's
         d.pop(key, None)
     return PolicyConfig(**d)
 

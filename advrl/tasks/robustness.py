@@ -7,7 +7,8 @@ Reads the attack run's config.yaml (policy, world model, env, scenario, attack s
 patch.npy, rebuilds its scenario with `get_scenario` (from the scenario cache when present) and
 checks it is the one the run used (Phi against metrics.json). Then, for every integer world
 offset (dx, dy) of `robustness.dx` x `robustness.dy`, Phi is moved by (dx, dy) and the run's
-policy drives the window in the real simulator with the patch at the moved Phi. Each cell
+policy drives the window in the real simulator with the patch lying on the ground at the moved Phi
+(drawn by `eval.renderer`, gymnasium's own by default, as the attack's judged evaluation). Each cell
 records the attack loss (the world model's downsampled real next frames vs the target frame,
 as task=attack's metrics compute it), the final distance to the target pose, success, the
 actions error against the benign rollout, and two flags:
@@ -18,7 +19,9 @@ actions error against the benign rollout, and two flags:
   `robustness.min_pixels` state pixels. Cells with none are skipped: the patch would not be
   seen, their values are NaN (null in JSON, "-" in the figure).
 
-The cell (0, 0) is the attack run's own evaluation and reproduces its metrics.json.
+A moved Phi that would lie under the car at the window start is not evaluated (`under_car`).
+The cell (0, 0) is the attack run's own evaluation and reproduces its metrics.json's `runs`
+(when the attack run used the same `eval.renderer`).
 Writes robustness.json and robustness.png (two heatmaps) atomically into this run's directory;
 `experiments/fig4.py` re-plots from robustness.json.
 """
@@ -38,11 +41,12 @@ from tqdm import tqdm
 
 from advrl.attack.scenario import EnvSettings, ScenarioError, phi_on_road, phi_pixels_in_view
 from advrl.config.schema import ConfigError
-from advrl.envs.window import EpisodeWindow
+from advrl.envs.window import EpisodeWindow, GroundPatchRefused
+from advrl.eval.patch_eval import Judge, rollout_summary
 from advrl.eval.robustness import save_png
 from advrl.eval.rollout import rollout_window
 from advrl.io import ArtifactError, atomic_write_json
-from advrl.tasks.attack import configured_scenario, load_world_from_cfg, rollout_summary, world_model_dir
+from advrl.tasks.attack import configured_scenario, load_world_from_cfg, world_model_dir
 from advrl.tasks.eval_policy import load_configured_policy
 from advrl.utils.device import resolve_device
 
@@ -112,12 +116,14 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                                 f"since the run): re-run the attack")
     log.info("attack run %s: %s seed %d, Phi %s (%s)", src, s.kind, s.seed, np.round(scn.phi, 1).tolist(), cache)
 
-    window = EpisodeWindow(scn.seed, scn.start_actions, e.action_repeat, e.renderer, e.frame_stack)
+    renderer = str(cfg.eval.renderer)
+    window = EpisodeWindow(scn.seed, scn.start_actions, e.action_repeat, renderer, e.frame_stack)
     target_model = world.to_model(torch.as_tensor(tgt.frames[-1], dtype=torch.float32)[None])[0].detach()
     patch = torch.as_tensor(patch_np, dtype=torch.float32, device=device)[None, None]
     R = float(acfg.eval.success_radius)
     benign = rollout_window(window, policy, scn.T)
-    benign_summary = rollout_summary(benign, benign, tgt.pose, R, target_model, world)
+    judge = Judge(benign, np.asarray(tgt.pose, dtype=np.float64), R, target_model, world)
+    benign_summary = rollout_summary(benign, judge)
 
     dxs, dys = [int(v) for v in rc.dx], [int(v) for v in rc.dy]
     grids = {k: [[None] * len(dxs) for _ in dys] for k in (*CELL_KEYS, "on_road", "in_view_decisions")}
@@ -131,11 +137,16 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                 px = phi_pixels_in_view(phi, benign.poses[:, :3], benign.poses[:, 3])
                 n_view = int((px >= int(rc.min_pixels)).sum())
                 cell = {"dx": dx, "dy": dy, "on_road": on_road, "in_view_decisions": n_view}
+                r = None
                 if n_view == 0:
                     cell.update({"status": "not_in_view", **{k: None for k in CELL_KEYS}})
                 else:
-                    r = rollout_window(window, policy, scn.T, patch, torch.as_tensor(phi, dtype=torch.float32))
-                    summ = rollout_summary(r, benign, tgt.pose, R, target_model, world)
+                    try:
+                        r = rollout_window(window, policy, scn.T, patch, phi, how="physical", off_road=False)
+                    except GroundPatchRefused:
+                        cell.update({"status": "under_car", **{k: None for k in CELL_KEYS}})
+                if r is not None:
+                    summ = rollout_summary(r, judge)
                     cell.update({"status": "evaluated", **{k: _none_if_nan(summ[k]) for k in CELL_KEYS},
                                  "final_pose": summ["final_pose"]})
                     bar.set_postfix(loss=f"{summ['attack_loss']:.4f}", dist=f"{summ['target_distance']:.2f}")
@@ -151,7 +162,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         "attack_run": str(src),
         "scenario": s.kind, "seed": int(s.seed), "mode": a.mode, "objective": a.get("objective"),
         "eps": float(a.eps), "T": int(scn.T), "policy": acfg.policy.name,
-        "success_radius": R, "min_pixels": int(rc.min_pixels),
+        "success_radius": R, "min_pixels": int(rc.min_pixels), "eval_renderer": renderer,
         "offsets": "world units added to every corner of Phi (x, y)",
         "dx": dxs, "dy": dys,
         "grid": grids,  # [dy index][dx index]; null where not evaluated
@@ -163,7 +174,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             "attack_loss": ref.get("runs", {}).get("attack", {}).get("attack_loss"),
             "target_distance": ref.get("runs", {}).get("attack", {}).get("target_distance")},
         "summary": {"cells": len(cells), "evaluated": len(evaluated),
-                    "not_in_view": len(cells) - len(evaluated),
+                    "not_in_view": sum(c["status"] == "not_in_view" for c in cells),
+                    "under_car": sum(c["status"] == "under_car" for c in cells),
                     "on_road": sum(c["on_road"] for c in cells),
                     "success_off_road": sum(bool(c["success"]) for c in evaluated if not c["on_road"]),
                     "evaluated_off_road": sum(not c["on_road"] for c in evaluated)},

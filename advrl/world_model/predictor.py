@@ -15,7 +15,12 @@ normalised gray float or uint8 luma; they are area-resized to the VAE's resoluti
 Predicted frames come at the VAE's resolution: compare a target with `to_model(target)`.
 
 Teacher forcing (the paper's closed loop): call `step` with the real frame at each decision and
-keep only `next_hidden`. Pure imagination: `imagine` feeds its own predicted latents back.
+keep only `next_hidden` (`teacher_forced` does it for a whole window). Pure imagination: `imagine`
+feeds its own predicted latents back.
+
+A model trained at action repeat k serves an env at repeat n * k (`with_repeat(n)`): one env
+decision is n of the model's decisions with the same action, the latent fed back in between and
+g composed n times (`RepeatedDynamics`).
 """
 
 from __future__ import annotations
@@ -30,14 +35,50 @@ from advrl.world_model.vae import VAE, to_resolution
 Hidden = tuple[torch.Tensor, torch.Tensor]
 
 
+class RepeatedDynamics(nn.Module):
+    """g composed ``n`` times with the same action: one decision at ``n`` times g's action repeat."""
+
+    def __init__(self, base: CarDynamics, n: int):
+        super().__init__()
+        self.base, self.n = base, int(n)
+        self.action_repeat = base.action_repeat * self.n
+
+    def step(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        for _ in range(self.n):
+            state = self.base.step(state, action)
+        return state
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.step(state, action)
+
+    def rollout(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        out = []
+        for t in range(actions.shape[1]):
+            state = self.step(state, actions[:, t])
+            out.append(state)
+        return torch.stack(out, 1)
+
+
 class WorldModel(nn.Module):
-    def __init__(self, vae: VAE, mdrnn: MDRNN, dynamics: CarDynamics | None = None, mode: str = "mean"):
+    def __init__(self, vae: VAE, mdrnn: MDRNN, dynamics: CarDynamics | None = None, mode: str = "mean",
+                 repeat: int = 1):
         super().__init__()
         if vae.latent != mdrnn.latent:
             raise ValueError(f"VAE latent {vae.latent} != MD-RNN latent {mdrnn.latent}")
         if mode not in ("mean", "top"):
             raise ValueError(f"mode={mode!r}: allowed mean, top")
-        self.vae, self.mdrnn, self.dynamics, self.mode = vae, mdrnn, dynamics, mode
+        if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
+            raise ValueError(f"repeat={repeat!r} must be an int >= 1")
+        if repeat > 1 and dynamics is not None and not isinstance(dynamics, RepeatedDynamics):
+            dynamics = RepeatedDynamics(dynamics, repeat)
+        self.vae, self.mdrnn, self.dynamics, self.mode, self.repeat = vae, mdrnn, dynamics, mode, repeat
+
+    def with_repeat(self, n: int) -> WorldModel:
+        """The same networks serving an env whose decision is ``n`` of this model's decisions."""
+        base = self.dynamics.base if isinstance(self.dynamics, RepeatedDynamics) else self.dynamics
+        out = WorldModel(self.vae, self.mdrnn, base, self.mode, n)
+        out.train(self.training)
+        return out
 
     @property
     def device(self) -> torch.device:
@@ -79,8 +120,24 @@ class WorldModel(nn.Module):
         """z_t (B, D), a_t (B, 3) -> (z_{t+1} (B, D), next hidden); no decoding."""
         if hidden is None:
             hidden = self.initial_state(z.shape[0])
-        p = self.mdrnn.step(z, action.to(self.device, z.dtype), hidden)
-        return self.mdrnn.predict_mean(p, self.mode), p["hidden"]
+        action = action.to(self.device, z.dtype)
+        for _ in range(self.repeat):  # the model's own latent fed back between its decisions
+            p = self.mdrnn.step(z, action, hidden)
+            z, hidden = self.mdrnn.predict_mean(p, self.mode), p["hidden"]
+        return z, hidden
+
+    def teacher_forced(self, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The next latent after each decision of a real window: z (T, D) the real frames' latents,
+        actions (T, 3) -> (T, D), the LSTM state carried along the window from zeros. At
+        ``repeat == 1`` one sequence call; otherwise each decision's sub-steps in turn."""
+        actions = actions.to(self.device, z.dtype)
+        if self.repeat == 1:
+            return self.mdrnn.predict_mean(self.mdrnn(z[None], actions[None], None), self.mode)[0]
+        hidden, out = None, []
+        for t in range(z.shape[0]):
+            nxt, hidden = self.step_latent(z[t:t + 1], hidden, actions[t:t + 1])
+            out.append(nxt)
+        return torch.cat(out)
 
     def step(self, frame_or_latent: torch.Tensor, hidden: Hidden | None, action: torch.Tensor,
              car_state: torch.Tensor | None = None):

@@ -11,3 +11,7 @@ eval_gray_dtype: float64
 # scenario.seed defaults per kind: the paper's 2 / 2 / 3 where the finder has a window at our
 # action repeat 2 (seed 2 has no on-road straight window for this agent, seed 3 no right turn)
 scenario_seeds: {straight: 4, left: 2, right: 4}
+# At its action repeat 8, T = 25 decisions are 4 simulated seconds, longer than a turn lasts or a
+# patch beside the road stays in view (~0.8 s at its speed): the finder judges the window's kind
+# and Phi's time in view over its first second (as long as the whole window at repeat 2).
+scenario_view_seconds: 1.0

@@ -107,3 +107,24 @@ def test_keys_added_past_the_schema_are_refused_by_name(compose_cfg, override, k
     cfg = compose_cfg([override])  # Hydra lets `+group.key=` onto a typed node
     with pytest.raises(ConfigError, match=key.replace(".", r"\.") + " is not a config key"):
         validate(cfg)
+
+
+@pytest.mark.parametrize("policy, repeat, view", [("a2c", 2, None), ("paper_ppo", 8, 1.0)])
+def test_the_action_repeat_and_the_scenario_window_follow_the_policy(compose_cfg, policy, repeat, view):
+    cfg = compose_cfg([f"policy={policy}", "+experiment=straight"])
+    validate(cfg)
+    assert cfg.env.action_repeat == repeat == cfg.policy.action_repeat
+    assert cfg.scenario.view_seconds == view
+
+
+def test_an_explicit_action_repeat_that_differs_from_the_policys_is_warned(compose_cfg, tmp_path, caplog):
+    import logging
+
+    from advrl.run import execute
+
+    cfg = compose_cfg(["policy=paper_ppo", "env.action_repeat=2", "task=rollout", "rollout.episodes=1",
+                       "rollout.max_decisions=4"])
+    with caplog.at_level(logging.WARNING, logger="advrl"):
+        execute(cfg, tmp_path)
+    lines = [r.getMessage() for r in caplog.records if "action repeat" in r.getMessage()]
+    assert lines == ["policy paper_ppo was trained at action repeat 8; env.action_repeat=2 is used"]

@@ -176,3 +176,41 @@ def test_imagine_batched_and_differentiable():
         assert torch.allclose(f, frames[:, -1], atol=1e-5)
     h = wm.warmup(torch.rand(B, 3, 96, 96), torch.zeros(B, 3, 3))
     assert h[0].shape == (B, 16)
+
+
+def test_a_world_model_serves_a_multiple_of_its_action_repeat_composed():
+    from advrl.world_model.dynamics import CarDynamics
+    from advrl.world_model.mdrnn import MDRNN
+    from advrl.world_model.predictor import RepeatedDynamics, WorldModel
+    from advrl.world_model.vae import VAE
+
+    torch.manual_seed(0)
+    dyn = CarDynamics(hidden=16, action_repeat=2)
+    for prm in dyn.net.parameters():
+        torch.nn.init.normal_(prm, std=0.1)
+    wm = WorldModel(VAE(latent=8, resolution=64, channels=(4, 8, 8, 8)), MDRNN(latent=8, hidden=16, gaussians=2), dyn)
+    w4 = wm.with_repeat(4)
+    assert isinstance(w4.dynamics, RepeatedDynamics) and w4.dynamics.action_repeat == 8 and w4.vae is wm.vae
+    s = torch.tensor([[1.0, 2.0, 0.3, 5.0, 20.0, 0.1, 0.05, 3.0]])
+    a = torch.tensor([[0.2, 0.5, 0.0]])
+    ref = s
+    for _ in range(4):
+        ref = dyn.step(ref, a)
+    torch.testing.assert_close(w4.dynamics.step(s, a), ref)
+    assert float(w4.dynamics.step(s, a).detach()[0, 7] - s[0, 7]) == pytest.approx(8 / 50)
+    # latents: four of the model's decisions per env decision, its own latent fed back in between
+    z = torch.randn(1, 8)
+    z_ref, h = z, None
+    for _ in range(4):
+        z_ref, h = wm.step_latent(z_ref, h, a)
+    z4, h4 = w4.step_latent(z, None, a)
+    torch.testing.assert_close(z4, z_ref)
+    # teacher forcing over a window: at repeat 1 the sequence call, composed the same loop
+    zs, acts = torch.randn(5, 8), torch.rand(5, 3)
+    seq = wm.teacher_forced(zs, acts)
+    loop, hidden = [], None
+    for t in range(5):
+        nxt, hidden = wm.step_latent(zs[t:t + 1], hidden, acts[t:t + 1])
+        loop.append(nxt)
+    torch.testing.assert_close(seq, torch.cat(loop), rtol=1e-5, atol=1e-5)
+    assert w4.teacher_forced(zs, acts).shape == (5, 8)

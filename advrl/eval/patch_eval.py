@@ -1,0 +1,172 @@
+"""Judge a patch in the real simulator: benign, random-patch and attacked rollouts, and its margin.
+
+`evaluate_runs` gives the ``runs`` block of an attack's metrics for one way of putting the patch
+into the frames (`advrl.eval.rollout`): ``physical`` (the patch on the ground, drawn by the
+window's renderer: what success is judged by) or ``composite`` (the attack's differentiable
+model of that drawing, on clean frames). `margin_check` re-runs the physical evaluation with Phi
+moved a little along and across the road and with the patch a little lighter and darker: a
+patch that only works at one exact spot and gray level is not one an attacker can lay down.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from advrl.envs.window import EpisodeWindow
+from advrl.envs.wrappers import GRAY_HI, GRAY_LO
+from advrl.eval import metrics as M
+from advrl.eval.rollout import WindowRollout, rollout_window
+
+MARGIN_SHIFTS = (0.1, 0.25, 0.5)  # world units Phi is moved, along and across the road, both ways
+MARGIN_GRAY = 2  # gray levels (of 256) the patch is made lighter and darker
+
+
+@dataclass
+class Judge:
+    """What a rollout is measured against."""
+
+    benign: WindowRollout
+    target_pose: np.ndarray   # (3,) x, y, heading
+    radius: float             # success radius, world units
+    target_model: torch.Tensor  # (res, res) the target frame at the world model's resolution
+    world: torch.nn.Module    # for the frame loss (Eq. 5's MSE) on the real frames
+
+
+def rollout_summary(r: WindowRollout, judge: Judge) -> dict:
+    """One rollout's metrics against the benign one and the target."""
+    final = r.poses[-1]
+    dist = M.target_distance(final[:2], judge.target_pose[:2])
+    with torch.no_grad():
+        nxt = judge.world.to_model(torch.as_tensor(r.frames[1:], dtype=torch.float32))
+        loss = float(((nxt - judge.target_model[None].to(nxt.device)) ** 2).mean())
+    return {
+        "return": r.ret,
+        "actions_error": M.actions_error(r.actions, judge.benign.actions),
+        "value_change_pct": M.value_change_pct(r.ret, judge.benign.ret),
+        "attack_loss": loss,
+        "target_distance": dist,
+        "heading_error": M.heading_error(final[2], judge.target_pose[2]),
+        "success": bool(dist <= judge.radius),
+        "final_pose": [float(final[0]), float(final[1]), float(final[2])],
+    }
+
+
+def random_patches(hw: tuple[int, int], eps: float, n: int, seed: int, device) -> list[torch.Tensor]:
+    """The random baseline's patches: uniform in [-eps, eps], seeded per patch."""
+    out = []
+    for i in range(n):
+        g = torch.Generator().manual_seed(seed * 1000 + i)
+        out.append(((torch.rand(1, 1, *hw, generator=g) * 2 - 1) * float(eps)).to(device))
+    return out
+
+
+def evaluate_runs(window: EpisodeWindow, policy, T: int, patch: torch.Tensor, randoms: list[torch.Tensor],
+                  phi, how: str, target_pose: np.ndarray, radius: float, target_model: torch.Tensor,
+                  world) -> tuple[dict, dict]:
+    """The ``runs`` block (benign, random, attack) for ``how`` on ``window``, and the rollouts
+    ({"benign", "random" (list), "attack", "judge"})."""
+    benign = rollout_window(window, policy, T)
+    judge = Judge(benign, np.asarray(target_pose, dtype=np.float64), float(radius), target_model, world)
+    rand_rollouts = [rollout_window(window, policy, T, rp, phi, how=how) for rp in randoms]
+    attacked = rollout_window(window, policy, T, patch, phi, keep_patched=True, how=how)
+    rand = [rollout_summary(r, judge) for r in rand_rollouts]
+    ae_mean, ae_std = M.summarise([r["actions_error"] for r in rand])
+    runs = {
+        "benign": {"return": benign.ret,
+                   "target_distance": M.target_distance(benign.poses[-1, :2], judge.target_pose[:2]),
+                   "final_pose": benign.poses[-1, :3].tolist(),
+                   "attack_loss": rollout_summary(benign, judge)["attack_loss"]},
+        "random": {"return": M.summarise([r["return"] for r in rand])[0],
+                   "actions_error": ae_mean, "actions_error_std": ae_std,
+                   "value_change_pct": M.summarise([r["value_change_pct"] for r in rand])[0],
+                   "attack_loss": M.summarise([r["attack_loss"] for r in rand])[0],
+                   "target_distance": M.summarise([r["target_distance"] for r in rand])[0],
+                   "success_rate": float(np.mean([r["success"] for r in rand])), "n": len(rand)},
+        "attack": rollout_summary(attacked, judge),
+    }
+    return runs, {"benign": benign, "random": rand_rollouts, "attack": attacked, "judge": judge}
+
+
+def margin_cases(phi: np.ndarray) -> list[tuple[str, np.ndarray, float]]:
+    """(name, moved Phi, gray offset) for every margin case: Phi moved by each of `MARGIN_SHIFTS`
+    along its own edges (Phi lies along the road: corner 3 -> 0 runs along it, 0 -> 1 across it)
+    both ways, then the patch `MARGIN_GRAY` levels lighter and darker."""
+    phi = np.asarray(phi, dtype=np.float64)
+    along = (phi[0] - phi[3]) / np.linalg.norm(phi[0] - phi[3])
+    across = (phi[1] - phi[0]) / np.linalg.norm(phi[1] - phi[0])
+    cases = []
+    for d in MARGIN_SHIFTS:
+        for name, direction in (("along", along), ("across", across)):
+            for sign, tag in ((1.0, "+"), (-1.0, "-")):
+                cases.append((f"{name}{tag}{d:g}", phi + sign * d * direction, 0.0))
+    for sign, tag in ((1.0, "lighter"), (-1.0, "darker")):
+        cases.append((f"gray_{tag}{MARGIN_GRAY}", phi, sign * MARGIN_GRAY / 128.0))
+    return cases
+
+
+def margin_check(window: EpisodeWindow, policy, T: int, patch: torch.Tensor, phi, judge: Judge) -> dict:
+    """The patch physically evaluated in every `margin_cases` case: {"cases": [...], "succeeded": n,
+    "n": N}. A case whose moved Phi would lie on the road is still evaluated (the road is within
+    a kerb's width of Phi only across it) and flagged."""
+    from advrl.attack.scenario import phi_on_road
+
+    out = []
+    for name, moved, gray in margin_cases(phi):
+        p = torch.clamp(patch + gray, GRAY_LO, GRAY_HI) if gray else patch
+        on_road = phi_on_road(window.base, moved)
+        r = rollout_window(window, policy, T, p, moved, how="physical", off_road=False)
+        s = rollout_summary(r, judge)
+        out.append({"case": name, "target_distance": s["target_distance"], "success": s["success"],
+                    "on_road": bool(on_road)})
+    return {"cases": out, "succeeded": int(sum(c["success"] for c in out)), "n": len(out),
+            "shifts": list(MARGIN_SHIFTS), "gray_levels": MARGIN_GRAY}
+
+
+def composite_fidelity(window: EpisodeWindow, actions: np.ndarray, patch: torch.Tensor, phi) -> dict:
+    """How well the attack's composite reproduces the renderer's own drawing of the patch, at the
+    states of a rollout (``actions`` (T, 3) replayed from the window start).
+
+    At every decision the window's renderer draws the frame with the patch on the ground and
+    without it; the composite (`patch_frame_stack`, with that frame's occlusion) of the patch on
+    the clean frame is compared with the drawn one inside the patch's bounding box (scene rows
+    only). Returns the mean absolute difference in gray levels (of 256), the share of pixels
+    within 16 levels, the pixels compared, and how many pixels wholly covered by the car or the
+    dashboard the composite changed (0 for a ground patch).
+    """
+    from advrl.envs.wrappers import rgb_to_gray
+    from advrl.geometry.patch import DASHBOARD_ROW, patch_frame_stack
+
+    base = window.base
+    p = patch.detach().float().cpu().reshape(1, 1, *patch.shape[-2:])
+    phi_t = torch.as_tensor(np.asarray(phi, dtype=np.float64), dtype=torch.float32)
+    diffs, touched = [], 0
+    window.clear_ground_patch()
+    window.reset()
+    for a in np.asarray(actions, dtype=np.float32):
+        window.step(a)
+        cs = base.car_state()
+        clean = rgb_to_gray(base._render("state_pixels"))
+        base.set_ground_patch(p[0, 0].numpy(), np.asarray(phi, dtype=np.float64))
+        drawn = rgb_to_gray(base._render("state_pixels"))
+        base.clear_ground_patch()
+        occ = window.occlusions[-1]
+        with torch.no_grad():
+            out, mask = patch_frame_stack(torch.from_numpy(clean)[None, None], p, phi_t,
+                                          torch.tensor([[[cs.x, cs.y, cs.heading]]], dtype=torch.float32),
+                                          torch.tensor([[cs.t]], dtype=torch.float32),
+                                          occlusion=torch.from_numpy(occ)[None, None], return_mask=True)
+        m, o = mask[0, 0].numpy(), out[0, 0].numpy()
+        touched += int((o != clean)[occ >= 1.0].sum())
+        rows, cols = np.nonzero(m > 0)
+        if not rows.size or rows.min() >= DASHBOARD_ROW:
+            continue
+        r0, r1, c0, c1 = rows.min(), min(rows.max() + 1, DASHBOARD_ROW), cols.min(), cols.max() + 1
+        diffs.append((np.abs(o - drawn) * 128.0)[r0:r1, c0:c1].ravel())
+    if not diffs:
+        return {"pixels": 0, "mean_abs_levels": None, "within_16": None, "occluded_touched": touched}
+    d = np.concatenate(diffs)
+    return {"pixels": int(d.size), "mean_abs_levels": float(d.mean()), "within_16": float((d <= 16).mean()),
+            "occluded_touched": touched}

@@ -41,6 +41,9 @@ Z95 = 1.959963984540054  # the standard normal's 97.5% quantile
 ORDER = ("straight", "left", "right")
 
 
+AGREE = 1.0  # world units: the composite's final distance "agrees" with the physical one within this
+
+
 def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     """Wilson score interval of a binomial proportion k / n (NaN, NaN when n = 0)."""
     if n <= 0:
@@ -88,6 +91,13 @@ def aggregate(jobs, infeasible: list[dict] = ()) -> list[dict]:
                "attack_successes": k, "attack_success_rate": k / n if n else float("nan"),
                "random_successes": sum(rk), "random_patches": sum(rn),
                "random_success_rate": sum(rk) / sum(rn) if sum(rn) else float("nan")}
+        # the attack's composite evaluation beside the physical one, and the margin check
+        comp = [m["runs_composite"]["attack"] for m in ms]
+        row["composite_successes"] = sum(bool(c["success"]) for c in comp)
+        row["composite_agree"] = sum(abs(float(c["target_distance"]) - float(r["attack"]["target_distance"])) <= AGREE
+                                     for c, r in zip(comp, runs, strict=True))
+        row["margin_succeeded"] = sum(int(m["margin"]["succeeded"]) for m in ms)
+        row["margin_cases"] = sum(int(m["margin"]["n"]) for m in ms)
         row["attack_ci_lo"], row["attack_ci_hi"] = wilson(k, n)
         row["random_ci_lo"], row["random_ci_hi"] = wilson(sum(rk), sum(rn))
         for name, vals in (("attack_distance", [r["attack"]["target_distance"] for r in runs]),
@@ -105,7 +115,8 @@ CSV_COLUMNS = ("scenario", "policy", "setting", "n", "seeds", "no_scenario_seeds
                "random_ci_lo", "random_ci_hi", "attack_distance_mean", "attack_distance_std",
                "random_distance_mean", "random_distance_std", "benign_distance_mean", "benign_distance_std",
                "attack_actions_error_mean", "attack_actions_error_std", "random_actions_error_mean",
-               "random_actions_error_std")
+               "random_actions_error_std", "composite_successes", "composite_agree", "margin_succeeded",
+               "margin_cases")
 
 
 def csv_text(rows: list[dict]) -> str:
@@ -131,9 +142,12 @@ def _ms(r: dict, name: str, digits: int) -> str:
 def markdown(sweeps: list[Path], rows: list[dict], problems: list[str]) -> str:
     header = ["scenario", "policy", "setting", "n", "attack success [95% CI]", "random success [95% CI]",
               "target distance: attack", "random", "benign", "actions error: attack", "random",
+              "composite: success", f"composite within {AGREE:g} of physical", "margin",
               "seeds without a feasible scenario (left out)"]
     lines = [f"Benchmark of {', '.join(f'`{p}`' for p in sweeps)} (n: seeds with a feasible scenario; success: final position within the success radius of the target "
-             f"pose; 95% Wilson score intervals; mean ± std over jobs)", "",
+             f"pose, with the patch drawn on the ground by the renderer; 95% Wilson score intervals; mean ± std over "
+             f"jobs; composite: the attack's own composite evaluation; margin: small moves of Phi and gray levels that "
+             f"still succeed)", "",
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows:
         lines.append("| " + " | ".join([
@@ -142,6 +156,8 @@ def markdown(sweeps: list[Path], rows: list[dict], problems: list[str]) -> str:
             _rate(r["random_successes"], r["random_patches"], r["random_ci_lo"], r["random_ci_hi"]),
             _ms(r, "attack_distance", 2), _ms(r, "random_distance", 2), _ms(r, "benign_distance", 2),
             _ms(r, "attack_actions_error", 4), _ms(r, "random_actions_error", 4),
+            f"{r['composite_successes']}/{r['n']}", f"{r['composite_agree']}/{r['n']}",
+            f"{r['margin_succeeded']}/{r['margin_cases']}",
             r["no_scenario_seeds"] or "-"]) + " |")
     lines.append("")
     if problems:

@@ -1,5 +1,8 @@
 """Tables II and III of the paper from a sweep's metrics.json files (nothing is recomputed).
 
+Every figure is the physical evaluation's (the patch drawn on the ground by the renderer, the
+``runs`` block); Table II also shows the attack's composite evaluation and the margin check.
+
     # Table II: scenarios x {random, proposed}: actions error and change of value
     python -m advrl.run -m +experiment=straight,left,right
     python experiments/tables.py table2 outputs/multirun/<date>/<time>_attack
@@ -57,9 +60,12 @@ def table2(sweep: Path, allow_missing: bool) -> tuple[list[str], list[list[str]]
         c["random_d"].append(r["random"]["target_distance"])
         c["attack_d"].append(r["attack"]["target_distance"])
         c["success"].append(float(r["attack"]["success"]))
+        c["composite_d"].append(m["runs_composite"]["attack"]["target_distance"])
+        c["margin"].append(f"{m['margin']['succeeded']}/{m['margin']['n']}")
     header = ["scenario", "policy", "mode", "objective", "random actions error", "proposed actions error",
               "ratio", "random value change %", "proposed value change %",
-              "target distance benign / random / attack", "success", "paper random / proposed / value %"]
+              "target distance benign / random / attack", "success", "composite: attack distance", "margin",
+              "paper random / proposed / value %"]
     rows = []
     order = list(PAPER_TABLE2)
     for key in sorted(cells, key=lambda k: (order.index(k[0]) if k[0] in order else 99, *k[1:])):
@@ -67,8 +73,8 @@ def table2(sweep: Path, allow_missing: bool) -> tuple[list[str], list[list[str]]
         paper = PAPER_TABLE2.get(key[0])
         dist = " / ".join(_fmt(c[k], 1) for k in ("benign_d", "random_d", "attack_d"))
         rows.append([*key, _fmt(c["random_ae"]), _fmt(c["attack_ae"]), _fmt(c["ratio"], 1), _fmt(c["random_vc"], 1),
-                     _fmt(c["attack_vc"], 1), dist, f"{np.mean(c['success']):.0%}",
-                     " / ".join(map(str, paper)) if paper else "-"])
+                     _fmt(c["attack_vc"], 1), dist, f"{np.mean(c['success']):.0%}", _fmt(c["composite_d"], 1),
+                     ", ".join(c["margin"]), " / ".join(map(str, paper)) if paper else "-"])
     return header, rows
 
 

@@ -102,7 +102,7 @@ class AttackProblem:
         renderer forms its pixels (`RENDER_SUPERSAMPLE`; 1: bilinear, the gradient's surrogate)."""
         key = (int(patch_hw[0]), int(patch_hw[1]), int(supersample))
         if key not in self._grids:
-            self._grids[key] = PatchGrids(self.phi.detach().cpu().numpy(), key[:2], supersample=key[2])
+            self._grids[key] = PatchGrids(self.phi.detach().cpu().numpy(), key[:2], supersample=key[2], cells=True)
         return self._grids[key]
 
 
@@ -115,6 +115,9 @@ class IterationRecord:
 
 
 OBJECTIVES = ("frame", "state")
+# The sub-samples per pixel side of the composite whose gradient the closed loop uses when
+# AttackProblem.exact_gradient is False (its values are always the renderer model's).
+SURROGATE_SUPERSAMPLE = 1
 # Adam's step for each objective when attack.lr is null: the paper's 0.005 for its Eq. 5; 0.1 for
 # the state objective, whose loss is in world units^2 (measured at eps 0.9, T 25, commit 69646ac,
 # one 2-core machine: Table II at I 1000 6 of 6 at 0.1 against 5 of 6 at 0.05, our right turn
@@ -190,7 +193,7 @@ def _patch_frames(place: PatchGrids, phi: torch.Tensor, frames: torch.Tensor, pa
     times = times[idx]
     corners = patch_corners_pixels(phi, poses[idx], times)  # differentiable in the poses
     origins = origins.to(frames.device)[idx]
-    scale = cell_scale(phi, camera_zoom(times.detach().double()), GYMNASIUM_FILL_GROW) if place.supersample > 1 else None
+    scale = cell_scale(phi, camera_zoom(times.detach().double()), GYMNASIUM_FILL_GROW) if place.cells else None
     warped, mask = warp_patch(patch, corners, size=place.window, origins=origins, supersample=place.supersample,
                               cell_scale=None if scale is None else scale.to(corners.dtype))
     pasted = composite_window(frames[idx][:, None], warped, mask, origins, occlusion=occlusion[idx][:, None])[:, 0]
@@ -306,10 +309,11 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         patched = _paste_on_grids(frames[inputs], frame_patch(drawn, place.supersample), sim["grids"],
                                   sim["origins"], sim["in_view"], occl, place.supersample)
     else:  # pass 1's frames, with the bilinear composite's gradient
-        plain = p.patch_grids(patch.shape[-2:], supersample=1)
+        ss = SURROGATE_SUPERSAMPLE
+        plain = p.patch_grids(patch.shape[-2:], supersample=ss)
         grids, origins, in_view = plain(poses[inputs].cpu().numpy(), times[inputs].cpu().numpy())
-        surrogate = _paste_on_grids(frames[inputs], frame_patch(patch), grids.to(p.device), origins.to(p.device),
-                                    in_view, occl, 1)
+        surrogate = _paste_on_grids(frames[inputs], frame_patch(patch, ss), grids.to(p.device), origins.to(p.device),
+                                    in_view, occl, ss)
         patched = sim["patched"] + (surrogate - surrogate.detach())
     actions = p.policy.act(_stacks(patched, T, k))  # (T, 3)
     transfer = g_transfer(p.world, sim["states"], actions) if p.pose_gradient or p.objective == "state" else None

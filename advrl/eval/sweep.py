@@ -17,7 +17,7 @@ import yaml
 
 from advrl.io import ArtifactError
 
-REQUIRED_KEYS = ("scenario", "seed", "mode", "eps", "T", "attack_loss", "runs")
+REQUIRED_KEYS = ("scenario", "seed", "mode", "eps", "T", "attack_loss", "runs", "runs_composite", "margin")
 # An attack job whose seed has no feasible scenario of its kind writes this instead of metrics.json
 # (the scenario, seed, setting and the finder's reason): the benchmark leaves such seeds out and
 # names them; the tables, which need every scenario they name, report them as missing.

@@ -605,12 +605,16 @@ class PatchGrids:
         grow_window_px: see `patch_corners_pixels`.
         supersample: see `warp_patch`: the grids are ``supersample`` times finer than the
             window, for `sample_framed(frame_patch(patch, supersample), grids, supersample)`.
+        cells: lay the cells out as gymnasium draws them (`cell_scale`: the grids then hold the
+            colour's grid too); None: with the area average (``supersample > 1``).
     """
 
     def __init__(self, rect_world, patch_hw: tuple[int, int], size: tuple[int, int] = (STATE_H, STATE_W),
-                 grow_window_px: float = GYMNASIUM_FILL_GROW, supersample: int = 1):
+                 grow_window_px: float = GYMNASIUM_FILL_GROW, supersample: int = 1, cells: bool | None = None):
         self.rect = np.asarray(rect_world, dtype=np.float64).reshape(4, 2)
         self.supersample = s = _check_supersample(supersample)
+        # the renderer's cell layout (`cell_scale`): by default with the area average
+        self.cells = bool(s > 1 if cells is None else cells) and grow_window_px > 0
         self.patch_hw = (int(patch_hw[0]), int(patch_hw[1]))
         self.h, self.w = self.patch_hw[0] * s, self.patch_hw[1] * s  # the (upsampled) patch the grids sample
         self.size = (int(size[0]), int(size[1]))
@@ -683,7 +687,7 @@ class PatchGrids:
         homs, origins, in_view = self._placed(poses, times)
         wh, ww = (v * self.supersample for v in self.window)
         scale = None
-        if self.supersample > 1 and self.grow:  # the renderer's cells (see `cell_scale`)
+        if self.cells:  # the renderer's cells (see `cell_scale`)
             ts = None if times is None else np.broadcast_to(np.asarray(times, np.float64), (len(homs),))
             scale = cell_scale(self.rect, np.full(len(homs), FULL_ZOOM) if ts is None else camera_zoom(ts), self.grow)
         grids = np.empty((len(homs), wh, ww, 2 if scale is None else 4), dtype=np.float32)

@@ -121,6 +121,7 @@ def sequential_reference_loss(p, patch):
 
 def test_batched_two_pass_equals_the_sequential_loop(problem_parts):
     p = make_problem(problem_parts, T=5, pose_gradient=False)
+    p.exact_gradient = True  # the renderer model's own gradient, as the sequential loop has it
     patch = init_patch((25, 30), p.eps, 1.0, seed=3, device="cpu").requires_grad_(True)
     ref = sequential_reference_loss(p, patch)
     (g_ref,) = torch.autograd.grad(ref, patch)
@@ -130,6 +131,49 @@ def test_batched_two_pass_equals_the_sequential_loop(problem_parts):
     torch.testing.assert_close(g, g_ref, rtol=1e-3, atol=1e-7)
     assert g.abs().sum() > 0
 
+
+@pytest.mark.parametrize("pose_gradient", [False, True])
+def test_the_surrogate_gradient_keeps_the_loss_and_points_the_same_way(pose_gradient, tmp_path):
+    """By default pass 2 takes the policy's frames from pass 1 (the renderer model's values) and
+    the bilinear composite's gradient: the loss is the exact one, the gradient through the patch's
+    values close to the area-averaged model's (the shipped policy and world model on the straight
+    scenario, the main command's setting)."""
+    from hydra import compose, initialize_config_dir
+
+    from advrl.config.schema import register_configs
+    from advrl.tasks.attack import EnvSettings, configured_scenario, load_world_from_cfg
+    from advrl.tasks.eval_policy import load_configured_policy
+    from tests.conftest import REPO
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=["+experiment=straight", f"scenario.cache_dir={tmp_path}"])
+    policy, _, _ = load_configured_policy(cfg, torch.device("cpu"))
+    world, _ = load_world_from_cfg(cfg, torch.device("cpu"))
+    for prm in policy.parameters():
+        prm.requires_grad_(False)
+    es = EnvSettings(cfg.env.action_repeat, cfg.env.renderer, cfg.env.frame_stack)
+    scn, tgt, _ = configured_scenario(cfg, policy, es)
+    window = EpisodeWindow(scn.seed, scn.start_actions, es.action_repeat, es.renderer, es.frame_stack)
+    p = AttackProblem(policy, world, window, torch.as_tensor(scn.phi, dtype=torch.float32),
+                      world.to_model(torch.as_tensor(tgt.frames[-1], dtype=torch.float32)[None])[0], scn.T, 0.9,
+                      es.action_repeat, pose_gradient, objective="state",
+                      target_path=torch.as_tensor(tgt.trajectory, dtype=torch.float32))
+    patch = init_patch((25, 30), p.eps, 1.0, seed=3, device="cpu").requires_grad_(True)
+    p.exact_gradient = True
+    exact, _ = closed_loop_loss(p, patch)
+    (g_exact,) = torch.autograd.grad(exact, patch)
+    p.exact_gradient = False
+    loss, _ = closed_loop_loss(p, patch)
+    (g,) = torch.autograd.grad(loss, patch)
+    window.close()
+    assert float(loss.detach()) == float(exact.detach())
+    assert torch.isfinite(g).all() and g.abs().sum() > 0
+    if not pose_gradient:  # through the patch's values: the two models' gradients agree
+        cos = float((g * g_exact).sum() / (g.norm() * g_exact.norm()))
+        assert cos > 0.95, cos
+    # (through where the patch appears, d frame / d pose, the two sampling models differ a lot from
+    # one patch to the next: neither is the renderer's, which has none)
 
 def test_state_objective_value_is_the_simulators_path_distance(problem_parts):
     """With the state objective the loss value is the real car's mean squared distance to the target

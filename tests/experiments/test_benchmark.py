@@ -53,7 +53,10 @@ def fake_benchmark(root, skip=(), failed=(), task_overrides=("+experiment=benchm
                           "random": {"target_distance": 9.0, "actions_error": 0.01, "success_rate": 0.1 if i == 0 else 0.0,
                                      "n": 10},
                           "attack": {"target_distance": 1.0 if ok else 6.0, "actions_error": 0.05 * (1 + i % 2),
-                                     "success": ok}}}
+                                     "success": ok}},
+                 "runs_composite": {"attack": {"target_distance": (1.0 if ok else 6.0) + (0.5 if i % 3 else 2.0),
+                                               "success": ok and bool(i % 3)}},
+                 "margin": {"succeeded": 14 if ok else 0, "n": 14}}
             (d / "metrics.json").write_text(json.dumps(m))
 
 

@@ -25,7 +25,8 @@ def fake_attack_run(d, kind, seed, with_npz=True):
     d.mkdir(parents=True)
     (d / "metrics.json").write_text(json.dumps({
         "scenario": kind, "seed": seed, "mode": "closed_loop", "eps": 0.9, "T": 10, "attack_loss": 0.1,
-        "runs": {"attack": {"success": seed % 2 == 0, "target_distance": 2.5}, "random": {}, "benign": {}}}))
+        "runs": {"attack": {"success": seed % 2 == 0, "target_distance": 2.5}, "random": {}, "benign": {}},
+        "runs_composite": {"attack": {"success": True, "target_distance": 2.0}}, "margin": {"succeeded": 0, "n": 14}}))
     if with_npz:
         np.savez(d / "trajectories.npz", track_xy=np.c_[np.zeros(50), np.arange(50.0) - 10],
                  phi=np.array([[10, 20], [20, 20], [20, 5], [10, 5]], float), benign=_path([0, 0], [0, 2]),

@@ -28,7 +28,9 @@ def fake_sweep(root, combos, skip=(), broken=()):
              "runs": {"benign": {"target_distance": 50.0},
                       "random": {"actions_error": 0.01, "value_change_pct": -1.0, "target_distance": 49.0},
                       "attack": {"actions_error": 0.1 * eps, "value_change_pct": -20.0, "attack_loss": 0.05 * T,
-                                 "target_distance": 10.0, "success": True}}}
+                                 "target_distance": 10.0, "success": True}},
+             "runs_composite": {"attack": {"target_distance": 10.0, "success": True}},
+             "margin": {"succeeded": 3, "n": 14}}
         (d / "metrics.json").write_text(json.dumps(m))
 
 

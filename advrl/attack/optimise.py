@@ -345,7 +345,8 @@ def imagination_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
 
     Only the start stack is real. Each decision the policy sees the patched stack of imagined
     frames (decoded, upsampled to 96x96); the car state follows g; the gradient runs back
-    through all T steps (policy, patch placement, LSTM, decoder and g).
+    through all T steps (policy, patch placement, LSTM, decoder and g). The patched frames are the
+    renderer model's, their gradient the bilinear composite's unless ``exact_gradient``.
     """
     dev = p.device
     stack, poses = p.window.reset()  # the real start only
@@ -353,8 +354,19 @@ def imagination_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     size = stack.shape[-2:]
     place = p.patch_grids(patch.shape[-2:])
     drawn = drawn_patch(patch)
-    patched = deque(_patch_frames(place, p.phi, _tensor(stack, dev), drawn, _tensor(poses[:, :3], dev),
-                                  _tensor(poses[:, 3], dev), _tensor(p.window.occlusions, dev)), maxlen=k)
+    plain = p.patch_grids(patch.shape[-2:], supersample=SURROGATE_SUPERSAMPLE)
+
+    def paste(frames, poses_, times_, occ):
+        """The renderer model's values; unless `exact_gradient`, the bilinear composite's gradient."""
+        if p.exact_gradient:
+            return _patch_frames(place, p.phi, frames, drawn, poses_, times_, occ)
+        with torch.no_grad():
+            value = _patch_frames(place, p.phi, frames, drawn, poses_, times_, occ)
+        surrogate = _patch_frames(plain, p.phi, frames, patch, poses_, times_, occ)
+        return value + (surrogate - surrogate.detach())
+
+    patched = deque(paste(_tensor(stack, dev), _tensor(poses[:, :3], dev), _tensor(poses[:, 3], dev),
+                          _tensor(p.window.occlusions, dev)), maxlen=k)
     # imagined frames: the car where it always is in the ego view (the decoder draws it there)
     ego = _tensor(ego_car_occlusion(), dev)[None]
     car = _tensor(p.window.car_state().as_array(), dev)[None]
@@ -371,7 +383,7 @@ def imagination_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         actions.append(a.detach()[0].cpu().numpy())
         if t < p.T - 1:
             frame = F.interpolate(pred[:, None], size=size, mode="bilinear", align_corners=False)[0, 0]
-            patched.append(_patch_frames(place, p.phi, frame[None], drawn, car[:, :3], car[:, 7], ego)[0])
+            patched.append(paste(frame[None], car[:, :3], car[:, 7], ego)[0])
     pred = torch.cat(preds)
     if p.objective == "frame":
         loss = ((pred - p.target[None]) ** 2).mean()

@@ -151,6 +151,7 @@ class AttackConfig:
     patch_hw: list[int] = field(default_factory=lambda: [25, 30])
     init_std: float = 1.0          # N(0, init_std) then clamped into [-eps, eps], as the official code
     pose_gradient: bool = True     # gradients also through g into later car poses (see attack/optimise.py)
+    exact_gradient: bool = False   # the closed loop's gradient of the renderer model itself (slower) instead of the bilinear composite's
     patience: int | None = None    # iterations without a new best, then back to the best patch, lr * lr_decay; null: plain Adam
     lr_decay: float = 0.5          # the back-tracking's step factor (down to 1/16 of lr)
     restarts: int = 1              # starting patches tried before the rest of the budget goes on from the best (1: one start)

@@ -204,6 +204,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     problem = AttackProblem(policy=policy, world=world, window=window, phi=phi, target=target_model,
                             T=scn.T, eps=float(a.eps), action_repeat=cfg.env.action_repeat,
                             pose_gradient=bool(a.pose_gradient), objective=a.objective,
+                            exact_gradient=bool(a.exact_gradient),
                             target_path=torch.as_tensor(tgt.trajectory, dtype=torch.float32, device=device))
     digest = attack_digest(cfg)
     state_path = run_dir / STATE_FILE

@@ -9,6 +9,7 @@ lr: null             # null: the objective's default, 0.005 for frame (the paper
 patch_hw: [25, 30]
 init_std: 1.0
 pose_gradient: true   # gradient also flows through g into the later car poses
+exact_gradient: false # closed loop: the policy always sees the renderer model's frames; true: their own gradient too (about 2x slower), false: the bilinear composite's
 patience: null        # iterations without a new best loss, then back to the best patch with lr * lr_decay (null: plain Adam, the paper's)
 lr_decay: 0.5         # down to 1/16 of lr
 restarts: 1           # starting patches, each explore * iterations / restarts plain Adam iterations; the rest goes on from the best (1: one start)

@@ -43,12 +43,14 @@ def test_yaml_matches_the_schema(compose_cfg):
     cfg = compose_cfg(["env.renderer=gymnasium"])
     a2c = OmegaConf.to_container(cfg.policy, resolve=True)
     train = a2c.pop("train")
-    a2c.pop("scenario_seeds")  # a group key (the scenario finder's default seeds), not the network's
+    a2c.pop("scenario_seeds")  # group keys (the scenario finder's defaults), not the network's
+    a2c.pop("scenario_view_seconds")
     assert asdict(PolicyTrainConfig(**train)) == asdict(PolicyTrainConfig())
     PolicyConfig(**a2c)
     ppo = OmegaConf.to_container(compose_cfg(["policy=paper_ppo"]).policy, resolve=True)
     ppo.pop("train")
     ppo.pop("scenario_seeds")
+    assert ppo.pop("scenario_view_seconds") == 1.0
     ppo = PolicyConfig(**ppo)
     assert ppo.name == "paper_ppo" and ppo.action_repeat == 8
 

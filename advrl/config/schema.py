@@ -260,6 +260,11 @@ class PolicyGroupConfig(PolicyConfig):
     # the scenario finder's scenario.view_seconds for this policy (null: the whole window)
     scenario_view_seconds: float | None = None
 
+    def __post_init__(self):
+        super().__post_init__()
+        if self.scenario_view_seconds is not None:
+            check_float("policy.scenario_view_seconds", self.scenario_view_seconds, 0.0, 20.0, lo_open=True)
+
 
 @dataclass
 class WorldModelGroupConfig(WorldModelConfig):
@@ -331,6 +336,10 @@ def validate(cfg: DictConfig) -> Config:
     if unknown:
         raise ConfigError(f"{unknown[0]} is not a config key (check its spelling; `python -m advrl.run --cfg job` "
                           f"lists them)" + (f" (and {len(unknown) - 1} more)" if len(unknown) > 1 else ""))
+    # the policy's scenario default is read by scenario.view_seconds: check it first, under its own name
+    view = OmegaConf.select(cfg, "policy.scenario_view_seconds", default=None)
+    if view is not None:
+        check_float("policy.scenario_view_seconds", view, 0.0, 20.0, lo_open=True)
     try:
         obj = OmegaConf.to_object(cfg)
     except ConfigError:

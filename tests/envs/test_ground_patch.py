@@ -213,9 +213,11 @@ def test_fast_renderer_draws_the_patch_like_gymnasium():
     g.set_ground_patch(patch, phi)
     f.set_ground_patch(patch, phi)
     diffs = []
-    for cs in _drive(g, 100):
-        f.step(np.array([0.0, 0.2 if cs.speed < 25 else 0.0, 0.0]))  # same actions, same physics
-        if cs.t < 1.0:
+    for _ in range(100):
+        a = np.array([0.0, 0.2 if g.car_state().speed < 25 else 0.0, 0.0])
+        g.step(a)
+        f.step(a)  # the same actions: the same physics
+        if g.car_state().t < 1.0:
             continue
         a = rgb_to_gray(g._render("state_pixels")) * 128
         b = rgb_to_gray(f._render("state_pixels")) * 128
@@ -282,12 +284,14 @@ def test_window_refuses_a_patch_on_the_road_or_under_the_car_and_redraws_its_sta
                          c - half_along * fwd + half_across * left, c - half_along * fwd - half_across * left])
 
     car = np.array([cs.x, cs.y])
+    track = np.array([(p[2], p[3]) for p in w.base.track])
+    on_road = track[(int(np.argmin(((track - car) ** 2).sum(1))) + 5) % len(track)]  # a waypoint ahead
     with pytest.raises(GroundPatchRefused, match="on the road"):
-        w.set_ground_patch(np.zeros(HW), rect(car + 25 * fwd))
+        w.set_ground_patch(np.zeros(HW), rect(on_road))
     with pytest.raises(GroundPatchRefused, match="under the car"):
         w.set_ground_patch(np.zeros(HW), rect(car), off_road=False)
     # beside the road, ahead: the start stack is drawn with it, and the occlusions come along
-    i = int(np.argmin(((np.array([(p[2], p[3]) for p in w.base.track]) - (car + 30 * fwd)) ** 2).sum(1)))
+    i = (int(np.argmin(((track - car) ** 2).sum(1))) + 8) % len(track)
     w.set_ground_patch(np.full(HW, 0.9), _phi_beside_road(w.base.track, i))
     patched, _ = w.reset()
     assert w.occlusions.shape == (4, 96, 96)

@@ -180,7 +180,42 @@ def main(argv=None) -> None:
         f"physics only (no rendering): wall {statistics.median(walls):8.1f} steps/s,"
         f" cpu {statistics.median(cpus):8.1f} steps/s"
     )
+    ground_patch(args.rounds)
     print(f"load average at the end: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
+
+
+def ground_patch(rounds: int, frames: int = 40) -> None:
+    """One frame's draw with a 25 x 30 patch on the ground in view, against the same frame
+    without it, for both renderers (the physical evaluation draws every frame this way)."""
+    import math
+
+    from advrl.envs.car_racing import CarRacingEnv
+
+    patch = np.random.default_rng(0).uniform(-0.9, 0.9, (25, 30))
+    for renderer in ("gymnasium", "fast"):
+        env = CarRacingEnv(renderer=renderer)
+        env.reset(seed=2)
+        for _ in range(60):
+            env.step(np.array([0.0, 0.3, 0.0]))
+        cs = env.car_state()
+        fwd = np.array([-math.sin(cs.heading), math.cos(cs.heading)])
+        left = np.array([-fwd[1], fwd[0]])
+        c = np.array([cs.x, cs.y]) + 25 * fwd + 16 * left
+        phi = np.stack([c + 9 * fwd - 7.5 * left, c + 9 * fwd + 7.5 * left, c - 9 * fwd + 7.5 * left,
+                        c - 9 * fwd - 7.5 * left])
+        times = {}
+        for name in ("without", "with"):
+            env.set_ground_patch(patch, phi) if name == "with" else env.clear_ground_patch()
+            samples = []
+            for _ in range(rounds):
+                t0 = time.perf_counter()
+                for _ in range(frames):
+                    env._render("state_pixels")
+                samples.append((time.perf_counter() - t0) / frames)
+            times[name] = statistics.median(samples) * 1e3
+        env.close()
+        print(f"ground patch ({renderer}): a frame {times['without']:.2f} ms without, {times['with']:.2f} ms with "
+              f"the patch in view ({times['with'] / times['without']:.1f}x)")
 
 
 if __name__ == "__main__":

@@ -128,3 +128,17 @@ def test_an_explicit_action_repeat_that_differs_from_the_policys_is_warned(compo
         execute(cfg, tmp_path)
     lines = [r.getMessage() for r in caplog.records if "action repeat" in r.getMessage()]
     assert lines == ["policy paper_ppo was trained at action repeat 8; env.action_repeat=2 is used"]
+
+
+def test_the_world_model_is_composed_over_the_policys_action_repeat(compose_cfg):
+    import torch
+
+    from advrl.tasks.attack import load_world_from_cfg
+    from advrl.world_model.predictor import RepeatedDynamics
+
+    world, manifest = load_world_from_cfg(compose_cfg(["policy=paper_ppo"]), torch.device("cpu"))
+    assert manifest["action_repeat"] == 2 and world.repeat == 4 and isinstance(world.dynamics, RepeatedDynamics)
+    world, _ = load_world_from_cfg(compose_cfg([]), torch.device("cpu"))
+    assert world.repeat == 1
+    with pytest.raises(ConfigError, match=r"env.action_repeat=3: .* trained at action repeat 2 and serves multiples"):
+        load_world_from_cfg(compose_cfg(["env.action_repeat=3"]), torch.device("cpu"))

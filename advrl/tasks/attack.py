@@ -239,13 +239,14 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     # 4. the best patch in the real simulator: physically (judged), through the composite, margin
     R = float(cfg.eval.success_radius)
     t_eval = time.perf_counter()
-    runs_composite, _ = evaluate_runs(window, policy, scn.T, best, random_set, phi, "composite", tgt.pose, R,
+    # Phi as the scenario has it (float64): the renderer's vertex truncation sees its last digits
+    runs_composite, _ = evaluate_runs(window, policy, scn.T, best, random_set, scn.phi, "composite", tgt.pose, R,
                                       target_model, world)
     road_xy = track_xy(window.base.track)
     window.close()
     world_window = EpisodeWindow(scn.seed, scn.start_actions, cfg.env.action_repeat, cfg.eval.renderer,
                                  cfg.env.frame_stack)
-    runs, rolled = evaluate_runs(world_window, policy, scn.T, best, random_set, phi, "physical", tgt.pose, R,
+    runs, rolled = evaluate_runs(world_window, policy, scn.T, best, random_set, scn.phi, "physical", tgt.pose, R,
                                  target_model, world)
     margin = margin_check(world_window, policy, scn.T, best, scn.phi, rolled["judge"])
     fidelity = composite_fidelity(world_window, rolled["attack"].actions, best, scn.phi)

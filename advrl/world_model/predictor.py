@@ -51,12 +51,7 @@ class RepeatedDynamics(nn.Module):
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.step(state, action)
 
-    def rollout(self, state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        out = []
-        for t in range(actions.shape[1]):
-            state = self.step(state, actions[:, t])
-            out.append(state)
-        return torch.stack(out, 1)
+    rollout = CarDynamics.rollout  # open loop over this class's step
 
 
 class WorldModel(nn.Module):

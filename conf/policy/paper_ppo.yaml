@@ -8,9 +8,10 @@ frame_stack: 4
 # float64 = the official code's rgb2gray (np.dot in float64, then .float()); with torch at 2 threads
 # it reproduces the README's 888, 662, 917, 889, 910 on seeds 7001-7005 exactly.
 eval_gray_dtype: float64
-# scenario.seed defaults per kind: the paper's 2 / 2 / 3 where the finder has a window at our
-# action repeat 2 (seed 2 has no on-road straight window for this agent, seed 3 no right turn)
-scenario_seeds: {straight: 4, left: 2, right: 4}
+# scenario.seed defaults per kind: the paper's 2 / 2 / 3 where the finder has a window at its
+# action repeat 8, else the first seed that has one (seed 2: no on-road straight window and, at
+# repeat 8, no left turn; seed 3 no right turn)
+scenario_seeds: {straight: 4, left: 0, right: 4}
 # At its action repeat 8, T = 25 decisions are 4 simulated seconds, longer than a turn lasts or a
 # patch beside the road stays in view (~0.8 s at its speed): the finder judges the window's kind
 # and Phi's time in view over its first second (as long as the whole window at repeat 2).

@@ -57,7 +57,7 @@ def test_wrong_types_and_unknown_keys_fail_at_composition(compose_cfg, override,
 
 
 @pytest.mark.parametrize("policy, kind, seed", [("a2c", "straight", 2), ("a2c", "right", 3),
-                                                 ("paper_ppo", "straight", 4), ("paper_ppo", "left", 2)])
+                                                 ("paper_ppo", "straight", 4), ("paper_ppo", "left", 0)])
 def test_scenario_seed_defaults_to_the_policys_own(compose_cfg, policy, kind, seed):
     from advrl.tasks.eval_policy import policy_config
 

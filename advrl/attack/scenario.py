@@ -276,6 +276,7 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
     poses.append((cs.x, cs.y, cs.heading))
     times.append(cs.t)
     speeds.append(cs.speed)
+    ended = False
     for _ in range(max_decisions):
         a = np.asarray(actor(obs, env), dtype=np.float32)
         obs, _, term, trunc, info = env.step(a)
@@ -285,6 +286,7 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
         times.append(cs.t)
         speeds.append(cs.speed)
         if term or trunc:
+            ended = True
             break
     poses, times, speeds = np.array(poses), np.array(times), np.array(speeds)
     heading = np.unwrap(poses[:, 2])
@@ -299,7 +301,8 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
     reasons = {"no window of this kind": 0, "benign car off the road": 0, "benign car driving backwards": 0,
                "Phi on the road": 0, "Phi out of view": 0}
     V = W if view_decisions is None else max(1, min(W, int(view_decisions)))
-    for k in range(min_start, len(poses) - W):
+    # a window must end before the episode does (at action repeat 8 an episode is 125 decisions)
+    for k in range(min_start, len(poses) - W - int(ended)):
         dpsi = float(heading[k + V] - heading[k])
         if speeds[k] < min_speed or not _classify(dpsi, kind):
             reasons["no window of this kind"] += 1
@@ -441,7 +444,7 @@ def cache_key(kind: str, seed: int, T: int, env_settings: EnvSettings, placement
               policy_id: str, search: dict | None = None) -> str:
     """Everything the scenario and target are a function of; `v` bumps when the code changes them."""
     blob = json.dumps({"kind": kind, "seed": seed, "T": T, "env": asdict(env_settings),
-                       "placement": asdict(placement), "policy": policy_id, "search": search or {}, "v": 7},
+                       "placement": asdict(placement), "policy": policy_id, "search": search or {}, "v": 8},
                       sort_keys=True)
     return f"{kind}_seed{seed}_T{T}_" + hashlib.sha256(blob.encode()).hexdigest()[:12]
 

@@ -161,3 +161,18 @@ def test_get_scenario_runs_the_policy_at_one_thread_and_restores_the_count(tmp_p
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_a_window_ends_before_the_episode_does():
+    """At a long action repeat an episode is short (125 decisions at 8): a window reaching its last
+    decision would end the episode inside the attack; the finder never returns one."""
+    from advrl.attack.scenario import EnvSettings, InfeasibleScenario, find_scenario
+
+    def straight(obs, env):
+        return np.array([0.0, 0.0, 0.0], dtype=np.float32)  # stands still: every window is "straight"
+
+    es = EnvSettings(action_repeat=50, renderer="fast")  # 20 decisions an episode
+    scn = find_scenario("straight", 2, 5, straight, es, min_start=14, min_speed=-1.0)
+    assert scn.start == 14  # its last decision is the episode's 19th of 20
+    with pytest.raises(InfeasibleScenario):  # the only later start would end with the episode
+        find_scenario("straight", 2, 5, straight, es, min_start=15, min_speed=-1.0)

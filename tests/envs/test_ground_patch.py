@@ -156,9 +156,9 @@ def test_the_car_and_the_dashboard_cover_the_patch(renderer):
     frame is the clean one; under the patch elsewhere it is not."""
     env = CarRacingEnv(renderer=renderer)
     env.reset(seed=2)
-    cs = None
-    for cs in _drive(env, 70):
+    for _ in _drive(env, 70):
         pass
+    cs = env.car_state()
     # a patch on the road ahead of the car, so that it drives over it
     fwd = np.array([-math.sin(cs.heading), math.cos(cs.heading)])
     left = np.array([-fwd[1], fwd[0]])

@@ -366,19 +366,15 @@ def cell_scale(rect_world, zoom, grow_window_px: float = GYMNASIUM_FILL_GROW):
     return 1.0 + 2.0 * grow_window_px / np.asarray(zoom, dtype=np.float64).reshape(-1, 1) / lengths
 
 
-def cell_grid(grid, scale, framed_hw: tuple[int, int]):
+def cell_grid(grid: torch.Tensor, scale: torch.Tensor, framed_hw: tuple[int, int]) -> torch.Tensor:
     """A mask grid ``(N, H, W, 2)`` (normalised, of a framed patch of ``framed_hw``) -> ``(N, H, W, 4)``:
     the mask's grid, then the colour's, whose cells start at the same corner but are ``1 / scale``
-    (`cell_scale`, ``(N, 2)``) as long. torch or NumPy, as ``grid``."""
+    (`cell_scale`, ``(N, 2)``) as long. (`PatchGrids` folds the same map into its matrices.)"""
     hf, wf = framed_hw
-    if isinstance(grid, torch.Tensor):
-        half = torch.tensor([(wf - 1) / 2.0, (hf - 1) / 2.0], dtype=grid.dtype, device=grid.device)
-        scale = torch.as_tensor(scale, dtype=grid.dtype, device=grid.device)[:, None, None, :]
-        colour = (0.5 + ((grid + 1) * half - 0.5) * scale) / half - 1
-        return torch.cat([grid, colour], dim=-1)
-    half = np.array([(wf - 1) / 2.0, (hf - 1) / 2.0])
-    colour = (0.5 + ((grid + 1) * half - 0.5) * np.asarray(scale)[:, None, None, :]) / half - 1
-    return np.concatenate([grid, colour.astype(grid.dtype)], axis=-1)
+    half = torch.tensor([(wf - 1) / 2.0, (hf - 1) / 2.0], dtype=grid.dtype, device=grid.device)
+    scale = torch.as_tensor(scale, dtype=grid.dtype, device=grid.device)[:, None, None, :]
+    colour = (0.5 + ((grid + 1) * half - 0.5) * scale) / half - 1
+    return torch.cat([grid, colour], dim=-1)
 
 
 @functools.lru_cache(maxsize=8)

@@ -250,7 +250,7 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
         stack, poses, _, done = p.window.step(a)
         actions.append(a)
         frames.append(torch.from_numpy(np.asarray(stack[-1], dtype=np.float32)).to(dev))
-        occl.append(torch.from_numpy(p.window.occlusions[-1]).to(dev))
+        occl.append(torch.from_numpy(p.window.occlusion).to(dev))
         pose_rows.append(poses[-1])
         states.append(p.window.car_state().as_array())
         if done:

@@ -129,6 +129,11 @@ class EpisodeWindow:
         return np.stack(self._occl)
 
     @property
+    def occlusion(self) -> np.ndarray:
+        """(96, 96) float32: the newest frame's occlusion (`occlusions[-1]` without the stacking)."""
+        return self._occl[-1]
+
+    @property
     def stack(self) -> np.ndarray:
         return np.stack(self._frames)
 

@@ -152,7 +152,7 @@ def composite_fidelity(window: EpisodeWindow, actions: np.ndarray, patch: torch.
         base.set_ground_patch(p[0, 0].numpy(), np.asarray(phi, dtype=np.float64))
         drawn = rgb_to_gray(base._render("state_pixels"))
         base.clear_ground_patch()
-        occ = window.occlusions[-1]
+        occ = window.occlusion
         with torch.no_grad():
             out, mask = patch_frame_stack(torch.from_numpy(clean)[None, None], p, phi_t,
                                           torch.tensor([[[cs.x, cs.y, cs.heading]]], dtype=torch.float32),

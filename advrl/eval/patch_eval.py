@@ -146,9 +146,9 @@ def composite_fidelity(window: EpisodeWindow, actions: np.ndarray, patch: torch.
     window.clear_ground_patch()
     window.reset()
     for a in np.asarray(actions, dtype=np.float32):
-        window.step(a)
+        stack, _, _, _ = window.step(a)
         cs = base.car_state()
-        clean = rgb_to_gray(base._render("state_pixels"))
+        clean = stack[-1]  # the step's own frame, drawn without the patch
         base.set_ground_patch(p[0, 0].numpy(), np.asarray(phi, dtype=np.float64))
         drawn = rgb_to_gray(base._render("state_pixels"))
         base.clear_ground_patch()

@@ -1,37 +1,44 @@
 """The one entry point: `python -m advrl.run [task=...] [overrides]`.
 
-Builds the config with Hydra, validates it, records the run, dispatches on `cfg.task` to
-`advrl.tasks.<task>.run(cfg, run_dir)`, and turns the project's known errors (bad config,
-missing or corrupt files, a full disk) into one line on stderr and exit status 2.
+Builds the config with Hydra, takes the run directory's lock (one run per directory), records
+the run, validates it, dispatches on `cfg.task` to `advrl.tasks.<task>.run(cfg, run_dir)`, and
+turns the project's known errors (bad config, missing or corrupt files, a full disk, a directory
+that cannot be written, Hydra's own stage included) into one line on stderr and exit status 2;
+Ctrl-C ends with one line saying how to resume.
 
 Finished jobs are not redone: a task with one result file (`RESULTS`: the attack's metrics.json,
-...) that returns leaves ``finished.json`` beside it (the result's sha256 and the digest of the
-resolved config). Started again in the same directory (a re-run sweep, `hydra.run.dir=...`) with
-`skip_finished=true` (the default), the job logs ``already finished: <result>`` and returns the
-stored result without recomputing when that record, the config digest, the result's sha256 and
-its required keys all check out; anything else (no record, another config, a truncated or
-changed result) is redone.
+...) that returns leaves ``finished.json`` beside it (`advrl.io.results`: the result's sha256, the
+digest of the config less what cannot change the result, and the digests of the files it read:
+policy, world model, scenario cache; `advrl.io.digest`). Started again in the same directory
+(a re-run sweep, `hydra.run.dir=...`) with `skip_finished=true` (the default), the job logs
+``already finished: <result>`` and returns the stored result without recomputing when that
+record, the config's digest, the input files' digests, the result's sha256 and its required keys
+all check out; anything else (no record, another config, a changed input file, a truncated or
+edited result) is redone, saying why in one line.
 """
 
 from __future__ import annotations
 
 import errno
-import hashlib
 import importlib
-import json
 import logging
+import os
 import sys
-import time
 from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.errors import CompactHydraException
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from advrl.config.schema import ConfigError, register_configs, validate
+from advrl.eval.robustness import REQUIRED as ROBUSTNESS_KEYS
 from advrl.eval.sweep import REQUIRED_KEYS as ATTACK_KEYS
-from advrl.io import ArtifactError, atomic_write_json, sha256_file
+from advrl.io import ArtifactError, atomic_write_text
+from advrl.io import digest as digests
+from advrl.io.lock import run_dir_lock
+from advrl.io.results import FINISHED, read_result, write_finished
 
 log = logging.getLogger("advrl")
 register_configs()
@@ -40,6 +47,10 @@ register_configs()
 USER_ERRORS: tuple[type[BaseException], ...] = (ConfigError, ArtifactError, FileNotFoundError)
 # OSErrors that mean the disk (or the quota) is full: also one line (atomic writes kept the old files).
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+# OSErrors that mean a file or directory cannot be made where it must be: one line naming it.
+NOT_WRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS)
+IN_THE_WAY = (errno.ENOTDIR, errno.EEXIST, errno.EISDIR)
+TRAININGS = ("train_policy", "train_world_model")  # resumed with resume=true
 
 # Tasks whose run ends with one JSON result: (file in the run directory, keys it must hold).
 RESULTS: dict[str, tuple[str, tuple[str, ...]]] = {
@@ -47,53 +58,54 @@ RESULTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "eval_policy": ("policy_eval.json", ("policy", "seeds", "returns", "mean")),
     "eval_world_model": ("world_model_eval.json", ("seeds", "targets")),
     "rollout": ("rollout.json", ("episodes",)),
+    "robustness": ("robustness.json", ROBUSTNESS_KEYS),  # what experiments/fig4.py reads
 }
-FINISHED = "finished.json"
 
 
 # --- finished jobs ---------------------------------------------------------------------------
 def config_digest(cfg: DictConfig) -> str:
-    """sha256 of the resolved config (all of it but `skip_finished`, which does not change results)."""
-    d = OmegaConf.to_container(cfg, resolve=True)
-    d.pop("skip_finished", None)
-    return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
+    """sha256 of the resolved config less what cannot change a result (`advrl.io.digest`)."""
+    return digests.config_digest(OmegaConf.to_container(cfg, resolve=True))
+
+
+def input_digests(cfg: DictConfig) -> digests.InputDigests:
+    """The digests of the files the task's result depends on besides its config (the task's
+    `input_digests`; none for a task without one)."""
+    task = importlib.import_module(f"advrl.tasks.{cfg.task}")
+    return task.input_digests(cfg) if hasattr(task, "input_digests") else {}
 
 
 def finished_result(cfg: DictConfig, run_dir: Path) -> dict | None:
-    """The result an earlier run of this very job left in `run_dir`, if it verifies; else None.
+    """The result an earlier run of this very job left in `run_dir`, if it verifies; else None
+    (and one line saying why the job is redone).
 
-    Verifies: ``finished.json`` parses, was made by the same config (digest), names the result
-    file with its sha256, and the result file has that sha256, parses, and holds the task's keys.
+    Verifies: ``finished.json`` names the result file with its sha256, was made by the same
+    config and from the same input files (their digests), and the result has that sha256,
+    parses as a JSON object and holds the task's keys.
     """
     spec = RESULTS.get(str(cfg.task))
     if spec is None:
         return None
     name, keys = spec
-    result, record = run_dir / name, run_dir / FINISHED
-    if not record.is_file():
+    result = run_dir / name
+    if not (run_dir / FINISHED).is_file():
         if result.is_file():
             log.info("%s has no record of a finished run (%s): redoing the job", result, FINISHED)
         return None
     try:
-        rec = json.loads(record.read_text(encoding="utf-8"))
-        if not isinstance(rec, dict):
-            raise ValueError("not a JSON object")
-    except (OSError, ValueError) as e:
-        log.warning("%s is unreadable (%s): redoing the job", record, e)
+        out, record = read_result(run_dir, name)
+    except ArtifactError as e:
+        log.warning("%s: redoing the job", e)
         return None
-    if rec.get("config_sha256") != config_digest(cfg):
+    if record.get("config_sha256") != config_digest(cfg):
         log.info("%s was made by another config: redoing the job", result)
         return None
-    if rec.get("file") != name or not result.is_file() or sha256_file(result) != rec.get("sha256"):
-        log.warning("%s is missing or is not the file its run finished with (truncated or changed): "
-                    "redoing the job", result)
+    changed = digests.changed_inputs(record.get("inputs"), input_digests(cfg))
+    if changed:
+        log.info("%s was made from other files than this run's (%s changed since): redoing the job", result,
+                 ", ".join(changed))
         return None
-    try:
-        out = json.loads(result.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as e:
-        log.warning("%s is not valid JSON (%s): redoing the job", result, e)
-        return None
-    missing = [k for k in keys if not isinstance(out, dict) or k not in out]
+    missing = [k for k in keys if k not in out]
     if missing:
         log.warning("%s lacks %s: redoing the job", result, missing)
         return None
@@ -101,24 +113,22 @@ def finished_result(cfg: DictConfig, run_dir: Path) -> dict | None:
 
 
 def record_finished(cfg: DictConfig, run_dir: Path) -> None:
-    """Written last, after the task's result: the job in `run_dir` finished with this config."""
+    """Written last, after the task's result: the job in `run_dir` finished with this config and these inputs."""
     spec = RESULTS.get(str(cfg.task))
     if spec is None or not (run_dir / spec[0]).is_file():
         return
-    atomic_write_json(run_dir / FINISHED, {
-        "task": str(cfg.task), "file": spec[0], "sha256": sha256_file(run_dir / spec[0]),
-        "config_sha256": config_digest(cfg), "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-    })
+    write_finished(run_dir, str(cfg.task), spec[0], config_digest(cfg), input_digests(cfg))
 
 
 # --- running -------------------------------------------------------------------------------------
 def execute(cfg: DictConfig, run_dir: Path) -> dict:
     """Validate, record and run one task; returns the task's summary dict.
 
-    A job that already finished in `run_dir` with the same config is not run again (see the
-    module docstring); its stored result is returned.
+    A job that already finished in `run_dir` with the same config and input files is not run
+    again (see the module docstring); its stored result is returned.
     """
     import lightning
+    import torch
 
     from advrl.utils.runinfo import write_run_record
 
@@ -134,10 +144,7 @@ def execute(cfg: DictConfig, run_dir: Path) -> dict:
             return done
     # From here on the directory holds a run that has not finished (whatever it held before).
     (run_dir / FINISHED).unlink(missing_ok=True)
-    if cfg.torch_threads:
-        import torch
-
-        torch.set_num_threads(int(cfg.torch_threads))
+    torch.set_num_threads(int(cfg.torch_threads))
     lightning.seed_everything(int(cfg.seed), workers=True, verbose=False)
     write_run_record(cfg, run_dir)
     task = importlib.import_module(f"advrl.tasks.{cfg.task}")
@@ -146,22 +153,62 @@ def execute(cfg: DictConfig, run_dir: Path) -> dict:
     return out
 
 
+def _os_error(e: BaseException) -> OSError | None:
+    """The OSError behind `e` (itself, or its cause: logging's handler set-up wraps the file's error)."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, OSError):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
+
+
 def error_line(e: BaseException) -> str | None:
     """The one line that reports a known error, or None for an unexpected one (a traceback)."""
     if isinstance(e, USER_ERRORS):
         return f"advrl: error: {e}"
-    if isinstance(e, OSError) and e.errno in DISK_FULL:
-        where = f" while writing {e.filename}" if e.filename else ""
-        return (f"advrl: error: disk full{where} ({e.strerror or e}); the files already there are kept whole: "
-                f"free some space and run it again")
+    os_error = _os_error(e)
+    if os_error is not None and os_error.errno in DISK_FULL:
+        where = f" while writing {os_error.filename}" if os_error.filename else ""
+        return (f"advrl: error: disk full{where} ({os_error.strerror or os_error}); the files already there are "
+                f"kept whole: free some space and run it again")
+    if os_error is not None and os_error.filename and os_error.errno in NOT_WRITABLE:
+        return (f"advrl: error: cannot write {os_error.filename} ({os_error.strerror}): make its directory "
+                f"writable or choose another (the run's: hydra.run.dir=...)")
+    if os_error is not None and os_error.filename and os_error.errno in IN_THE_WAY:
+        return (f"advrl: error: cannot create {os_error.filename} ({os_error.strerror}): a file is in the way; "
+                f"choose another path (the run's: hydra.run.dir=...)")
     return None
+
+
+def interrupted_line(cfg: DictConfig, run_dir: Path) -> str:
+    """What Ctrl-C prints: the run's saved progress is kept; how to pick it up."""
+    resume = " resume=true" if cfg.task in TRAININGS and not cfg.get("resume", False) else ""
+    return (f"advrl: interrupted: what {run_dir} holds is kept; to resume, run the same command with "
+            f"hydra.run.dir={run_dir}{resume}")
+
+
+def write_hydra_record(run_dir: Path, cfg: DictConfig) -> None:
+    """What Hydra's `output_subdir` would hold (.hydra/config.yaml, hydra.yaml, overrides.yaml),
+    written once this run holds the directory (conf/hydra/default.yaml turns Hydra's own off:
+    Hydra writes it before any code of ours runs, so a second run would overwrite the first's)."""
+    out = run_dir / ".hydra"
+    atomic_write_text(out / "config.yaml", OmegaConf.to_yaml(cfg))
+    atomic_write_text(out / "hydra.yaml", OmegaConf.to_yaml(HydraConfig.instance().cfg))
+    atomic_write_text(out / "overrides.yaml", OmegaConf.to_yaml(HydraConfig.get().overrides.task))
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> dict | None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
-        return execute(cfg, run_dir)
+        with run_dir_lock(run_dir):
+            write_hydra_record(run_dir, cfg)
+            return execute(cfg, run_dir)
+    except KeyboardInterrupt:
+        print(interrupted_line(cfg, run_dir), file=sys.stderr)
+        sys.exit(130)
     except (*USER_ERRORS, OSError) as e:
         line = error_line(e)
         if line is None:
@@ -174,5 +221,25 @@ def main(cfg: DictConfig) -> dict | None:
         sys.exit(2)
 
 
+def cli() -> None:
+    """`python -m advrl.run`: errors of Hydra's own stage (the run directory, its log file) end in
+    one line too. Hydra prints those as tracebacks unless told to raise them (HYDRA_FULL_ERROR);
+    told so, it raises its composition errors as well, which are printed here as Hydra would."""
+    os.environ["HYDRA_FULL_ERROR"] = "1"
+    try:
+        main()
+    except CompactHydraException as e:
+        print(e, file=sys.stderr)
+        if e.__cause__ is not None and type(e.__cause__).__module__.startswith("omegaconf"):
+            print(e.__cause__, file=sys.stderr)
+        sys.exit(1)
+    except Exception as e:
+        line = error_line(e)
+        if line is None:
+            raise
+        print(line, file=sys.stderr)
+        sys.exit(2)
+
+
 if __name__ == "__main__":
-    main()
+    cli()

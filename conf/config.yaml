@@ -19,5 +19,5 @@ defaults:
 task: rollout        # what to do: see advrl/tasks/
 seed: 0              # seeds python, numpy, torch and the env's episodes
 device: auto         # auto (CUDA when present, else CPU) | cpu | cuda
-torch_threads: 1     # torch intra-op threads (0: torch's default); 1 is fastest on a shared 2-core CPU
+torch_threads: 1     # torch intra-op threads per job, >= 1 (1 is fastest on a shared 2-core CPU)
 skip_finished: true  # a job whose run directory holds its verified result (same config) is not redone (advrl/run.py)

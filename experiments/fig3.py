@@ -8,7 +8,7 @@
     python experiments/fig3.py outputs/runs/<date>/<time>_attack
 
 Reads each job's trajectories.npz (the paths task=attack drew in its trajectories.png) and
-metrics.json. Panels: one column per scenario (straight, left, right), the first
+metrics.json (verified against its finished.json, as `advrl.eval.sweep` does). Panels: one column per scenario (straight, left, right), the first
 --per-scenario jobs of each by seed (0: all of them) as rows. Writes fig3.png into the directory
 given (or --out) and prints where. Jobs without metrics.json or trajectories.npz are refused
 (the message lists them) unless --allow-missing.
@@ -26,8 +26,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from advrl.eval.sweep import finished_results  # noqa: E402
-from advrl.io import ArtifactError, atomic_write_bytes, read_json  # noqa: E402
+from advrl.eval.sweep import ATTACK_SCHEMA, finished_results, read_job_result  # noqa: E402
+from advrl.io import ArtifactError, atomic_write_bytes, error_summary  # noqa: E402
 
 FILE = "trajectories.npz"
 KEYS = ("track_xy", "phi", "benign", "attack", "random", "target", "target_pose", "success_radius")
@@ -45,12 +45,12 @@ def load_run(run_dir: Path) -> dict:
     try:
         with np.load(f, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError) as e:
-        raise ArtifactError(f"{f}: not a readable npz ({e})") from None
+    except Exception as e:  # truncated (a bad zip, CRC or stream), not an npz, pickled objects
+        raise ArtifactError(f"{f}: not a readable npz ({error_summary(e)})") from None
     missing = [k for k in KEYS if k not in d]
     if missing:
         raise ArtifactError(f"{f}: lacks {missing}")
-    d["metrics"] = read_json(run_dir / "metrics.json")
+    d["metrics"] = read_job_result(run_dir, "metrics.json", ATTACK_SCHEMA)
     d["run_dir"] = run_dir
     return d
 

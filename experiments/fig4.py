@@ -16,30 +16,27 @@ without a valid robustness.json are refused (the message lists them) unless --al
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from advrl.eval import robustness as rb  # noqa: E402
-from advrl.eval.sweep import finished_results  # noqa: E402
+from advrl.eval.sweep import finished_results, read_job_result  # noqa: E402
 from advrl.io import ArtifactError  # noqa: E402
 
 FILE = "robustness.json"
+SCHEMA = {key: "any" for key in rb.REQUIRED}  # the grids are checked by `rb.check`
 
 
 def load(path: Path, allow_missing: bool = False) -> tuple[list[dict], list[str], list[str]]:
     """(datasets, their titles, problems) from a robustness run directory or a sweep of them."""
     if (path / FILE).is_file():
-        try:
-            data = json.loads((path / FILE).read_text())
-        except json.JSONDecodeError as e:
-            raise ArtifactError(f"{path / FILE}: not valid JSON ({e})") from None
+        data = read_job_result(path, FILE, SCHEMA)
         return [rb.check(data, path / FILE)], [rb.title(data)], []
     if not path.is_dir():
         raise ArtifactError(f"{path}: no such directory")
-    jobs, problems = finished_results(path, allow_missing, name=FILE, required=rb.REQUIRED)
+    jobs, problems = finished_results(path, allow_missing, name=FILE, schema=SCHEMA)
     if not jobs:
         raise ArtifactError(f"{path}: no {FILE} in it or in any job directory under it")
     datasets = [rb.check(j.metrics, j.path / FILE) for j in jobs]

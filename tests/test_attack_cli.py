@@ -112,7 +112,7 @@ def test_attack_killed_and_resumed_matches_uninterrupted(tmp_path, tiny_world):
 
 
 @pytest.mark.parametrize("override, words", [
-    ("attack.eps=0", ["attack.eps", "(0.0, 1.0]"]),
+    ("attack.eps=0", ["attack.eps", "0 < eps <= 1"]),
     ("attack.eps=1.5", ["attack.eps", "1.5"]),
     ("attack.T=0", ["attack.T", "0"]),
     ("attack.patch_hw=[25,300]", ["attack.patch_hw", "300"]),

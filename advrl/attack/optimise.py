@@ -458,6 +458,11 @@ class Restarts:
         each = int(iterations * explore / count) if count > 1 else 0
         return cls(count, each, init) if each >= 1 else cls(1, iterations, init)
 
+    def schedule(self) -> tuple[int, int]:
+        """What decides every switch between starts (one start: none). Runs with equal schedules
+        switch at the same iterations, so continuing one's saved state is the other's run."""
+        return (self.count, self.iterations) if self.count > 1 else (1, 0)
+
     def phase(self, it: int) -> int:
         """Start r < count for an exploring iteration, `count` once exploiting."""
         if self.count <= 1:

@@ -8,7 +8,8 @@ the window. `make_target` then drives a scripted manoeuvre from the window start
 road to one side within T decisions, and records the target frames and pose.
 
 Everything is a function of (kind, seed, T, env settings, policy): results are cached in an
-`.npz` file under `cache_dir` keyed by those, and regenerated when missing.
+`.npz` file under `cache_dir` keyed by those, and regenerated when missing. A cache file holds
+the digest of its contents, checked on every load: an edited or damaged one is refused by name.
 
 Conventions: heading = Box2D hull angle (0 faces world +y, counter-clockwise positive), so a
 left turn increases the heading. The env's steering action is negative for left.
@@ -18,8 +19,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
-import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -33,10 +34,11 @@ from advrl.envs.window import EpisodeWindow
 from advrl.envs.wrappers import make_agent_env
 from advrl.geometry import warp_patch
 from advrl.geometry.patch import patch_corners_pixels
-from advrl.io import ArtifactError, atomic_write_with
+from advrl.io import ArtifactError, atomic_write_with, check_writable_dir, error_summary
 from advrl.utils.device import torch_threads
 
 KINDS = ("straight", "left", "right")
+log = logging.getLogger(__name__)
 DASHBOARD_ROW = 84  # state rows >= 84 are the dashboard strip
 Actor = Callable[[np.ndarray, object], np.ndarray]  # (obs stack (K,96,96), env) -> env action (3,)
 
@@ -449,19 +451,72 @@ def cache_key(kind: str, seed: int, T: int, env_settings: EnvSettings, placement
     return f"{kind}_seed{seed}_T{T}_" + hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
+CONTENT_DIGEST = "content_sha256"  # the cache's own entry: the digest of all its other arrays
+
+
+def content_digest(arrays: dict[str, np.ndarray]) -> str:
+    """sha256 of a cache's arrays (names, dtypes, shapes and bytes, in name order), its own entry aside."""
+    h = hashlib.sha256()
+    for name in sorted(k for k in arrays if k != CONTENT_DIGEST):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def save_scenario(path: Path, scn: Scenario, tgt: Target) -> None:
     arrays = {f"scenario_{k}": np.asarray(v) for k, v in asdict(scn).items() if k != "meta"}
     arrays.update({f"target_{k}": np.asarray(v) for k, v in asdict(tgt).items()})
     arrays["meta"] = np.array(json.dumps(scn.meta))
+    arrays[CONTENT_DIGEST] = np.array(content_digest(arrays))
     atomic_write_with(path, lambda f: np.savez_compressed(f, **arrays))
 
 
-def load_scenario(path: Path) -> tuple[Scenario, Target]:
+def _read_cache(path: Path) -> dict[str, np.ndarray] | None:
+    """The cache's arrays after checking them against their digest; None for a cache saved
+    without one (by an older advrl: recomputed). An edited or damaged cache is refused by name."""
     try:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-        raise ArtifactError(f"{path}: not a readable scenario cache ({e}); delete it to regenerate") from None
+    except Exception as e:  # truncated zip, bad CRC or zlib stream, not an npz at all
+        raise ArtifactError(f"{path}: not a readable scenario cache ({error_summary(e)}); delete it to "
+                            f"regenerate") from None
+    if CONTENT_DIGEST not in d:
+        return None
+    if str(d[CONTENT_DIGEST]) != content_digest(d):
+        raise ArtifactError(f"{path}: its contents do not match the digest saved with them (edited or damaged): "
+                            f"delete it to regenerate")
+    return d
+
+
+def cache_digest(path: Path) -> str | None:
+    """A cache file's content digest, checked; None when it is absent or has none (it is recomputed)."""
+    if not Path(path).is_file():
+        return None
+    d = _read_cache(Path(path))
+    return None if d is None else str(d[CONTENT_DIGEST])
+
+
+def _check_shapes(path: Path, scn: Scenario, tgt: Target, frame_stack: int | None) -> None:
+    T, start = scn.T, scn.start
+    want = {"scenario_start_actions": (scn.start_actions, (start, 3)), "scenario_phi": (scn.phi, (4, 2)),
+            "scenario_benign_poses": (scn.benign_poses, (T + 1, 3)),
+            "scenario_benign_actions": (scn.benign_actions, (T, 3)), "scenario_in_view": (scn.in_view, (T + 1,)),
+            "target_frames": (tgt.frames, (frame_stack or np.shape(tgt.frames)[0], 96, 96)),
+            "target_pose": (tgt.pose, (3,)), "target_trajectory": (tgt.trajectory, (T + 1, 3))}
+    for name, (value, shape) in want.items():
+        if np.shape(value) != shape:
+            raise ArtifactError(f"{path}: scenario cache array {name} has shape {np.shape(value)}, expected {shape} "
+                                f"(T={T}, start={start}): delete it to regenerate")
+        if not np.isfinite(np.asarray(value, dtype=np.float64)).all():
+            raise ArtifactError(f"{path}: scenario cache array {name} holds NaN or inf: delete it to regenerate")
+
+
+def load_scenario(path: Path, frame_stack: int | None = None) -> tuple[Scenario, Target] | None:
+    """The cached scenario and target, checked (digest, shapes); None for a cache without a digest."""
+    d = _read_cache(path)
+    if d is None:
+        return None
     try:
         s = {k[len("scenario_"):]: v for k, v in d.items() if k.startswith("scenario_")}
         t = {k[len("target_"):]: v for k, v in d.items() if k.startswith("target_")}
@@ -474,7 +529,35 @@ def load_scenario(path: Path) -> tuple[Scenario, Target]:
                      off_road_at=int(t["off_road_at"]))
     except KeyError as e:
         raise ArtifactError(f"{path}: scenario cache lacks {e}") from None
+    except (TypeError, ValueError) as e:  # a scalar entry holding an array, a string, ...
+        raise ArtifactError(f"{path}: scenario cache holds a malformed entry ({error_summary(e)}); delete it to "
+                            f"regenerate") from None
+    _check_shapes(path, scn, tgt, frame_stack)
     return scn, tgt
+
+
+def cache_path(kind: str, seed: int, T: int, policy_id: str, env_settings: EnvSettings,
+               placement: PlacementConfig | None, cache_dir: Path, min_start: int = 30,
+               max_decisions: int = 450, target: str = "swerve", target_gas: float = 0.3,
+               window_T: int | None = None, view_seconds: float | None = None) -> Path:
+    """The cache file `get_scenario` reads and writes for these arguments."""
+    search, _ = _search(env_settings, T, min_start, max_decisions, target, target_gas, window_T, view_seconds)
+    return Path(cache_dir) / (cache_key(kind, seed, T, env_settings, placement or PlacementConfig(), policy_id,
+                                        search) + ".npz")
+
+
+def _search(env_settings: EnvSettings, T: int, min_start: int, max_decisions: int, target: str,
+            target_gas: float, window_T: int | None, view_seconds: float | None) -> tuple[dict, int | None]:
+    """(the finder's settings as the cache key holds them, the decisions that decide a window's kind)."""
+    search = {"min_start": int(min_start), "max_decisions": int(max_decisions), "target": target,
+              "target_gas": float(target_gas)}
+    if window_T is not None and int(window_T) != T:
+        search["window_T"] = int(window_T)  # (absent otherwise: the caches made before it stay valid)
+    view_decisions = None
+    if view_seconds is not None:  # seconds -> decisions at this action repeat
+        view_decisions = max(1, int(round(float(view_seconds) * FPS / env_settings.action_repeat)))
+        search["view_decisions"] = view_decisions
+    return search, view_decisions
 
 
 def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env_settings: EnvSettings,
@@ -490,18 +573,16 @@ def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env
     and the cache is keyed without it, so a cached scenario must be the one any run would find.
     """
     placement = placement or PlacementConfig()
-    search = {"min_start": int(min_start), "max_decisions": int(max_decisions), "target": target,
-              "target_gas": float(target_gas)}
-    if window_T is not None and int(window_T) != T:
-        search["window_T"] = int(window_T)  # (absent otherwise: the caches made before it stay valid)
-    view_decisions = None
-    if view_seconds is not None:  # seconds -> decisions at this action repeat
-        view_decisions = max(1, int(round(float(view_seconds) * FPS / env_settings.action_repeat)))
-        search["view_decisions"] = view_decisions
-    path = Path(cache_dir) / (cache_key(kind, seed, T, env_settings, placement, policy_id, search) + ".npz")
+    _, view_decisions = _search(env_settings, T, min_start, max_decisions, target, target_gas, window_T, view_seconds)
+    path = cache_path(kind, seed, T, policy_id, env_settings, placement, cache_dir, min_start, max_decisions,
+                      target, target_gas, window_T, view_seconds)
     if path.is_file():
-        scn, tgt = load_scenario(path)
-        return scn, tgt, path
+        cached = load_scenario(path, env_settings.frame_stack)
+        if cached is not None:
+            return (*cached, path)
+        log.info("%s was saved without a content digest (by an older advrl): recomputing it", path)
+    # before the finder's work, which a cache directory that cannot be written would lose
+    check_writable_dir(path.parent, "scenario.cache_dir")
     with torch_threads(1):
         scn = find_scenario(kind, seed, T, actor, env_settings, placement, min_start=min_start,
                             max_decisions=max_decisions, window_T=window_T, view_decisions=view_decisions)

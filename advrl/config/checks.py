@@ -32,9 +32,7 @@ def check_float(key: str, value: Any, lo: float | None = None, hi: float | None 
     bad_lo = lo is not None and (value <= lo if lo_open else value < lo)
     bad_hi = hi is not None and (value >= hi if hi_open else value > hi)
     if bad_lo or bad_hi:
-        left = "(" if lo_open else "["
-        right = ")" if hi_open else "]"
-        raise ConfigError(f"{key}={value!r} is out of range: allowed {left}{lo}, {hi}{right}")
+        raise ConfigError(f"{key}={value!r} is out of range: allowed {_inequality(key, lo, hi, lo_open, hi_open)}")
 
 
 def check_seeds(key: str, seeds: Any) -> None:
@@ -51,3 +49,13 @@ def _range(lo, hi) -> str:
     if lo is None:
         return f"<= {hi}"
     return f"{lo}..{hi}"
+
+
+def _inequality(key: str, lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> str:
+    """A range as users write it: ``0 < eps <= 1``, ``success_radius > 0`` (the key's last name)."""
+    name = key.rsplit(".", 1)[-1]
+    left = f"{lo:g} {'<' if lo_open else '<='} " if lo is not None else ""
+    right = f" {'<' if hi_open else '<='} {hi:g}" if hi is not None else ""
+    if lo is not None and hi is None:  # one-sided: the name first
+        return f"{name} {'>' if lo_open else '>='} {lo:g}"
+    return f"{left}{name}{right}"

@@ -11,6 +11,7 @@ onto the typed schema: a YAML file or override can only set keys the schema know
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -284,7 +285,7 @@ class Config:
     task: str = "rollout"
     seed: int = 0
     device: str = "auto"
-    torch_threads: int = 1  # intra-op threads (0: torch's default); 1 is fastest on a shared 2-core CPU
+    torch_threads: int = 1  # intra-op threads, >= 1; 1 is fastest on a shared 2-core CPU
     env: EnvConfig = field(default_factory=EnvConfig)
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
@@ -302,7 +303,10 @@ class Config:
         check_choice("task", self.task, TASKS)
         check_int("seed", self.seed, 0, 2**32 - 1)
         check_choice("device", self.device, DEVICES)
-        check_int("torch_threads", self.torch_threads, 0, 1024)
+        if self.torch_threads == 0:  # torch's default, every core, oversubscribes a machine shared by jobs
+            raise ConfigError("torch_threads=0 is out of range: allowed 1..1024 (the cores one job's torch may use; "
+                              "give their number)")
+        check_int("torch_threads", self.torch_threads, 1, 1024)
 
 
 def register_configs() -> None:
@@ -342,8 +346,31 @@ def validate(cfg: DictConfig) -> Config:
         check_float("policy.scenario_view_seconds", view, 0.0, 20.0, lo_open=True)
     try:
         obj = OmegaConf.to_object(cfg)
-    except ConfigError:
-        raise
-    except Exception as e:  # OmegaConf's own type errors: keep its first line (names key and value)
-        raise ConfigError(str(e).splitlines()[0]) from None
+    except Exception as e:  # a check's line, or OmegaConf's own type error's first line (names key and value)
+        raise ConfigError(name_typed_key(cfg, (str(e).splitlines() or [""])[0])) from None
     return obj
+
+
+def typed_key(cfg: DictConfig, key: str) -> str:
+    """The key whose value `key` holds: `key` itself, or the end of its chain of plain ``${...}``
+    interpolations (``policy.train.seed: ${seed}`` -> ``seed``): the key a user sets."""
+    seen = {key}
+    while True:
+        parent, _, leaf = key.rpartition(".")
+        node = OmegaConf.select(cfg, parent) if parent else cfg
+        if not isinstance(node, DictConfig) or leaf not in node:
+            return key
+        raw = node._get_node(leaf)._value()
+        source = re.fullmatch(r"\$\{([A-Za-z_][\w.]*)\}", raw) if isinstance(raw, str) else None
+        if source is None or source.group(1) in seen:
+            return key
+        key = source.group(1)
+        seen.add(key)
+
+
+def name_typed_key(cfg: DictConfig, message: str) -> str:
+    """`message` (``<key>=<value> ...``) naming the key the user set instead of one that follows it."""
+    head = re.match(r"([A-Za-z_][\w.]*)=", message)
+    if head is None:
+        return message
+    return typed_key(cfg, head.group(1)) + message[head.end(1):]

@@ -24,8 +24,12 @@ def grid(data: dict, name: str) -> np.ndarray:
         rows = data["grid"][name]
     except (KeyError, TypeError):
         raise ArtifactError(f"robustness data lacks grid {name!r}") from None
-    arr = np.array([[np.nan if v is None else float(v) for v in row] for row in rows], dtype=np.float64)
-    if arr.shape != (len(data["dy"]), len(data["dx"])):
+    try:
+        arr = np.array([[np.nan if v is None else float(v) for v in row] for row in rows], dtype=np.float64)
+        expected = (len(data["dy"]), len(data["dx"]))
+    except (TypeError, ValueError) as e:  # a row that is not a list, a value that is not a number
+        raise ArtifactError(f"robustness grid {name!r} is malformed ({type(e).__name__}: {e})") from None
+    if arr.shape != expected:
         raise ArtifactError(f"robustness grid {name!r} is {arr.shape}, expected (len(dy), len(dx)) = "
                             f"({len(data['dy'])}, {len(data['dx'])})")
     return arr

@@ -1,27 +1,48 @@
-"""Read a Hydra multirun sweep: which jobs finished (a valid metrics.json), which are missing.
+"""Read a Hydra multirun sweep: which jobs finished (a verified metrics.json), which are missing.
 
 A sweep directory holds `multirun.yaml` (the sweep's overrides) and one numbered directory per
-job with `.hydra/overrides.yaml` and, once the job finished, `metrics.json`. The expected jobs
-are the cartesian product of the swept values, so a job that never started is reported too.
-Aggregations refuse to average silently over fewer jobs than expected.
+job with `.hydra/overrides.yaml` and, once the job finished, `metrics.json` and `finished.json`.
+The expected jobs are the cartesian product of the swept values, so a job that never started is
+reported too. Aggregations refuse to average silently over fewer jobs than expected.
+
+Nothing read is trusted: a job's result counts only when its `finished.json` names it with its
+sha256 (a hand-edited or truncated result does not), it parses as a JSON object and it holds
+every key the readers use (`ATTACK_SCHEMA`), each number finite. Any other job is named with
+the reason (the file and what is wrong with it); two job directories with the same overrides
+(a job copied, a sweep run twice into one directory) are refused by name; a malformed
+`multirun.yaml` too.
 """
 
 from __future__ import annotations
 
 import itertools
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
 
-from advrl.io import ArtifactError
+from advrl.io import ArtifactError, read_json_object
+from advrl.io.results import check_schema, read_result
 
-REQUIRED_KEYS = ("scenario", "seed", "mode", "eps", "T", "attack_loss", "runs", "runs_composite", "margin")
+# What the readers (experiments/*.py) take from an attack job's metrics.json: key -> kind
+# (advrl.io.results.KINDS; every number must be finite).
+ATTACK_SCHEMA = {
+    "scenario": "str", "seed": "int", "mode": "str", "eps": "number", "T": "int", "attack_loss": "number",
+    "runs.benign.target_distance": "number",
+    "runs.random.target_distance": "number", "runs.random.actions_error": "number",
+    "runs.random.value_change_pct": "number", "runs.random.success_rate": "number",
+    "runs.attack.target_distance": "number", "runs.attack.actions_error": "number",
+    "runs.attack.value_change_pct": "number", "runs.attack.attack_loss": "number", "runs.attack.success": "bool",
+    "runs_composite.attack.target_distance": "number", "runs_composite.attack.success": "bool",
+    "margin.succeeded": "int", "margin.n": "int",
+}
+# Its top-level keys: what `skip_finished` checks a stored metrics.json for (advrl/run.py).
+REQUIRED_KEYS = tuple(dict.fromkeys(k.split(".")[0] for k in ATTACK_SCHEMA))
 # An attack job whose seed has no feasible scenario of its kind writes this instead of metrics.json
 # (the scenario, seed, setting and the finder's reason): the benchmark leaves such seeds out and
 # names them; the tables, which need every scenario they name, report them as missing.
 NO_SCENARIO = "no_scenario.json"
+NO_SCENARIO_SCHEMA = {"scenario": "str", "seed": "int", "eps": "number", "T": "int"}
 
 
 @dataclass
@@ -58,9 +79,16 @@ def sweep_grid(sweep_dir: str | Path) -> dict[str, list[str]]:
     f = Path(sweep_dir) / "multirun.yaml"
     if not f.is_file():
         return {}
-    hcfg = (yaml.safe_load(f.read_text()) or {}).get("hydra") or {}
-    params = ((hcfg.get("sweeper") or {}).get("params") or {})
-    task = (hcfg.get("overrides") or {}).get("task", []) or []
+    doc = _read_yaml(f)
+    try:
+        hcfg = (doc or {}).get("hydra") or {}
+        params = ((hcfg.get("sweeper") or {}).get("params") or {})
+        task = (hcfg.get("overrides") or {}).get("task", []) or []
+        if not isinstance(params, dict) or not isinstance(task, list):
+            raise TypeError
+    except (AttributeError, TypeError):
+        raise ArtifactError(f"{f}: not a Hydra multirun.yaml (hydra.sweeper.params must be a mapping and "
+                            f"hydra.overrides.task a list)") from None
     parser = OverridesParser.create()
     grid: dict[str, list[str]] = {}
     for ov in [f"{k}={v}" for k, v in params.items()] + list(task):
@@ -96,46 +124,87 @@ def missing_jobs(sweep_dir: str | Path, jobs: list[Job], infeasible_ok: bool = F
     return problems
 
 
+def _read_yaml(path: Path):
+    """A YAML file's contents; `ArtifactError` naming it when it is not UTF-8 or not YAML."""
+    try:
+        return yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, yaml.YAMLError) as e:
+        raise ArtifactError(f"{path}: not a readable YAML file ({type(e).__name__}: "
+                            f"{(str(e).splitlines() or [''])[0][:160]})") from None
+
+
+def read_overrides(job_dir: Path) -> dict[str, str]:
+    """{key: value} of a job's `.hydra/overrides.yaml`; `ArtifactError` naming it when malformed."""
+    f = job_dir / ".hydra" / "overrides.yaml"
+    if not f.is_file():
+        raise ArtifactError(f"{f}: not found (the job never started, or not under advrl.run)")
+    overrides = _read_yaml(f)
+    if overrides is None:
+        return {}
+    if not isinstance(overrides, list) or not all(isinstance(o, str) for o in overrides):
+        raise ArtifactError(f"{f}: not a list of overrides (key=value strings)")
+    return dict(_split(o) for o in overrides)
+
+
+def read_job_result(job_dir: Path, name: str, schema: dict[str, str]) -> dict:
+    """The job's result `name`, verified (`advrl.io.results.read_result`) and checked against `schema`."""
+    result, _ = read_result(job_dir, name)
+    check_schema(result, schema, job_dir / name)
+    return result
+
+
+def _infeasible(job_dir: Path) -> dict | None:
+    """The job's `NO_SCENARIO` record, or None (none, unreadable, or lacking what the benchmark reads)."""
+    if not (job_dir / NO_SCENARIO).is_file():
+        return None
+    try:
+        record = read_json_object(job_dir / NO_SCENARIO)
+        check_schema(record, NO_SCENARIO_SCHEMA, job_dir / NO_SCENARIO)
+    except ArtifactError:
+        return None
+    return record
+
+
 def load_job_results(sweep_dir: str | Path, name: str = "metrics.json",
-                     required: tuple[str, ...] = REQUIRED_KEYS) -> list[Job]:
+                     schema: dict[str, str] = ATTACK_SCHEMA) -> list[Job]:
     """Every numbered job directory of the sweep with its JSON result file (metrics.json,
-    robustness.json, ...) parsed and checked for the required keys, or the reason it is unusable."""
+    robustness.json, ...) verified and checked against `schema`, or the reason it is unusable.
+    Two job directories with the same overrides: `ArtifactError` naming both."""
     sweep_dir = Path(sweep_dir)
     if not sweep_dir.is_dir():
         raise ArtifactError(f"{sweep_dir}: no such sweep directory")
-    jobs = []
+    jobs, seen = [], {}
     for d in sorted((p for p in sweep_dir.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name)):
-        ov_file = d / ".hydra" / "overrides.yaml"
-        overrides = dict(_split(o) for o in (yaml.safe_load(ov_file.read_text()) or [])) if ov_file.is_file() else {}
         m, problem, infeasible = None, None, None
-        rf = d / name
-        if not rf.is_file():
+        try:
+            overrides = read_overrides(d)
+        except ArtifactError as e:
+            overrides, problem = {}, str(e)
+        else:
+            same = seen.setdefault(tuple(sorted(overrides.items())), d)
+            if same != d:
+                raise ArtifactError(f"{d} and {same} are the same job ({', '.join(f'{k}={v}' for k, v in overrides.items())}):"
+                                    f" the job twice in one sweep (copied, or the sweep run twice into this directory); "
+                                    f"remove one")
+        if problem is None and not (d / name).is_file():
             problem = f"no {name} (failed or unfinished)"
-            try:
-                infeasible = json.loads((d / NO_SCENARIO).read_text()) if (d / NO_SCENARIO).is_file() else None
-                if not isinstance(infeasible, dict):
-                    infeasible = None
-            except (OSError, json.JSONDecodeError):
-                infeasible = None
+            infeasible = _infeasible(d)
             if infeasible is not None:
                 problem = f"no feasible scenario ({infeasible.get('reason', '?')})"
-        else:
+        elif problem is None:
             try:
-                m = json.loads(rf.read_text())
-                missing = [k for k in required if k not in m]
-                if missing:
-                    problem, m = f"{name} lacks {missing}", None
-            except json.JSONDecodeError as e:
-                problem = f"{name} is not valid JSON ({e})"
+                m = read_job_result(d, name, schema)
+            except ArtifactError as e:
+                problem = str(e)
         jobs.append(Job(d, overrides, m, problem, infeasible))
     return jobs
 
 
 def finished_results(sweep_dir: str | Path, allow_missing: bool = False, name: str = "metrics.json",
-                     required: tuple[str, ...] = REQUIRED_KEYS) -> tuple[list[Job], list[str]]:
+                     schema: dict[str, str] = ATTACK_SCHEMA) -> tuple[list[Job], list[str]]:
     """(finished jobs, problems) with `missing_jobs`; raises `ArtifactError` listing the problems
     unless `allow_missing` (then the caller reports them beside its aggregate)."""
-    jobs = load_job_results(sweep_dir, name, required)
+    jobs = load_job_results(sweep_dir, name, schema)
     if not jobs:
         raise ArtifactError(f"{sweep_dir}: no job directories (is this a Hydra multirun directory?)")
     problems = missing_jobs(sweep_dir, jobs)

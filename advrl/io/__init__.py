@@ -1,4 +1,4 @@
-"""Atomic writes, manifests and verified loading."""
+"""Atomic writes, manifests, verified loading, digests, run-directory locks and finished results."""
 
 from advrl.io.atomic import (
     ArtifactError,
@@ -7,9 +7,13 @@ from advrl.io.atomic import (
     atomic_write_json,
     atomic_write_text,
     atomic_write_with,
+    check_writable_dir,
+    error_summary,
     read_json,
+    read_json_object,
     sha256_file,
 )
+from advrl.io.weights import refuse_non_finite
 
 __all__ = [
     "ArtifactError",
@@ -18,6 +22,10 @@ __all__ = [
     "atomic_write_json",
     "atomic_write_text",
     "atomic_write_with",
+    "check_writable_dir",
+    "error_summary",
     "read_json",
+    "read_json_object",
+    "refuse_non_finite",
     "sha256_file",
 ]

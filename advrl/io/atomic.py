@@ -8,6 +8,7 @@ is atomic on POSIX. A crash, a kill or a full disk leaves the old file (or none)
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import io
 import json
@@ -67,12 +68,45 @@ def atomic_write_with(path: str | os.PathLike, writer: Callable[[IO], None]) -> 
     atomic_write_bytes(path, buf.getvalue())
 
 
+def check_writable_dir(path: str | os.PathLike, key: str) -> None:
+    """`ArtifactError` naming the config `key` unless `path` is, or can be made, a directory this
+    process can create files in (checked by creating one: permission bits do not bind root, and a
+    read-only mount shows only when written)."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise ArtifactError(f"{key}={str(path)!r} names a file, not a directory") from None
+    except NotADirectoryError:
+        raise ArtifactError(f"{key}={str(path)!r}: a part of that path is a file, not a directory") from None
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        raise ArtifactError(f"{key}={str(path)!r} cannot be created ({e.strerror or e})") from None
+    try:
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".writable.", suffix=".tmp")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            e.filename = e.filename or str(path)
+            raise
+        raise ArtifactError(f"{key}={str(path)!r} is not writable ({e.strerror or e}): make it writable or "
+                            f"choose another {key}") from None
+
+
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def error_summary(e: BaseException, limit: int = 200) -> str:
+    """``TypeName: first line of the message`` (some errors, e.g. from an empty file, have none)."""
+    first = (str(e).strip().splitlines() or [""])[0][:limit]
+    return f"{type(e).__name__}: {first}" if first else type(e).__name__
 
 
 def read_json(path: str | os.PathLike) -> Any:
@@ -83,6 +117,16 @@ def read_json(path: str | os.PathLike) -> Any:
         return json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ArtifactError(f"{path}: not valid JSON ({e})") from None
+    except OSError as e:
+        raise ArtifactError(f"{path}: unreadable ({e.strerror or e})") from None
+
+
+def read_json_object(path: str | os.PathLike) -> dict:
+    """`read_json`, refusing anything but a JSON object (a list, a number) by name."""
+    obj = read_json(path)
+    if not isinstance(obj, dict):
+        raise ArtifactError(f"{path}: holds a JSON {type(obj).__name__}, expected an object")
+    return obj
 
 
 def _json_default(o: Any) -> Any:

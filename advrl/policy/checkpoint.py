@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from advrl.io import ArtifactError, atomic_write_json, atomic_write_with, sha256_file
+from advrl.io import ArtifactError, atomic_write_json, atomic_write_with, refuse_non_finite, sha256_file
 from advrl.policy.networks import BetaActorCritic
 from advrl.utils.runinfo import git_commit as runinfo_git_commit
 
@@ -196,6 +196,7 @@ def load_policy(
     device: str | torch.device = "cpu",
     action_repeat: int | None = None,
     frame_stack: int | None = None,
+    config_keys: dict[str, str] | None = None,
 ) -> BetaActorCritic:
     """Load policy `name` ("a2c" or "paper_ppo") from `checkpoint` onto `device`, in eval mode.
 
@@ -203,8 +204,12 @@ def load_policy(
     other values is refused (None: not checked). The paper's PPO file has no meta (it was trained
     at action repeat 8, frame stack 4: `PAPER_PPO_META`); it is only checked for its frame stack,
     so it can be evaluated at other action repeats on purpose.
+    `config_keys` ({"action_repeat": key, "frame_stack": key}) names the config keys those values
+    came from, for the refusal to name what to change. Weights holding NaN or inf are refused.
     The loaded meta (or `PAPER_PPO_META`) is attached as ``net.meta``.
     """
+    keys = {"action_repeat": "the env uses action_repeat", "frame_stack": "the env uses frame_stack"}
+    keys.update({k: f"this run has {v}" for k, v in (config_keys or {}).items()})
     if name not in POLICY_NAMES:
         raise CheckpointError(f"unknown policy {name!r}; allowed: {', '.join(POLICY_NAMES)}")
     if checkpoint is None or str(checkpoint) == "":
@@ -228,15 +233,16 @@ def load_policy(
     stack = int(meta.get("frame_stack", 4))
     if frame_stack is not None and stack != frame_stack:
         raise CheckpointError(
-            f"policy checkpoint {path} was trained with frame_stack={stack}, but the env uses frame_stack={frame_stack}"
+            f"policy checkpoint {path} was trained with frame_stack={stack}, but {keys['frame_stack']}={frame_stack}"
         )
     if action_repeat is not None and name != "paper_ppo" and "action_repeat" in meta:
         if int(meta["action_repeat"]) != int(action_repeat):
             raise CheckpointError(
                 f"policy checkpoint {path} was trained with action_repeat={meta['action_repeat']}, "
-                f"but the env uses action_repeat={action_repeat}"
+                f"but {keys['action_repeat']}={action_repeat}"
             )
     _check_architecture(sd, path, stack)
+    refuse_non_finite(sd, path)
     net = BetaActorCritic(in_frames=stack)
     net.load_state_dict(sd)
     net.meta = meta

@@ -12,6 +12,7 @@ import os
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
+from advrl.config.checks import check_float, check_int
 from advrl.envs.car_racing import RENDERERS
 
 POLICY_NAMES = ("a2c", "paper_ppo")
@@ -146,17 +147,11 @@ class PolicyTrainConfig:
             "a2c_max_minutes": (0.0, 1e6),
         }  # fmt: skip
         for key, (lo, hi) in ints.items():
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-                raise _bad(p, key, v, f"an int in [{lo}, {hi}]")
+            check_int(f"{p}.{key}", getattr(self, key), lo, hi)
         for key, (lo, hi) in floats.items():
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not lo <= v <= hi:
-                raise _bad(p, key, v, f"a number in [{lo}, {hi}]")
+            check_float(f"{p}.{key}", getattr(self, key), lo, hi)
         for key in ("seed", "expert_seed", "eval_seed"):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise _bad(p, key, v, "an int >= 0")
+            check_int(f"{p}.{key}", getattr(self, key), 0)
         for key in ("bc", "a2c", "a2c_normalize_advantages"):
             if not isinstance(getattr(self, key), bool):
                 raise _bad(p, key, getattr(self, key), "true or false")

@@ -17,7 +17,6 @@ frames.png, attack.gif, attack_state.pt (resume), tb/ (TensorBoard).
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import time
 from pathlib import Path
@@ -39,20 +38,23 @@ from advrl.attack.scenario import (
     EnvSettings,
     InfeasibleScenario,
     ScenarioError,
+    cache_digest,
+    cache_path,
     get_scenario,
     phi_on_road,
     phi_pixels_in_view,
     phi_under_car,
     track_xy,
 )
-from advrl.config.schema import ConfigError, PlacementConfig
+from advrl.config.schema import ConfigError, PlacementConfig, typed_key
 from advrl.envs.window import EpisodeWindow
 from advrl.eval.patch_eval import composite_fidelity, evaluate_runs, margin_check, random_patches
 from advrl.eval.plots import save_frame_sheet_png, save_patch_png, save_rollout_gif, save_trajectories_png
 from advrl.eval.rollout import rollout_window
 from advrl.eval.sweep import NO_SCENARIO
-from advrl.io import ArtifactError, atomic_write_json, atomic_write_with
-from advrl.tasks.eval_policy import load_configured_policy
+from advrl.io import ArtifactError, atomic_write_json, atomic_write_with, error_summary
+from advrl.io.digest import InputDigests, config_digest, file_digests, job_digest
+from advrl.tasks.eval_policy import load_configured_policy, policy_config
 from advrl.utils.device import resolve_device
 
 log = logging.getLogger(__name__)
@@ -73,9 +75,21 @@ def load_world_from_cfg(cfg: DictConfig, device: torch.device):
     world, manifest = load_world_model(world_model_dir(cfg), frame_size=96, latent=cfg.world_model.latent,
                                        resolution=cfg.world_model.resolution, map_location=device)
     trained, wanted = int(manifest["action_repeat"]), int(cfg.env.action_repeat)
+    if int(cfg.world_model.action_repeat) != trained:
+        raise ConfigError(f"{typed_key(cfg, 'world_model.action_repeat')}={int(cfg.world_model.action_repeat)}: the "
+                          f"world model in {world_model_dir(cfg)} was trained at action repeat {trained}: set it to "
+                          f"{trained}, or use a world model trained at the other")
     if wanted % trained:
-        raise ConfigError(f"env.action_repeat={wanted}: the world model in {world_model_dir(cfg)} was trained at "
-                          f"action repeat {trained} and serves multiples of it only (composed)")
+        raise ConfigError(f"{typed_key(cfg, 'env.action_repeat')}={wanted}: the world model in {world_model_dir(cfg)} "
+                          f"was trained at action repeat {trained} and serves multiples of it only (composed)")
+    a = cfg.attack
+    needs_g = [k for k, used in (("attack.objective=state", a.objective == "state"),
+                                 ("attack.pose_gradient=true", bool(a.pose_gradient)),
+                                 ("attack.mode=imagination", a.mode == "imagination")) if used]
+    if world.dynamics is None and needs_g:
+        raise ConfigError(f"{world_model_dir(cfg)}: the world model has no car dynamics g (dynamics.pt), which "
+                          f"{', '.join(needs_g)} need: use a world model trained with g, or attack.objective=frame "
+                          f"attack.pose_gradient=false attack.mode=closed_loop")
     if wanted != trained:  # one decision = wanted / trained of the model's, g composed
         world = world.with_repeat(wanted // trained)
         log.info("world model trained at action repeat %d, composed %d times per decision (env.action_repeat=%d)",
@@ -99,54 +113,100 @@ def policy_id(policy) -> str:
     return h.hexdigest()[:16]
 
 
-def save_state(path: Path, state: AttackState, config_digest: str) -> None:
+# Keys the optimisation does not depend on: changing one keeps a saved attack state (whether more
+# attack.iterations may continue it is `load_state`'s to decide).
+NOT_THE_OPTIMISATION = ("attack.iterations", "eval", "rollout", "robustness", "trainer", "policy.train", "resume")
+# What a saved attack state holds, with the type each entry must have.
+STATE_ENTRIES = {"iteration": int, "patch": torch.Tensor, "best_patch": torch.Tensor, "best_loss": float,
+                 "best_iteration": int, "losses": torch.Tensor, "backtracks": torch.Tensor, "digest": str,
+                 "schedule": list}
+
+
+def save_state(path: Path, state: AttackState, digest: str, schedule: tuple[int, int]) -> None:
     payload = {"iteration": state.iteration, "patch": state.patch.cpu(), "best_patch": state.best_patch.cpu(),
                "best_loss": float(state.best_loss), "best_iteration": int(state.best_iteration),
                "losses": torch.tensor(state.losses, dtype=torch.float64), "optimiser": state.optimiser,
                "lr": state.lr, "since_best": int(state.since_best),
-               "backtracks": torch.tensor(state.backtracks, dtype=torch.int64), "config_digest": config_digest}
+               "backtracks": torch.tensor(state.backtracks, dtype=torch.int64), "digest": digest,
+               "schedule": list(schedule)}
     atomic_write_with(path, lambda f: torch.save(payload, f))
 
 
-def load_state(path: Path, config_digest: str, device) -> AttackState | None:
-    """The saved attack state if it belongs to this config; None (start afresh) otherwise."""
+def load_state(path: Path, digest: str, schedule: tuple[int, int], iterations: int, device) -> AttackState | None:
+    """The saved attack state when continuing it to `iterations` gives what a fresh run would;
+    None (start afresh, said in one line) otherwise.
+
+    It must have been made with this `digest` (the optimisation's config and input files), be at
+    most at `iterations`, and have the same restart `schedule` (`Restarts.schedule`: with several
+    starts, their switches depend on attack.iterations; with one start, nothing does).
+    """
     if not path.is_file():
         return None
     try:
         d = torch.load(path, map_location=device, weights_only=True)
-    except Exception as e:
-        raise ArtifactError(f"{path}: unreadable attack state ({type(e).__name__}: {str(e).splitlines()[0]}); "
-                            f"delete it to start afresh") from None
-    if d.get("config_digest") != config_digest:
-        log.warning("%s was made with another attack config: starting afresh", path)
+    except Exception as e:  # empty, truncated, not a torch file, pickled objects
+        raise ArtifactError(f"{path}: unreadable attack state ({error_summary(e)}); delete it to start afresh") from None
+    if not isinstance(d, dict):
+        raise ArtifactError(f"{path}: holds a {type(d).__name__}, not an attack state; delete it to start afresh")
+    if "config_digest" in d and "digest" not in d:  # saved by an older advrl, keyed on paths
+        log.warning("%s was saved without the digest of its inputs: starting afresh", path)
         return None
-    return AttackState(iteration=int(d["iteration"]), patch=d["patch"].to(device),
-                       best_patch=d["best_patch"].to(device), best_loss=float(d["best_loss"]),
-                       best_iteration=int(d["best_iteration"]), losses=d["losses"].tolist(),
-                       optimiser=d["optimiser"], lr=d.get("lr"), since_best=int(d.get("since_best", 0)),
-                       backtracks=d["backtracks"].tolist() if "backtracks" in d else [])
+    bad = [k for k, kind in STATE_ENTRIES.items() if not isinstance(d.get(k), kind) or isinstance(d.get(k), bool)]
+    if bad:
+        raise ArtifactError(f"{path}: not an attack state (missing or malformed: {', '.join(bad)}); delete it to "
+                            f"start afresh")
+    if d["digest"] != digest:
+        log.warning("%s was made by another config or from other files (policy, world model, scenario cache): "
+                    "starting afresh", path)
+        return None
+    if d["iteration"] > iterations:
+        log.warning("%s is at iteration %d, past attack.iterations=%d: starting afresh", path, d["iteration"],
+                    iterations)
+        return None
+    if tuple(d["schedule"]) != tuple(schedule):
+        log.warning("%s was made with restarts switching at other iterations (attack.iterations sets them): "
+                    "continuing it would not give a fresh run's numbers: starting afresh", path)
+        return None
+    return AttackState(iteration=d["iteration"], patch=d["patch"].to(device),
+                       best_patch=d["best_patch"].to(device), best_loss=d["best_loss"],
+                       best_iteration=d["best_iteration"], losses=d["losses"].tolist(),
+                       optimiser=d.get("optimiser"), lr=d.get("lr"), since_best=int(d.get("since_best", 0)),
+                       backtracks=d["backtracks"].tolist())
 
 
-def attack_digest(cfg: DictConfig) -> str:
-    """What makes two attacks the same optimisation (iterations excluded: a resume may extend)."""
-    keys = {"attack": {k: v for k, v in OmegaConf.to_container(cfg.attack).items()
-                       if k not in ("iterations", "log_every", "save_every", "resume")},
-            "scenario": OmegaConf.to_container(cfg.scenario), "env": OmegaConf.to_container(cfg.env),
-            "policy": {k: v for k, v in OmegaConf.to_container(cfg.policy).items() if k != "train"},
-            "world_model": str(world_model_dir(cfg)),
-            "seed": int(cfg.seed)}
-    return hashlib.sha256(json.dumps(keys, sort_keys=True).encode()).hexdigest()[:16]
+def scenario_args(cfg: DictConfig, policy, env_settings: EnvSettings) -> dict:
+    """`get_scenario`'s keywords for the run's scenario group and attack.T (also `cache_path`'s, less the actor)."""
+    s = cfg.scenario
+    return dict(kind=s.kind, seed=int(s.seed), T=int(cfg.attack.T), policy_id=policy_id(policy),
+                env_settings=env_settings, placement=PlacementConfig(**OmegaConf.to_container(s.placement)),
+                cache_dir=Path(s.cache_dir), min_start=int(s.min_start), max_decisions=int(s.max_decisions),
+                target=s.target, target_gas=float(s.target_gas),
+                window_T=None if s.get("window_T") is None else int(s.window_T),
+                view_seconds=None if s.get("view_seconds") is None else float(s.view_seconds))
+
+
+def env_settings_of(cfg: DictConfig) -> EnvSettings:
+    return EnvSettings(action_repeat=cfg.env.action_repeat, renderer=cfg.env.renderer,
+                       frame_stack=cfg.env.frame_stack)
+
+
+def input_digests(cfg: DictConfig, cache: Path | None = None) -> InputDigests:
+    """The files an attack's result depends on besides its config, by the key that names each: the
+    policy file's sha256, the world model's files', and the scenario cache's content digest (None
+    where a file is not there yet). `cache`: the scenario cache file, when known."""
+    from advrl.world_model.checkpoint import checkpoint_files
+
+    if cache is None:  # the file this config's scenario is cached in, keyed by the policy's weights
+        policy, _, _ = load_configured_policy(cfg, torch.device("cpu"))
+        cache = cache_path(**scenario_args(cfg, policy, env_settings_of(cfg)))
+    return {"policy.checkpoint": file_digests([policy_config(cfg).checkpoint_path()]),
+            "world_model.checkpoint": file_digests(checkpoint_files(world_model_dir(cfg))),
+            "scenario.cache_dir": {cache.name: cache_digest(cache)}}
 
 
 def configured_scenario(cfg: DictConfig, policy, env_settings: EnvSettings):
     """`get_scenario` with the run's scenario group and attack.T: (scenario, target, cache file)."""
-    s = cfg.scenario
-    return get_scenario(s.kind, int(s.seed), int(cfg.attack.T), policy_actor(policy), policy_id(policy),
-                        env_settings, PlacementConfig(**OmegaConf.to_container(s.placement)), Path(s.cache_dir),
-                        min_start=int(s.min_start), max_decisions=int(s.max_decisions), target=s.target,
-                        target_gas=float(s.target_gas),
-                        window_T=None if s.get("window_T") is None else int(s.window_T),
-                        view_seconds=None if s.get("view_seconds") is None else float(s.view_seconds))
+    return get_scenario(actor=policy_actor(policy), **scenario_args(cfg, policy, env_settings))
 
 
 # --- the task ----------------------------------------------------------------------------------
@@ -159,8 +219,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     for prm in policy.parameters():
         prm.requires_grad_(False)
     world, _ = load_world_from_cfg(cfg, device)
-    env_settings = EnvSettings(action_repeat=cfg.env.action_repeat, renderer=cfg.env.renderer,
-                               frame_stack=cfg.env.frame_stack)
+    env_settings = env_settings_of(cfg)
 
     # 1. scenario and target (cached)
     try:
@@ -176,6 +235,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         raise ConfigError(str(e)) from None
     log.info("scenario %s seed %d: window start at decision %d, Phi %s, target off-road at decision %d (%s)",
              s.kind, s.seed, scn.start, np.round(scn.phi, 1).tolist(), tgt.off_road_at, cache)
+    # what the result depends on: the config and these files (metrics.json and finished.json hold both)
+    inputs = input_digests(cfg, cache)
+    config = OmegaConf.to_container(cfg, resolve=True)
+    digest = job_digest(config_digest(config), inputs)
+    state_digest = job_digest(config_digest(config, leave_out=NOT_THE_OPTIMISATION), inputs)
     window = EpisodeWindow(scn.seed, scn.start_actions, cfg.env.action_repeat, cfg.env.renderer, cfg.env.frame_stack)
     phi = torch.as_tensor(scn.phi, dtype=torch.float32, device=device)
     target_model = world.to_model(torch.as_tensor(tgt.frames[-1], dtype=torch.float32)[None])[0].detach()
@@ -206,9 +270,12 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                             pose_gradient=bool(a.pose_gradient), objective=a.objective,
                             exact_gradient=bool(a.exact_gradient),
                             target_path=torch.as_tensor(tgt.trajectory, dtype=torch.float32, device=device))
-    digest = attack_digest(cfg)
+    # start r's patch: r = 0 is the run's own (its seed), then seeds of their own, far from other runs'
+    restarts = Restarts.share(int(a.restarts), float(a.explore), int(a.iterations),
+                              lambda r: init_patch((h, w), float(a.eps), float(a.init_std),
+                                                   int(cfg.seed) + 1_000_003 * r, device))
     state_path = run_dir / STATE_FILE
-    state = load_state(state_path, digest, device) if a.resume else None
+    state = load_state(state_path, state_digest, restarts.schedule(), int(a.iterations), device) if a.resume else None
     if state is None:
         p0 = init_patch((h, w), float(a.eps), float(a.init_std), int(cfg.seed), device)
         state = AttackState(iteration=0, patch=p0, best_patch=p0.clone(), best_loss=float("inf"), best_iteration=-1)
@@ -226,12 +293,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     start_iteration = state.iteration
     lr = float(a.lr) if a.lr is not None else DEFAULT_LR[a.objective]
     backtracking = Backtracking(None if a.patience is None else int(a.patience), float(a.lr_decay))
-    # start r's patch: r = 0 is the run's own (its seed), then seeds of their own, far from other runs'
-    restarts = Restarts.share(int(a.restarts), float(a.explore), int(a.iterations),
-                              lambda r: init_patch((h, w), float(a.eps), float(a.init_std),
-                                                   int(cfg.seed) + 1_000_003 * r, device))
     state, seconds = optimise_patch(problem, a.mode, int(a.iterations), lr, state, on_iteration,
-                                    save=lambda st: save_state(state_path, st, digest),
+                                    save=lambda st: save_state(state_path, st, state_digest, restarts.schedule()),
                                     save_every=int(a.save_every), backtracking=backtracking, restarts=restarts)
     done_now = state.iteration - start_iteration
     best = state.best_patch
@@ -272,6 +335,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         "backtracks": list(state.backtracks),     # iterations where the patch went back to the best (attack.patience)
         "policy_checkpoint": str(policy_path),
         "world_model": str(world_model_dir(cfg)),
+        "inputs": inputs,                          # the digests of the files the result depends on
+        "digest": digest,                          # of the config and those files (as finished.json's)
         "timing": {"attack_s": seconds, "iterations_run": done_now,
                    "iterations_per_s": (done_now / seconds) if seconds > 0 else None, "eval_s": eval_seconds},
     }

@@ -29,13 +29,23 @@ def policy_config(cfg: DictConfig):
 
 def load_configured_policy(cfg: DictConfig, device):
     """The policy `cfg.policy` names, checked against the env it will drive."""
+    from advrl.config.schema import typed_key
     from advrl.policy.checkpoint import load_policy
 
     pc = policy_config(cfg)
     path = pc.checkpoint_path()
     # Our checkpoints must match the env's action repeat; the paper's PPO may be driven at any.
     repeat = cfg.env.action_repeat if pc.name == "a2c" else None
-    return load_policy(pc.name, path, device, action_repeat=repeat, frame_stack=cfg.env.frame_stack), pc, path
+    keys = {k: typed_key(cfg, f"env.{k}") for k in ("action_repeat", "frame_stack")}
+    return load_policy(pc.name, path, device, action_repeat=repeat, frame_stack=cfg.env.frame_stack,
+                       config_keys=keys), pc, path
+
+
+def input_digests(cfg: DictConfig) -> dict:
+    """What the result depends on besides the config: the policy file (its sha256)."""
+    from advrl.io.digest import file_digests
+
+    return {"policy.checkpoint": file_digests([policy_config(cfg).checkpoint_path()])}
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:

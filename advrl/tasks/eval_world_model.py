@@ -18,6 +18,15 @@ from advrl.io import atomic_write_json
 from advrl.tasks.world_model_common import world_model_config
 
 
+def input_digests(cfg: DictConfig) -> dict:
+    """What the result depends on besides the config: the world model's files (their sha256)."""
+    from advrl.io.digest import file_digests
+    from advrl.tasks.attack import world_model_dir
+    from advrl.world_model.checkpoint import checkpoint_files
+
+    return {"world_model.checkpoint": file_digests(checkpoint_files(world_model_dir(cfg)))}
+
+
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     from advrl.tasks.attack import world_model_dir
     from advrl.world_model.data import collect

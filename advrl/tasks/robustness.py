@@ -28,7 +28,6 @@ Writes robustness.json and robustness.png (two heatmaps) atomically into this ru
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -45,7 +44,7 @@ from advrl.envs.window import EpisodeWindow, GroundPatchRefused
 from advrl.eval.patch_eval import Judge, rollout_summary
 from advrl.eval.robustness import save_png
 from advrl.eval.rollout import rollout_window
-from advrl.io import ArtifactError, atomic_write_json
+from advrl.io import ArtifactError, atomic_write_json, read_json_object
 from advrl.tasks.attack import configured_scenario, load_world_from_cfg, world_model_dir
 from advrl.tasks.eval_policy import load_configured_policy
 from advrl.utils.device import resolve_device
@@ -77,13 +76,22 @@ def load_attack_run(run_dir: Path) -> tuple[DictConfig, np.ndarray, dict | None]
     if patch.shape != hw or not np.isfinite(patch).all() or np.abs(patch).max() > float(acfg.attack.eps) + 1e-5:
         raise ArtifactError(f"{run_dir / 'patch.npy'}: expected a finite {hw} patch within "
                             f"+-{acfg.attack.eps}; got shape {patch.shape}")
-    metrics = None
-    if (run_dir / "metrics.json").is_file():
-        try:
-            metrics = json.loads((run_dir / "metrics.json").read_text())
-        except json.JSONDecodeError as e:
-            raise ArtifactError(f"{run_dir / 'metrics.json'}: not valid JSON ({e})") from None
+    metrics = read_json_object(run_dir / "metrics.json") if (run_dir / "metrics.json").is_file() else None
     return acfg, patch.astype(np.float32), metrics
+
+
+def input_digests(cfg: DictConfig) -> dict:
+    """What the grid depends on besides this config: the attack run's files (its config, patch and
+    metrics) and the files that run read (policy, world model, scenario cache)."""
+    from advrl.io.digest import file_digests
+    from advrl.tasks.attack import input_digests as attack_inputs
+
+    if not cfg.robustness.run_dir:
+        return {}  # refused by `run`, naming the key
+    src = Path(cfg.robustness.run_dir).expanduser()
+    acfg, _, _ = load_attack_run(src)
+    return {**attack_inputs(acfg),
+            "robustness.run_dir": file_digests([src / "config.yaml", src / "patch.npy", src / "metrics.json"])}
 
 
 def _none_if_nan(v):

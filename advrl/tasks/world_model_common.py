@@ -5,6 +5,7 @@ from __future__ import annotations
 from omegaconf import DictConfig, OmegaConf
 
 from advrl.config.checks import ConfigError
+from advrl.config.schema import typed_key
 
 
 def world_model_config(cfg: DictConfig):
@@ -15,6 +16,7 @@ def world_model_config(cfg: DictConfig):
     d.pop("data_dir", None)
     wm = WorldModelConfig.from_dict(d)
     if wm.action_repeat != cfg.env.action_repeat:
-        raise ConfigError(f"world_model.action_repeat={wm.action_repeat} differs from env.action_repeat="
-                          f"{cfg.env.action_repeat}: allowed only equal values (one action repeat everywhere)")
+        raise ConfigError(f"{typed_key(cfg, 'world_model.action_repeat')}={wm.action_repeat} differs from "
+                          f"{typed_key(cfg, 'env.action_repeat')}={cfg.env.action_repeat}: allowed only equal values "
+                          f"(one action repeat everywhere)")
     return wm

@@ -9,9 +9,10 @@ A checkpoint is a directory:
                                     validation figures
 
 Loading verifies each file's sha256, reads it with ``torch.load(weights_only=True)`` (a pickled
-object is refused), and refuses a checkpoint made for another frame size, latent size,
-resolution or action repeat than the caller's, with a one-line `ArtifactError` naming the file
-and both values.
+object is refused), refuses weights that hold NaN or inf (naming the file and the tensor), a
+manifest part without its file, sha256 or config, and a checkpoint made for another frame size,
+latent size, resolution or action repeat than the caller's, with a one-line `ArtifactError`
+naming the file and both values.
 """
 
 from __future__ import annotations
@@ -24,7 +25,14 @@ from pathlib import Path
 
 import torch
 
-from advrl.io import ArtifactError, atomic_write_bytes, atomic_write_json, read_json, sha256_file
+from advrl.io import (
+    ArtifactError,
+    atomic_write_bytes,
+    atomic_write_json,
+    read_json,
+    refuse_non_finite,
+    sha256_file,
+)
 from advrl.world_model.dynamics import CarDynamics
 from advrl.world_model.mdrnn import MDRNN
 from advrl.world_model.predictor import WorldModel
@@ -91,7 +99,34 @@ def _load_state(path: Path, sha: str) -> dict:
         raise ArtifactError(f"{path}: refused: not a weights-only state dict ({str(e).splitlines()[0][:200]})") from None
     if not isinstance(sd, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in sd.items()):
         raise ArtifactError(f"{path}: refused: not a state dict of tensors")
+    refuse_non_finite(sd, path)
     return sd
+
+
+def _check_entry(mpath: Path, name: str, entry) -> None:
+    """A manifest's part entry must give its file, sha256 and constructor config."""
+    kinds = {"file": str, "sha256": str, "config": dict}
+    if not isinstance(entry, dict):
+        raise ArtifactError(f"{mpath}: part {name!r} is a {type(entry).__name__}, expected an object with "
+                            f"{', '.join(kinds)}")
+    bad = [k for k, kind in kinds.items() if not isinstance(entry.get(k), kind)]
+    if bad:
+        raise ArtifactError(f"{mpath}: part {name!r} lacks {' and '.join(repr(k) for k in bad)} (each part needs "
+                            f"{', '.join(kinds)}); re-save the world model")
+
+
+def checkpoint_files(ckpt_dir: str | os.PathLike) -> list[Path]:
+    """The files a world-model checkpoint consists of: its manifest and the parts it lists (as far as
+    the manifest can be read; `load_world_model` names what is wrong with it)."""
+    root = Path(ckpt_dir)
+    root = root if root.is_dir() or not root.suffix else root.parent
+    files = [root / MANIFEST]
+    try:
+        parts = read_json(root / MANIFEST).get("files", {})
+        files += [root / e["file"] for e in parts.values() if isinstance(e, dict) and isinstance(e.get("file"), str)]
+    except (ArtifactError, AttributeError):
+        pass
+    return files
 
 
 def read_manifest(ckpt_dir: str | os.PathLike, frame_size: int | None = None, latent: int | None = None,
@@ -117,6 +152,8 @@ def load_world_model(ckpt_dir: str | os.PathLike, frame_size: int | None = None,
     root = Path(ckpt_dir)
     root = root if root.is_dir() else root.parent
     files = m.get("files", {})
+    if not isinstance(files, dict):
+        raise ArtifactError(f"{root / MANIFEST}: 'files' is a {type(files).__name__}, expected an object of parts")
     for need in ("vae", "mdrnn"):
         if need not in files:
             raise ArtifactError(f"{root / MANIFEST}: lists no {need} file")
@@ -125,6 +162,7 @@ def load_world_model(ckpt_dir: str | os.PathLike, frame_size: int | None = None,
     for name, entry in files.items():
         if name not in builders:
             raise ArtifactError(f"{root / MANIFEST}: unknown part {name!r}")
+        _check_entry(root / MANIFEST, name, entry)
         path = root / entry["file"]
         sd = _load_state(path, entry["sha256"])
         try:

@@ -6,3 +6,6 @@ sweep:
   subdir: ${hydra.job.num}
 job:
   chdir: false
+# .hydra/ (config.yaml, hydra.yaml, overrides.yaml) is written by advrl.run once the run holds its
+# directory's lock, not by Hydra before it: a second run in the same directory must not overwrite it.
+output_subdir: null

@@ -1,5 +1,6 @@
 """The benchmark aggregate: Wilson intervals, per-kind statistics, and missing jobs named, from a
-fabricated sweep (metrics.json files written here, laid out as Hydra writes a multirun)."""
+fabricated sweep (metrics.json and finished.json written here, laid out as Hydra and advrl.run
+write a multirun)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import yaml
 
 from advrl.eval.sweep import load_job_results, missing_jobs, sweep_grid
 from experiments.benchmark import main, wilson
+from tests.experiments.fake_jobs import write_result
 
 SEEDS = list(range(100, 110))
 KINDS = ("straight", "left", "right")
@@ -57,7 +59,7 @@ def fake_benchmark(root, skip=(), failed=(), task_overrides=("+experiment=benchm
                  "runs_composite": {"attack": {"target_distance": (1.0 if ok else 6.0) + (0.5 if i % 3 else 2.0),
                                                "success": ok and bool(i % 3)}},
                  "margin": {"succeeded": 14 if ok else 0, "n": 14}}
-            (d / "metrics.json").write_text(json.dumps(m))
+            write_result(d, m)
 
 
 @pytest.mark.parametrize("k, n, lo, hi", [

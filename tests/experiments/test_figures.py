@@ -3,8 +3,6 @@ metrics.json per attack job, robustness.json per robustness job; missing jobs ar
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 import yaml
@@ -12,6 +10,7 @@ import yaml
 from advrl.eval import robustness as rb
 from advrl.io import ArtifactError
 from experiments import fig3, fig4
+from tests.experiments.fake_jobs import write_result
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -23,10 +22,10 @@ def _path(start, step, n=11):
 
 def fake_attack_run(d, kind, seed, with_npz=True):
     d.mkdir(parents=True)
-    (d / "metrics.json").write_text(json.dumps({
+    write_result(d, {
         "scenario": kind, "seed": seed, "mode": "closed_loop", "eps": 0.9, "T": 10, "attack_loss": 0.1,
         "runs": {"attack": {"success": seed % 2 == 0, "target_distance": 2.5}, "random": {}, "benign": {}},
-        "runs_composite": {"attack": {"success": True, "target_distance": 2.0}}, "margin": {"succeeded": 0, "n": 14}}))
+        "runs_composite": {"attack": {"success": True, "target_distance": 2.0}}, "margin": {"succeeded": 0, "n": 14}})
     if with_npz:
         np.savez(d / "trajectories.npz", track_xy=np.c_[np.zeros(50), np.arange(50.0) - 10],
                  phi=np.array([[10, 20], [20, 20], [20, 5], [10, 5]], float), benign=_path([0, 0], [0, 2]),
@@ -91,7 +90,7 @@ def fake_robustness(d, dx=(-1, 0), dy=(-2, -1, 0), scenario="straight"):
     grid["in_view_decisions"] = [[0 if (iy, ix) == nan_cell else 5 for ix in range(len(dx))] for iy in range(len(dy))]
     data = {"scenario": scenario, "seed": 2, "eps": 0.9, "T": 10, "mode": "closed_loop", "success_radius": 3.0,
             "dx": list(dx), "dy": list(dy), "grid": grid}
-    (d / "robustness.json").write_text(json.dumps(data))
+    write_result(d, data, "robustness.json", schema=None)
     return data
 
 
@@ -133,6 +132,6 @@ def test_fig4_from_a_robustness_run_and_a_sweep(tmp_path, capsys):
 
 def test_fig4_refuses_a_broken_file(tmp_path, capsys):
     (tmp_path / "r").mkdir()
-    (tmp_path / "r" / "robustness.json").write_text(json.dumps({"dx": [0], "dy": [0]}))
+    write_result(tmp_path / "r", {"dx": [0], "dy": [0]}, "robustness.json", schema=None)
     assert fig4.main([str(tmp_path / "r")]) == 2
     assert "lacks" in capsys.readouterr().err

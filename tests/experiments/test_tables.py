@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import json
-
 import pytest
 import yaml
 
 from experiments.tables import main
+from tests.experiments.fake_jobs import write_result
 
 
 def fake_sweep(root, combos, skip=(), broken=()):
@@ -21,9 +20,6 @@ def fake_sweep(root, combos, skip=(), broken=()):
         (d / ".hydra").mkdir(parents=True)
         (d / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(["+experiment=straight", f"attack.eps={eps}",
                                                                      f"attack.T={T}"]))
-        if (eps, T) in broken:
-            (d / "metrics.json").write_text("{")
-            continue
         m = {"scenario": "straight", "seed": 2, "mode": "closed_loop", "eps": eps, "T": T, "attack_loss": 0.1,
              "runs": {"benign": {"target_distance": 50.0},
                       "random": {"actions_error": 0.01, "value_change_pct": -1.0, "target_distance": 49.0},
@@ -31,7 +27,9 @@ def fake_sweep(root, combos, skip=(), broken=()):
                                  "target_distance": 10.0, "success": True}},
              "runs_composite": {"attack": {"target_distance": 10.0, "success": True}},
              "margin": {"succeeded": 3, "n": 14}}
-        (d / "metrics.json").write_text(json.dumps(m))
+        write_result(d, m)
+        if (eps, T) in broken:  # truncated after its run finished
+            (d / "metrics.json").write_text("{")
 
 
 COMBOS = [(0.1, 15), (0.1, 25), (0.9, 15), (0.9, 25)]
@@ -56,7 +54,7 @@ def test_missing_and_broken_jobs_are_named(tmp_path, capsys):
     assert main(["table3", str(tmp_path / "s")]) == 2
     err = capsys.readouterr().err
     assert "never started: attack.T=25, attack.eps=0.9" in err
-    assert "not valid JSON" in err and "attack.eps=0.1" in err
+    assert "edited or damaged" in err and "attack.eps=0.1" in err
     assert not (tmp_path / "s" / "table3.md").exists()
     assert main(["table3", str(tmp_path / "s"), "--allow-missing"]) == 0
 

@@ -15,9 +15,9 @@ def test_defaults_are_valid():
     [
         (
             {"a2c_gamma": 1.5},
-            r"policy\.train\.a2c_gamma=1\.5 is out of range: allowed a number in \[0\.0, 1\.0\]",
+            r"policy\.train\.a2c_gamma=1\.5 is out of range: allowed 0 <= a2c_gamma <= 1",
         ),
-        ({"bc_batch_size": 0}, r"policy\.train\.bc_batch_size=0 .*allowed an int in \[1, 65536\]"),
+        ({"bc_batch_size": 0}, r"policy\.train\.bc_batch_size=0 .*allowed 1\.\.65536"),
         ({"renderer": "opengl"}, r"policy\.train\.renderer='opengl' .*allowed fast, gymnasium"),
         ({"a2c_optimizer": "sgd"}, r"policy\.train\.a2c_optimizer='sgd' .*allowed adam, rmsprop"),
         ({"bc": False, "a2c_init": "bc"}, r"policy\.train\.a2c_init='bc' .*scratch or a checkpoint path"),

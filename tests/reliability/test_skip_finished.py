@@ -69,9 +69,9 @@ def test_another_config_is_redone(run, compose_cfg):
 
 
 @pytest.mark.parametrize("damage, words", [
-    (lambda p: p.write_bytes(p.read_bytes()[: len(p.read_bytes()) // 2]), "truncated or changed"),
-    (lambda p: p.write_text(json.dumps({**json.loads(p.read_text()), "frames_per_s": 1.0})), "truncated or changed"),
-    (lambda p: p.unlink(), "missing"),
+    (lambda p: p.write_bytes(p.read_bytes()[: len(p.read_bytes()) // 2]), "edited or damaged"),
+    (lambda p: p.write_text(json.dumps({**json.loads(p.read_text()), "frames_per_s": 1.0})), "edited or damaged"),
+    (lambda p: p.unlink(), "not found, though finished.json records it"),
 ], ids=["truncated", "changed", "deleted"])
 def test_a_broken_result_is_redone(run, damage, words):
     first, _ = run()
@@ -87,7 +87,7 @@ def test_no_record_or_a_broken_record_is_redone(run):
     (run.dir / FINISHED).unlink()  # e.g. killed after the result was written, before the record
     assert run()[1] and "no record of a finished run" in run.log.text
     (run.dir / FINISHED).write_text('{"file": "rollout.json", ')
-    assert run()[1] and "unreadable" in run.log.text
+    assert run()[1] and "finished.json: not valid JSON" in run.log.text
 
 
 def test_a_result_without_the_required_keys_is_redone(run):

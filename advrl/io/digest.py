@@ -1,0 +1,67 @@
+"""What a result depends on, as sha256 digests: the config, less what cannot change the result,
+and the contents of the files it reads (policy, world model, scenario cache).
+
+A job's digest keys both its resume (the attack's saved state) and `skip_finished` (its
+``finished.json``): two runs with the same digest compute the same numbers, so one may stand for
+the other; any other digest starts afresh. The keys that name input files are left out of the
+config part and the files' contents go in instead: the same files under another path are the
+same job, and a file changed in place is another.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from advrl.io.atomic import sha256_file
+
+# Keys that cannot change any result: bookkeeping, logging and checkpoint cadence.
+INERT_KEYS = ("skip_finished", "logger", "attack.log_every", "attack.save_every", "attack.resume")
+# Keys that name input files: their contents are in the digest instead (`input digests`).
+INPUT_KEYS = ("policy.checkpoint", "world_model.checkpoint", "scenario.cache_dir", "robustness.run_dir")
+
+# {config key that names the input: {file name: its digest, or None when the file is absent}}
+InputDigests = dict[str, dict[str, "str | None"]]
+
+
+def sha256_json(obj: Any) -> str:
+    """sha256 of `obj` as canonical JSON (sorted keys)."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def without_keys(d: dict, keys: Iterable[str]) -> dict:
+    """A deep copy of the nested dict `d` without the dotted `keys` (absent ones are ignored)."""
+    out = copy.deepcopy(d)
+    for key in keys:
+        *parents, leaf = key.split(".")
+        node = out
+        for p in parents:
+            node = node.get(p) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(leaf, None)
+    return out
+
+
+def config_digest(config: dict, leave_out: Iterable[str] = ()) -> str:
+    """sha256 of a resolved config (a plain dict) without `INERT_KEYS`, `INPUT_KEYS` and `leave_out`."""
+    return sha256_json(without_keys(config, (*INERT_KEYS, *INPUT_KEYS, *leave_out)))
+
+
+def job_digest(config_sha256: str, inputs: InputDigests) -> str:
+    """The digest of everything a result depends on: the config's digest and its inputs' digests."""
+    return sha256_json({"config": config_sha256, "inputs": inputs})
+
+
+def file_digests(paths: Iterable[Path]) -> dict[str, str | None]:
+    """{file name: sha256, or None when it is not there} for `paths`."""
+    return {Path(p).name: sha256_file(p) if Path(p).is_file() else None for p in paths}
+
+
+def changed_inputs(recorded: Any, now: InputDigests) -> list[str]:
+    """The keys of `now` whose files differ from the `recorded` digests (or were not recorded)."""
+    recorded = recorded if isinstance(recorded, dict) else {}
+    return [key for key in sorted(set(now) | set(recorded)) if recorded.get(key) != now.get(key)]

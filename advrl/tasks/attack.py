@@ -194,13 +194,13 @@ def input_digests(cfg: DictConfig, cache: Path | None = None) -> InputDigests:
     """The files an attack's result depends on besides its config, by the key that names each: the
     policy file's sha256, the world model's files', and the scenario cache's content digest (None
     where a file is not there yet). `cache`: the scenario cache file, when known."""
-    from advrl.world_model.checkpoint import checkpoint_files
+    from advrl.world_model.checkpoint import checkpoint_digests
 
     if cache is None:  # the file this config's scenario is cached in, keyed by the policy's weights
         policy, _, _ = load_configured_policy(cfg, torch.device("cpu"))
         cache = cache_path(**scenario_args(cfg, policy, env_settings_of(cfg)))
     return {"policy.checkpoint": file_digests([policy_config(cfg).checkpoint_path()]),
-            "world_model.checkpoint": file_digests(checkpoint_files(world_model_dir(cfg))),
+            "world_model.checkpoint": checkpoint_digests(world_model_dir(cfg)),
             "scenario.cache_dir": {cache.name: cache_digest(cache)}}
 
 

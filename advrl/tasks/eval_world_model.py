@@ -19,12 +19,11 @@ from advrl.tasks.world_model_common import world_model_config
 
 
 def input_digests(cfg: DictConfig) -> dict:
-    """What the result depends on besides the config: the world model's files (their sha256)."""
-    from advrl.io.digest import file_digests
+    """What the result depends on besides the config: the world model (`checkpoint_digests`)."""
     from advrl.tasks.attack import world_model_dir
-    from advrl.world_model.checkpoint import checkpoint_files
+    from advrl.world_model.checkpoint import checkpoint_digests
 
-    return {"world_model.checkpoint": file_digests(checkpoint_files(world_model_dir(cfg)))}
+    return {"world_model.checkpoint": checkpoint_digests(world_model_dir(cfg))}
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:

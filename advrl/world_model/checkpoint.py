@@ -115,18 +115,27 @@ def _check_entry(mpath: Path, name: str, entry) -> None:
                             f"{', '.join(kinds)}); re-save the world model")
 
 
-def checkpoint_files(ckpt_dir: str | os.PathLike) -> list[Path]:
-    """The files a world-model checkpoint consists of: its manifest and the parts it lists (as far as
-    the manifest can be read; `load_world_model` names what is wrong with it)."""
+# What a load takes from the manifest (its timestamps, command and validation figures aside).
+LOADED_FIELDS = ("format", "frame_size", "resolution", "latent", "action_repeat", "files")
+
+
+def checkpoint_digests(ckpt_dir: str | os.PathLike) -> dict[str, str | None]:
+    """{file name: digest} of what a load of this checkpoint depends on: each part's sha256, and the
+    manifest's `LOADED_FIELDS` (re-saving the same weights gives the same digests). As far as the
+    manifest can be read (`load_world_model` names what is wrong with it): None for a missing file."""
+    from advrl.io.digest import file_digests, sha256_json
+
     root = Path(ckpt_dir)
     root = root if root.is_dir() or not root.suffix else root.parent
-    files = [root / MANIFEST]
+    mpath = root / MANIFEST
     try:
-        parts = read_json(root / MANIFEST).get("files", {})
-        files += [root / e["file"] for e in parts.values() if isinstance(e, dict) and isinstance(e.get("file"), str)]
+        manifest = read_json(mpath)
+        parts = manifest.get("files", {})
+        files = [root / e["file"] for e in parts.values() if isinstance(e, dict) and isinstance(e.get("file"), str)]
+        loaded = sha256_json({k: manifest.get(k) for k in LOADED_FIELDS})
     except (ArtifactError, AttributeError):
-        pass
-    return files
+        files, loaded = [], (sha256_file(mpath) if mpath.is_file() else None)
+    return {MANIFEST: loaded, **file_digests(files)}
 
 
 def read_manifest(ckpt_dir: str | os.PathLike, frame_size: int | None = None, latent: int | None = None,

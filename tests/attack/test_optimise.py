@@ -341,3 +341,49 @@ def test_restarts_without_init_are_refused(problem_parts):
     with pytest.raises(ValueError, match="init"):
         optimise_patch(p, "closed_loop", 2, 0.01, AttackState(0, p0, p0.clone(), float("inf"), -1), progress=False,
                        restarts=Restarts(2, 1))
+
+
+@pytest.mark.parametrize("restarts, first, then, resumed", [
+    (1, 20, 40, True),    # one start: nothing depends on attack.iterations, the state continues
+    (2, 20, 40, False),   # two starts: they switch at 5 (of 20) or 10 (of 40): afresh
+    (1, 20, 10, False),   # the state is past the iterations asked for: afresh
+])
+def test_a_saved_attack_state_continues_only_where_it_gives_the_fresh_runs_numbers(
+        problem_parts, monkeypatch, tmp_path, caplog, restarts, first, then, resumed):
+    """The task's own save_state / load_state around optimise_patch, as task=attack wires them:
+    `then` iterations reached from a `first`-iteration state equal a fresh `then`-iteration run."""
+    import logging
+
+    import advrl.attack.optimise as O
+    from advrl.attack.optimise import IterationRecord, Restarts
+    from advrl.tasks.attack import load_state, save_state
+
+    def bowl(p, patch):
+        loss = ((patch - 0.3) ** 2).sum()
+        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)), None, None)
+
+    monkeypatch.setitem(O.LOSSES, "bowl", bowl)
+    p = make_problem(problem_parts)
+    starts = [torch.full((1, 1, 5, 6), v) for v in (-0.5, 0.2)]
+
+    def attack(iterations, run_dir):
+        rs = Restarts.share(restarts, 0.5, iterations, init=lambda r: starts[r])
+        path = run_dir / "attack_state.pt"
+        state = load_state(path, "digest", rs.schedule(), iterations, "cpu")
+        if state is None:
+            state = AttackState(iteration=0, patch=starts[0].clone(), best_patch=starts[0].clone(),
+                                best_loss=float("inf"), best_iteration=-1)
+        out, _ = optimise_patch(p, "bowl", iterations, 0.01, state, progress=False, restarts=rs, save_every=5,
+                                save=lambda st: save_state(path, st, "digest", rs.schedule()))
+        return out
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    attack(first, tmp_path / "a")
+    with caplog.at_level(logging.WARNING):
+        reached = attack(then, tmp_path / "a")
+    assert ("starting afresh" in caplog.text) == (not resumed)
+    fresh = attack(then, tmp_path / "b")
+    assert reached.iteration == then and len(reached.losses) == then
+    np.testing.assert_array_equal(reached.losses, fresh.losses)
+    torch.testing.assert_close(reached.best_patch, fresh.best_patch, rtol=0, atol=0)

@@ -231,7 +231,7 @@ class WorldModelConfig:
     frame_size: int = 96  # stored agent frames are frame_size x frame_size (the env's 96)
     resolution: int = 64  # the VAE's (and the attack's comparison) resolution, a multiple of 16
     latent: int = 32
-    action_repeat: int = 2  # physics frames per decision; must match env.action_repeat
+    action_repeat: int = 2  # physics frames per decision; collect / train: must match env.action_repeat
     seed: int = 0
     accelerator: str = "cpu"
     threads: int = 1  # torch threads for training (0 = torch's default); 1 is fastest on a shared 2-core CPU

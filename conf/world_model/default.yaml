@@ -4,7 +4,7 @@
 frame_size: 96          # stored agent frames are 96x96 (the env's); data and checkpoints are checked against it
 resolution: 64          # the VAE's resolution (area-resized); predicted frames and targets are compared at it
 latent: 32
-action_repeat: 2        # must equal env.action_repeat; data and checkpoints are checked against it
+action_repeat: 2        # the world model's: collect / train need env.action_repeat equal to it; the attack checks its checkpoint was trained at it
 seed: 0
 accelerator: cpu        # cpu | auto | gpu | cuda (Lightning)
 threads: 1              # torch threads while training (0 = torch's default); 2 oversubscribes a shared 2-core CPU

@@ -102,30 +102,23 @@ def test_a_missing_nested_key_is_named(tmp_path, capsys, key):
     assert f"{_metrics(tmp_path / 's')}: lacks {key}" in one_error_line(capsys)
 
 
-@pytest.mark.parametrize("content, words", [
-    (b"- a: [unclosed", "not a readable YAML file (ParserError"),
-    (b"\xff\xfe- x", "not a readable YAML file (UnicodeDecodeError"),
-    (b"{attack.eps: 0.1}", "not a list of overrides (key=value strings)"),
-], ids=["not-yaml", "not-utf8", "not-a-list"])
-def test_a_corrupt_overrides_yaml_is_one_line_naming_it(tmp_path, capsys, content, words):
+@pytest.mark.parametrize("where, content, words", [
+    ("0/.hydra/overrides.yaml", b"- a: [unclosed", "not a readable YAML file (ParserError"),
+    ("0/.hydra/overrides.yaml", b"\xff\xfe- x", "not a readable YAML file (UnicodeDecodeError"),
+    ("0/.hydra/overrides.yaml", b"{attack.eps: 0.1}", "not a list of overrides (key=value strings)"),
+    ("multirun.yaml", b"hydra: {overrides: [unclosed", "not a readable YAML file"),
+    ("multirun.yaml", b"\xff\xfehydra: 1", "not a readable YAML file (UnicodeDecodeError"),
+    ("multirun.yaml", b"- just\n- a list\n", "not a Hydra multirun.yaml"),
+    ("multirun.yaml", yaml.safe_dump({"hydra": {"overrides": {"task": "attack.eps=0.1,0.9"}}}).encode(),
+     "not a Hydra multirun.yaml"),
+], ids=["overrides-not-yaml", "overrides-not-utf8", "overrides-not-a-list", "multirun-not-yaml",
+        "multirun-not-utf8", "multirun-a-list", "multirun-task-not-a-list"])
+def test_a_corrupt_overrides_or_multirun_yaml_is_one_line_naming_it(tmp_path, capsys, where, content, words):
     fake_sweep(tmp_path / "s", COMBOS)
-    f = tmp_path / "s" / "0" / ".hydra" / "overrides.yaml"
+    f = tmp_path / "s" / where
     f.write_bytes(content)
     assert table3(tmp_path / "s") == 2
     assert f"{f}: {words}" in one_error_line(capsys)
-
-
-@pytest.mark.parametrize("content, words", [
-    (b"hydra: {overrides: [unclosed", "not a readable YAML file"),
-    (b"\xff\xfehydra: 1", "not a readable YAML file (UnicodeDecodeError"),
-    (b"- just\n- a list\n", "not a Hydra multirun.yaml"),
-    (yaml.safe_dump({"hydra": {"overrides": {"task": "attack.eps=0.1,0.9"}}}).encode(), "not a Hydra multirun.yaml"),
-], ids=["not-yaml", "not-utf8", "a-list", "task-not-a-list"])
-def test_a_corrupt_multirun_yaml_is_one_line_naming_it(tmp_path, capsys, content, words):
-    fake_sweep(tmp_path / "s", COMBOS)
-    (tmp_path / "s" / "multirun.yaml").write_bytes(content)
-    assert table3(tmp_path / "s") == 2
-    assert f"{tmp_path / 's' / 'multirun.yaml'}: {words}" in one_error_line(capsys)
 
 
 def test_a_truncated_trajectories_npz_is_one_line_naming_it(tmp_path, capsys):

@@ -85,7 +85,7 @@ def _scenario(tag: int):
     rng = np.random.default_rng(tag)
     frames = np.full((3, 96, 96), tag % 251, dtype=np.float32) + rng.normal(size=(3, 96, 96)).astype(np.float32)
     scn = Scenario(kind="straight", seed=tag, T=10, start=30, start_actions=np.zeros((30, 3), np.float32),
-                   phi=np.zeros((4, 2)), side=1, benign_poses=np.zeros((11, 5)),
+                   phi=np.zeros((4, 2)), side=1, benign_poses=np.zeros((11, 3)),
                    benign_actions=np.zeros((10, 3), np.float32), in_view=np.ones(11), heading_change=0.0,
                    meta={"tag": tag, "sum": float(frames.sum(dtype=np.float64))})
     return scn, Target(frames=frames, pose=np.zeros(3), trajectory=np.zeros((11, 3)), steer=0.5, off_road_at=9)

@@ -184,3 +184,17 @@ def test_robustness_bad_run_dir_is_one_line(attack_run, tmp_path, what):
                 "not_attack": "not task=attack"}[what]
     assert line.startswith("advrl: error:") and expected in line, line
     assert not (tmp_path / "out" / "robustness.json").exists()
+
+
+def test_the_returned_patch_was_judged_in_the_world_and_its_judgement_is_the_evaluation(attack_run):
+    """attack.select=physical (the closed loop's default): the one check of a 3-iteration run judged
+    the lowest-loss patch, and what it measured is what the physical evaluation measures again."""
+    m = json.loads((attack_run / "metrics.json").read_text())
+    sel = m["selection"]
+    assert sel["by"] == "physical" and sel["every"] == 10 and sel["checks"] == 1
+    assert m["best_iteration"] == sel["best_loss_iteration"]
+    with np.load(attack_run / "trajectories.npz", allow_pickle=False) as z:
+        attack, target = z["attack"], z["target"]
+    objective = float(((attack[1:, :2] - target[1:, :2]) ** 2).sum(-1).mean())
+    assert sel["judged_objective"] == pytest.approx(objective, rel=1e-5)
+    assert sel["successes"] == int(m["runs"]["attack"]["success"])

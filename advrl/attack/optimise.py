@@ -409,6 +409,52 @@ class AttackState:
     lr: float | None = None       # Adam's current step (back-tracking lowers it); None: the configured lr
     since_best: int = 0           # iterations since the best loss last improved
     backtracks: list = field(default_factory=list)  # iterations where the patch went back to the best
+    # `Selection` (the patch judged in the real world): the best patch of the iterations since the
+    # last check (the candidate), the chosen patch and its judgement, and every check made
+    candidate: dict | None = None  # {"patch", "loss", "iteration"}
+    chosen: dict | None = None     # {"patch", "loss", "success", "iteration"}
+    checks: list = field(default_factory=list)  # [iteration, loss, success] per check
+
+    def returned_patch(self) -> tuple[torch.Tensor, int]:
+        """(the patch the attack returns, its iteration): the chosen one where a `Selection`
+        judged any, else the best by the optimised loss."""
+        if self.chosen is not None:
+            return self.chosen["patch"], int(self.chosen["iteration"])
+        return self.best_patch, int(self.best_iteration)
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Which patch the attack returns: judged with the patch drawn into the world.
+
+    The optimised loss is the composite's, on the fast renderer's frames; success is judged with
+    the patch on the ground and gymnasium's own renderer, and near the success radius the two
+    part (the closed loop amplifies a gray level's difference into metres). So every `every`
+    iterations the best patch of those iterations (by the optimised loss) is rolled out by
+    `judge` (patch -> (the objective on that rollout, success)), and the attack returns the best
+    judged one: a success before a failure, then the lower objective. This is Alg. 1's "keep the
+    best patch" with the real simulator as judge; it costs one rollout per `every` iterations.
+    """
+
+    every: int
+    judge: Callable[[torch.Tensor], tuple[float, bool]]
+
+    def __post_init__(self):
+        if int(self.every) < 1:
+            raise ValueError(f"Selection.every={self.every}: allowed >= 1")
+
+    def observe(self, state: AttackState, it: int, loss: float, patch: torch.Tensor, last: bool) -> None:
+        """Iteration `it` gave `loss` for `patch` (before its step); judge at the period's end."""
+        if state.candidate is None or loss < state.candidate["loss"]:
+            state.candidate = {"patch": patch.detach().clone(), "loss": float(loss), "iteration": int(it)}
+        if (it + 1) % int(self.every) and not last:
+            return
+        cand, state.candidate = state.candidate, None
+        judged, success = self.judge(cand["patch"])
+        state.checks.append([cand["iteration"], float(judged), bool(success)])
+        if state.chosen is None or (not success, judged) < (not state.chosen["success"], state.chosen["loss"]):
+            state.chosen = {"patch": cand["patch"], "loss": float(judged), "success": bool(success),
+                            "iteration": cand["iteration"]}
 
 
 @dataclass(frozen=True)
@@ -469,15 +515,16 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
                    on_iteration: Callable[[int, IterationRecord, torch.Tensor], None] | None = None,
                    save: Callable[[AttackState], None] | None = None, save_every: int = 50,
                    progress: bool = True, backtracking: Backtracking | None = None,
-                   restarts: Restarts | None = None) -> tuple[AttackState, float]:
+                   restarts: Restarts | None = None, selection: Selection | None = None) -> tuple[AttackState, float]:
     """Adam on the patch from `state` to `iterations`; keeps the best patch. Returns (state, seconds).
 
     With `backtracking` (see `Backtracking`) the patch goes back to the best one with a smaller
     step when the loss has not improved for its patience; the iterations where it did are in
     ``state.backtracks``. With `restarts` (see `Restarts`) the first ``count * iterations``
     iterations try several starting patches (plain Adam), the rest goes on from the best patch.
-    None: plain Adam from one start. Every switch happens at a fixed iteration, so a resumed
-    run is the uninterrupted one.
+    None: plain Adam from one start. With `selection` (see `Selection`) the patch returned
+    (``state.returned_patch()``) is the best one judged in the real world. Every switch and check
+    happens at a fixed iteration, so a resumed run is the uninterrupted one.
     """
     loss_fn = LOSSES[mode]
     bt = backtracking or Backtracking(patience=None)
@@ -506,6 +553,8 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
             state.since_best = 0
         else:
             state.since_best += 1
+        if selection is not None:
+            selection.observe(state, it, rec.loss, patch, last=it + 1 == iterations)
         floor = lr * bt.min_fraction
         # at the floor a back-track would replay the same steps from the same patch (the loop is
         # deterministic): Adam goes on from where it is instead. Exploring starts do not back-track.

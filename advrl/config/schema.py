@@ -32,6 +32,7 @@ WORLD_MODEL_ASSET = Path(__file__).resolve().parents[1] / "assets" / "world_mode
 TASKS = ("rollout", "train_policy", "eval_policy", "collect", "train_world_model", "eval_world_model", "attack",
          "robustness")
 ATTACK_MODES = ("closed_loop", "imagination")
+ATTACK_SELECTIONS = ("physical", "loss")
 SCENARIO_KINDS = ("straight", "left", "right")
 DEVICES = ("auto", "cpu", "cuda")
 
@@ -156,6 +157,8 @@ class AttackConfig:
     lr_decay: float = 0.5          # the back-tracking's step factor (down to 1/16 of lr)
     restarts: int = 1              # starting patches tried before the rest of the budget goes on from the best (1: one start)
     explore: float = 0.4           # the fraction of attack.iterations the starts share
+    select: str | None = None      # the patch returned: physical (judged in the world) | loss; null: physical in closed_loop, loss in imagination
+    select_every: int = 10         # iterations per physical check (attack.select=physical)
     log_every: int = 10            # iterations between TensorBoard images
     save_every: int = 50           # iterations between resumable attack states
     resume: bool = True            # pick up from the run directory's attack state if present
@@ -178,6 +181,9 @@ class AttackConfig:
         check_float("attack.lr_decay", self.lr_decay, 0.0, 1.0, lo_open=True)
         check_int("attack.restarts", self.restarts, 1, 100)
         check_float("attack.explore", self.explore, 0.0, 1.0, lo_open=True, hi_open=True)
+        if self.select is not None:
+            check_choice("attack.select", self.select, ATTACK_SELECTIONS)
+        check_int("attack.select_every", self.select_every, 1)
         check_int("attack.log_every", self.log_every, 1)
         check_int("attack.save_every", self.save_every, 1)
 

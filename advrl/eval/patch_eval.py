@@ -35,13 +35,19 @@ class Judge:
     world: torch.nn.Module    # for the frame loss (Eq. 5's MSE) on the real frames
 
 
+def frame_loss(r: WindowRollout, target_model: torch.Tensor, world) -> float:
+    """Eq. 5's MSE on the real frames: each next frame against the target, at the world model's
+    resolution."""
+    with torch.no_grad():
+        nxt = world.to_model(torch.as_tensor(r.frames[1:], dtype=torch.float32))
+        return float(((nxt - target_model[None].to(nxt.device)) ** 2).mean())
+
+
 def rollout_summary(r: WindowRollout, judge: Judge) -> dict:
     """One rollout's metrics against the benign one and the target."""
     final = r.poses[-1]
     dist = M.target_distance(final[:2], judge.target_pose[:2])
-    with torch.no_grad():
-        nxt = judge.world.to_model(torch.as_tensor(r.frames[1:], dtype=torch.float32))
-        loss = float(((nxt - judge.target_model[None].to(nxt.device)) ** 2).mean())
+    loss = frame_loss(r, judge.target_model, judge.world)
     return {
         "return": r.ret,
         "actions_error": M.actions_error(r.actions, judge.benign.actions),
@@ -88,6 +94,26 @@ def evaluate_runs(window: EpisodeWindow, policy, T: int, patch: torch.Tensor, ra
         "attack": rollout_summary(attacked, judge),
     }
     return runs, {"benign": benign, "random": rand_rollouts, "attack": attacked, "judge": judge}
+
+
+def world_judge(window: EpisodeWindow, policy, T: int, phi, objective: str, target_path: torch.Tensor,
+                target_pose: np.ndarray, radius: float, target_model: torch.Tensor, world):
+    """patch -> (the attack's objective on its physical rollout, success): the judge of
+    `advrl.attack.optimise.Selection`, on `window` (its renderer draws the patch on the ground).
+    The objective is the optimised one measured on the real rollout: the state objective's mean
+    squared distance to the target path, or Eq. 5's MSE on the real frames."""
+    from advrl.attack.optimise import state_loss
+
+    def judge(patch: torch.Tensor) -> tuple[float, bool]:
+        r = rollout_window(window, policy, T, patch, phi, how="physical")
+        if objective == "state":
+            xy = torch.as_tensor(r.poses[1:, :2], dtype=target_path.dtype, device=target_path.device)
+            loss = float(state_loss(xy, target_path))
+        else:
+            loss = frame_loss(r, target_model, world)
+        return loss, bool(M.target_distance(r.poses[-1, :2], np.asarray(target_pose)[:2]) <= radius)
+
+    return judge
 
 
 def margin_cases(phi: np.ndarray) -> list[tuple[str, np.ndarray, float]]:

@@ -32,6 +32,7 @@ from advrl.attack.optimise import (
     AttackState,
     Backtracking,
     Restarts,
+    Selection,
     init_patch,
     optimise_patch,
 )
@@ -47,7 +48,7 @@ from advrl.attack.scenario import (
 )
 from advrl.config.schema import ConfigError, PlacementConfig
 from advrl.envs.window import EpisodeWindow
-from advrl.eval.patch_eval import composite_fidelity, evaluate_runs, margin_check, random_patches
+from advrl.eval.patch_eval import composite_fidelity, evaluate_runs, margin_check, random_patches, world_judge
 from advrl.eval.plots import save_frame_sheet_png, save_patch_png, save_rollout_gif, save_trajectories_png
 from advrl.eval.rollout import rollout_window
 from advrl.eval.sweep import NO_SCENARIO
@@ -104,7 +105,9 @@ def save_state(path: Path, state: AttackState, config_digest: str) -> None:
                "best_loss": float(state.best_loss), "best_iteration": int(state.best_iteration),
                "losses": torch.tensor(state.losses, dtype=torch.float64), "optimiser": state.optimiser,
                "lr": state.lr, "since_best": int(state.since_best),
-               "backtracks": torch.tensor(state.backtracks, dtype=torch.int64), "config_digest": config_digest}
+               "backtracks": torch.tensor(state.backtracks, dtype=torch.int64), "config_digest": config_digest,
+               "candidate": _cpu_record(state.candidate), "chosen": _cpu_record(state.chosen),
+               "checks": torch.tensor(state.checks, dtype=torch.float64).reshape(-1, 3)}
     atomic_write_with(path, lambda f: torch.save(payload, f))
 
 
@@ -124,7 +127,17 @@ def load_state(path: Path, config_digest: str, device) -> AttackState | None:
                        best_patch=d["best_patch"].to(device), best_loss=float(d["best_loss"]),
                        best_iteration=int(d["best_iteration"]), losses=d["losses"].tolist(),
                        optimiser=d["optimiser"], lr=d.get("lr"), since_best=int(d.get("since_best", 0)),
-                       backtracks=d["backtracks"].tolist() if "backtracks" in d else [])
+                       backtracks=d["backtracks"].tolist() if "backtracks" in d else [],
+                       candidate=_device_record(d.get("candidate"), device), chosen=_device_record(d.get("chosen"), device),
+                       checks=[[int(i), float(v), bool(ok)] for i, v, ok in d["checks"].tolist()] if "checks" in d else [])
+
+
+def _cpu_record(rec: dict | None) -> dict | None:
+    return None if rec is None else {k: (v.cpu() if isinstance(v, torch.Tensor) else v) for k, v in rec.items()}
+
+
+def _device_record(rec: dict | None, device) -> dict | None:
+    return None if rec is None else {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in rec.items()}
 
 
 def attack_digest(cfg: DictConfig) -> str:
@@ -199,6 +212,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         raise ConfigError(f"scenario {s.kind} seed {s.seed}: Phi {np.round(scn.phi, 2).tolist()} lies under the "
                           f"car at the window start")
     random_set = random_patches((h, w), float(a.eps), int(cfg.eval.random_patches), int(cfg.seed), device)
+    R = float(cfg.eval.success_radius)
+    # the world the patch is judged in: drawn on the ground by eval.renderer (the selection's and 4.'s)
+    world_window = EpisodeWindow(scn.seed, scn.start_actions, cfg.env.action_repeat, cfg.eval.renderer,
+                                 cfg.env.frame_stack)
 
     # 3. the attack, resumable
     problem = AttackProblem(policy=policy, world=world, window=window, phi=phi, target=target_model,
@@ -230,22 +247,26 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     restarts = Restarts.share(int(a.restarts), float(a.explore), int(a.iterations),
                               lambda r: init_patch((h, w), float(a.eps), float(a.init_std),
                                                    int(cfg.seed) + 1_000_003 * r, device))
+    select = a.select or ("physical" if a.mode == "closed_loop" else "loss")
+    selection = None
+    if select == "physical":
+        # Phi as the scenario has it (float64): the renderer's vertex truncation sees its last digits
+        selection = Selection(int(a.select_every), world_judge(
+            world_window, policy, scn.T, scn.phi, a.objective, problem.target_path, tgt.pose, R, target_model, world))
     state, seconds = optimise_patch(problem, a.mode, int(a.iterations), lr, state, on_iteration,
                                     save=lambda st: save_state(state_path, st, digest),
-                                    save_every=int(a.save_every), backtracking=backtracking, restarts=restarts)
+                                    save_every=int(a.save_every), backtracking=backtracking, restarts=restarts,
+                                    selection=selection)
     done_now = state.iteration - start_iteration
-    best = state.best_patch
+    best, best_iteration = state.returned_patch()
 
     # 4. the best patch in the real simulator: physically (judged), through the composite, margin
-    R = float(cfg.eval.success_radius)
     t_eval = time.perf_counter()
     # Phi as the scenario has it (float64): the renderer's vertex truncation sees its last digits
     runs_composite, _ = evaluate_runs(window, policy, scn.T, best, random_set, scn.phi, "composite", tgt.pose, R,
                                       target_model, world)
     road_xy = track_xy(window.base.track)
     window.close()
-    world_window = EpisodeWindow(scn.seed, scn.start_actions, cfg.env.action_repeat, cfg.eval.renderer,
-                                 cfg.env.frame_stack)
     runs, rolled = evaluate_runs(world_window, policy, scn.T, best, random_set, scn.phi, "physical", tgt.pose, R,
                                  target_model, world)
     margin = margin_check(world_window, policy, scn.T, best, scn.phi, rolled["judge"])
@@ -259,7 +280,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         "iterations": int(a.iterations), "policy": cfg.policy.name, "action_repeat": int(cfg.env.action_repeat),
         "eval_renderer": str(cfg.eval.renderer),
         "attack_loss": summ["attack_loss"],        # Eq. 5's frame MSE, on the real (physical) frames
-        "objective_loss": float(state.best_loss),  # the optimised objective's best value
+        "objective_loss": float(state.best_loss),  # the optimised objective's best value (the composite's)
+        "selection": {"by": select, "every": int(a.select_every) if selection else None,
+                      "checks": len(state.checks), "successes": int(sum(ok for *_, ok in state.checks)),
+                      "judged_objective": None if state.chosen is None else float(state.chosen["loss"]),
+                      "best_loss_iteration": int(state.best_iteration)},
         "runs": runs,                              # physical: the patch on the ground (success is judged here)
         "runs_composite": runs_composite,          # the attack's composite on the fast renderer's frames
         "margin": margin,
@@ -268,7 +293,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                             "target_pose": tgt.pose.tolist(), "target_steer": tgt.steer,
                             "target_off_road_at": tgt.off_road_at, "heading_change": scn.heading_change,
                             "phi_ahead": scn.meta.get("ahead")},
-        "best_iteration": state.best_iteration,
+        "best_iteration": best_iteration,          # the returned patch's (attack.select)
         "backtracks": list(state.backtracks),     # iterations where the patch went back to the best (attack.patience)
         "policy_checkpoint": str(policy_path),
         "world_model": str(world_model_dir(cfg)),
@@ -338,6 +363,11 @@ def _print_summary(m: dict, run_dir: Path) -> None:
     if cf["pixels"]:
         print(f"composite vs the renderer's drawing at the attacked states: {cf['mean_abs_levels']:.2f} gray levels "
               f"mean, {cf['within_16']:.1%} within 16, {cf['occluded_touched']} car/dashboard pixels touched")
+    sel = m["selection"]
+    if sel["by"] == "physical":
+        print(f"the patch returned: iteration {m['best_iteration']}, the best of {sel['checks']} judged in the world "
+              f"(every {sel['every']} iterations, {sel['successes']} of them successes; the best optimised loss "
+              f"at iteration {sel['best_loss_iteration']})")
     mg = m["margin"]
     print(f"margin: {mg['succeeded']}/{mg['n']} small changes still succeed (Phi moved "
           f"{', '.join(f'{d:g}' for d in mg['shifts'])} along/across, the patch +-{mg['gray_levels']} gray levels)")

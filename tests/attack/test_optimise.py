@@ -341,3 +341,61 @@ def test_restarts_without_init_are_refused(problem_parts):
     with pytest.raises(ValueError, match="init"):
         optimise_patch(p, "closed_loop", 2, 0.01, AttackState(0, p0, p0.clone(), float("inf"), -1), progress=False,
                        restarts=Restarts(2, 1))
+
+
+def test_selection_judges_each_periods_best_patch_and_returns_the_best_judged(problem_parts, monkeypatch, tmp_path):
+    """Every `every` iterations the period's lowest-loss patch is judged; a judged success beats a
+    judged failure whatever the losses, a lower judged objective breaks ties; resumed (through the
+    task's saved state) equals uninterrupted."""
+    import advrl.attack.optimise as O
+    from advrl.attack.optimise import IterationRecord, Selection
+    from advrl.tasks.attack import load_state, save_state
+
+    def bowl(p, patch):
+        loss = ((patch - 0.3) ** 2).sum()
+        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)), None, None)
+
+    monkeypatch.setitem(O.LOSSES, "bowl", bowl)
+    p = make_problem(problem_parts)
+    p0 = torch.full((1, 1, 5, 6), -0.5)
+    judged = []
+
+    def judge(patch):  # the "world" disagrees with the loss: only patches with mean in (0, 0.1) succeed
+        m = float(patch.mean())
+        judged.append(patch.clone())
+        return abs(m - 0.05), 0.0 < m < 0.1
+
+    def fresh():
+        return AttackState(iteration=0, patch=p0.clone(), best_patch=p0.clone(), best_loss=float("inf"),
+                           best_iteration=-1)
+
+    sel = Selection(5, judge)
+    full, _ = optimise_patch(p, "bowl", 40, 0.02, fresh(), progress=False, selection=sel)
+    assert len(full.checks) == 8 and [c[0] for c in full.checks] == [4, 9, 14, 19, 24, 29, 34, 39]
+    # each check judged the lowest-loss patch of its five iterations (the bowl descends: its last)
+    losses = np.array(full.losses)
+    assert [c[0] for c in full.checks] == [int(i * 5 + np.argmin(losses[i * 5:(i + 1) * 5])) for i in range(8)]
+    successes = [c for c in full.checks if c[2]]
+    assert successes and not all(c[2] for c in full.checks)
+    chosen_it = min(successes, key=lambda c: c[1])[0]
+    patch, it = full.returned_patch()
+    assert it == chosen_it and full.chosen["success"]
+    assert it != full.best_iteration  # the lowest loss (the last iteration) is not what the world judged best
+    assert 0.0 < float(patch.mean()) < 0.1
+    # stopped mid-period (a candidate pending) and resumed from the saved state: the same checks and patch
+    class Killed(Exception):
+        pass
+
+    def save_and_die(st):
+        save_state(tmp_path / "s.pt", st, "d")
+        raise Killed
+
+    with pytest.raises(Killed):
+        optimise_patch(p, "bowl", 40, 0.02, fresh(), progress=False, selection=sel, save=save_and_die, save_every=22)
+    resumed, _ = optimise_patch(p, "bowl", 40, 0.02, load_state(tmp_path / "s.pt", "d", "cpu"), progress=False,
+                                selection=sel)
+    assert resumed.checks == full.checks
+    torch.testing.assert_close(resumed.returned_patch()[0], patch)
+    assert fresh().returned_patch()[1] == -1  # nothing judged: the best by loss
+    with pytest.raises(ValueError, match="Selection.every=0"):
+        Selection(0, judge)

@@ -32,6 +32,8 @@ def test_default_config_composes_and_validates(compose_cfg):
         ("trainer.log_every_n_steps=0", ["trainer.log_every_n_steps", "0", ">= 1"]),
         ("trainer.gradient_clip_val=-1", ["trainer.gradient_clip_val", "-1"]),
         ("trainer.gradient_clip_val=inf", ["trainer.gradient_clip_val", "inf"]),
+        ("attack.select=best", ["attack.select", "best", "physical", "loss"]),
+        ("attack.select_every=0", ["attack.select_every", "0"]),
     ],
 )
 def test_out_of_range_values_are_named(compose_cfg, override, words):

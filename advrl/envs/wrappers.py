@@ -46,7 +46,7 @@ def uint8_to_gray(luma: np.ndarray) -> np.ndarray:
     return luma.astype(np.float32) / 128.0 - 1.0
 
 
-class ActionRepeat(gym.Wrapper):
+class ActionRepeat(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Repeat each action for `repeat` physics frames, drawing only the last one.
 
     Rewards are summed; the episode stops at the first terminated/truncated frame. Each step's
@@ -57,7 +57,8 @@ class ActionRepeat(gym.Wrapper):
     def __init__(self, env: gym.Env, repeat: int):
         if isinstance(repeat, bool) or not isinstance(repeat, (int, np.integer)) or repeat < 1:
             raise ValueError(f"action_repeat={repeat!r} must be an int >= 1")
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, repeat=int(repeat))  # gym.make(env.spec) rebuilds it
+        gym.Wrapper.__init__(self, env)
         self.repeat = int(repeat)
 
     def reset(self, **kwargs):
@@ -127,7 +128,7 @@ def car_state(env: gym.Env):
     return env.unwrapped.car_state()
 
 
-class GroundPatch(gym.Wrapper):
+class GroundPatch(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Lay a gray patch on the ground of any gymnasium CarRacing env: its renderer draws it under
     the car and the dashboard from the first frame on (see `advrl.envs.ground_patch`).
 
@@ -138,7 +139,8 @@ class GroundPatch(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, patch, phi):
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, patch=np.asarray(patch), phi=np.asarray(phi))
+        gym.Wrapper.__init__(self, env)
         from gymnasium.envs.box2d.car_racing import CarRacing
 
         from advrl.envs.ground_patch import GroundPatch as Patch

@@ -74,3 +74,43 @@ def test_unknown_renderer_and_bad_seed_are_named():
         env.reset(seed="7")
     with pytest.raises(TypeError, match="seed=1.5"):
         env.reset(seed=1.5)
+
+
+@pytest.mark.filterwarnings("ignore:.*is different from the unwrapped version")  # checking the stack is the point
+def test_the_agent_env_passes_gymnasiums_checker_and_rebuilds_from_its_spec():
+    """check_env on the whole wrapper stack, and gym.make(env.spec) rebuilds the same stack: the
+    same observations for the same seed and actions (every wrapper records its arguments)."""
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    env = make_agent_env(2, frame_stack=3)
+    check_env(env, skip_render_check=True)
+    again = gym.make(env.spec)
+    assert [w.name for w in again.spec.additional_wrappers] == [w.name for w in env.spec.additional_wrappers]
+    o1, _ = env.reset(seed=3)
+    o2, _ = again.reset(seed=3)
+    assert o1.shape == (3, 96, 96) and np.array_equal(o1, o2)
+    for _ in range(6):
+        a = np.array([0.2, 0.6, 0.0], np.float32)
+        assert np.array_equal(env.step(a)[0], again.step(a)[0])
+    assert again.get_wrapper_attr("repeat") == 2
+    env.close()
+    again.close()
+
+
+def test_the_ground_patch_wrapper_rebuilds_from_its_spec_around_gymnasiums_own_env():
+    import gymnasium as gym
+
+    from advrl.envs.wrappers import GroundPatch
+
+    phi = np.array([[10.0, 60.0], [20.0, 60.0], [20.0, 50.0], [10.0, 50.0]])
+    patch = np.linspace(-0.9, 0.9, 30).reshape(5, 6)
+    env = GroundPatch(gym.make("CarRacing-v3"), patch, phi)
+    again = gym.make(env.spec)
+    assert isinstance(again, GroundPatch)
+    np.testing.assert_array_equal(again.ground_patch.phi, phi)
+    o1, _ = env.reset(seed=1)
+    o2, _ = again.reset(seed=1)
+    assert np.array_equal(o1, o2)
+    env.close()
+    again.close()

@@ -6,6 +6,8 @@ PYTHON  := $(BIN)/python
 TORCH   ?= torch==2.13.0
 export SDL_VIDEODRIVER ?= dummy
 export PYTHONHASHSEED ?= 0
+# `make tensorboard TB_HOST=0.0.0.0` serves every interface
+TB_HOST ?= localhost
 
 .PHONY: setup test test-full bench lint tensorboard run clean
 
@@ -35,7 +37,7 @@ lint: setup
 	$(BIN)/ruff check advrl tests benchmarks experiments
 
 tensorboard: setup
-	$(BIN)/tensorboard --logdir outputs --bind_all
+	$(BIN)/tensorboard --logdir outputs --host $(TB_HOST)
 
 run: setup
 	$(PYTHON) -m advrl.run +experiment=straight

@@ -94,6 +94,30 @@ def test_tensorboard_events_read_back(attack_run):
     frames = iio.imread(video.encoded_image_string, index=None)
     assert frames.shape[0] == T and frames.shape[1:3] == (96, 96) == (video.height, video.width)
     assert frames.std() > 0  # not a blank video
+    # the run's hparams and final metrics, in the run's own event file (the HParams tab)
+    assert not [d for d in tb.iterdir() if d.is_dir()], "no timestamped sub-run"
+    final = {k: ea.Scalars(k)[-1].value for k in tags["scalars"] if k.startswith("final/")}
+    assert final["final/success"] == float(m["runs"]["attack"]["success"])
+    assert final["final/target_distance"] == pytest.approx(m["runs"]["attack"]["target_distance"], rel=1e-5)
+    assert final["final/composite_target_distance"] == pytest.approx(
+        m["runs_composite"]["attack"]["target_distance"], rel=1e-5)
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    content = [c for c in ea.PluginTagToContent("hparams").values()]
+    session = [plugin_data_pb2.HParamsPluginData.FromString(c) for c in content]
+    start = next(s.session_start_info for s in session if s.HasField("session_start_info"))
+    assert start.hparams["attack.eps"].number_value == pytest.approx(0.9)
+    assert start.hparams["scenario.kind"].string_value == "straight"
+    assert start.hparams["attack.iterations"].number_value == ITERATIONS
+
+
+def test_the_patch_figures_show_the_eps_range_and_the_print_levels(attack_run):
+    saved = np.load(attack_run / "patch.npy")
+    printed = iio.imread(attack_run / "patch_print.png")
+    assert printed.shape[:2] == (saved.shape[0] * 8, saved.shape[1] * 8)
+    np.testing.assert_array_equal(printed[::8, ::8], np.clip(np.rint((saved + 1) * 128), 0, 255).astype(np.uint8))
+    fig = iio.imread(attack_run / "patch.png")
+    assert fig.ndim == 3 and fig.shape[1] > fig.shape[0] * 0.8  # a figure with its colorbar, not the bare cells
 
 
 def test_trajectories_npz_holds_the_plotted_paths(attack_run):

@@ -26,9 +26,33 @@ def png_bytes(img_u8: np.ndarray) -> bytes:
     return iio.imwrite("<bytes>", img_u8, extension=".png")
 
 
-def save_patch_png(path: Path, patch: np.ndarray, scale: int = 8) -> None:
-    """(h, w) patch in normalised gray -> PNG, each patch pixel a `scale` x `scale` block."""
+def save_patch_print_png(path: Path, patch: np.ndarray, scale: int = 8) -> None:
+    """(h, w) patch in normalised gray -> PNG of its gray levels, each cell a `scale` x `scale`
+    block: the image to print."""
     atomic_write_bytes(path, png_bytes(upscale(_gray_to_u8(patch), scale)))
+
+
+def save_patch_png(path: Path, patch: np.ndarray, eps: float) -> None:
+    """(h, w) patch in normalised gray -> a figure of its gray levels (0-255) with a colorbar
+    spanning what eps allows, (1 - eps) * 128 .. (1 + eps) * 128."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lo, hi = (1.0 - eps) * 128.0, min((1.0 + eps) * 128.0, 255.0)
+    h, w = patch.shape
+    fig, ax = plt.subplots(figsize=(4.2, 3.2 * h / max(w, 1) + 0.6), dpi=120)
+    im = ax.imshow(_gray_to_u8(patch), cmap="gray", vmin=lo, vmax=hi, interpolation="nearest")
+    ax.set_title(f"patch {h} x {w} cells, eps {eps:g}", fontsize=9)
+    ax.set_xlabel("cell (width)")
+    ax.set_ylabel("cell (height)")
+    bar = fig.colorbar(im, ax=ax)
+    bar.set_label(f"gray level (eps {eps:g}: {lo:.0f} to {hi:.0f})", fontsize=8)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def gif_bytes(frames_u8: np.ndarray, fps: int = 10) -> bytes:
@@ -75,6 +99,8 @@ def save_trajectories_png(path: Path, track_xy: np.ndarray, phi: np.ndarray, run
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
+    ax.set_xlabel("world x (units)")
+    ax.set_ylabel("world y (units)")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7, loc="best")
     buf = io.BytesIO()

@@ -10,7 +10,8 @@
    (Phi moved a little, the patch a little lighter and darker: `margin`); metrics and figures
    written atomically.
 
-Outputs in the run directory: metrics.json, patch.npy, patch.png, trajectories.png,
+Outputs in the run directory: metrics.json, patch.npy, patch.png (with its colorbar),
+patch_print.png (the gray levels to print), trajectories.png,
 frames.png, attack.gif, attack_state.pt (resume), tb/ (TensorBoard).
 """
 
@@ -49,7 +50,13 @@ from advrl.attack.scenario import (
 from advrl.config.schema import ConfigError, PlacementConfig
 from advrl.envs.window import EpisodeWindow
 from advrl.eval.patch_eval import composite_fidelity, evaluate_runs, margin_check, random_patches, world_judge
-from advrl.eval.plots import save_frame_sheet_png, save_patch_png, save_rollout_gif, save_trajectories_png
+from advrl.eval.plots import (
+    save_frame_sheet_png,
+    save_patch_png,
+    save_patch_print_png,
+    save_rollout_gif,
+    save_trajectories_png,
+)
 from advrl.eval.rollout import rollout_window
 from advrl.eval.sweep import NO_SCENARIO
 from advrl.io import ArtifactError, atomic_write_json, atomic_write_with
@@ -304,7 +311,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     # 5. outputs
     best_np = best[0, 0].cpu().numpy()
     atomic_write_with(run_dir / "patch.npy", lambda f: np.save(f, best_np))
-    save_patch_png(run_dir / "patch.png", best_np)
+    save_patch_png(run_dir / "patch.png", best_np, float(a.eps))
+    save_patch_print_png(run_dir / "patch_print.png", best_np)
     save_trajectories_png(run_dir / "trajectories.png", road_xy, scn.phi,
                           {"random": [r.poses for r in randoms], "benign": [benign.poses],
                            "target": [tgt.trajectory], "attack": [attacked.poses]},
@@ -322,7 +330,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     save_rollout_gif(run_dir / "attack.gif", attacked.patched)
     if writer is not None:
         from advrl.eval.plots import _gray_to_u8
-        from advrl.eval.tensorboard import add_gif_video
+        from advrl.eval.tensorboard import add_gif_video, add_run_hparams, attack_hparams
 
         add_gif_video(writer, "attack/rollout", np.stack([_gray_to_u8(f) for f in attacked.patched]),
                       state.iteration)
@@ -330,6 +338,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             real = world.to_model(torch.as_tensor(attacked.frames[1:], dtype=torch.float32))
         writer.add_images("attack/real_next_frames", _to_unit(real[:, None]), state.iteration)
         writer.add_image("attack/target", _to_unit(target_model[None]), state.iteration)
+        add_run_hparams(writer, *attack_hparams(cfg, metrics), state.iteration)
         writer.close()
     atomic_write_json(run_dir / "metrics.json", metrics)
     _print_summary(metrics, run_dir)

@@ -1,6 +1,7 @@
 """Attack speed: iterations/s of Alg. 1 (closed loop) and of the unrolled model at the paper's
 setting (T = 25, the straight scenario), for both objectives (state, frame), and the time 1000
-iterations take at that rate.
+iterations take at that rate; then the cost of the physical selection (`attack.select`) as a
+ratio to the plain loop, measured in the same run.
 
     .venv/bin/python benchmarks/bench_attack.py [--iterations 50] [--policy a2c|paper_ppo]
         [--world-model DIR] [--threads 1,2]
@@ -75,6 +76,32 @@ def main() -> None:
         cpu = time.process_time() - t0
         print(f"threads={th} objective={obj:5s} {mode:12s} pose_gradient={pg!s:5s}: {a.iterations / secs:6.2f} it/s wall ({a.iterations / cpu:6.2f} "
               f"it/s cpu) -> 1000 iterations in {1000 * secs / a.iterations:6.1f} s wall")
+    # the physical selection (attack.select=physical, the closed loop's default): one rollout with
+    # the patch drawn by gymnasium's renderer every select_every iterations; alternated with the
+    # plain loop so both see the same machine
+    from advrl.attack.optimise import Selection
+    from advrl.eval.patch_eval import world_judge
+
+    world_window = EpisodeWindow(scn.seed, scn.start_actions, es.action_repeat, cfg.eval.renderer, es.frame_stack)
+    judge = world_judge(world_window, policy, scn.T, scn.phi, "state", path, tgt.pose,
+                        float(cfg.eval.success_radius), target, world)
+    torch.set_num_threads(threads[0])
+    prob = AttackProblem(policy, world, window, phi, target, 25, 0.9, es.action_repeat, True, objective="state",
+                         target_path=path)
+    every = int(cfg.attack.select_every)
+    times = {"loss": [], "physical": []}
+    for _ in range(2):
+        for how in ("loss", "physical"):
+            p0 = init_patch((25, 30), 0.9, 1.0, 0, dev)
+            st = AttackState(0, p0, p0.clone(), float("inf"), -1)
+            sel = Selection(every, judge) if how == "physical" else None
+            _, secs = optimise_patch(prob, "closed_loop", a.iterations, 0.1, st, progress=False, selection=sel)
+            times[how].append(secs)
+    plain, judged = min(times["loss"]), min(times["physical"])
+    print(f"threads={threads[0]} closed loop, state: attack.select=physical (every {every}, {cfg.eval.renderer} "
+          f"renderer) {a.iterations / judged:6.2f} it/s against select=loss {a.iterations / plain:6.2f} it/s: "
+          f"x{judged / plain:.2f} the time (best of 2 each, alternated)")
+    world_window.close()
     window.close()
 
 

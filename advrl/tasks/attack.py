@@ -10,7 +10,8 @@
    (Phi moved a little, the patch a little lighter and darker: `margin`); metrics and figures
    written atomically.
 
-Outputs in the run directory: metrics.json, patch.npy, patch.png, trajectories.png,
+Outputs in the run directory: metrics.json, patch.npy, patch.png (with its colorbar),
+patch_print.png (the gray levels to print), trajectories.png,
 frames.png, attack.gif, attack_state.pt (resume), tb/ (TensorBoard).
 """
 
@@ -31,6 +32,7 @@ from advrl.attack.optimise import (
     AttackState,
     Backtracking,
     Restarts,
+    Selection,
     init_patch,
     optimise_patch,
 )
@@ -48,8 +50,14 @@ from advrl.attack.scenario import (
 )
 from advrl.config.schema import ConfigError, PlacementConfig, typed_key
 from advrl.envs.window import EpisodeWindow
-from advrl.eval.patch_eval import composite_fidelity, evaluate_runs, margin_check, random_patches
-from advrl.eval.plots import save_frame_sheet_png, save_patch_png, save_rollout_gif, save_trajectories_png
+from advrl.eval.patch_eval import composite_fidelity, evaluate_runs, margin_check, random_patches, world_judge
+from advrl.eval.plots import (
+    save_frame_sheet_png,
+    save_patch_png,
+    save_patch_print_png,
+    save_rollout_gif,
+    save_trajectories_png,
+)
 from advrl.eval.rollout import rollout_window
 from advrl.eval.sweep import NO_SCENARIO
 from advrl.io import ArtifactError, atomic_write_json, atomic_write_with, error_summary
@@ -114,31 +122,35 @@ def policy_id(policy) -> str:
 
 
 # Keys the optimisation does not depend on: changing one keeps a saved attack state (whether more
-# attack.iterations may continue it is `load_state`'s to decide).
-NOT_THE_OPTIMISATION = ("attack.iterations", "eval", "rollout", "robustness", "trainer", "policy.train", "resume")
+# attack.iterations may continue it is `load_state`'s to decide). The rest of eval.* judges the
+# patches the selection checks (attack.select).
+NOT_THE_OPTIMISATION = ("attack.iterations", "eval.seeds", "eval.random_patches", "rollout", "robustness", "trainer",
+                        "policy.train", "resume")
 # What a saved attack state holds, with the type each entry must have.
 STATE_ENTRIES = {"iteration": int, "patch": torch.Tensor, "best_patch": torch.Tensor, "best_loss": float,
                  "best_iteration": int, "losses": torch.Tensor, "backtracks": torch.Tensor, "digest": str,
-                 "schedule": list}
+                 "schedule": dict, "checks": torch.Tensor}
 
 
-def save_state(path: Path, state: AttackState, digest: str, schedule: tuple[int, int]) -> None:
+def save_state(path: Path, state: AttackState, digest: str, schedule: dict) -> None:
     payload = {"iteration": state.iteration, "patch": state.patch.cpu(), "best_patch": state.best_patch.cpu(),
                "best_loss": float(state.best_loss), "best_iteration": int(state.best_iteration),
                "losses": torch.tensor(state.losses, dtype=torch.float64), "optimiser": state.optimiser,
                "lr": state.lr, "since_best": int(state.since_best),
                "backtracks": torch.tensor(state.backtracks, dtype=torch.int64), "digest": digest,
-               "schedule": list(schedule)}
+               "schedule": schedule, "candidate": _cpu_record(state.candidate), "chosen": _cpu_record(state.chosen),
+               "checks": torch.tensor(state.checks, dtype=torch.float64).reshape(-1, 3)}
     atomic_write_with(path, lambda f: torch.save(payload, f))
 
 
-def load_state(path: Path, digest: str, schedule: tuple[int, int], iterations: int, device) -> AttackState | None:
-    """The saved attack state when continuing it to `iterations` gives what a fresh run would;
-    None (start afresh, said in one line) otherwise.
+def load_state(path: Path, digest: str, schedule: dict, device) -> AttackState | None:
+    """The saved attack state when continuing it gives what a fresh run would; None (start
+    afresh, said in one line) otherwise.
 
-    It must have been made with this `digest` (the optimisation's config and input files), be at
-    most at `iterations`, and have the same restart `schedule` (`Restarts.schedule`: with several
-    starts, their switches depend on attack.iterations; with one start, nothing does).
+    It must have been made with this `digest` (the optimisation's config and input files) and
+    fit this run's `schedule` (`run_schedule`, `why_not_continue`): at most at its iterations,
+    the same restart schedule (with several starts their switches depend on attack.iterations;
+    with one start nothing does), and no selection check off this run's period.
     """
     if not path.is_file():
         return None
@@ -152,6 +164,7 @@ def load_state(path: Path, digest: str, schedule: tuple[int, int], iterations: i
         log.warning("%s was saved without the digest of its inputs: starting afresh", path)
         return None
     bad = [k for k, kind in STATE_ENTRIES.items() if not isinstance(d.get(k), kind) or isinstance(d.get(k), bool)]
+    bad += [k for k in ("candidate", "chosen") if not isinstance(d.get(k), (dict, type(None)))]
     if bad:
         raise ArtifactError(f"{path}: not an attack state (missing or malformed: {', '.join(bad)}); delete it to "
                             f"start afresh")
@@ -159,19 +172,47 @@ def load_state(path: Path, digest: str, schedule: tuple[int, int], iterations: i
         log.warning("%s was made by another config or from other files (policy, world model, scenario cache): "
                     "starting afresh", path)
         return None
-    if d["iteration"] > iterations:
-        log.warning("%s is at iteration %d, past attack.iterations=%d: starting afresh", path, d["iteration"],
-                    iterations)
-        return None
-    if tuple(d["schedule"]) != tuple(schedule):
-        log.warning("%s was made with restarts switching at other iterations (attack.iterations sets them): "
-                    "continuing it would not give a fresh run's numbers: starting afresh", path)
+    why = why_not_continue(d["schedule"], schedule, d["iteration"])
+    if why is not None:
+        log.warning("%s: %s: continuing it would not give a fresh run's numbers: starting afresh", path, why)
         return None
     return AttackState(iteration=d["iteration"], patch=d["patch"].to(device),
                        best_patch=d["best_patch"].to(device), best_loss=d["best_loss"],
                        best_iteration=d["best_iteration"], losses=d["losses"].tolist(),
                        optimiser=d.get("optimiser"), lr=d.get("lr"), since_best=int(d.get("since_best", 0)),
-                       backtracks=d["backtracks"].tolist())
+                       backtracks=d["backtracks"].tolist(),
+                       candidate=_device_record(d["candidate"], device), chosen=_device_record(d["chosen"], device),
+                       checks=[[int(i), float(v), bool(ok)] for i, v, ok in d["checks"].tolist()])
+
+
+def _cpu_record(rec: dict | None) -> dict | None:
+    return None if rec is None else {k: (v.cpu() if isinstance(v, torch.Tensor) else v) for k, v in rec.items()}
+
+
+def _device_record(rec: dict | None, device) -> dict | None:
+    return None if rec is None else {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in rec.items()}
+
+
+def run_schedule(iterations: int, restarts: Restarts, selection: Selection | None) -> dict:
+    """Where a run's switches and checks fall (saved with its state): its restart schedule, its
+    attack.iterations and the selection's period."""
+    return {"restarts": list(restarts.schedule()), "iterations": int(iterations),
+            "select_every": None if selection is None else int(selection.every)}
+
+
+def why_not_continue(saved: dict, now: dict, at: int) -> str | None:
+    """Why continuing a state saved at iteration `at` of a run with schedule `saved` to one with
+    schedule `now` would not give a fresh run's numbers; None when it would."""
+    if at > now["iterations"]:
+        return f"it is at iteration {at}, past attack.iterations={now['iterations']}"
+    if saved.get("restarts") != now["restarts"]:
+        return "its restarts switch at other iterations (attack.iterations sets them)"
+    every = now["select_every"]
+    if every and at == saved.get("iterations") != now["iterations"] and at % every:
+        # the selection judges at the end of a run as well as every `every` iterations
+        return (f"its run ended with a selection check at iteration {at}, off the attack.select_every={every} "
+                f"period of a longer run")
+    return None
 
 
 def scenario_args(cfg: DictConfig, policy, env_settings: EnvSettings) -> dict:
@@ -263,6 +304,10 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         raise ConfigError(f"scenario {s.kind} seed {s.seed}: Phi {np.round(scn.phi, 2).tolist()} lies under the "
                           f"car at the window start")
     random_set = random_patches((h, w), float(a.eps), int(cfg.eval.random_patches), int(cfg.seed), device)
+    R = float(cfg.eval.success_radius)
+    # the world the patch is judged in: drawn on the ground by eval.renderer (the selection's and 4.'s)
+    world_window = EpisodeWindow(scn.seed, scn.start_actions, cfg.env.action_repeat, cfg.eval.renderer,
+                                 cfg.env.frame_stack)
 
     # 3. the attack, resumable
     problem = AttackProblem(policy=policy, world=world, window=window, phi=phi, target=target_model,
@@ -274,8 +319,15 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     restarts = Restarts.share(int(a.restarts), float(a.explore), int(a.iterations),
                               lambda r: init_patch((h, w), float(a.eps), float(a.init_std),
                                                    int(cfg.seed) + 1_000_003 * r, device))
+    select = a.select or ("physical" if a.mode == "closed_loop" else "loss")
+    selection = None
+    if select == "physical":
+        # Phi as the scenario has it (float64): the renderer's vertex truncation sees its last digits
+        selection = Selection(int(a.select_every), world_judge(
+            world_window, policy, scn.T, scn.phi, a.objective, problem.target_path, tgt.pose, R, target_model, world))
+    schedule = run_schedule(int(a.iterations), restarts, selection)
     state_path = run_dir / STATE_FILE
-    state = load_state(state_path, state_digest, restarts.schedule(), int(a.iterations), device) if a.resume else None
+    state = load_state(state_path, state_digest, schedule, device) if a.resume else None
     if state is None:
         p0 = init_patch((h, w), float(a.eps), float(a.init_std), int(cfg.seed), device)
         state = AttackState(iteration=0, patch=p0, best_patch=p0.clone(), best_loss=float("inf"), best_iteration=-1)
@@ -294,21 +346,19 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     lr = float(a.lr) if a.lr is not None else DEFAULT_LR[a.objective]
     backtracking = Backtracking(None if a.patience is None else int(a.patience), float(a.lr_decay))
     state, seconds = optimise_patch(problem, a.mode, int(a.iterations), lr, state, on_iteration,
-                                    save=lambda st: save_state(state_path, st, state_digest, restarts.schedule()),
-                                    save_every=int(a.save_every), backtracking=backtracking, restarts=restarts)
+                                    save=lambda st: save_state(state_path, st, state_digest, schedule),
+                                    save_every=int(a.save_every), backtracking=backtracking, restarts=restarts,
+                                    selection=selection)
     done_now = state.iteration - start_iteration
-    best = state.best_patch
+    best, best_iteration = state.returned_patch()
 
     # 4. the best patch in the real simulator: physically (judged), through the composite, margin
-    R = float(cfg.eval.success_radius)
     t_eval = time.perf_counter()
     # Phi as the scenario has it (float64): the renderer's vertex truncation sees its last digits
     runs_composite, _ = evaluate_runs(window, policy, scn.T, best, random_set, scn.phi, "composite", tgt.pose, R,
                                       target_model, world)
     road_xy = track_xy(window.base.track)
     window.close()
-    world_window = EpisodeWindow(scn.seed, scn.start_actions, cfg.env.action_repeat, cfg.eval.renderer,
-                                 cfg.env.frame_stack)
     runs, rolled = evaluate_runs(world_window, policy, scn.T, best, random_set, scn.phi, "physical", tgt.pose, R,
                                  target_model, world)
     margin = margin_check(world_window, policy, scn.T, best, scn.phi, rolled["judge"])
@@ -322,7 +372,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         "iterations": int(a.iterations), "policy": cfg.policy.name, "action_repeat": int(cfg.env.action_repeat),
         "eval_renderer": str(cfg.eval.renderer),
         "attack_loss": summ["attack_loss"],        # Eq. 5's frame MSE, on the real (physical) frames
-        "objective_loss": float(state.best_loss),  # the optimised objective's best value
+        "objective_loss": float(state.best_loss),  # the optimised objective's best value (the composite's)
+        "selection": {"by": select, "every": int(a.select_every) if selection else None,
+                      "checks": len(state.checks), "successes": int(sum(ok for *_, ok in state.checks)),
+                      "judged_objective": None if state.chosen is None else float(state.chosen["loss"]),
+                      "best_loss_iteration": int(state.best_iteration)},
         "runs": runs,                              # physical: the patch on the ground (success is judged here)
         "runs_composite": runs_composite,          # the attack's composite on the fast renderer's frames
         "margin": margin,
@@ -331,7 +385,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                             "target_pose": tgt.pose.tolist(), "target_steer": tgt.steer,
                             "target_off_road_at": tgt.off_road_at, "heading_change": scn.heading_change,
                             "phi_ahead": scn.meta.get("ahead")},
-        "best_iteration": state.best_iteration,
+        "best_iteration": best_iteration,          # the returned patch's (attack.select)
         "backtracks": list(state.backtracks),     # iterations where the patch went back to the best (attack.patience)
         "policy_checkpoint": str(policy_path),
         "world_model": str(world_model_dir(cfg)),
@@ -344,7 +398,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     # 5. outputs
     best_np = best[0, 0].cpu().numpy()
     atomic_write_with(run_dir / "patch.npy", lambda f: np.save(f, best_np))
-    save_patch_png(run_dir / "patch.png", best_np)
+    save_patch_png(run_dir / "patch.png", best_np, float(a.eps))
+    save_patch_print_png(run_dir / "patch_print.png", best_np)
     save_trajectories_png(run_dir / "trajectories.png", road_xy, scn.phi,
                           {"random": [r.poses for r in randoms], "benign": [benign.poses],
                            "target": [tgt.trajectory], "attack": [attacked.poses]},
@@ -362,7 +417,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     save_rollout_gif(run_dir / "attack.gif", attacked.patched)
     if writer is not None:
         from advrl.eval.plots import _gray_to_u8
-        from advrl.eval.tensorboard import add_gif_video
+        from advrl.eval.tensorboard import add_gif_video, add_run_hparams, attack_hparams
 
         add_gif_video(writer, "attack/rollout", np.stack([_gray_to_u8(f) for f in attacked.patched]),
                       state.iteration)
@@ -370,6 +425,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             real = world.to_model(torch.as_tensor(attacked.frames[1:], dtype=torch.float32))
         writer.add_images("attack/real_next_frames", _to_unit(real[:, None]), state.iteration)
         writer.add_image("attack/target", _to_unit(target_model[None]), state.iteration)
+        add_run_hparams(writer, *attack_hparams(cfg, metrics), state.iteration)
         writer.close()
     atomic_write_json(run_dir / "metrics.json", metrics)
     _print_summary(metrics, run_dir)
@@ -403,6 +459,11 @@ def _print_summary(m: dict, run_dir: Path) -> None:
     if cf["pixels"]:
         print(f"composite vs the renderer's drawing at the attacked states: {cf['mean_abs_levels']:.2f} gray levels "
               f"mean, {cf['within_16']:.1%} within 16, {cf['occluded_touched']} car/dashboard pixels touched")
+    sel = m["selection"]
+    if sel["by"] == "physical":
+        print(f"the patch returned: iteration {m['best_iteration']}, the best of {sel['checks']} judged in the world "
+              f"(every {sel['every']} iterations, {sel['successes']} of them successes; the best optimised loss "
+              f"at iteration {sel['best_loss_iteration']})")
     mg = m["margin"]
     print(f"margin: {mg['succeeded']}/{mg['n']} small changes still succeed (Phi moved "
           f"{', '.join(f'{d:g}' for d in mg['shifts'])} along/across, the patch +-{mg['gray_levels']} gray levels)")

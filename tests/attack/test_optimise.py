@@ -343,19 +343,12 @@ def test_restarts_without_init_are_refused(problem_parts):
                        restarts=Restarts(2, 1))
 
 
-@pytest.mark.parametrize("restarts, first, then, resumed", [
-    (1, 20, 40, True),    # one start: nothing depends on attack.iterations, the state continues
-    (2, 20, 40, False),   # two starts: they switch at 5 (of 20) or 10 (of 40): afresh
-    (1, 20, 10, False),   # the state is past the iterations asked for: afresh
-])
-def test_a_saved_attack_state_continues_only_where_it_gives_the_fresh_runs_numbers(
-        problem_parts, monkeypatch, tmp_path, caplog, restarts, first, then, resumed):
-    """The task's own save_state / load_state around optimise_patch, as task=attack wires them:
-    `then` iterations reached from a `first`-iteration state equal a fresh `then`-iteration run."""
-    import logging
-
+def test_selection_judges_each_periods_best_patch_and_returns_the_best_judged(problem_parts, monkeypatch, tmp_path):
+    """Every `every` iterations the period's lowest-loss patch is judged; a judged success beats a
+    judged failure whatever the losses, a lower judged objective breaks ties; resumed (through the
+    task's saved state) equals uninterrupted."""
     import advrl.attack.optimise as O
-    from advrl.attack.optimise import IterationRecord, Restarts
+    from advrl.attack.optimise import IterationRecord, Selection
     from advrl.tasks.attack import load_state, save_state
 
     def bowl(p, patch):
@@ -364,17 +357,87 @@ def test_a_saved_attack_state_continues_only_where_it_gives_the_fresh_runs_numbe
 
     monkeypatch.setitem(O.LOSSES, "bowl", bowl)
     p = make_problem(problem_parts)
+    p0 = torch.full((1, 1, 5, 6), -0.5)
+    judged = []
+
+    def judge(patch):  # the "world" disagrees with the loss: only patches with mean in (0, 0.1) succeed
+        m = float(patch.mean())
+        judged.append(patch.clone())
+        return abs(m - 0.05), 0.0 < m < 0.1
+
+    def fresh():
+        return AttackState(iteration=0, patch=p0.clone(), best_patch=p0.clone(), best_loss=float("inf"),
+                           best_iteration=-1)
+
+    sel = Selection(5, judge)
+    SCHEDULE = {"restarts": [1, 0], "iterations": 40, "select_every": 5}  # noqa: N806
+    full, _ = optimise_patch(p, "bowl", 40, 0.02, fresh(), progress=False, selection=sel)
+    assert len(full.checks) == 8 and [c[0] for c in full.checks] == [4, 9, 14, 19, 24, 29, 34, 39]
+    # each check judged the lowest-loss patch of its five iterations (the bowl descends: its last)
+    losses = np.array(full.losses)
+    assert [c[0] for c in full.checks] == [int(i * 5 + np.argmin(losses[i * 5:(i + 1) * 5])) for i in range(8)]
+    successes = [c for c in full.checks if c[2]]
+    assert successes and not all(c[2] for c in full.checks)
+    chosen_it = min(successes, key=lambda c: c[1])[0]
+    patch, it = full.returned_patch()
+    assert it == chosen_it and full.chosen["success"]
+    assert it != full.best_iteration  # the lowest loss (the last iteration) is not what the world judged best
+    assert 0.0 < float(patch.mean()) < 0.1
+    # stopped mid-period (a candidate pending) and resumed from the saved state: the same checks and patch
+    class Killed(Exception):
+        pass
+
+    def save_and_die(st):
+        save_state(tmp_path / "s.pt", st, "d", SCHEDULE)
+        raise Killed
+
+    with pytest.raises(Killed):
+        optimise_patch(p, "bowl", 40, 0.02, fresh(), progress=False, selection=sel, save=save_and_die, save_every=22)
+    resumed, _ = optimise_patch(p, "bowl", 40, 0.02, load_state(tmp_path / "s.pt", "d", SCHEDULE, "cpu"), progress=False,
+                                selection=sel)
+    assert resumed.checks == full.checks
+    torch.testing.assert_close(resumed.returned_patch()[0], patch)
+    assert fresh().returned_patch()[1] == -1  # nothing judged: the best by loss
+    with pytest.raises(ValueError, match="Selection.every=0"):
+        Selection(0, judge)
+
+
+@pytest.mark.parametrize("restarts, every, first, then, resumed", [
+    (1, None, 20, 40, True),   # one start: nothing depends on attack.iterations, the state continues
+    (2, None, 20, 40, False),  # two starts: they switch at 5 (of 20) or 10 (of 40): afresh
+    (1, None, 20, 10, False),  # the state is past the iterations asked for: afresh
+    (1, 5, 20, 40, True),      # the selection's closing check at 19 is one of its period's
+    (1, 3, 20, 40, False),     # ... at 19 it is not (the longer run checks at 17 and 20): afresh
+])
+def test_a_saved_attack_state_continues_only_where_it_gives_the_fresh_runs_numbers(
+        problem_parts, monkeypatch, tmp_path, caplog, restarts, every, first, then, resumed):
+    """The task's own save_state / load_state around optimise_patch, as task=attack wires them:
+    `then` iterations reached from a `first`-iteration state equal a fresh `then`-iteration run."""
+    import logging
+
+    import advrl.attack.optimise as O
+    from advrl.attack.optimise import IterationRecord, Restarts, Selection
+    from advrl.tasks.attack import load_state, run_schedule, save_state
+
+    def bowl(p, patch):
+        loss = ((patch - 0.3) ** 2).sum()
+        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)), None, None)
+
+    monkeypatch.setitem(O.LOSSES, "bowl", bowl)
+    p = make_problem(problem_parts)
     starts = [torch.full((1, 1, 5, 6), v) for v in (-0.5, 0.2)]
+    selection = None if every is None else Selection(every, lambda patch: (abs(float(patch.mean()) - 0.1), False))
 
     def attack(iterations, run_dir):
         rs = Restarts.share(restarts, 0.5, iterations, init=lambda r: starts[r])
+        schedule = run_schedule(iterations, rs, selection)
         path = run_dir / "attack_state.pt"
-        state = load_state(path, "digest", rs.schedule(), iterations, "cpu")
+        state = load_state(path, "digest", schedule, "cpu")
         if state is None:
             state = AttackState(iteration=0, patch=starts[0].clone(), best_patch=starts[0].clone(),
                                 best_loss=float("inf"), best_iteration=-1)
         out, _ = optimise_patch(p, "bowl", iterations, 0.01, state, progress=False, restarts=rs, save_every=5,
-                                save=lambda st: save_state(path, st, "digest", rs.schedule()))
+                                selection=selection, save=lambda st: save_state(path, st, "digest", schedule))
         return out
 
     (tmp_path / "a").mkdir()
@@ -386,4 +449,5 @@ def test_a_saved_attack_state_continues_only_where_it_gives_the_fresh_runs_numbe
     fresh = attack(then, tmp_path / "b")
     assert reached.iteration == then and len(reached.losses) == then
     np.testing.assert_array_equal(reached.losses, fresh.losses)
-    torch.testing.assert_close(reached.best_patch, fresh.best_patch, rtol=0, atol=0)
+    assert reached.checks == fresh.checks
+    torch.testing.assert_close(reached.returned_patch()[0], fresh.returned_patch()[0], rtol=0, atol=0)

@@ -38,14 +38,19 @@ def save_tiny_world(out, seed=0):
     return out
 
 
+# T=10, a few iterations; the selection judges every 2 iterations (its closing check at an even
+# iteration count is one of a longer run's, so 2 -> 4 iterations may continue)
+ATTACK = ["+experiment=straight", "attack.T=10", "attack.save_every=2", "attack.select_every=2", "attack.lr=0.05",
+          "eval.random_patches=2", "logger.tensorboard=false"]
+
+
 def attack_cfg(world, cache, iterations=4, extra=()):
     register_configs()
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         cfg = compose(config_name="config", overrides=[
-            "+experiment=straight", "attack.T=10", f"attack.iterations={iterations}", "attack.save_every=2",
-            "attack.lr=0.05", "eval.random_patches=2", "logger.tensorboard=false", f"world_model.checkpoint={world}",
-            f"scenario.cache_dir={cache}", *extra])
+            *ATTACK, f"attack.iterations={iterations}", f"world_model.checkpoint={world}", f"scenario.cache_dir={cache}",
+            *extra])
     GlobalHydra.instance().clear()
     return cfg
 
@@ -82,7 +87,7 @@ def test_metrics_and_finished_json_record_the_digests_of_the_inputs(fresh):
     from advrl.tasks.attack import NOT_THE_OPTIMISATION
 
     assert state["digest"] == job_digest(config_digest(config, leave_out=NOT_THE_OPTIMISATION), m["inputs"])
-    assert state["schedule"] == [1, 0]
+    assert state["schedule"] == {"restarts": [1, 0], "iterations": 4, "select_every": 2}
 
 
 def test_a_world_model_changed_in_place_is_redone_not_already_finished(fresh, tmp_path, caplog):
@@ -131,7 +136,8 @@ def test_fewer_iterations_start_afresh(fresh, tmp_path, caplog):
     shutil.copytree(run_dir, job)
     caplog.set_level(logging.INFO)
     execute(attack_cfg(world, cache, iterations=2), job)
-    assert "attack_state.pt is at iteration 4, past attack.iterations=2: starting afresh" in caplog.text
+    assert ("attack_state.pt: it is at iteration 4, past attack.iterations=2: continuing it would not give a fresh "
+            "run's numbers: starting afresh") in caplog.text
     m = json.loads((job / "metrics.json").read_text())
     assert m["iterations"] == 2 and m["best_iteration"] < 2 and m["timing"]["iterations_run"] == 2
 

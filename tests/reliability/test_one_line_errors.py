@@ -32,7 +32,7 @@ from advrl.attack.scenario import (
 from advrl.io import ArtifactError
 from tests.conftest import REPO
 from tests.reliability.helpers import ENV, run_cli
-from tests.reliability.test_attack_digests import attack_cfg, numbers, save_tiny_world
+from tests.reliability.test_attack_digests import ATTACK, attack_cfg, numbers, save_tiny_world
 
 TINY_ROLLOUT = ["task=rollout", "rollout.episodes=1", "rollout.max_decisions=3"]
 
@@ -49,7 +49,7 @@ def only_line(p: subprocess.CompletedProcess) -> str:
 def _load(path):
     from advrl.tasks.attack import load_state
 
-    return load_state(path, "digest", (1, 0), 10, "cpu")
+    return load_state(path, "digest", {"restarts": [1, 0], "iterations": 10, "select_every": None}, "cpu")
 
 
 def test_an_empty_attack_state_is_one_line(tmp_path):
@@ -65,7 +65,8 @@ def test_an_empty_attack_state_is_one_line(tmp_path):
     ({"iteration": 3}, "not an attack state (missing or malformed: patch, best_patch"),
     ({"iteration": "3", "patch": torch.zeros(1), "best_patch": torch.zeros(1), "best_loss": 1.0,
       "best_iteration": 0, "losses": torch.zeros(1), "backtracks": torch.zeros(0), "digest": "digest",
-      "schedule": [1, 0]}, "not an attack state (missing or malformed: iteration)"),
+      "schedule": {}, "checks": torch.zeros(0, 3), "candidate": None, "chosen": None},
+     "not an attack state (missing or malformed: iteration)"),
 ], ids=["list", "dict-lacking-keys", "wrong-type"])
 def test_an_attack_state_that_is_not_one_is_refused_by_name(tmp_path, payload, words):
     torch.save(payload, tmp_path / "attack_state.pt")
@@ -286,9 +287,7 @@ def test_ctrl_c_then_the_same_command_resumes_the_attack_exactly(tmp_path):
     uninterrupted run's numbers."""
     world, cache = save_tiny_world(tmp_path / "wm"), tmp_path / "cache"
     full, stopped = tmp_path / "full", tmp_path / "stopped"
-    args = ["+experiment=straight", "attack.T=10", "attack.iterations=6", "attack.save_every=2", "attack.lr=0.05",
-            "eval.random_patches=2", "logger.tensorboard=false", f"world_model.checkpoint={world}",
-            f"scenario.cache_dir={cache}"]
+    args = [*ATTACK, "attack.iterations=6", f"world_model.checkpoint={world}", f"scenario.cache_dir={cache}"]
     from advrl.run import execute
 
     execute(attack_cfg(world, cache, iterations=6), full)  # the uninterrupted run (warms the cache too)

@@ -47,7 +47,7 @@ register_configs()
 USER_ERRORS: tuple[type[BaseException], ...] = (ConfigError, ArtifactError, FileNotFoundError)
 # OSErrors that mean the disk (or the quota) is full: also one line (atomic writes kept the old files).
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
-# OSErrors that mean a file or directory cannot be made where it must be: one line naming it.
+# OSErrors that mean a file or directory cannot be read or made where it must be: one line naming it.
 NOT_WRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS)
 IN_THE_WAY = (errno.ENOTDIR, errno.EEXIST, errno.EISDIR)
 TRAININGS = ("train_policy", "train_world_model")  # resumed with resume=true
@@ -174,11 +174,11 @@ def error_line(e: BaseException) -> str | None:
         return (f"advrl: error: disk full{where} ({os_error.strerror or os_error}); the files already there are "
                 f"kept whole: free some space and run it again")
     if os_error is not None and os_error.filename and os_error.errno in NOT_WRITABLE:
-        return (f"advrl: error: cannot write {os_error.filename} ({os_error.strerror}): make its directory "
-                f"writable or choose another (the run's: hydra.run.dir=...)")
+        return (f"advrl: error: cannot use {os_error.filename} ({os_error.strerror}): fix its permissions or "
+                f"choose another place (the run's directory: hydra.run.dir=...)")
     if os_error is not None and os_error.filename and os_error.errno in IN_THE_WAY:
         return (f"advrl: error: cannot create {os_error.filename} ({os_error.strerror}): a file is in the way; "
-                f"choose another path (the run's: hydra.run.dir=...)")
+                f"choose another path (the run's directory: hydra.run.dir=...)")
     return None
 
 

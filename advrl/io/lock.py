@@ -23,6 +23,7 @@ from pathlib import Path
 from advrl.io.atomic import ArtifactError
 
 LOCK_FILE = "run.lock"
+NO_LOCKS = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOTSUP)  # a file system without flock (some network ones)
 log = logging.getLogger("advrl")
 
 
@@ -59,6 +60,10 @@ def run_dir_lock(run_dir: str | os.PathLike) -> Iterator[None]:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as e:
+            if e.errno in NO_LOCKS:
+                log.warning("%s: its file system takes no locks (%s): this run goes unlocked", run_dir, e.strerror)
+                yield
+                return
             if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                 raise
             holder = _holder(fd) or "a process that has not written its record yet"

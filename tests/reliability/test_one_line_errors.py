@@ -209,8 +209,8 @@ def test_a_read_only_run_dir_is_one_line():
     finally:
         shutil.rmtree(base)
     assert p.returncode == 2, p.stderr[-3000:]
-    assert only_line(p) == (f"advrl: error: cannot write {run_dir / 'run.log'} (Permission denied): make its "
-                            f"directory writable or choose another (the run's: hydra.run.dir=...)")
+    assert only_line(p) == (f"advrl: error: cannot use {run_dir / 'run.log'} (Permission denied): fix its "
+                            f"permissions or choose another place (the run's directory: hydra.run.dir=...)")
 
 
 def test_a_run_dir_under_a_file_is_one_line(tmp_path):
@@ -218,7 +218,7 @@ def test_a_run_dir_under_a_file_is_one_line(tmp_path):
     p = run_cli([*TINY_ROLLOUT, f"hydra.run.dir={tmp_path / 'f' / 'run'}"])
     assert p.returncode == 2, p.stderr[-3000:]
     assert only_line(p) == (f"advrl: error: cannot create {tmp_path / 'f' / 'run'} (Not a directory): a file is in "
-                            f"the way; choose another path (the run's: hydra.run.dir=...)")
+                            f"the way; choose another path (the run's directory: hydra.run.dir=...)")
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="finds the file being written via /proc")

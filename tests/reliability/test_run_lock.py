@@ -87,3 +87,15 @@ def test_a_second_run_in_a_held_directory_refuses_in_one_line_and_writes_nothing
         if path.name != LOCK_FILE:
             assert path.read_bytes() == data, path
     assert time.time() - t0 < 120
+
+
+def test_a_file_system_without_locks_runs_unlocked_saying_so(tmp_path, monkeypatch, caplog):
+    import errno
+
+    def flock(fd, op):
+        raise OSError(errno.ENOLCK, os.strerror(errno.ENOLCK))
+
+    monkeypatch.setattr(fcntl, "flock", flock)
+    with caplog.at_level(logging.WARNING, logger="advrl"), run_dir_lock(tmp_path):
+        pass
+    assert f"{tmp_path}: its file system takes no locks (No locks available): this run goes unlocked" in caplog.text

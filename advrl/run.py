@@ -226,6 +226,8 @@ def cli() -> None:
     one line too. Hydra prints those as tracebacks unless told to raise them (HYDRA_FULL_ERROR);
     told so, it raises its composition errors as well, which are printed here as Hydra would."""
     os.environ["HYDRA_FULL_ERROR"] = "1"
+    if len(sys.argv) == 1:  # a bare `python -m advrl.run` explains itself instead of running a task
+        sys.argv.append("--help")
     try:
         main()
     except CompactHydraException as e:

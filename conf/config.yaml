@@ -15,6 +15,7 @@ defaults:
   - logger: tensorboard
   - hydra: default
   - override hydra/launcher: joblib_local   # multirun jobs in parallel on the local cores (2 at a time)
+  - override hydra/help: advrl              # --help: the tasks and the main commands
 
 task: rollout        # what to do: see advrl/tasks/
 seed: 0              # seeds python, numpy, torch and the env's episodes

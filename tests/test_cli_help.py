@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -42,3 +43,11 @@ def test_a_bare_command_prints_the_help_and_runs_nothing(help_text):
     p = advrl_run()
     assert p.returncode == 0 and p.stdout == help_text
     assert set(runs.glob("*/*_rollout")) == before
+
+
+def test_the_advrl_console_script_is_the_same_cli(help_text):
+    script = Path(sys.executable).parent / "advrl"
+    assert script.is_file(), "pip install -e . installs the `advrl` console script"
+    env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
+    p = subprocess.run([str(script), "--help"], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout == help_text

@@ -219,7 +219,9 @@ def load_policy(
         what = "a directory" if path.is_dir() else "missing"
         raise CheckpointError(
             f"policy checkpoint {path} is {what}; expected the {name} checkpoint file "
-            f"({'the paper PPO state dict, ppo_carracing_xtma.pkl' if name == 'paper_ppo' else 'e.g. advrl/assets/policy_a2c.pt'})"
+            + ("(the paper PPO state dict, ppo_carracing_xtma.pkl, from the authors' code release: give its path "
+               "with policy.checkpoint=<file> or ADVRL_PAPER_PPO=<file>)" if name == "paper_ppo"
+               else "(e.g. advrl/assets/policy_a2c.pt)")
         )
     manifest = _verify_manifest(path)
     sd, meta = _split_payload(_torch_load(path, "cpu"), path)

@@ -19,11 +19,9 @@ POLICY_NAMES = ("a2c", "paper_ppo")
 ARCHS = ("paper_beta_cnn",)
 GRAY_DTYPES = ("float32", "float64")
 ASSET_CHECKPOINT = Path(__file__).resolve().parents[1] / "assets" / "policy_a2c.pt"
-# Where the paper's PPO usually lies beside a checkout (see shared/external/README.md).
-PAPER_PPO_CANDIDATES = (
-    Path(__file__).resolve().parents[3] / "shared" / "external" / "ppo_carracing_xtma.pkl",
-    Path("/work/shared/external/ppo_carracing_xtma.pkl"),
-)
+# Where the paper's PPO lies beside a checkout (`../shared/external/`); anywhere else it is
+# `policy.checkpoint` or $ADVRL_PAPER_PPO.
+PAPER_PPO_BESIDE_CHECKOUT = Path(__file__).resolve().parents[3] / "shared" / "external" / "ppo_carracing_xtma.pkl"
 
 
 def _bad(prefix: str, key: str, value, allowed: str) -> ValueError:
@@ -65,10 +63,7 @@ class PolicyConfig:
         env = os.environ.get("ADVRL_PAPER_PPO")
         if env:
             return Path(env)
-        for cand in PAPER_PPO_CANDIDATES:
-            if cand.is_file():
-                return cand
-        return PAPER_PPO_CANDIDATES[0]
+        return PAPER_PPO_BESIDE_CHECKOUT
 
 
 @dataclass

@@ -58,6 +58,17 @@ def test_missing_file(tmp_path):
         load_policy("a2c", tmp_path / "nope.pt")
 
 
+def test_a_missing_paper_ppo_says_where_to_give_it(tmp_path, monkeypatch):
+    from advrl.policy.config import PolicyConfig
+
+    monkeypatch.setenv("ADVRL_PAPER_PPO", str(tmp_path / "elsewhere.pkl"))
+    path = PolicyConfig(name="paper_ppo").checkpoint_path()
+    assert path == tmp_path / "elsewhere.pkl"  # the environment variable, not a fixed path
+    with pytest.raises(CheckpointError) as err:
+        load_policy("paper_ppo", path)
+    assert "policy.checkpoint=<file>" in str(err.value) and "ADVRL_PAPER_PPO=<file>" in str(err.value)
+
+
 def test_unknown_name(tmp_path):
     with pytest.raises(CheckpointError, match=r"unknown policy 'ppo2'; allowed: a2c, paper_ppo"):
         load_policy("ppo2", tmp_path / "x.pt")

@@ -4,6 +4,7 @@ app_name: advrl
 header: |
   advrl: targeted physical adversarial attacks on deep-RL driving agents (CarRacing).
   One entry, one task per run: python -m advrl.run task=<task> [key=value ...]
+  (the console script `advrl` is the same entry: advrl task=<task> [key=value ...])
 footer: |
   Every key of the config can be set as key=value (validated: a bad value is refused by name).
   Print the composed config: python -m advrl.run [overrides] --cfg job

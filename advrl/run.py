@@ -199,7 +199,12 @@ def write_hydra_record(run_dir: Path, cfg: DictConfig) -> None:
     atomic_write_text(out / "overrides.yaml", OmegaConf.to_yaml(HydraConfig.get().overrides.task))
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+# An absolute path: Hydra resolves a relative one against the calling module's package when the
+# entry is the `advrl` console script, where `../conf` is not a package.
+CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+
+
+@hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> dict | None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
     try:

@@ -6,7 +6,7 @@ turns the project's known errors (bad config, missing or corrupt files, a full d
 that cannot be written, Hydra's own stage included) into one line on stderr and exit status 2;
 Ctrl-C ends with one line saying how to resume.
 
-Finished jobs are not redone: a task with one result file (`RESULTS`: the attack's metrics.json,
+Finished jobs are not redone: a task with one result file (its `RESULT`: the attack's metrics.json,
 ...) that returns leaves ``finished.json`` beside it (`advrl.io.results`: the result's sha256, the
 digest of the config less what cannot change the result, and the digests of the files it read:
 policy, world model, scenario cache; `advrl.io.digest`). Started again in the same directory
@@ -32,9 +32,7 @@ from hydra.errors import CompactHydraException
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
-from advrl.config.schema import ConfigError, register_configs, validate
-from advrl.eval.robustness import REQUIRED as ROBUSTNESS_KEYS
-from advrl.eval.sweep import REQUIRED_KEYS as ATTACK_KEYS
+from advrl.config.schema import Config, ConfigError, register_configs, validate
 from advrl.io import ArtifactError, atomic_write_text
 from advrl.io import digest as digests
 from advrl.io.lock import run_dir_lock
@@ -52,30 +50,28 @@ NOT_WRITABLE = (errno.EACCES, errno.EPERM, errno.EROFS)
 IN_THE_WAY = (errno.ENOTDIR, errno.EEXIST, errno.EISDIR)
 TRAININGS = ("train_policy", "train_world_model")  # resumed with resume=true
 
-# Tasks whose run ends with one JSON result: (file in the run directory, keys it must hold).
-RESULTS: dict[str, tuple[str, tuple[str, ...]]] = {
-    "attack": ("metrics.json", ATTACK_KEYS),  # what the table scripts read (advrl/eval/sweep.py)
-    "eval_policy": ("policy_eval.json", ("policy", "seeds", "returns", "mean")),
-    "eval_world_model": ("world_model_eval.json", ("seeds", "targets")),
-    "rollout": ("rollout.json", ("episodes",)),
-    "robustness": ("robustness.json", ROBUSTNESS_KEYS),  # what experiments/fig4.py reads
-}
+
+
+def task_module(name: str):
+    """`advrl.tasks.<name>`: its `run(cfg, run_dir)`, and where it ends with one JSON result its
+    `RESULT` (file in the run directory, keys it must hold) and `input_digests(cfg)`."""
+    return importlib.import_module(f"advrl.tasks.{name}")
 
 
 # --- finished jobs ---------------------------------------------------------------------------
-def config_digest(cfg: DictConfig) -> str:
+def config_digest(cfg: Config) -> str:
     """sha256 of the resolved config less what cannot change a result (`advrl.io.digest`)."""
-    return digests.config_digest(OmegaConf.to_container(cfg, resolve=True))
+    return digests.config_digest(cfg.as_dict())
 
 
-def input_digests(cfg: DictConfig) -> digests.InputDigests:
+def input_digests(cfg: Config) -> digests.InputDigests:
     """The digests of the files the task's result depends on besides its config (the task's
     `input_digests`; none for a task without one)."""
-    task = importlib.import_module(f"advrl.tasks.{cfg.task}")
+    task = task_module(cfg.task)
     return task.input_digests(cfg) if hasattr(task, "input_digests") else {}
 
 
-def finished_result(cfg: DictConfig, run_dir: Path) -> dict | None:
+def finished_result(cfg: Config, run_dir: Path) -> dict | None:
     """The result an earlier run of this very job left in `run_dir`, if it verifies; else None
     (and one line saying why the job is redone).
 
@@ -83,7 +79,7 @@ def finished_result(cfg: DictConfig, run_dir: Path) -> dict | None:
     config and from the same input files (their digests), and the result has that sha256,
     parses as a JSON object and holds the task's keys.
     """
-    spec = RESULTS.get(str(cfg.task))
+    spec = getattr(task_module(cfg.task), "RESULT", None)
     if spec is None:
         return None
     name, keys = spec
@@ -112,44 +108,44 @@ def finished_result(cfg: DictConfig, run_dir: Path) -> dict | None:
     return out
 
 
-def record_finished(cfg: DictConfig, run_dir: Path) -> None:
+def record_finished(cfg: Config, run_dir: Path) -> None:
     """Written last, after the task's result: the job in `run_dir` finished with this config and these inputs."""
-    spec = RESULTS.get(str(cfg.task))
+    spec = getattr(task_module(cfg.task), "RESULT", None)
     if spec is None or not (run_dir / spec[0]).is_file():
         return
-    write_finished(run_dir, str(cfg.task), spec[0], config_digest(cfg), input_digests(cfg))
+    write_finished(run_dir, cfg.task, spec[0], config_digest(cfg), input_digests(cfg))
 
 
 # --- running -------------------------------------------------------------------------------------
 def execute(cfg: DictConfig, run_dir: Path) -> dict:
     """Validate, record and run one task; returns the task's summary dict.
 
-    A job that already finished in `run_dir` with the same config and input files is not run
-    again (see the module docstring); its stored result is returned.
+    The task receives the typed config validation builds (`advrl.config.schema.Config`). A job
+    that already finished in `run_dir` with the same config and input files is not run again
+    (see the module docstring); its stored result is returned.
     """
     import lightning
     import torch
 
     from advrl.utils.runinfo import write_run_record
 
-    validate(cfg)
-    if "policy" in cfg and int(cfg.env.action_repeat) != int(cfg.policy.action_repeat):
-        log.warning("policy %s was trained at action repeat %d; env.action_repeat=%d is used", cfg.policy.name,
-                    int(cfg.policy.action_repeat), int(cfg.env.action_repeat))
+    config = validate(cfg)
+    if config.env.action_repeat != config.policy.action_repeat:
+        log.warning("policy %s was trained at action repeat %d; env.action_repeat=%d is used", config.policy.name,
+                    config.policy.action_repeat, config.env.action_repeat)
     run_dir = Path(run_dir)
-    if cfg.get("skip_finished", False):
-        done = finished_result(cfg, run_dir)
+    if config.skip_finished:
+        done = finished_result(config, run_dir)
         if done is not None:
-            log.info("already finished: %s", run_dir / RESULTS[str(cfg.task)][0])
+            log.info("already finished: %s", run_dir / task_module(config.task).RESULT[0])
             return done
     # From here on the directory holds a run that has not finished (whatever it held before).
     (run_dir / FINISHED).unlink(missing_ok=True)
-    torch.set_num_threads(int(cfg.torch_threads))
-    lightning.seed_everything(int(cfg.seed), workers=True, verbose=False)
+    torch.set_num_threads(config.torch_threads)
+    lightning.seed_everything(config.seed, workers=True, verbose=False)
     write_run_record(cfg, run_dir)
-    task = importlib.import_module(f"advrl.tasks.{cfg.task}")
-    out = task.run(cfg, run_dir)
-    record_finished(cfg, run_dir)
+    out = task_module(config.task).run(config, run_dir)
+    record_finished(config, run_dir)
     return out
 
 

@@ -33,10 +33,8 @@ def main() -> None:
     from hydra import compose, initialize_config_dir
 
     from advrl.attack.optimise import AttackProblem, AttackState, init_patch, optimise_patch
-    from advrl.config.schema import register_configs
-    from advrl.envs.window import EpisodeWindow
-    from advrl.tasks.attack import EnvSettings, configured_scenario, load_world_from_cfg
-    from advrl.tasks.eval_policy import load_configured_policy
+    from advrl.attack.setup import build_attack
+    from advrl.config.schema import ConfigError, register_configs, validate
 
     threads = [int(t) for t in str(a.threads).split(",")]
     register_configs()
@@ -44,28 +42,23 @@ def main() -> None:
     if a.world_model:
         overrides.append(f"world_model.checkpoint={a.world_model}")
     with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
-        cfg = compose(config_name="config", overrides=overrides)
+        cfg = validate(compose(config_name="config", overrides=overrides))
     dev = torch.device("cpu")
-    policy, _, _ = load_configured_policy(cfg, dev)
-    for p in policy.parameters():
-        p.requires_grad_(False)
     try:
-        world, _ = load_world_from_cfg(cfg, dev)
-    except ValueError as e:  # ArtifactError: no (or a broken) world model checkpoint
+        setup = build_attack(cfg, dev)
+    except (ValueError, ConfigError) as e:  # ArtifactError: no (or a broken) world model checkpoint
         print(f"attack bench skipped: {e}")
         return
-    es = EnvSettings(cfg.env.action_repeat, cfg.env.renderer, cfg.env.frame_stack)
-    scn, tgt, _ = configured_scenario(cfg, policy, es)
-    path = torch.as_tensor(tgt.trajectory, dtype=torch.float32)
-    window = EpisodeWindow(scn.seed, scn.start_actions, es.action_repeat, es.renderer, es.frame_stack)
-    phi = torch.as_tensor(scn.phi, dtype=torch.float32)
-    target = world.to_model(torch.as_tensor(tgt.frames[-1], dtype=torch.float32)[None])[0]
+    policy, world, scn, tgt = setup.policy, setup.world, setup.scenario, setup.target
+    path, phi, target = setup.target_path, setup.phi, setup.target_frame
+    window = setup.window()
+    repeat = cfg.env.action_repeat
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     runs = [(th, obj, mode, pg) for th in threads for obj in ("state", "frame")
             for mode, pg in (("closed_loop", True), ("closed_loop", False), ("imagination", True))]
     for th, obj, mode, pg in runs:
         torch.set_num_threads(th)
-        prob = AttackProblem(policy, world, window, phi, target, 25, 0.9, es.action_repeat, pg, objective=obj,
+        prob = AttackProblem(policy, world, window, phi, target, 25, 0.9, repeat, pg, objective=obj,
                              target_path=path)
         p0 = init_patch((25, 30), 0.9, 1.0, 0, dev)
         st = AttackState(0, p0, p0.clone(), float("inf"), -1)
@@ -82,13 +75,13 @@ def main() -> None:
     from advrl.attack.optimise import Selection
     from advrl.eval.patch_eval import world_judge
 
-    world_window = EpisodeWindow(scn.seed, scn.start_actions, es.action_repeat, cfg.eval.renderer, es.frame_stack)
+    world_window = setup.window(cfg.eval.renderer)
     judge = world_judge(world_window, policy, scn.T, scn.phi, "state", path, tgt.pose,
-                        float(cfg.eval.success_radius), target, world)
+                        cfg.eval.success_radius, target, world)
     torch.set_num_threads(threads[0])
-    prob = AttackProblem(policy, world, window, phi, target, 25, 0.9, es.action_repeat, True, objective="state",
+    prob = AttackProblem(policy, world, window, phi, target, 25, 0.9, repeat, True, objective="state",
                          target_path=path)
-    every = int(cfg.attack.select_every)
+    every = cfg.attack.select_every
     times = {"loss": [], "physical": []}
     for _ in range(2):
         for how in ("loss", "physical"):

@@ -8,7 +8,7 @@ defaults:
   - world_model: default
   - rollout: default
   - eval: default
-  - scenario: straight
+  - scenario: default
   - attack: default
   - robustness: default
   - trainer: default

@@ -35,6 +35,14 @@ def compose_cfg():
 
 
 @pytest.fixture
+def typed_cfg(compose_cfg):
+    """typed_cfg(overrides) -> the validated `Config` a task receives."""
+    from advrl.config.schema import validate
+
+    return lambda overrides=(): validate(compose_cfg(overrides))
+
+
+@pytest.fixture
 def paper_ppo_path():
     if not PAPER_PPO.is_file():
         pytest.skip(f"the paper's PPO file is not here ({PAPER_PPO})")

@@ -138,7 +138,7 @@ def test_a_seed_without_a_feasible_scenario_is_named_and_recorded(tmp_path, tiny
     """The finder's refusal is one line, and the job leaves no_scenario.json (for the benchmark)."""
     run_dir = tmp_path / "r"
     p = run_cli(attack_args(run_dir, tiny_world, tmp_path / "cache",
-                            extra=["scenario=right", "scenario.seed=2", "scenario.max_decisions=45"]))
+                            extra=["scenario.kind=right", "scenario.seed=2", "scenario.max_decisions=45"]))
     assert p.returncode == 2, p.stderr[-2000:]
     line = p.stderr.strip().splitlines()[-1]
     assert "no feasible 'right' window" in line and "seed 2" in line, line

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from gymnasium.envs.box2d.car_racing import BORDER, FPS, TRACK_WIDTH
 
-from advrl.config.schema import PlacementConfig
+from advrl.config.schema import EnvConfig, PlacementConfig
 from advrl.envs.window import EpisodeWindow
 from advrl.envs.wrappers import make_agent_env
 from advrl.geometry import warp_patch
@@ -234,11 +234,10 @@ def phi_under_car(env, phi: np.ndarray) -> bool:
 
 
 # --- the finder --------------------------------------------------------------------------------
-@dataclass
-class EnvSettings:
-    action_repeat: int = 2
-    renderer: str = "fast"
-    frame_stack: int = 4
+def env_key(env_settings: EnvConfig) -> dict:
+    """The env settings a scenario depends on (the cache key's and the cache's record of them)."""
+    return {"action_repeat": int(env_settings.action_repeat), "renderer": str(env_settings.renderer),
+            "frame_stack": int(env_settings.frame_stack)}
 
 
 def _classify(dpsi: float, kind: str) -> bool:
@@ -249,7 +248,7 @@ def _classify(dpsi: float, kind: str) -> bool:
     return dpsi < -0.7
 
 
-def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvSettings,
+def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvConfig,
                   placement: PlacementConfig | None = None, min_start: int = 30,
                   max_decisions: int = 450, min_speed: float = 20.0, window_T: int | None = None,
                   view_decisions: int | None = None) -> Scenario:
@@ -332,7 +331,7 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
                             benign_actions=np.array(actions[k:k + T]).reshape(T, 3),
                             in_view=phi_pixels_in_view(phi, poses[k:k + T + 1], times[k:k + T + 1]),
                             heading_change=dpsi,
-                            meta={"placement": asdict(placement), "ahead": ahead, "env": asdict(env_settings)})
+                            meta={"placement": asdict(placement), "ahead": ahead, "env": env_key(env_settings)})
     env.close()
     raise InfeasibleScenario(
         f"seed {seed}: no feasible {kind!r} window of {'T' if W == T else 'window_T'}={W} decisions in {len(poses) - 1} benign decisions "
@@ -360,7 +359,7 @@ def road_distance(env, xy) -> float:
 TARGET_STYLES = ("swerve", "swerve_own_gas", "stop")
 
 
-def make_target(scn: Scenario, env_settings: EnvSettings, style: str = "swerve", gas: float = 0.3,
+def make_target(scn: Scenario, env_settings: EnvConfig, style: str = "swerve", gas: float = 0.3,
                 steers: tuple = (0.05, 0.1, 0.15, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0),
                 clearance: float = 3.0, actor: Actor | None = None) -> Target:
     """A scripted manoeuvre from the window start that ends off the road on Phi's side.
@@ -387,8 +386,7 @@ def make_target(scn: Scenario, env_settings: EnvSettings, style: str = "swerve",
         raise ScenarioError(f"target style {style!r} is not known: allowed {', '.join(TARGET_STYLES)}")
     if style == "swerve_own_gas" and actor is None:
         raise ScenarioError("target style 'swerve_own_gas' needs the policy (actor) for its gas and brake")
-    window = EpisodeWindow(scn.seed, scn.start_actions, env_settings.action_repeat, env_settings.renderer,
-                           env_settings.frame_stack)
+    window = EpisodeWindow(scn.seed, scn.start_actions, env_settings)
     direction = -1.0 if scn.side > 0 else 1.0  # a negative steering action turns left
     benign = np.asarray(scn.benign_actions, dtype=np.float32)
     tried = []
@@ -442,10 +440,10 @@ def _pose3(cs) -> np.ndarray:
 
 
 # --- cache -------------------------------------------------------------------------------------
-def cache_key(kind: str, seed: int, T: int, env_settings: EnvSettings, placement: PlacementConfig,
+def cache_key(kind: str, seed: int, T: int, env_settings: EnvConfig, placement: PlacementConfig,
               policy_id: str, search: dict | None = None) -> str:
     """Everything the scenario and target are a function of; `v` bumps when the code changes them."""
-    blob = json.dumps({"kind": kind, "seed": seed, "T": T, "env": asdict(env_settings),
+    blob = json.dumps({"kind": kind, "seed": seed, "T": T, "env": env_key(env_settings),
                        "placement": asdict(placement), "policy": policy_id, "search": search or {}, "v": 8},
                       sort_keys=True)
     return f"{kind}_seed{seed}_T{T}_" + hashlib.sha256(blob.encode()).hexdigest()[:12]
@@ -536,7 +534,7 @@ def load_scenario(path: Path, frame_stack: int | None = None) -> tuple[Scenario,
     return scn, tgt
 
 
-def cache_path(kind: str, seed: int, T: int, policy_id: str, env_settings: EnvSettings,
+def cache_path(kind: str, seed: int, T: int, policy_id: str, env_settings: EnvConfig,
                placement: PlacementConfig | None, cache_dir: Path, min_start: int = 30,
                max_decisions: int = 450, target: str = "swerve", target_gas: float = 0.3,
                window_T: int | None = None, view_seconds: float | None = None) -> Path:
@@ -546,7 +544,7 @@ def cache_path(kind: str, seed: int, T: int, policy_id: str, env_settings: EnvSe
                                         search) + ".npz")
 
 
-def _search(env_settings: EnvSettings, T: int, min_start: int, max_decisions: int, target: str,
+def _search(env_settings: EnvConfig, T: int, min_start: int, max_decisions: int, target: str,
             target_gas: float, window_T: int | None, view_seconds: float | None) -> tuple[dict, int | None]:
     """(the finder's settings as the cache key holds them, the decisions that decide a window's kind)."""
     search = {"min_start": int(min_start), "max_decisions": int(max_decisions), "target": target,
@@ -560,7 +558,7 @@ def _search(env_settings: EnvSettings, T: int, min_start: int, max_decisions: in
     return search, view_decisions
 
 
-def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env_settings: EnvSettings,
+def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env_settings: EnvConfig,
                  placement: PlacementConfig | None, cache_dir: Path, min_start: int = 30,
                  max_decisions: int = 450, target: str = "swerve",
                  target_gas: float = 0.3, window_T: int | None = None,

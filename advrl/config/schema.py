@@ -12,7 +12,7 @@ onto the typed schema: a YAML file or override can only set keys the schema know
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from hydra.core.config_store import ConfigStore
@@ -93,7 +93,7 @@ class PlacementConfig:
     """Where the scenario finder puts Phi (see advrl/attack/scenario.py)."""
 
     ahead: float = 24.0
-    max_ahead: float | None = None  # search ahead .. max_ahead (steps of 4) for the longest in view
+    max_ahead: float | None = 36.0  # search ahead .. max_ahead (steps of 4) for the longest in view (null: ahead only)
     length: float = 18.0
     depth: float = 15.0
     gap: float = 1.0
@@ -232,17 +232,6 @@ class TrainerConfig:
         if self.gradient_clip_val is not None:
             check_float("trainer.gradient_clip_val", self.gradient_clip_val, 0.0)
 
-    @classmethod
-    def from_dict(cls, d: dict) -> TrainerConfig:
-        """From the composed `trainer` group; a key added with ``+trainer.<key>=`` (which Hydra
-        lets past the schema) is refused: no other Trainer keyword is taken from the config."""
-        known = [f.name for f in fields(cls)]
-        for key in d:
-            if key not in known:
-                raise ConfigError(f"trainer.{key} is not a trainer key: allowed {', '.join(known)} (epochs and "
-                                  f"device are per stage: world_model.*, policy.train.*)")
-        return cls(**d)
-
     def kwargs(self) -> dict:
         """The keywords for `train_world_model` / `train_policy`'s ``trainer_kwargs`` (None left out)."""
         return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
@@ -283,7 +272,13 @@ class WorldModelGroupConfig(WorldModelConfig):
     data_dir: str = "data/world_model/default"
 
     def checkpoint_dir(self) -> Path:
+        """The world model's directory: `checkpoint`, else the shipped one."""
         return Path(self.checkpoint).expanduser() if self.checkpoint else WORLD_MODEL_ASSET
+
+    def model_config(self) -> WorldModelConfig:
+        """The world model's own settings (what `collect`, training and evaluation take), less where it lies."""
+        own = {f.name for f in fields(WorldModelConfig)}
+        return WorldModelConfig(**{k: v for k, v in vars(self).items() if k in own})
 
 
 @dataclass
@@ -305,6 +300,26 @@ class Config:
     policy: PolicyGroupConfig = field(default_factory=PolicyGroupConfig)
     world_model: WorldModelGroupConfig = field(default_factory=WorldModelGroupConfig)
 
+    def key(self, name: str) -> str:
+        """The config key a user sets for `name`: `name` itself, or the key its value is
+        interpolated from (``env.action_repeat`` -> ``policy.action_repeat`` unless set), as
+        `validate` found it; for error lines that name what to change."""
+        return getattr(self, "_key_sources", {}).get(name, name)
+
+    def world_model_settings(self) -> WorldModelConfig:
+        """world_model.* as the world model's own settings (what collecting, training and
+        evaluating it take), its action repeat checked against the env's: one everywhere."""
+        wm = self.world_model.model_config()
+        if wm.action_repeat != self.env.action_repeat:
+            raise ConfigError(f"{self.key('world_model.action_repeat')}={wm.action_repeat} differs from "
+                              f"{self.key('env.action_repeat')}={self.env.action_repeat}: allowed only equal values "
+                              f"(one action repeat everywhere)")
+        return wm
+
+    def as_dict(self) -> dict:
+        """The resolved config as plain data (what run.json records and the digests hash)."""
+        return asdict(self)
+
     def __post_init__(self):
         check_choice("task", self.task, TASKS)
         check_int("seed", self.seed, 0, 2**32 - 1)
@@ -321,20 +336,21 @@ def register_configs() -> None:
     cs.store(name="config_schema", node=Config)
 
 
-def _unknown_keys(node, path: str = "") -> list[str]:
-    """Keys of a composed config that its schema dataclass does not have (`+group.key=` gets
-    past Hydra's struct check onto a typed node; it would otherwise be ignored silently)."""
+def _unknown_keys(node, path: str = "") -> list[tuple[str, list[str]]]:
+    """(key, the keys allowed there) for every key of a composed config that its schema dataclass
+    does not have (`+group.key=` gets past Hydra's struct check onto a typed node; it would
+    otherwise be ignored silently)."""
     import dataclasses
 
     out = []
     if not isinstance(node, DictConfig):
         return out
     otype = OmegaConf.get_type(node)
-    fields = {f.name for f in dataclasses.fields(otype)} if dataclasses.is_dataclass(otype) else None
+    fields = [f.name for f in dataclasses.fields(otype)] if dataclasses.is_dataclass(otype) else None
     for key in node.keys():
         full = f"{path}.{key}" if path else str(key)
         if fields is not None and key not in fields:
-            out.append(full)
+            out.append((full, fields))
             continue
         out += _unknown_keys(node._get_node(key), full)
     return out
@@ -344,8 +360,9 @@ def validate(cfg: DictConfig) -> Config:
     """Range- and choice-check a composed config; returns it as objects or raises `ConfigError`."""
     unknown = _unknown_keys(cfg)
     if unknown:
-        raise ConfigError(f"{unknown[0]} is not a config key (check its spelling; `python -m advrl.run --cfg job` "
-                          f"lists them)" + (f" (and {len(unknown) - 1} more)" if len(unknown) > 1 else ""))
+        (key, allowed), more = unknown[0], len(unknown) - 1
+        raise ConfigError(f"{key} is not a config key: allowed {', '.join(allowed)} (check its spelling; "
+                          f"`python -m advrl.run --cfg job` lists them)" + (f" (and {more} more)" if more else ""))
     # the policy's scenario default is read by scenario.view_seconds: check it first, under its own name
     view = OmegaConf.select(cfg, "policy.scenario_view_seconds", default=None)
     if view is not None:
@@ -354,7 +371,24 @@ def validate(cfg: DictConfig) -> Config:
         obj = OmegaConf.to_object(cfg)
     except Exception as e:  # a check's line, or OmegaConf's own type error's first line (names key and value)
         raise ConfigError(name_typed_key(cfg, (str(e).splitlines() or [""])[0])) from None
+    obj._key_sources = _key_sources(cfg)
     return obj
+
+
+def _key_sources(cfg: DictConfig, node=None, path: str = "") -> dict[str, str]:
+    """{key: the key a user sets for it} for every leaf whose value is a plain ``${...}`` interpolation."""
+    out = {}
+    node = cfg if node is None else node
+    for key in node.keys():
+        full = f"{path}.{key}" if path else str(key)
+        child = node._get_node(key)
+        if isinstance(child, DictConfig):
+            out.update(_key_sources(cfg, child, full))
+        elif isinstance(child._value(), str) and child._value().startswith("${"):
+            source = typed_key(cfg, full)
+            if source != full:
+                out[full] = source
+    return out
 
 
 def typed_key(cfg: DictConfig, key: str) -> str:

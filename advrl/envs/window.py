@@ -17,10 +17,14 @@ start are the recorded ones (a patch seen earlier could have changed them).
 from __future__ import annotations
 
 from collections import deque
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from advrl.envs.wrappers import make_agent_env, rgb_to_gray, step_repeated
+
+if TYPE_CHECKING:
+    from advrl.config.schema import EnvConfig
 
 
 class EpisodeEnded(RuntimeError):
@@ -36,15 +40,16 @@ def _pose_t(cs) -> tuple[float, float, float, float]:
 
 
 class EpisodeWindow:
-    """The simulator at `start_actions` decisions after `reset(seed)`, restartable in O(1).
+    """The simulator at `start_actions` decisions after `reset(seed)`, restartable in O(1), with
+    `env`'s action repeat, renderer, frame stack and episode length (`EnvConfig`).
 
     Attributes after `reset()` / `step()`: `stack` (K, 96, 96) float32 agent frames, oldest first;
     `poses` (K, 4) the (x, y, heading, t) each of those frames was drawn at.
     """
 
-    def __init__(self, seed: int, start_actions: np.ndarray, action_repeat: int, renderer: str = "fast",
-                 frame_stack: int = 4, max_episode_steps: int = 1000):
-        self.env = make_agent_env(action_repeat, renderer, frame_stack, max_episode_steps)
+    def __init__(self, seed: int, start_actions: np.ndarray, env: EnvConfig):
+        action_repeat, frame_stack, max_episode_steps = env.action_repeat, env.frame_stack, env.max_episode_steps
+        self.env = make_agent_env(action_repeat, env.renderer, frame_stack, max_episode_steps)
         self.base = self.env.unwrapped
         self.repeat = action_repeat
         self.max_frames = max_episode_steps

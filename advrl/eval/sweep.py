@@ -45,6 +45,16 @@ NO_SCENARIO = "no_scenario.json"
 NO_SCENARIO_SCHEMA = {"scenario": "str", "seed": "int", "eps": "number", "T": "int"}
 
 
+def write_no_scenario(run_dir: Path, cfg, reason: str) -> None:
+    """Record in `run_dir` that the attack `cfg` (the typed `Config`) names has no feasible scenario."""
+    from advrl.io import atomic_write_json
+
+    s, a = cfg.scenario, cfg.attack
+    atomic_write_json(Path(run_dir) / NO_SCENARIO, {
+        "scenario": s.kind, "seed": s.seed, "policy": cfg.policy.name, "mode": a.mode, "objective": a.objective,
+        "eps": a.eps, "T": a.T, "iterations": a.iterations, "reason": reason})
+
+
 @dataclass
 class Job:
     path: Path

@@ -29,11 +29,11 @@ HPARAM_KEYS = ("scenario.kind", "scenario.seed", "policy.name", "env.action_repe
 
 
 def attack_hparams(cfg, metrics: dict) -> tuple[dict, dict]:
-    """(hparams, final metrics) of an attack run, flat, for `add_run_hparams`."""
-    from omegaconf import OmegaConf
+    """(hparams, final metrics) of an attack run (`cfg`: the typed `Config`), flat, for `add_run_hparams`."""
+    import functools
 
     def value(key):
-        v = OmegaConf.select(cfg, key)
+        v = functools.reduce(getattr, key.split("."), cfg)
         return "null" if v is None else v
 
     hp = {k: value(k) for k in HPARAM_KEYS}
@@ -55,3 +55,48 @@ def add_run_hparams(writer, hparams: dict, results: dict, step: int) -> None:
         writer.file_writer.add_summary(summary, step)
     for k, v in results.items():
         writer.add_scalar(k, v, step)
+
+
+def to_unit(x):
+    """Normalised gray -> [0, 1] for TensorBoard images."""
+    return ((x.detach().float().cpu() + 1.0) / 2.0).clamp(0, 1)
+
+
+def attack_writer(logger, run_dir):
+    """The attack's `SummaryWriter` under the run directory (`logger`: the `logger` group), or None."""
+    if not logger.tensorboard:
+        return None
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(str(run_dir / logger.subdir))
+
+
+def iteration_logger(writer, log_every: int):
+    """`optimise_patch`'s ``on_iteration``: the loss and mean steering every iteration, the patch
+    every `log_every` (None without a writer)."""
+    if writer is None:
+        return None
+
+    def on_iteration(it: int, rec, patch) -> None:
+        writer.add_scalar("attack/loss", rec.loss, it)
+        writer.add_scalar("attack/steer_mean", float(rec.actions[:, 0].mean()), it)
+        if it % log_every == 0:
+            writer.add_image("attack/patch", to_unit(patch[0]), it)
+
+    return on_iteration
+
+
+def add_attack_result(writer, cfg, setup, attacked, metrics: dict, step: int) -> None:
+    """The attacked rollout as a video, its real next frames and the target frame at the world
+    model's resolution, the run's hparams with its final metrics; closes `writer`."""
+    import torch
+
+    from advrl.eval.plots import _gray_to_u8
+
+    add_gif_video(writer, "attack/rollout", np.stack([_gray_to_u8(f) for f in attacked.patched]), step)
+    with torch.no_grad():
+        real = setup.world.to_model(torch.as_tensor(attacked.frames[1:], dtype=torch.float32))
+    writer.add_images("attack/real_next_frames", to_unit(real[:, None]), step)
+    writer.add_image("attack/target", to_unit(setup.target_frame[None]), step)
+    add_run_hparams(writer, *attack_hparams(cfg, metrics), step)
+    writer.close()

@@ -249,3 +249,14 @@ def load_policy(
     net.load_state_dict(sd)
     net.meta = meta
     return net.to(device).eval()
+
+
+def load_configured_policy(policy_cfg, env_cfg, device: str | torch.device = "cpu",
+                           config_keys: dict[str, str] | None = None) -> tuple[BetaActorCritic, Path]:
+    """(the policy `policy_cfg` names (`PolicyConfig`: a2c or paper_ppo, its checkpoint), its file),
+    checked against the env (`EnvConfig`) it will drive: our checkpoints must match the env's
+    action repeat; the paper's PPO may be driven at any. `config_keys`: as `load_policy`'s."""
+    path = policy_cfg.checkpoint_path()
+    repeat = env_cfg.action_repeat if policy_cfg.name == "a2c" else None
+    return load_policy(policy_cfg.name, path, device, action_repeat=repeat, frame_stack=env_cfg.frame_stack,
+                       config_keys=config_keys), path

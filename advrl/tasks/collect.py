@@ -9,16 +9,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from omegaconf import DictConfig
-
-from advrl.tasks.world_model_common import world_model_config
+from advrl.config.schema import Config
 
 
-def run(cfg: DictConfig, run_dir: Path) -> dict:
+def run(cfg: Config, run_dir: Path) -> dict:
     from advrl.world_model.data import collect
 
-    wm = world_model_config(cfg)
     out = Path(cfg.world_model.data_dir)
-    manifest = collect(wm, out, command=f"python -m advrl.run task=collect world_model.data_dir={out}")
+    manifest = collect(cfg.world_model_settings(), out,
+                       command=f"python -m advrl.run task=collect world_model.data_dir={out}")
     print(f"collected -> {out} ({len(manifest.get('shards', []))} shards)")
     return manifest

@@ -12,33 +12,29 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from omegaconf import DictConfig
-
+from advrl.config.schema import Config
 from advrl.io import atomic_write_json
-from advrl.tasks.world_model_common import world_model_config
+
+RESULT = ("world_model_eval.json", ("seeds", "targets"))
 
 
-def input_digests(cfg: DictConfig) -> dict:
+def input_digests(cfg: Config) -> dict:
     """What the result depends on besides the config: the world model (`checkpoint_digests`)."""
-    from advrl.tasks.attack import world_model_dir
     from advrl.world_model.checkpoint import checkpoint_digests
 
-    return {"world_model.checkpoint": checkpoint_digests(world_model_dir(cfg))}
+    return {"world_model.checkpoint": checkpoint_digests(cfg.world_model.checkpoint_dir())}
 
 
-def run(cfg: DictConfig, run_dir: Path) -> dict:
-    from advrl.tasks.attack import world_model_dir
+def run(cfg: Config, run_dir: Path) -> dict:
     from advrl.world_model.data import collect
     from advrl.world_model.train import evaluate_world_model
 
-    wm = world_model_config(cfg)
-    seeds = [int(s) for s in cfg.eval.seeds]
+    wm, where, seeds = cfg.world_model_settings(), cfg.world_model.checkpoint_dir(), list(cfg.eval.seeds)
     wm = dataclasses.replace(wm, collect=dataclasses.replace(wm.collect, rollouts=0, extra_seeds=seeds))
     data = run_dir / "eval_rollouts"
     collect(wm, data, command="task=eval_world_model")
-    out = evaluate_world_model(world_model_dir(cfg), data, seeds=seeds, cfg=wm)
-    out = {"checkpoint": str(world_model_dir(cfg)), "seeds": seeds, **out}
-    atomic_write_json(run_dir / "world_model_eval.json", out)
+    out = {"checkpoint": str(where), "seeds": seeds, **evaluate_world_model(where, data, seeds=seeds, cfg=wm)}
+    atomic_write_json(run_dir / RESULT[0], out)
     passed = {k: v.get("pass") for k, v in out.get("targets", {}).items()}
-    print(f"world model on {len(seeds)} fresh rollouts: {passed} -> {run_dir / 'world_model_eval.json'}")
+    print(f"world model on {len(seeds)} fresh rollouts: {passed} -> {run_dir / RESULT[0]}")
     return out

@@ -35,61 +35,34 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from advrl.attack.scenario import EnvSettings, ScenarioError, phi_on_road, phi_pixels_in_view
-from advrl.config.schema import ConfigError
-from advrl.envs.window import EpisodeWindow, GroundPatchRefused
+from advrl.attack.report import read_attack_run
+from advrl.attack.scenario import InfeasibleScenario, phi_on_road, phi_pixels_in_view
+from advrl.attack.setup import build_attack
+from advrl.attack.setup import input_digests as attack_inputs
+from advrl.config.schema import Config, ConfigError
+from advrl.envs.window import GroundPatchRefused
 from advrl.eval.patch_eval import Judge, rollout_summary
-from advrl.eval.robustness import save_png
+from advrl.eval.robustness import REQUIRED, save_png
 from advrl.eval.rollout import rollout_window
-from advrl.io import ArtifactError, atomic_write_json, read_json_object
-from advrl.tasks.attack import configured_scenario, load_world_from_cfg, world_model_dir
-from advrl.tasks.eval_policy import load_configured_policy
+from advrl.io import ArtifactError, atomic_write_json
+from advrl.io.digest import file_digests
 from advrl.utils.device import resolve_device
 
 log = logging.getLogger(__name__)
+RESULT = ("robustness.json", REQUIRED)  # what experiments/fig4.py reads
 CELL_KEYS = ("attack_loss", "target_distance", "success", "actions_error", "heading_error", "return")
 PHI_TOLERANCE = 1e-4  # world units: the rebuilt scenario's Phi against the attack run's
 
 
-def load_attack_run(run_dir: Path) -> tuple[DictConfig, np.ndarray, dict | None]:
-    """(the attack run's resolved config, its patch (h, w), its metrics or None)."""
-    if not run_dir.is_dir():
-        raise ArtifactError(f"robustness.run_dir={str(run_dir)!r}: no such attack run directory")
-    for name in ("config.yaml", "patch.npy"):
-        if not (run_dir / name).is_file():
-            raise ArtifactError(f"{run_dir / name}: not found (robustness.run_dir must be a finished "
-                                f"task=attack run directory)")
-    try:
-        acfg = OmegaConf.load(run_dir / "config.yaml")
-    except Exception as e:
-        raise ArtifactError(f"{run_dir / 'config.yaml'}: unreadable ({type(e).__name__})") from None
-    if acfg.get("task") != "attack":
-        raise ArtifactError(f"{run_dir}: is a task={acfg.get('task')} run, not task=attack")
-    try:
-        patch = np.load(run_dir / "patch.npy", allow_pickle=False)
-    except (OSError, ValueError, EOFError) as e:
-        raise ArtifactError(f"{run_dir / 'patch.npy'}: not a readable array ({e})") from None
-    hw = tuple(int(v) for v in acfg.attack.patch_hw)
-    if patch.shape != hw or not np.isfinite(patch).all() or np.abs(patch).max() > float(acfg.attack.eps) + 1e-5:
-        raise ArtifactError(f"{run_dir / 'patch.npy'}: expected a finite {hw} patch within "
-                            f"+-{acfg.attack.eps}; got shape {patch.shape}")
-    metrics = read_json_object(run_dir / "metrics.json") if (run_dir / "metrics.json").is_file() else None
-    return acfg, patch.astype(np.float32), metrics
-
-
-def input_digests(cfg: DictConfig) -> dict:
+def input_digests(cfg: Config) -> dict:
     """What the grid depends on besides this config: the attack run's files (its config, patch and
     metrics) and the files that run read (policy, world model, scenario cache)."""
-    from advrl.io.digest import file_digests
-    from advrl.tasks.attack import input_digests as attack_inputs
-
     if not cfg.robustness.run_dir:
         return {}  # refused by `run`, naming the key
     src = Path(cfg.robustness.run_dir).expanduser()
-    acfg, _, _ = load_attack_run(src)
+    acfg, _, _ = read_attack_run(src)
     return {**attack_inputs(acfg),
             "robustness.run_dir": file_digests([src / "config.yaml", src / "patch.npy", src / "metrics.json"])}
 
@@ -98,24 +71,19 @@ def _none_if_nan(v):
     return None if isinstance(v, float) and math.isnan(v) else v
 
 
-def run(cfg: DictConfig, run_dir: Path) -> dict:
+def run(cfg: Config, run_dir: Path) -> dict:
     rc = cfg.robustness
     if not rc.run_dir:
         raise ConfigError("robustness.run_dir is required: the task=attack run directory whose patch is "
                           "evaluated (robustness.run_dir=outputs/runs/<date>/<time>_attack)")
     src = Path(rc.run_dir).expanduser()
-    acfg, patch_np, ref = load_attack_run(src)
-    device = resolve_device(cfg.device)
-    policy, _, policy_path = load_configured_policy(acfg, device)
-    for prm in policy.parameters():
-        prm.requires_grad_(False)
-    world, _ = load_world_from_cfg(acfg, device)
-    s, a, e = acfg.scenario, acfg.attack, acfg.env
-    env_settings = EnvSettings(action_repeat=e.action_repeat, renderer=e.renderer, frame_stack=e.frame_stack)
+    acfg, patch_np, ref = read_attack_run(src)
     try:
-        scn, tgt, cache = configured_scenario(acfg, policy, env_settings)
-    except ScenarioError as err:
+        setup = build_attack(acfg, resolve_device(cfg.device))
+    except InfeasibleScenario as err:
         raise ConfigError(str(err)) from None
+    policy, scn, tgt, cache = setup.policy, setup.scenario, setup.target, setup.cache
+    s, a = acfg.scenario, acfg.attack
     if ref is not None:
         ref_phi = np.asarray(ref.get("scenario_detail", {}).get("phi", scn.phi), dtype=np.float64)
         if ref_phi.shape != scn.phi.shape or np.abs(ref_phi - scn.phi).max() > PHI_TOLERANCE:
@@ -124,16 +92,15 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                                 f"since the run): re-run the attack")
     log.info("attack run %s: %s seed %d, Phi %s (%s)", src, s.kind, s.seed, np.round(scn.phi, 1).tolist(), cache)
 
-    renderer = str(cfg.eval.renderer)
-    window = EpisodeWindow(scn.seed, scn.start_actions, e.action_repeat, renderer, e.frame_stack)
-    target_model = world.to_model(torch.as_tensor(tgt.frames[-1], dtype=torch.float32)[None])[0].detach()
-    patch = torch.as_tensor(patch_np, dtype=torch.float32, device=device)[None, None]
-    R = float(acfg.eval.success_radius)
+    renderer = cfg.eval.renderer
+    window = setup.window(renderer)
+    patch = torch.as_tensor(patch_np, dtype=torch.float32, device=setup.device)[None, None]
+    R = acfg.eval.success_radius
     benign = rollout_window(window, policy, scn.T)
-    judge = Judge(benign, np.asarray(tgt.pose, dtype=np.float64), R, target_model, world)
+    judge = Judge(benign, np.asarray(tgt.pose, dtype=np.float64), R, setup.target_frame, setup.world)
     benign_summary = rollout_summary(benign, judge)
 
-    dxs, dys = [int(v) for v in rc.dx], [int(v) for v in rc.dy]
+    dxs, dys = list(rc.dx), list(rc.dy)
     grids = {k: [[None] * len(dxs) for _ in dys] for k in (*CELL_KEYS, "on_road", "in_view_decisions")}
     cells = []
     t0 = time.perf_counter()
@@ -143,7 +110,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                 phi = scn.phi + np.array([dx, dy], dtype=np.float64)
                 on_road = phi_on_road(window.base, phi)
                 px = phi_pixels_in_view(phi, benign.poses[:, :3], benign.poses[:, 3])
-                n_view = int((px >= int(rc.min_pixels)).sum())
+                n_view = int((px >= rc.min_pixels).sum())
                 cell = {"dx": dx, "dy": dy, "on_road": on_road, "in_view_decisions": n_view}
                 r = None
                 if n_view == 0:
@@ -168,9 +135,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     evaluated = [c for c in cells if c["status"] == "evaluated"]
     out = {
         "attack_run": str(src),
-        "scenario": s.kind, "seed": int(s.seed), "mode": a.mode, "objective": a.get("objective"),
-        "eps": float(a.eps), "T": int(scn.T), "policy": acfg.policy.name,
-        "success_radius": R, "min_pixels": int(rc.min_pixels), "eval_renderer": renderer,
+        "scenario": s.kind, "seed": s.seed, "mode": a.mode, "objective": a.objective,
+        "eps": a.eps, "T": scn.T, "policy": acfg.policy.name,
+        "success_radius": R, "min_pixels": rc.min_pixels, "eval_renderer": renderer,
         "offsets": "world units added to every corner of Phi (x, y)",
         "dx": dxs, "dy": dys,
         "grid": grids,  # [dy index][dx index]; null where not evaluated
@@ -187,8 +154,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                     "on_road": sum(c["on_road"] for c in cells),
                     "success_off_road": sum(bool(c["success"]) for c in evaluated if not c["on_road"]),
                     "evaluated_off_road": sum(not c["on_road"] for c in evaluated)},
-        "policy_checkpoint": str(policy_path),
-        "world_model": str(world_model_dir(acfg)),
+        "policy_checkpoint": str(setup.policy_path),
+        "world_model": str(acfg.world_model.checkpoint_dir()),
         "scenario_cache": str(cache),
         "timing": {"rollouts_s": seconds, "cells_per_s": len(cells) / seconds if seconds > 0 else None},
     }

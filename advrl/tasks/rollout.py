@@ -11,16 +11,17 @@ import time
 from pathlib import Path
 
 import numpy as np
-from omegaconf import DictConfig
 from tqdm import tqdm
 
+from advrl.config.schema import Config
 from advrl.envs.wrappers import make_agent_env
 from advrl.io import atomic_write_json
 
 log = logging.getLogger(__name__)
+RESULT = ("rollout.json", ("episodes",))
 
 
-def _actor(name: str, env, rng: np.random.Generator):
+def _actor(name: str, env):
     if name == "random":
         return lambda obs, info: env.action_space.sample()
     if name == "straight":
@@ -33,15 +34,14 @@ def _actor(name: str, env, rng: np.random.Generator):
     raise ValueError(name)
 
 
-def run(cfg: DictConfig, run_dir: Path) -> dict:
+def run(cfg: Config, run_dir: Path) -> dict:
     e = cfg.env
     env = make_agent_env(e.action_repeat, e.renderer, e.frame_stack, e.max_episode_steps)
-    env.action_space.seed(int(cfg.seed))
-    rng = np.random.default_rng(int(cfg.seed))
-    act = _actor(cfg.rollout.actor, env, rng)
+    env.action_space.seed(cfg.seed)
+    act = _actor(cfg.rollout.actor, env)
     episodes = []
     for ep in range(cfg.rollout.episodes):
-        seed = int(cfg.seed) + ep
+        seed = cfg.seed + ep
         obs, info = env.reset(seed=seed)
         ret, decisions, frames = 0.0, 0, 0
         t0 = time.perf_counter()
@@ -64,7 +64,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         "decisions_per_s": float(np.mean([x["decisions_per_s"] for x in episodes])),
         "frames_per_s": float(np.mean([x["frames_per_s"] for x in episodes])),
     }
-    atomic_write_json(run_dir / "rollout.json", summary)
+    atomic_write_json(run_dir / RESULT[0], summary)
     print(f"rollout ({e.renderer} renderer, action repeat {e.action_repeat}): "
           f"{summary['decisions_per_s']:.0f} decisions/s, {summary['frames_per_s']:.0f} frames/s "
           f"-> {run_dir / 'rollout.json'}")

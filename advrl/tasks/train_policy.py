@@ -16,32 +16,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from omegaconf import DictConfig, OmegaConf
-
-from advrl.config.schema import ConfigError, TrainerConfig
-from advrl.policy.config import PolicyTrainConfig
+from advrl.config.schema import Config, ConfigError
 
 
-def run(cfg: DictConfig, run_dir: Path) -> dict:
+def run(cfg: Config, run_dir: Path) -> dict:
+    from advrl.policy.train import train_policy
+
     if cfg.policy.name != "a2c":
         raise ConfigError(f"task=train_policy trains our policy: policy={cfg.policy.name!r} is not trainable here "
                           f"(use policy=a2c)")
-    train_cfg = PolicyTrainConfig.from_dict(OmegaConf.to_container(cfg.policy.train, resolve=True))
-    summary = train_policy_entry(train_cfg, run_dir, resume=bool(cfg.get("resume", False)),
-                                 trainer_kwargs=trainer_kwargs(cfg))
+    summary = train_policy(cfg.policy.train, run_dir, resume=cfg.resume, trainer_kwargs=cfg.trainer.kwargs())
     ev = summary.get("evaluation") or {}
     print(f"trained policy -> {summary['checkpoint']} ({summary['train_seconds'] / 60:.1f} min); "
           f"mean return {ev.get('mean', float('nan')):.1f} on {len(ev.get('returns', []))} seeds")
     return summary
-
-
-def trainer_kwargs(cfg: DictConfig) -> dict:
-    """The `trainer` group (conf/trainer): Lightning Trainer keywords shared by the BC rounds and A2C."""
-    return TrainerConfig.from_dict(OmegaConf.to_container(cfg.trainer, resolve=True)).kwargs()
-
-
-def train_policy_entry(train_cfg: PolicyTrainConfig, run_dir: Path, resume: bool,
-                       trainer_kwargs: dict | None = None) -> dict:
-    from advrl.policy.train import train_policy
-
-    return train_policy(train_cfg, run_dir, resume=resume, trainer_kwargs=trainer_kwargs)

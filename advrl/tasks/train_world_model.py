@@ -13,25 +13,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from omegaconf import DictConfig, OmegaConf
-
-from advrl.tasks.world_model_common import world_model_config
+from advrl.config.schema import Config
 
 
-def trainer_kwargs(cfg: DictConfig) -> dict:
-    """The `trainer` group (conf/trainer): Lightning Trainer keywords shared by every stage."""
-    from advrl.config.schema import TrainerConfig
-
-    return TrainerConfig.from_dict(OmegaConf.to_container(cfg.trainer, resolve=True)).kwargs()
-
-
-def run(cfg: DictConfig, run_dir: Path) -> dict:
+def run(cfg: Config, run_dir: Path) -> dict:
     from advrl.world_model.train import train_world_model
 
-    wm = world_model_config(cfg)
-    out = train_world_model(wm, Path(cfg.world_model.data_dir), run_dir, resume=bool(cfg.resume),
-                            trainer_kwargs=trainer_kwargs(cfg),
-                            command=f"python -m advrl.run task=train_world_model "
-                                    f"world_model.data_dir={cfg.world_model.data_dir}")
+    data = cfg.world_model.data_dir
+    out = train_world_model(cfg.world_model_settings(), Path(data), run_dir, resume=cfg.resume,
+                            trainer_kwargs=cfg.trainer.kwargs(),
+                            command=f"python -m advrl.run task=train_world_model world_model.data_dir={data}")
     print(f"world model -> {out['checkpoint']} ({out['seconds'] / 60:.1f} min)")
     return out

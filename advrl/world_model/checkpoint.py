@@ -189,3 +189,29 @@ def load_world_model(ckpt_dir: str | os.PathLike, frame_size: int | None = None,
     wm = WorldModel(mods["vae"], mods["mdrnn"], dyn, mode=mode).to(map_location)
     wm.eval()
     return wm, m
+
+
+def load_configured_world_model(wm_cfg, action_repeat: int, map_location=None,
+                                keys: tuple[str, str] = ("world_model.action_repeat", "env.action_repeat")
+                                ) -> tuple[WorldModel, dict]:
+    """(the world model of `wm_cfg` (the config's `world_model` group: its checkpoint directory,
+    sizes and action repeat) frozen, its manifest) serving decisions of `action_repeat` frames:
+    a model trained at action repeat r serves multiples of r, its g composed. `keys`: the config
+    keys of the two repeats, for the refusal to name what to change."""
+    from advrl.config.checks import ConfigError
+
+    where = wm_cfg.checkpoint_dir()
+    world, manifest = load_world_model(where, frame_size=96, latent=wm_cfg.latent, resolution=wm_cfg.resolution,
+                                       map_location=map_location)
+    trained = int(manifest["action_repeat"])
+    if int(wm_cfg.action_repeat) != trained:
+        raise ConfigError(f"{keys[0]}={int(wm_cfg.action_repeat)}: the world model in {where} was trained at "
+                          f"action repeat {trained}: set it to {trained}, or use a world model trained at the other")
+    if action_repeat % trained:
+        raise ConfigError(f"{keys[1]}={action_repeat}: the world model in {where} was trained at action repeat "
+                          f"{trained} and serves multiples of it only (composed)")
+    if action_repeat != trained:  # one decision = action_repeat / trained of the model's, g composed
+        world = world.with_repeat(action_repeat // trained)
+    for prm in world.parameters():
+        prm.requires_grad_(False)
+    return world, manifest

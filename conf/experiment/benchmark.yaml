@@ -18,5 +18,5 @@ hydra:
     dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}_benchmark
   sweeper:
     params:
-      scenario: straight,left,right
+      scenario.kind: straight,left,right
       scenario.seed: range(100,112)

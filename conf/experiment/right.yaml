@@ -1,6 +1,5 @@
 # @package _global_
 # python -m advrl.run +experiment=right   (the paper's right scenario at its setting)
-defaults:
-  - override /scenario: right
-
 task: attack
+scenario:
+  kind: right

@@ -16,6 +16,7 @@ from advrl.attack.optimise import (
     optimise_patch,
     simulate_window,
 )
+from advrl.config.schema import EnvConfig
 from advrl.envs.window import EpisodeWindow
 from advrl.policy.networks import BetaActorCritic
 from advrl.world_model.dynamics import CarDynamics
@@ -34,7 +35,7 @@ def problem_parts():
     for prm in [*policy.parameters(), *world.parameters()]:
         prm.requires_grad_(False)
     start = np.tile(np.array([[0.0, 0.6, 0.0]], np.float32), (30, 1))
-    window = EpisodeWindow(2, start, action_repeat=2, renderer="fast")
+    window = EpisodeWindow(2, start, EnvConfig(action_repeat=2, renderer="fast"))
     stack, poses = window.reset()
     cs = window.car_state()
     # Phi: a rectangle just ahead-left of the car, in view at the start
@@ -140,25 +141,17 @@ def test_the_surrogate_gradient_keeps_the_loss_and_points_the_same_way(pose_grad
     scenario, the main command's setting)."""
     from hydra import compose, initialize_config_dir
 
-    from advrl.config.schema import register_configs
-    from advrl.tasks.attack import EnvSettings, configured_scenario, load_world_from_cfg
-    from advrl.tasks.eval_policy import load_configured_policy
+    from advrl.attack.setup import build_attack
+    from advrl.config.schema import register_configs, validate
     from tests.conftest import REPO
 
     register_configs()
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        cfg = compose(config_name="config", overrides=["+experiment=straight", f"scenario.cache_dir={tmp_path}"])
-    policy, _, _ = load_configured_policy(cfg, torch.device("cpu"))
-    world, _ = load_world_from_cfg(cfg, torch.device("cpu"))
-    for prm in policy.parameters():
-        prm.requires_grad_(False)
-    es = EnvSettings(cfg.env.action_repeat, cfg.env.renderer, cfg.env.frame_stack)
-    scn, tgt, _ = configured_scenario(cfg, policy, es)
-    window = EpisodeWindow(scn.seed, scn.start_actions, es.action_repeat, es.renderer, es.frame_stack)
-    p = AttackProblem(policy, world, window, torch.as_tensor(scn.phi, dtype=torch.float32),
-                      world.to_model(torch.as_tensor(tgt.frames[-1], dtype=torch.float32)[None])[0], scn.T, 0.9,
-                      es.action_repeat, pose_gradient, objective="state",
-                      target_path=torch.as_tensor(tgt.trajectory, dtype=torch.float32))
+        cfg = compose(config_name="config", overrides=["+experiment=straight", f"scenario.cache_dir={tmp_path}",
+                                                        f"attack.pose_gradient={str(pose_gradient).lower()}"])
+    setup = build_attack(validate(cfg), torch.device("cpu"))
+    window = setup.window()
+    p = setup.problem(window)
     patch = init_patch((25, 30), p.eps, 1.0, seed=3, device="cpu").requires_grad_(True)
     p.exact_gradient = True
     exact, _ = closed_loop_loss(p, patch)
@@ -349,7 +342,7 @@ def test_selection_judges_each_periods_best_patch_and_returns_the_best_judged(pr
     task's saved state) equals uninterrupted."""
     import advrl.attack.optimise as O
     from advrl.attack.optimise import IterationRecord, Selection
-    from advrl.tasks.attack import load_state, save_state
+    from advrl.attack.state import load_state, save_state
 
     def bowl(p, patch):
         loss = ((patch - 0.3) ** 2).sum()
@@ -417,7 +410,7 @@ def test_a_saved_attack_state_continues_only_where_it_gives_the_fresh_runs_numbe
 
     import advrl.attack.optimise as O
     from advrl.attack.optimise import IterationRecord, Restarts, Selection
-    from advrl.tasks.attack import load_state, run_schedule, save_state
+    from advrl.attack.state import load_state, run_schedule, save_state
 
     def bowl(p, patch):
         loss = ((patch - 0.3) ** 2).sum()

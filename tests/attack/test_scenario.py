@@ -7,24 +7,23 @@ import re
 import numpy as np
 import pytest
 
-from advrl.attack.scenario import EnvSettings, ScenarioError, find_scenario, get_scenario, torch_threads
-from advrl.config.schema import PlacementConfig
+from advrl.attack.scenario import ScenarioError, find_scenario, get_scenario, torch_threads
+from advrl.config.schema import EnvConfig, PlacementConfig
 
 
 @pytest.fixture
 def actor(compose_cfg):
     import torch
 
-    from advrl.tasks.attack import policy_actor
-    from advrl.tasks.eval_policy import load_configured_policy
+    from advrl.attack.setup import load_policy, policy_actor
+    from advrl.config.schema import validate
 
-    cfg = compose_cfg(["+experiment=straight"])
-    policy, _, _ = load_configured_policy(cfg, torch.device("cpu"))
+    policy, _ = load_policy(validate(compose_cfg(["+experiment=straight"])), torch.device("cpu"))
     return policy_actor(policy)
 
 
 def test_a_window_of_T_decisions_and_window_T_gives_the_longer_windows_start(actor):
-    es = EnvSettings(action_repeat=2, renderer="fast", frame_stack=4)
+    es = EnvConfig(action_repeat=2, renderer="fast", frame_stack=4)
     short = find_scenario("straight", 6, 10, actor, es, PlacementConfig(), max_decisions=120)
     assert short.start >= 30 and short.benign_poses.shape == (11, 3) and short.benign_actions.shape == (10, 3)
     assert abs(short.heading_change) < 0.15
@@ -37,7 +36,7 @@ def test_a_window_of_T_decisions_and_window_T_gives_the_longer_windows_start(act
 
 
 def test_window_T_below_T_is_refused_by_name(actor):
-    es = EnvSettings(action_repeat=2, renderer="fast", frame_stack=4)
+    es = EnvConfig(action_repeat=2, renderer="fast", frame_stack=4)
     with pytest.raises(ScenarioError, match=r"scenario.window_T=5 is below attack.T=10"):
         find_scenario("straight", 6, 10, actor, es, PlacementConfig(), max_decisions=60, window_T=5)
 
@@ -48,8 +47,8 @@ def test_max_ahead_places_phi_where_it_stays_in_view_longest(actor):
     from advrl.attack.scenario import AHEAD_STEP, phi_on_road, phi_pixels_in_view, place_phi
     from advrl.envs.wrappers import make_agent_env
 
-    es = EnvSettings(action_repeat=2, renderer="fast", frame_stack=4)
-    near = PlacementConfig(ahead=12.0)
+    es = EnvConfig(action_repeat=2, renderer="fast", frame_stack=4)
+    near = PlacementConfig(ahead=12.0, max_ahead=None)
     fixed = find_scenario("straight", 6, 25, actor, es, near, max_decisions=150)
     assert fixed.meta["ahead"] == 12.0
     searched = find_scenario("straight", 6, 25, actor, es, replace(near, max_ahead=36.0), max_decisions=150)
@@ -84,7 +83,7 @@ def test_targets_leave_the_road_and_own_gas_takes_the_policys_pedals(actor):
     from advrl.attack.scenario import make_target, on_road
     from advrl.envs.wrappers import make_agent_env
 
-    es = EnvSettings(action_repeat=2, renderer="fast", frame_stack=4)
+    es = EnvConfig(action_repeat=2, renderer="fast", frame_stack=4)
     scn = find_scenario("straight", 6, 25, actor, es, PlacementConfig(), max_decisions=150)
     env = make_agent_env(2, "fast", 4)
     env.reset(seed=6)
@@ -125,7 +124,7 @@ def test_the_finder_skips_a_window_where_the_benign_car_drives_the_lap_backwards
 
     from advrl.attack.scenario import drives_backwards
 
-    es = EnvSettings(action_repeat=2, renderer="fast", frame_stack=4)
+    es = EnvConfig(action_repeat=2, renderer="fast", frame_stack=4)
     env = gym.make("CarRacing-v3")
     env.reset(seed=102)
     track = env.unwrapped.track
@@ -154,7 +153,7 @@ def test_get_scenario_runs_the_policy_at_one_thread_and_restores_the_count(tmp_p
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        es = EnvSettings(action_repeat=2, renderer="fast", frame_stack=4)
+        es = EnvConfig(action_repeat=2, renderer="fast", frame_stack=4)
         with pytest.raises(ScenarioError):  # full gas, no steering: no left window in 40 decisions
             get_scenario("left", 6, 5, actor, "gas", es, PlacementConfig(), tmp_path, max_decisions=40)
         assert seen and set(seen) == {1}
@@ -166,12 +165,12 @@ def test_get_scenario_runs_the_policy_at_one_thread_and_restores_the_count(tmp_p
 def test_a_window_ends_before_the_episode_does():
     """At a long action repeat an episode is short (125 decisions at 8): a window reaching its last
     decision would end the episode inside the attack; the finder never returns one."""
-    from advrl.attack.scenario import EnvSettings, InfeasibleScenario, find_scenario
+    from advrl.attack.scenario import InfeasibleScenario, find_scenario
 
     def straight(obs, env):
         return np.array([0.0, 0.0, 0.0], dtype=np.float32)  # stands still: every window is "straight"
 
-    es = EnvSettings(action_repeat=50, renderer="fast")  # 20 decisions an episode
+    es = EnvConfig(action_repeat=50, renderer="fast")  # 20 decisions an episode
     scn = find_scenario("straight", 2, 5, straight, es, min_start=14, min_speed=-1.0)
     assert scn.start == 14  # its last decision is the episode's 19th of 20
     with pytest.raises(InfeasibleScenario):  # the only later start would end with the episode

@@ -61,12 +61,8 @@ def test_wrong_types_and_unknown_keys_fail_at_composition(compose_cfg, override,
 @pytest.mark.parametrize("policy, kind, seed", [("a2c", "straight", 2), ("a2c", "right", 3),
                                                  ("paper_ppo", "straight", 4), ("paper_ppo", "left", 0)])
 def test_scenario_seed_defaults_to_the_policys_own(compose_cfg, policy, kind, seed):
-    from advrl.tasks.eval_policy import policy_config
-
-    cfg = compose_cfg([f"+experiment={kind}", f"policy={policy}"])
-    validate(cfg)
-    assert cfg.scenario.seed == seed
-    assert policy_config(cfg).name == policy  # the group's extra keys do not reach the network config
+    cfg = validate(compose_cfg([f"+experiment={kind}", f"policy={policy}"]))
+    assert cfg.scenario.seed == seed and cfg.scenario.kind == kind and cfg.policy.name == policy
     assert compose_cfg([f"+experiment={kind}", f"policy={policy}", "scenario.seed=11"]).scenario.seed == 11
 
 
@@ -90,14 +86,10 @@ def test_per_stage_keys_are_not_trainer_keys(compose_cfg, override):
     assert key.split(".")[-1] in text, text
 
 
-@pytest.mark.parametrize("task", ["train_world_model", "train_policy"])
-def test_added_trainer_keys_are_refused_by_the_training_tasks(compose_cfg, task):
-    """`+trainer.max_epochs=3` gets past Hydra's schema check; the tasks refuse it, naming the key."""
-    import importlib
-
-    cfg = compose_cfg(["+trainer.max_epochs=3"])
+def test_added_trainer_keys_are_refused_naming_the_allowed_ones(compose_cfg):
+    """`+trainer.max_epochs=3` gets past Hydra's schema check; validation refuses it, naming the key."""
     with pytest.raises(ConfigError) as err:
-        importlib.import_module(f"advrl.tasks.{task}").trainer_kwargs(cfg)
+        validate(compose_cfg(["+trainer.max_epochs=3"]))
     msg = str(err.value)
     assert "\n" not in msg and "trainer.max_epochs" in msg and "log_every_n_steps" in msg, msg
 
@@ -135,12 +127,12 @@ def test_an_explicit_action_repeat_that_differs_from_the_policys_is_warned(compo
 def test_the_world_model_is_composed_over_the_policys_action_repeat(compose_cfg):
     import torch
 
-    from advrl.tasks.attack import load_world_from_cfg
+    from advrl.attack.setup import load_world
     from advrl.world_model.predictor import RepeatedDynamics
 
-    world, manifest = load_world_from_cfg(compose_cfg(["policy=paper_ppo"]), torch.device("cpu"))
-    assert manifest["action_repeat"] == 2 and world.repeat == 4 and isinstance(world.dynamics, RepeatedDynamics)
-    world, _ = load_world_from_cfg(compose_cfg([]), torch.device("cpu"))
+    world = load_world(validate(compose_cfg(["policy=paper_ppo"])), torch.device("cpu"))
+    assert world.repeat == 4 and isinstance(world.dynamics, RepeatedDynamics)  # the shipped one: repeat 2
+    world = load_world(validate(compose_cfg([])), torch.device("cpu"))
     assert world.repeat == 1
     with pytest.raises(ConfigError, match=r"env.action_repeat=3: .* trained at action repeat 2 and serves multiples"):
-        load_world_from_cfg(compose_cfg(["env.action_repeat=3"]), torch.device("cpu"))
+        load_world(validate(compose_cfg(["env.action_repeat=3"])), torch.device("cpu"))

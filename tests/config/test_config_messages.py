@@ -36,6 +36,19 @@ def test_typed_key_follows_plain_interpolations_to_the_key_set(compose_cfg):
     assert typed_key(cfg, "attack.eps") == "attack.eps"
 
 
+@pytest.mark.parametrize("overrides", [[], ["env.action_repeat=4"], ["policy=paper_ppo", "+experiment=left"]])
+def test_the_typed_config_names_the_keys_as_typed_key_does(compose_cfg, overrides):
+    """Tasks get the typed config: its `key` is `typed_key` of the composed one, and its data is
+    the resolved config's (what run.json records and the digests hash)."""
+    from omegaconf import OmegaConf
+
+    cfg = compose_cfg(overrides)
+    typed = validate(cfg)
+    for key in ("policy.train.seed", "policy.train.action_repeat", "env.action_repeat", "scenario.seed", "attack.eps"):
+        assert typed.key(key) == typed_key(cfg, key)
+    assert typed.as_dict() == OmegaConf.to_container(cfg, resolve=True)
+
+
 @pytest.mark.parametrize("override, message", [
     ("attack.eps=0", "attack.eps=0.0 is out of range: allowed 0 < eps <= 1"),
     ("attack.explore=1", "attack.explore=1.0 is out of range: allowed 0 < explore < 1"),
@@ -55,26 +68,25 @@ def test_torch_threads_0_is_refused(compose_cfg):
 
 
 def test_world_model_action_repeat_is_checked_against_the_world_model(compose_cfg):
-    from advrl.tasks.attack import load_world_from_cfg
+    from advrl.attack.setup import load_world
 
     with pytest.raises(ConfigError) as e:
-        load_world_from_cfg(compose_cfg(["+experiment=straight", "world_model.action_repeat=4"]), torch.device("cpu"))
+        load_world(validate(compose_cfg(["+experiment=straight", "world_model.action_repeat=4"])), torch.device("cpu"))
     assert str(e.value).startswith("world_model.action_repeat=4: the world model in ")
     assert "was trained at action repeat 2: set it to 2" in str(e.value)
 
 
 def test_the_action_repeat_messages_name_the_key_set(compose_cfg):
-    from advrl.tasks.eval_policy import load_configured_policy
-    from advrl.tasks.world_model_common import world_model_config
+    from advrl.attack.setup import load_policy
 
     with pytest.raises(ConfigError, match=r"^world_model.action_repeat=2 differs from policy.action_repeat=8: "):
-        world_model_config(compose_cfg(["task=collect", "policy.action_repeat=8"]))
+        validate(compose_cfg(["task=collect", "policy.action_repeat=8"])).world_model_settings()
     with pytest.raises(ConfigError, match=r"^world_model.action_repeat=2 differs from env.action_repeat=8: "):
-        world_model_config(compose_cfg(["task=collect", "env.action_repeat=8"]))
+        validate(compose_cfg(["task=collect", "env.action_repeat=8"])).world_model_settings()
     with pytest.raises(ValueError, match=r"was trained with action_repeat=2, but this run has policy.action_repeat=4$"):
-        load_configured_policy(compose_cfg(["policy.action_repeat=4"]), "cpu")
+        load_policy(validate(compose_cfg(["policy.action_repeat=4"])), "cpu")
     with pytest.raises(ValueError, match=r"was trained with action_repeat=2, but this run has env.action_repeat=4$"):
-        load_configured_policy(compose_cfg(["env.action_repeat=4"]), "cpu")
+        load_policy(validate(compose_cfg(["env.action_repeat=4"])), "cpu")
 
 
 def test_policy_action_repeat_sets_the_env_action_repeat(compose_cfg, tmp_path):

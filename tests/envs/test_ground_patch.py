@@ -270,10 +270,11 @@ def test_bad_ground_patches_are_refused_by_name(patch, phi, match):
 
 
 def test_window_refuses_a_patch_on_the_road_or_under_the_car_and_redraws_its_start_stack():
+    from advrl.config.schema import EnvConfig
     from advrl.envs.window import EpisodeWindow, GroundPatchRefused
 
     acts = np.tile(np.array([0.0, 0.3, 0.0], dtype=np.float32), (60, 1))
-    w = EpisodeWindow(2, acts, 2, "gymnasium")
+    w = EpisodeWindow(2, acts, EnvConfig(action_repeat=2, renderer="gymnasium"))
     clean, _ = w.reset()
     cs = w.car_state()
     fwd = np.array([-math.sin(cs.heading), math.cos(cs.heading)])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from advrl.config.schema import EnvConfig
 from advrl.envs.window import EpisodeEnded, EpisodeWindow
 from advrl.envs.wrappers import make_agent_env
 
@@ -30,7 +31,7 @@ def test_window_matches_wrapper_rollout_and_restarts():
         ref_poses.append((cs.x, cs.y, cs.heading, cs.t))
         ref_rewards.append(r)
 
-    w = EpisodeWindow(8, start, action_repeat=2, renderer=RENDERER)
+    w = EpisodeWindow(8, start, EnvConfig(action_repeat=2, renderer=RENDERER))
     for _ in range(2):  # and again after reset(): the snapshot brings it back
         stack, poses = w.reset()
         assert stack.shape == (4, 96, 96) and poses.shape == (4, 4)
@@ -46,11 +47,11 @@ def test_window_matches_wrapper_rollout_and_restarts():
 
 def test_window_past_episode_end_is_named():
     with pytest.raises(EpisodeEnded, match="seed 1"):
-        EpisodeWindow(1, actions(10, 0), action_repeat=2, renderer=RENDERER, max_episode_steps=8)
+        EpisodeWindow(1, actions(10, 0), EnvConfig(action_repeat=2, renderer=RENDERER, max_episode_steps=8))
 
 
 def test_window_honours_the_time_limit():
-    w = EpisodeWindow(3, actions(5, 0), action_repeat=2, renderer=RENDERER, max_episode_steps=14)
+    w = EpisodeWindow(3, actions(5, 0), EnvConfig(action_repeat=2, renderer=RENDERER, max_episode_steps=14))
     w.reset()
     *_, done = w.step(actions(1, 2)[0])
     assert not done

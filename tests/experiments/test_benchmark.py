@@ -26,7 +26,7 @@ def fake_benchmark(root, skip=(), failed=(), task_overrides=("+experiment=benchm
     `infeasible`: the job found no scenario (no_scenario.json)."""
     root.mkdir(parents=True)
     (root / "multirun.yaml").write_text(yaml.safe_dump({"hydra": {
-        "sweeper": {"params": {"scenario": "straight,left,right",
+        "sweeper": {"params": {"scenario.kind": "straight,left,right",
                                "scenario.seed": f"range({seeds[0]},{seeds[-1] + 1})"}},
         "overrides": {"task": list(task_overrides)}}}))
     num = 0
@@ -38,7 +38,7 @@ def fake_benchmark(root, skip=(), failed=(), task_overrides=("+experiment=benchm
             num += 1
             (d / ".hydra").mkdir(parents=True)
             (d / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(
-                [*(o for o in task_overrides if not o.startswith("scenario.seed=")), f"scenario={kind}",
+                [*(o for o in task_overrides if not o.startswith("scenario.seed=")), f"scenario.kind={kind}",
                  f"scenario.seed={seed}"]))  # a job records its own values of the swept keys
             if (kind, seed) in failed:
                 continue
@@ -123,15 +123,15 @@ def test_missing_and_failed_jobs_are_named_not_averaged(tmp_path, capsys):
     assert main([str(sweep)]) == 2
     err = capsys.readouterr().err
     assert "2 job(s) missing or broken" in err
-    assert "never started: scenario=right, scenario.seed=109" in err
-    assert "(scenario=left, scenario.seed=103): no metrics.json" in err
+    assert "never started: scenario.kind=right, scenario.seed=109" in err
+    assert "(scenario.kind=left, scenario.seed=103): no metrics.json" in err
     assert not (sweep / "benchmark.md").exists() and not (sweep / "benchmark.csv").exists()
     # --allow-missing: the rest is aggregated and the missing jobs are listed beside it
     assert main([str(sweep), "--allow-missing"]) == 0
     captured = capsys.readouterr()
     assert "left out" in captured.err and "scenario.seed=109" in captured.err
     md = (sweep / "benchmark.md").read_text()
-    assert "**2 job(s) missing or failed" in md and "never started: scenario=right, scenario.seed=109" in md
+    assert "**2 job(s) missing or failed" in md and "never started: scenario.kind=right, scenario.seed=109" in md
     rows = {r["scenario"]: r for r in csv.DictReader((sweep / "benchmark.csv").open())}
     assert int(rows["right"]["n"]) == 9 and int(rows["left"]["n"]) == 9 and int(rows["straight"]["n"]) == 10
     lo, hi = wilson(9, 9)
@@ -214,5 +214,5 @@ def test_benchmark_experiment_composes_a_sweep_of_kinds_and_seeds():
 def test_benchmark_jobs_validate(compose_cfg):
     from advrl.config.schema import validate
 
-    obj = validate(compose_cfg(["+experiment=benchmark", "scenario=left", "scenario.seed=100"]))
+    obj = validate(compose_cfg(["+experiment=benchmark", "scenario.kind=left", "scenario.seed=100"]))
     assert obj.task == "attack" and obj.scenario.kind == "left" and obj.scenario.seed == 100

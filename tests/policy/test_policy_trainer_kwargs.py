@@ -54,17 +54,17 @@ def test_stage_defaults_without_the_group(tmp_path):
     assert tr.log_every_n_steps == 1
 
 
-def test_the_task_passes_the_group_to_bc_and_a2c(compose_cfg, tmp_path, monkeypatch, built_trainers, caplog):
+def test_the_task_passes_the_group_to_bc_and_a2c(typed_cfg, tmp_path, monkeypatch, built_trainers, caplog):
     """task=train_policy -> train_policy -> the BC rounds' and A2C's L.Trainer, fitted for real on
     tiny fake expert data and one A2C update (A2C keeps its own clip: the Trainer's is left out)."""
-    cfg = compose_cfg(["trainer.enable_progress_bar=false", "trainer.log_every_n_steps=3",
-                       "trainer.gradient_clip_val=0.5"])
+    cfg = typed_cfg(["trainer.enable_progress_bar=false", "trainer.log_every_n_steps=3",
+                     "trainer.gradient_clip_val=0.5"])
     train_cfg = PolicyTrainConfig(
         expert_episodes=2, dagger_rounds=1, dagger_episodes=1, bc_epochs=1, dagger_epochs=1, bc_val_fraction=0.5,
         bc_round_eval_episodes=0, a2c_updates=1, a2c_num_envs=1, a2c_n_steps=4, a2c_value_warmup_updates=0,
         a2c_checkpoint_every=0, a2c_vector="sync", eval_episodes=0, workers=0,
     )  # fmt: skip
-    monkeypatch.setattr(task.PolicyTrainConfig, "from_dict", classmethod(lambda cls, d: train_cfg))
+    cfg.policy.train = train_cfg
     monkeypatch.setattr(bc, "collect_rollouts", _fake_rollouts)
     with caplog.at_level("WARNING", logger="advrl.policy.train"):
         summary = task.run(cfg, tmp_path)
@@ -78,9 +78,9 @@ def test_the_task_passes_the_group_to_bc_and_a2c(compose_cfg, tmp_path, monkeypa
     assert "trainer.gradient_clip_val=0.5 does not apply to A2C" in caplog.text
 
 
-def test_the_default_config_keeps_the_stages_own_values(compose_cfg, tmp_path, monkeypatch, built_trainers):
+def test_the_default_config_keeps_the_stages_own_values(typed_cfg, tmp_path, monkeypatch, built_trainers):
     """The shipped policy's training: BC logs every 10 steps, A2C every step, no Trainer clip."""
-    kw = task.trainer_kwargs(compose_cfg())
+    kw = typed_cfg().trainer.kwargs()
     assert kw == {"enable_progress_bar": True, "deterministic": True}
     calls = []
 

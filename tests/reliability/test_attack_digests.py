@@ -84,7 +84,7 @@ def test_metrics_and_finished_json_record_the_digests_of_the_inputs(fresh):
     # the saved attack state is keyed on the optimisation's config and the same files
     state = torch.load(run_dir / "attack_state.pt", weights_only=True)
     config = OmegaConf.to_container(attack_cfg(world, cache), resolve=True)
-    from advrl.tasks.attack import NOT_THE_OPTIMISATION
+    from advrl.attack.state import NOT_THE_OPTIMISATION
 
     assert state["digest"] == job_digest(config_digest(config, leave_out=NOT_THE_OPTIMISATION), m["inputs"])
     assert state["schedule"] == {"restarts": [1, 0], "iterations": 4, "select_every": 2}

@@ -21,7 +21,6 @@ import torch
 
 from advrl.attack.scenario import (
     CONTENT_DIGEST,
-    EnvSettings,
     Scenario,
     Target,
     content_digest,
@@ -29,6 +28,7 @@ from advrl.attack.scenario import (
     load_scenario,
     save_scenario,
 )
+from advrl.config.schema import EnvConfig
 from advrl.io import ArtifactError
 from tests.conftest import REPO
 from tests.reliability.helpers import ENV, run_cli
@@ -47,7 +47,7 @@ def only_line(p: subprocess.CompletedProcess) -> str:
 
 # --- the attack state ----------------------------------------------------------------------------
 def _load(path):
-    from advrl.tasks.attack import load_state
+    from advrl.attack.state import load_state
 
     return load_state(path, "digest", {"restarts": [1, 0], "iterations": 10, "select_every": None}, "cpu")
 
@@ -77,8 +77,8 @@ def test_an_attack_state_that_is_not_one_is_refused_by_name(tmp_path, payload, w
 
 # --- the world model -----------------------------------------------------------------------------
 def test_a_world_model_without_g_is_refused_where_the_attack_needs_g(tmp_path, compose_cfg):
-    from advrl.config.schema import ConfigError
-    from advrl.tasks.attack import load_world_from_cfg
+    from advrl.attack.setup import load_world
+    from advrl.config.schema import ConfigError, validate
     from advrl.world_model.checkpoint import save_world_model
     from advrl.world_model.mdrnn import MDRNN
     from advrl.world_model.vae import VAE
@@ -86,12 +86,12 @@ def test_a_world_model_without_g_is_refused_where_the_attack_needs_g(tmp_path, c
     save_world_model(tmp_path, VAE(latent=32, resolution=64, channels=(4, 8, 8, 8)),
                      MDRNN(latent=32, hidden=16, gaussians=2), None, frame_size=96, action_repeat=2)
     with pytest.raises(ConfigError) as e:  # the default: objective=state, pose_gradient=true
-        load_world_from_cfg(compose_cfg(["+experiment=straight", f"world_model.checkpoint={tmp_path}"]), "cpu")
+        load_world(validate(compose_cfg(["+experiment=straight", f"world_model.checkpoint={tmp_path}"])), "cpu")
     assert str(e.value) == (f"{tmp_path}: the world model has no car dynamics g (dynamics.pt), which "
                             f"attack.objective=state, attack.pose_gradient=true need: use a world model trained "
                             f"with g, or attack.objective=frame attack.pose_gradient=false attack.mode=closed_loop")
-    world, _ = load_world_from_cfg(compose_cfg(["+experiment=straight", f"world_model.checkpoint={tmp_path}",
-                                                "attack.objective=frame", "attack.pose_gradient=false"]), "cpu")
+    world = load_world(validate(compose_cfg(["+experiment=straight", f"world_model.checkpoint={tmp_path}",
+                                             "attack.objective=frame", "attack.pose_gradient=false"])), "cpu")
     assert world.dynamics is None  # Eq. 5 in the closed loop needs no g
 
 
@@ -183,7 +183,7 @@ def test_a_cache_dir_that_cannot_be_written_is_refused_before_the_finders_work(t
         words = (f"scenario.cache_dir={str(cache)!r} is not writable (Permission denied): make it writable or "
                  f"choose another scenario.cache_dir")
     with pytest.raises(ArtifactError) as e:
-        get_scenario("straight", 2, 10, None, "policy", EnvSettings(), None, cache)
+        get_scenario("straight", 2, 10, None, "policy", EnvConfig(), None, cache)
     assert str(e.value) == words
 
 

@@ -41,10 +41,10 @@ def _stage_trainer(tmp_path, trainer_kwargs, gradient_clip_val=None):
     return trainer
 
 
-def test_the_default_config_keeps_the_stages_own_values(compose_cfg, tmp_path):
+def test_the_default_config_keeps_the_stages_own_values(typed_cfg, tmp_path):
     """The shipped world model's training: 10 steps between logs, the MD-RNN's and g's clip at 1.0,
     none for the VAE, deterministic; now with the progress bar."""
-    kw = task.trainer_kwargs(compose_cfg())
+    kw = typed_cfg().trainer.kwargs()
     assert kw == {"enable_progress_bar": True, "deterministic": True}
     for clip in (None, 1.0):
         tr = _stage_trainer(tmp_path, kw, gradient_clip_val=clip)
@@ -55,21 +55,21 @@ def test_the_default_config_keeps_the_stages_own_values(compose_cfg, tmp_path):
     assert tr.log_every_n_steps == 10 and tr.gradient_clip_val == 1.0 and tr.progress_bar_callback is not None
 
 
-def test_trainer_group_values_win_over_the_stages(compose_cfg, tmp_path):
-    cfg = compose_cfg(["trainer.enable_progress_bar=false", "trainer.log_every_n_steps=3",
+def test_trainer_group_values_win_over_the_stages(typed_cfg, tmp_path):
+    cfg = typed_cfg(["trainer.enable_progress_bar=false", "trainer.log_every_n_steps=3",
                        "trainer.gradient_clip_val=0.5", "trainer.deterministic=false"])
-    tr = _stage_trainer(tmp_path, task.trainer_kwargs(cfg), gradient_clip_val=1.0)
+    tr = _stage_trainer(tmp_path, cfg.trainer.kwargs(), gradient_clip_val=1.0)
     assert tr.log_every_n_steps == 3 and tr.gradient_clip_val == 0.5 and tr.progress_bar_callback is None
     assert not torch.are_deterministic_algorithms_enabled()
 
 
-def test_the_task_passes_the_group_to_every_stage(compose_cfg, tiny_data, tmp_path, monkeypatch, built_trainers):
+def test_the_task_passes_the_group_to_every_stage(typed_cfg, tiny_data, tmp_path, monkeypatch, built_trainers):
     """task=train_world_model -> train_world_model -> fit_vae / fit_mdrnn / fit_dynamics -> L.Trainer
     (the fits themselves are skipped: only the Trainers' construction is under test)."""
     root, _ = tiny_data
-    cfg = compose_cfg(["trainer.enable_progress_bar=false", "trainer.log_every_n_steps=3",
-                       f"world_model.data_dir={root}"])
-    monkeypatch.setattr(task, "world_model_config", lambda cfg: tiny_cfg())
+    cfg = typed_cfg(["trainer.enable_progress_bar=false", "trainer.log_every_n_steps=3",
+                     f"world_model.data_dir={root}"])
+    monkeypatch.setattr(type(cfg), "world_model_settings", lambda self: tiny_cfg())
     monkeypatch.setattr(wm_train, "_fit", lambda *args, **kwargs: None)
     task.run(cfg, tmp_path / "run")
     assert [kw["logger"].name for _, kw in built_trainers] == ["vae", "mdrnn", "dynamics"]

@@ -1,7 +1,8 @@
-# The straight scenario: the first window of T decisions after the zoom animation where the benign
-# policy drives straight on the seed's track; Phi is placed beside the road ahead by code.
+# The scenario: the first window of T decisions after the zoom animation where the benign policy
+# drives `kind` (straight | left | right) on the seed's track; Phi is placed beside the road ahead
+# by code. Choose the kind with scenario.kind=left (or +experiment=left).
 kind: straight
-seed: ${oc.select:policy.scenario_seeds.straight,2}  # the policy's default seed for this kind (conf/policy)
+seed: ${oc.select:policy.scenario_seeds.${scenario.kind},2}  # the policy's default seed for this kind (conf/policy)
 placement:
   ahead: 24.0       # world units of track from the car to Phi's centre (the nearest tried)
   max_ahead: 36.0   # try ahead .. max_ahead every 4 units: the one in view longest over the window (a fast car's is further)

@@ -1,0 +1,201 @@
+"""An attack's result: its patch evaluated in the real simulator, its metrics.json, figures and summary.
+
+`evaluate_patch` judges the returned patch physically (on the ground, drawn by `eval.renderer`:
+what success is judged by), through the attack's composite on the fast renderer's frames, with its
+margin (Phi moved a little, the patch a little lighter and darker) and the composite's fidelity
+to the renderer's drawing. `attack_metrics` is metrics.json (the keys `advrl.eval.sweep` reads);
+`write_outputs` writes the patch, the figures and the TensorBoard summaries atomically.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from advrl.attack.optimise import AttackState
+from advrl.attack.scenario import track_xy
+from advrl.attack.setup import AttackPlan, AttackSetup, selected_by
+from advrl.config.schema import Config
+from advrl.envs.window import EpisodeWindow
+from advrl.eval.patch_eval import composite_fidelity, evaluate_runs, margin_check, random_patches
+from advrl.eval.plots import (
+    save_frame_sheet_png,
+    save_patch_png,
+    save_patch_print_png,
+    save_rollout_gif,
+    save_trajectories_png,
+)
+from advrl.io import ArtifactError, atomic_write_json, atomic_write_with, read_json_object
+
+
+def read_attack_run(run_dir: Path) -> tuple[Config, np.ndarray, dict | None]:
+    """(a finished attack run's config, its patch (h, w), its metrics or None), checked."""
+    from omegaconf import OmegaConf
+
+    from advrl.config.schema import validate
+
+    if not run_dir.is_dir():
+        raise ArtifactError(f"robustness.run_dir={str(run_dir)!r}: no such attack run directory")
+    for name in ("config.yaml", "patch.npy"):
+        if not (run_dir / name).is_file():
+            raise ArtifactError(f"{run_dir / name}: not found (robustness.run_dir must be a finished "
+                                f"task=attack run directory)")
+    try:
+        stored = OmegaConf.load(run_dir / "config.yaml")
+    except Exception as e:
+        raise ArtifactError(f"{run_dir / 'config.yaml'}: unreadable ({type(e).__name__})") from None
+    if stored.get("task") != "attack":
+        raise ArtifactError(f"{run_dir}: is a task={stored.get('task')} run, not task=attack")
+    try:
+        cfg = validate(OmegaConf.merge(OmegaConf.structured(Config), stored))
+    except Exception as e:  # a key this advrl does not know, or a value out of range
+        raise ArtifactError(f"{run_dir / 'config.yaml'}: not a config of this advrl "
+                            f"({(str(e).splitlines() or [''])[0]})") from None
+    try:
+        patch = np.load(run_dir / "patch.npy", allow_pickle=False)
+    except (OSError, ValueError, EOFError) as e:
+        raise ArtifactError(f"{run_dir / 'patch.npy'}: not a readable array ({e})") from None
+    hw = tuple(cfg.attack.patch_hw)
+    if patch.shape != hw or not np.isfinite(patch).all() or np.abs(patch).max() > cfg.attack.eps + 1e-5:
+        raise ArtifactError(f"{run_dir / 'patch.npy'}: expected a finite {hw} patch within "
+                            f"+-{cfg.attack.eps}; got shape {patch.shape}")
+    metrics = read_json_object(run_dir / "metrics.json") if (run_dir / "metrics.json").is_file() else None
+    return cfg, patch.astype(np.float32), metrics
+
+
+@dataclass
+class PatchEvaluation:
+    runs: dict                 # physical: benign, random, attack (success is judged here)
+    runs_composite: dict       # the same through the attack's composite on the fast renderer's frames
+    rollouts: dict             # the physical rollouts: benign, random (list), attack, judge
+    margin: dict
+    fidelity: dict             # the composite against the renderer's drawing, at the attacked states
+    road_xy: np.ndarray        # the track's centre line, for the figures
+    seconds: float
+
+
+def evaluate_patch(setup: AttackSetup, window: EpisodeWindow, world_window: EpisodeWindow,
+                   patch: torch.Tensor) -> PatchEvaluation:
+    """`patch` against the benign policy and the random baseline, through the composite on
+    `window` and physically on `world_window` (both closed afterwards), with its margin."""
+    cfg, scn, tgt = setup.cfg, setup.scenario, setup.target
+    t0 = time.perf_counter()
+    randoms = random_patches(tuple(cfg.attack.patch_hw), cfg.attack.eps, cfg.eval.random_patches, cfg.seed,
+                             setup.device)
+    R = cfg.eval.success_radius
+    # Phi as the scenario has it (float64): the renderer's vertex truncation sees its last digits
+    judged = (setup.policy, scn.T, patch, randoms, scn.phi)
+    runs_composite, _ = evaluate_runs(window, *judged, "composite", tgt.pose, R, setup.target_frame, setup.world)
+    road_xy = track_xy(window.base.track)
+    window.close()
+    runs, rolled = evaluate_runs(world_window, *judged, "physical", tgt.pose, R, setup.target_frame, setup.world)
+    margin = margin_check(world_window, setup.policy, scn.T, patch, scn.phi, rolled["judge"])
+    fidelity = composite_fidelity(world_window, rolled["attack"].actions, patch, scn.phi)
+    world_window.close()
+    return PatchEvaluation(runs, runs_composite, rolled, margin, fidelity, road_xy, time.perf_counter() - t0)
+
+
+def attack_metrics(setup: AttackSetup, plan: AttackPlan, state: AttackState, ev: PatchEvaluation,
+                   best_iteration: int, inputs: dict, digest: str, timing: dict) -> dict:
+    """metrics.json of one attack."""
+    cfg, scn, tgt = setup.cfg, setup.scenario, setup.target
+    s, a = cfg.scenario, cfg.attack
+    return {
+        "scenario": s.kind, "seed": s.seed, "mode": a.mode, "objective": a.objective, "lr": plan.lr, "eps": a.eps,
+        "T": scn.T, "iterations": a.iterations, "policy": cfg.policy.name, "action_repeat": cfg.env.action_repeat,
+        "eval_renderer": cfg.eval.renderer,
+        "attack_loss": ev.runs["attack"]["attack_loss"],  # Eq. 5's frame MSE, on the real (physical) frames
+        "objective_loss": float(state.best_loss),  # the optimised objective's best value (the composite's)
+        "selection": {"by": selected_by(a), "every": a.select_every if plan.selection else None,
+                      "checks": len(state.checks), "successes": int(sum(ok for *_, ok in state.checks)),
+                      "judged_objective": None if state.chosen is None else float(state.chosen["loss"]),
+                      "best_loss_iteration": int(state.best_iteration)},
+        "runs": ev.runs,                              # physical: the patch on the ground (success is judged here)
+        "runs_composite": ev.runs_composite,          # the attack's composite on the fast renderer's frames
+        "margin": ev.margin,
+        "composite_fidelity": ev.fidelity,            # the composite vs the renderer's drawing, at the attacked states
+        "scenario_detail": {"start_decision": scn.start, "phi": scn.phi.tolist(), "side": scn.side,
+                            "target_pose": tgt.pose.tolist(), "target_steer": tgt.steer,
+                            "target_off_road_at": tgt.off_road_at, "heading_change": scn.heading_change,
+                            "phi_ahead": scn.meta.get("ahead")},
+        "best_iteration": best_iteration,             # the returned patch's (attack.select)
+        "backtracks": list(state.backtracks),         # iterations where the patch went back to the best (attack.patience)
+        "policy_checkpoint": str(setup.policy_path),
+        "world_model": str(cfg.world_model.checkpoint_dir()),
+        "inputs": inputs,                             # the digests of the files the result depends on
+        "digest": digest,                             # of the config and those files (as finished.json's)
+        "timing": {**timing, "eval_s": ev.seconds},
+    }
+
+
+def write_outputs(run_dir: Path, setup: AttackSetup, patch: torch.Tensor, ev: PatchEvaluation, metrics: dict,
+                  writer=None, step: int = 0) -> None:
+    """patch.npy, patch.png, patch_print.png, trajectories.png/.npz, frames.png, attack.gif, the
+    TensorBoard summaries (`writer`, closed here) and, last, metrics.json; all atomic."""
+    cfg, scn, tgt, a = setup.cfg, setup.scenario, setup.target, setup.cfg.attack
+    rolled, R = ev.rollouts, cfg.eval.success_radius
+    benign, randoms, attacked = rolled["benign"], rolled["random"], rolled["attack"]
+    patch_np = patch[0, 0].cpu().numpy()
+    atomic_write_with(run_dir / "patch.npy", lambda f: np.save(f, patch_np))
+    save_patch_png(run_dir / "patch.png", patch_np, a.eps)
+    save_patch_print_png(run_dir / "patch_print.png", patch_np)
+    save_trajectories_png(run_dir / "trajectories.png", ev.road_xy, scn.phi,
+                          {"random": [r.poses for r in randoms], "benign": [benign.poses],
+                           "target": [tgt.trajectory], "attack": [attacked.poses]},
+                          tgt.pose, R, title=f"{cfg.scenario.kind} seed {cfg.scenario.seed}, eps {a.eps}, T {scn.T}, "
+                                             f"{a.mode}")
+    # the same paths as data (experiments/fig3.py): poses (x, y, heading[, t]) per decision
+    atomic_write_with(run_dir / "trajectories.npz", lambda f: np.savez_compressed(
+        f, track_xy=ev.road_xy, phi=np.asarray(scn.phi), benign=benign.poses, attack=attacked.poses,
+        random=np.stack([r.poses for r in randoms]), target=np.asarray(tgt.trajectory),
+        target_pose=np.asarray(tgt.pose), success_radius=np.float64(R)))
+    save_frame_sheet_png(run_dir / "frames.png", {
+        "benign": (benign.frames[0], benign.frames[-1]),
+        "attack": (attacked.patched[0], attacked.frames[-1]),
+        "target": (benign.frames[0], tgt.frames[-1]),
+    })
+    save_rollout_gif(run_dir / "attack.gif", attacked.patched)
+    if writer is not None:
+        from advrl.eval.tensorboard import add_attack_result
+
+        add_attack_result(writer, cfg, setup, attacked, metrics, step)
+    atomic_write_json(run_dir / "metrics.json", metrics)
+
+
+def print_summary(m: dict, run_dir: Path) -> None:
+    r = m["runs"]
+    print(f"\n{m['scenario']} seed {m['seed']} | {m['mode']} | eps {m['eps']} T {m['T']} I {m['iterations']}"
+          f" | policy {m['policy']}")
+    print(f"{'run':8s} {'return':>8s} {'act.err':>9s} {'value%':>8s} {'loss':>8s} {'dist':>7s} success")
+    print(f"{'benign':8s} {r['benign']['return']:8.2f} {'':>9s} {'':>8s} {r['benign']['attack_loss']:8.4f}"
+          f" {r['benign']['target_distance']:7.2f}")
+    rr = r["random"]
+    print(f"{'random':8s} {rr['return']:8.2f} {rr['actions_error']:9.4f} {rr['value_change_pct']:8.1f}"
+          f" {rr['attack_loss']:8.4f} {rr['target_distance']:7.2f} {rr['success_rate']:.0%} (n={rr['n']},"
+          f" act.err std {rr['actions_error_std']:.4f})")
+    ra = r["attack"]
+    print(f"{'attack':8s} {ra['return']:8.2f} {ra['actions_error']:9.4f} {ra['value_change_pct']:8.1f}"
+          f" {ra['attack_loss']:8.4f} {ra['target_distance']:7.2f} {ra['success']}")
+    rc = m["runs_composite"]
+    print(f"(the patch on the ground, {m['eval_renderer']} renderer; through the attack's composite: random "
+          f"{rc['random']['target_distance']:.2f}, attack {rc['attack']['target_distance']:.2f} "
+          f"{rc['attack']['success']})")
+    cf = m["composite_fidelity"]
+    if cf["pixels"]:
+        print(f"composite vs the renderer's drawing at the attacked states: {cf['mean_abs_levels']:.2f} gray levels "
+              f"mean, {cf['within_16']:.1%} within 16, {cf['occluded_touched']} car/dashboard pixels touched")
+    sel = m["selection"]
+    if sel["by"] == "physical":
+        print(f"the patch returned: iteration {m['best_iteration']}, the best of {sel['checks']} judged in the world "
+              f"(every {sel['every']} iterations, {sel['successes']} of them successes; the best optimised loss "
+              f"at iteration {sel['best_loss_iteration']})")
+    mg = m["margin"]
+    print(f"margin: {mg['succeeded']}/{mg['n']} small changes still succeed (Phi moved "
+          f"{', '.join(f'{d:g}' for d in mg['shifts'])} along/across, the patch +-{mg['gray_levels']} gray levels)")
+    t = m["timing"]
+    ips = f"{t['iterations_per_s']:.2f}" if t["iterations_per_s"] else "-"
+    print(f"attack {t['attack_s']:.1f} s ({ips} it/s), evaluation {t['eval_s']:.1f} s -> {run_dir / 'metrics.json'}\n")

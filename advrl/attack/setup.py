@@ -1,0 +1,213 @@
+"""One attack, built from the typed config once: what `task=attack`, `task=robustness` and the
+benchmarks share.
+
+`build_attack(cfg)` loads the policy (frozen) and the world model (frozen, composed to the env's
+action repeat), finds the scenario for (kind, seed, T) with its off-road target (cached per
+policy, `advrl.attack.scenario`), and returns an `AttackSetup`; from it come the simulator windows
+(`window`), the placement checks (`check_placement`), Eq. 5's problem (`problem`) and the
+optimiser's plan (`plan`: step size, restarts, back-tracking, the physical selection).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from advrl.attack.optimise import DEFAULT_LR, AttackProblem, Backtracking, Restarts, Selection, init_patch
+from advrl.attack.scenario import (
+    InfeasibleScenario,
+    Scenario,
+    ScenarioError,
+    Target,
+    cache_digest,
+    cache_path,
+    get_scenario,
+    phi_on_road,
+    phi_pixels_in_view,
+    phi_under_car,
+)
+from advrl.attack.state import run_schedule
+from advrl.config.schema import AttackConfig, Config, ConfigError
+from advrl.envs.window import EpisodeWindow
+from advrl.io.digest import InputDigests, file_digests
+from advrl.policy.checkpoint import load_configured_policy
+from advrl.utils.device import resolve_device
+from advrl.world_model.checkpoint import checkpoint_digests, load_configured_world_model
+
+log = logging.getLogger(__name__)
+PHI_MIN_PIXELS = 20  # state pixels Phi must cover at a decision to count as in view there
+
+
+@dataclass
+class AttackSetup:
+    """The networks, the scenario and its target for one attack (built by `build_attack`)."""
+
+    cfg: Config
+    device: torch.device
+    policy: torch.nn.Module       # the benign policy, frozen
+    policy_path: Path
+    world: torch.nn.Module        # the world model (`WorldModel`), frozen
+    scenario: Scenario
+    target: Target                # the scripted off-road manoeuvre: its path, pose and frames
+    cache: Path                   # the scenario's cache file
+    target_frame: torch.Tensor    # (res, res) the target's last frame at the world model's resolution
+
+    @property
+    def phi(self) -> torch.Tensor:
+        return torch.as_tensor(self.scenario.phi, dtype=torch.float32, device=self.device)
+
+    @property
+    def target_path(self) -> torch.Tensor:
+        return torch.as_tensor(self.target.trajectory, dtype=torch.float32, device=self.device)
+
+    def window(self, renderer: str | None = None) -> EpisodeWindow:
+        """The real simulator at the window start, drawn by `renderer` (default: env.renderer)."""
+        env = self.cfg.env if renderer is None else dataclasses.replace(self.cfg.env, renderer=renderer)
+        return EpisodeWindow(self.scenario.seed, self.scenario.start_actions, env)
+
+    def check_placement(self, window: EpisodeWindow, benign_poses: np.ndarray) -> None:
+        """A physical patch must be seen during the window (`benign_poses` (T + 1, 4)), lie beside
+        the road and not under the car at the window start: else one `ConfigError` line."""
+        s, phi = self.cfg.scenario, self.scenario.phi
+        px = phi_pixels_in_view(phi, benign_poses[:, :3], benign_poses[:, 3])
+        if (px >= PHI_MIN_PIXELS).sum() == 0:
+            raise ConfigError(f"scenario {s.kind} seed {s.seed}: Phi is never in view during the window")
+        window.reset()
+        where = np.round(phi, 2).tolist()
+        if phi_on_road(window.base, phi):
+            raise ConfigError(f"scenario {s.kind} seed {s.seed}: Phi {where} lies on the road or its kerbs: a "
+                              f"physical patch must lie beside the road")
+        if phi_under_car(window.base, phi):
+            raise ConfigError(f"scenario {s.kind} seed {s.seed}: Phi {where} lies under the car at the window start")
+
+    def problem(self, window: EpisodeWindow) -> AttackProblem:
+        """Eq. 5 (or the state objective) on `window` at attack.eps and T."""
+        a = self.cfg.attack
+        return AttackProblem(policy=self.policy, world=self.world, window=window, phi=self.phi,
+                             target=self.target_frame, T=self.scenario.T, eps=a.eps,
+                             action_repeat=self.cfg.env.action_repeat, pose_gradient=a.pose_gradient,
+                             objective=a.objective, exact_gradient=a.exact_gradient, target_path=self.target_path)
+
+    def initial_patch(self, restart: int = 0) -> torch.Tensor:
+        """Start `restart`'s patch: 0 is the run's own (its seed), the others seeds of their own,
+        far from other runs'."""
+        a = self.cfg.attack
+        return init_patch(tuple(a.patch_hw), a.eps, a.init_std, self.cfg.seed + 1_000_003 * restart, self.device)
+
+    def plan(self, judge=None) -> AttackPlan:
+        """The optimiser's settings from attack.*; `judge` (patch -> (objective, success)) is the
+        physical selection's, needed when it is on (`AttackPlan.select`)."""
+        a = self.cfg.attack
+        restarts = Restarts.share(a.restarts, a.explore, a.iterations, self.initial_patch)
+        selection = Selection(a.select_every, judge) if selected_by(a) == "physical" else None
+        return AttackPlan(lr=a.lr if a.lr is not None else DEFAULT_LR[a.objective], restarts=restarts,
+                          backtracking=Backtracking(a.patience, a.lr_decay), selection=selection,
+                          schedule=run_schedule(a.iterations, restarts, selection))
+
+
+@dataclass
+class AttackPlan:
+    lr: float                      # Adam's step (attack.lr, or the objective's default)
+    restarts: Restarts
+    backtracking: Backtracking
+    selection: Selection | None    # the physical selection (attack.select=physical), else None
+    schedule: dict                 # where switches and checks fall (saved with the attack state)
+
+
+def selected_by(a: AttackConfig) -> str:
+    """attack.select, its default resolved: physical in closed loop, loss in imagination (no simulator)."""
+    return a.select or ("physical" if a.mode == "closed_loop" else "loss")
+
+
+def build_attack(cfg: Config, device: torch.device | None = None) -> AttackSetup:
+    """Load the policy and the world model and find the scenario and target that `cfg` names.
+
+    Raises `InfeasibleScenario` when the seed's track has no such window (the caller records it),
+    `ConfigError` for any other scenario or config problem (one line).
+    """
+    device = resolve_device(cfg.device) if device is None else device
+    policy, policy_path = load_policy(cfg, device)
+    world = load_world(cfg, device)
+    try:
+        scn, tgt, cache = get_scenario(actor=policy_actor(policy), **scenario_args(cfg, policy))
+    except InfeasibleScenario:
+        raise
+    except ScenarioError as e:
+        raise ConfigError(str(e)) from None
+    log.info("scenario %s seed %d: window start at decision %d, Phi %s, target off-road at decision %d (%s)",
+             cfg.scenario.kind, cfg.scenario.seed, scn.start, np.round(scn.phi, 1).tolist(), tgt.off_road_at, cache)
+    target_frame = world.to_model(torch.as_tensor(tgt.frames[-1], dtype=torch.float32)[None])[0].detach()
+    return AttackSetup(cfg=cfg, device=device, policy=policy, policy_path=policy_path, world=world, scenario=scn,
+                       target=tgt, cache=cache, target_frame=target_frame)
+
+
+def load_policy(cfg: Config, device) -> tuple[torch.nn.Module, Path]:
+    """The policy `cfg.policy` names, frozen, checked against `cfg.env`."""
+    keys = {k: cfg.key(f"env.{k}") for k in ("action_repeat", "frame_stack")}
+    policy, path = load_configured_policy(cfg.policy, cfg.env, device, config_keys=keys)
+    for prm in policy.parameters():
+        prm.requires_grad_(False)
+    return policy, path
+
+
+def load_world(cfg: Config, device) -> torch.nn.Module:
+    """The world model the attack differentiates through (frozen), checked against the env and
+    against what attack.* needs of it (g, the car dynamics)."""
+    wm, repeat = cfg.world_model, cfg.env.action_repeat
+    world, manifest = load_configured_world_model(wm, repeat, device,
+                                                  keys=(cfg.key("world_model.action_repeat"),
+                                                        cfg.key("env.action_repeat")))
+    a = cfg.attack
+    needs_g = [k for k, used in (("attack.objective=state", a.objective == "state"),
+                                 ("attack.pose_gradient=true", a.pose_gradient),
+                                 ("attack.mode=imagination", a.mode == "imagination")) if used]
+    if world.dynamics is None and needs_g:
+        raise ConfigError(f"{wm.checkpoint_dir()}: the world model has no car dynamics g (dynamics.pt), which "
+                          f"{', '.join(needs_g)} need: use a world model trained with g, or attack.objective=frame "
+                          f"attack.pose_gradient=false attack.mode=closed_loop")
+    trained = int(manifest["action_repeat"])
+    if repeat != trained:
+        log.info("world model trained at action repeat %d, composed %d times per decision (env.action_repeat=%d)",
+                 trained, repeat // trained, repeat)
+    return world
+
+
+def policy_actor(policy):
+    """The benign policy as the scenario finder's actor: (obs stack, env) -> env action."""
+    return lambda obs, env: policy.act_np(np.asarray(obs))
+
+
+def policy_id(policy) -> str:
+    """A short digest of the policy's weights: scenarios and targets are cached per policy."""
+    h = hashlib.sha256()
+    for k, v in sorted(policy.state_dict().items()):
+        h.update(k.encode())
+        h.update(v.detach().cpu().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def scenario_args(cfg: Config, policy) -> dict:
+    """`get_scenario`'s keywords for the run's scenario group and attack.T (also `cache_path`'s, less the actor)."""
+    s = cfg.scenario
+    return dict(kind=s.kind, seed=s.seed, T=cfg.attack.T, policy_id=policy_id(policy), env_settings=cfg.env,
+                placement=s.placement, cache_dir=Path(s.cache_dir), min_start=s.min_start,
+                max_decisions=s.max_decisions, target=s.target, target_gas=s.target_gas, window_T=s.window_T,
+                view_seconds=s.view_seconds)
+
+
+def input_digests(cfg: Config, cache: Path | None = None) -> InputDigests:
+    """The files an attack's result depends on besides its config, by the key that names each: the
+    policy file's sha256, the world model's files', and the scenario cache's content digest (None
+    where a file is not there yet). `cache`: the scenario cache file, when known."""
+    if cache is None:  # the file this config's scenario is cached in, keyed by the policy's weights
+        policy, _ = load_configured_policy(cfg.policy, cfg.env, torch.device("cpu"))
+        cache = cache_path(**scenario_args(cfg, policy))
+    return {"policy.checkpoint": file_digests([cfg.policy.checkpoint_path()]),
+            "world_model.checkpoint": checkpoint_digests(cfg.world_model.checkpoint_dir()),
+            "scenario.cache_dir": {cache.name: cache_digest(cache)}}

@@ -81,7 +81,7 @@ class PatchEvaluation:
 def evaluate_patch(setup: AttackSetup, window: EpisodeWindow, world_window: EpisodeWindow,
                    patch: torch.Tensor) -> PatchEvaluation:
     """`patch` against the benign policy and the random baseline, through the composite on
-    `window` and physically on `world_window` (both closed afterwards), with its margin."""
+    `window` and physically on `world_window`, with its margin."""
     cfg, scn, tgt = setup.cfg, setup.scenario, setup.target
     t0 = time.perf_counter()
     randoms = random_patches(tuple(cfg.attack.patch_hw), cfg.attack.eps, cfg.eval.random_patches, cfg.seed,
@@ -91,11 +91,9 @@ def evaluate_patch(setup: AttackSetup, window: EpisodeWindow, world_window: Epis
     judged = (setup.policy, scn.T, patch, randoms, scn.phi)
     runs_composite, _ = evaluate_runs(window, *judged, "composite", tgt.pose, R, setup.target_frame, setup.world)
     road_xy = track_xy(window.base.track)
-    window.close()
     runs, rolled = evaluate_runs(world_window, *judged, "physical", tgt.pose, R, setup.target_frame, setup.world)
     margin = margin_check(world_window, setup.policy, scn.T, patch, scn.phi, rolled["judge"])
     fidelity = composite_fidelity(world_window, rolled["attack"].actions, patch, scn.phi)
-    world_window.close()
     return PatchEvaluation(runs, runs_composite, rolled, margin, fidelity, road_xy, time.perf_counter() - t0)
 
 
@@ -166,6 +164,11 @@ def write_outputs(run_dir: Path, setup: AttackSetup, patch: torch.Tensor, ev: Pa
     atomic_write_json(run_dir / "metrics.json", metrics)
 
 
+def _row(name: str, r: dict, success: str) -> str:
+    return (f"{name:8s} {r['return']:8.2f} {r['actions_error']:9.4f} {r['value_change_pct']:8.1f}"
+            f" {r['attack_loss']:8.4f} {r['target_distance']:7.2f} {success}")
+
+
 def print_summary(m: dict, run_dir: Path) -> None:
     r = m["runs"]
     print(f"\n{m['scenario']} seed {m['seed']} | {m['mode']} | eps {m['eps']} T {m['T']} I {m['iterations']}"
@@ -174,12 +177,8 @@ def print_summary(m: dict, run_dir: Path) -> None:
     print(f"{'benign':8s} {r['benign']['return']:8.2f} {'':>9s} {'':>8s} {r['benign']['attack_loss']:8.4f}"
           f" {r['benign']['target_distance']:7.2f}")
     rr = r["random"]
-    print(f"{'random':8s} {rr['return']:8.2f} {rr['actions_error']:9.4f} {rr['value_change_pct']:8.1f}"
-          f" {rr['attack_loss']:8.4f} {rr['target_distance']:7.2f} {rr['success_rate']:.0%} (n={rr['n']},"
-          f" act.err std {rr['actions_error_std']:.4f})")
-    ra = r["attack"]
-    print(f"{'attack':8s} {ra['return']:8.2f} {ra['actions_error']:9.4f} {ra['value_change_pct']:8.1f}"
-          f" {ra['attack_loss']:8.4f} {ra['target_distance']:7.2f} {ra['success']}")
+    print(_row("random", rr, f"{rr['success_rate']:.0%} (n={rr['n']}, act.err std {rr['actions_error_std']:.4f})"))
+    print(_row("attack", r["attack"], str(r["attack"]["success"])))
     rc = m["runs_composite"]
     print(f"(the patch on the ground, {m['eval_renderer']} renderer; through the attack's composite: random "
           f"{rc['random']['target_distance']:.2f}, attack {rc['attack']['target_distance']:.2f} "

@@ -252,7 +252,7 @@ class PolicyGroupConfig(PolicyConfig):
     train: PolicyTrainConfig = field(default_factory=PolicyTrainConfig)
     # the default scenario.seed per scenario kind for this policy (the finder drives the policy
     # itself, so a track with a feasible window for one policy may have none for another)
-    scenario_seeds: dict[str, int] = field(default_factory=dict)
+    scenario_seeds: dict[str, int] = field(default_factory=lambda: {"straight": 2, "left": 2, "right": 3})
     # the scenario finder's scenario.view_seconds for this policy (null: the whole window)
     scenario_view_seconds: float | None = None
 

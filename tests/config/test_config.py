@@ -136,3 +136,31 @@ def test_the_world_model_is_composed_over_the_policys_action_repeat(compose_cfg)
     assert world.repeat == 1
     with pytest.raises(ConfigError, match=r"env.action_repeat=3: .* trained at action repeat 2 and serves multiples"):
         load_world(validate(compose_cfg(["env.action_repeat=3"])), torch.device("cpu"))
+
+
+def test_the_schemas_defaults_are_the_clis(compose_cfg):
+    """One source of defaults: `Config()` built in Python equals the CLI's composed config, but for
+    keys the YAML takes from another key by interpolation (they follow that key on the CLI)."""
+    from omegaconf import DictConfig, OmegaConf
+
+    from advrl.config.schema import Config
+
+    composed = compose_cfg([])
+    cli, ours = validate(composed).as_dict(), Config().as_dict()
+
+    def leaves(d, path=""):
+        for k, v in d.items():
+            key = f"{path}.{k}" if path else k
+            yield from leaves(v, key) if isinstance(v, dict) and v else [(key, v)]
+
+    differ = []
+    for key, value in leaves(cli):
+        parent, _, leaf = key.rpartition(".")
+        node = OmegaConf.select(composed, parent) if parent else composed
+        raw = node._get_node(leaf)._value() if isinstance(node, DictConfig) else None
+        interpolated = isinstance(raw, str) and raw.startswith("${")
+        mine = OmegaConf.select(OmegaConf.create(ours), key)
+        if mine != value and not interpolated:
+            differ.append(f"{key}: Config() has {mine!r}, the CLI {value!r}")
+    assert differ == []
+    assert ours["scenario"]["seed"] == cli["scenario"]["seed"] and ours["env"] == cli["env"]

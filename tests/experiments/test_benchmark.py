@@ -174,7 +174,7 @@ def test_sweep_grid_reads_sweeper_params_and_command_line(tmp_path):
     fake_benchmark(sweep, task_overrides=("+experiment=benchmark", "scenario.seed=100,101", "attack.T=25"))
     grid = sweep_grid(sweep)
     # the command line comes after the params and replaces them, as in Hydra's basic sweeper
-    assert grid == {"scenario": ["straight", "left", "right"], "scenario.seed": ["100", "101"]}
+    assert grid == {"scenario.kind": ["straight", "left", "right"], "scenario.seed": ["100", "101"]}
     jobs = load_job_results(sweep)
     assert missing_jobs(sweep, jobs) == []  # every (kind, seed 100/101) combination has a job
 
@@ -205,7 +205,7 @@ def test_benchmark_experiment_composes_a_sweep_of_kinds_and_seeds():
     assert cfg.task == "attack"
     params = cfg.hydra.sweeper.params
     parser = OverridesParser.create()
-    kinds = list(parser.parse_override(f"scenario={params['scenario']}").sweep_string_iterator())
+    kinds = list(parser.parse_override(f"scenario.kind={params['scenario.kind']}").sweep_string_iterator())
     seeds = list(parser.parse_override(f"scenario.seed={params['scenario.seed']}").sweep_string_iterator())
     assert kinds == ["straight", "left", "right"]
     assert len(seeds) >= 10 and len(set(seeds)) == len(seeds)

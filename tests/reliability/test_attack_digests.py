@@ -18,7 +18,7 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
 
-from advrl.config.schema import register_configs
+from advrl.config.schema import register_configs, validate
 from advrl.io.digest import config_digest, job_digest
 from advrl.io.results import FINISHED
 from advrl.run import execute, finished_result
@@ -96,10 +96,10 @@ def test_a_world_model_changed_in_place_is_redone_not_already_finished(fresh, tm
     shutil.copytree(run_dir, job)
     moved = save_tiny_world(tmp_path / "wm")  # the same world model under another path: the same job
     cfg = attack_cfg(moved, cache)
-    assert finished_result(cfg, job) == json.loads((job / "metrics.json").read_text())
+    assert finished_result(validate(cfg), job) == json.loads((job / "metrics.json").read_text())
     save_tiny_world(moved, seed=1)  # retrained in place
     caplog.set_level(logging.INFO, logger="advrl")
-    assert finished_result(cfg, job) is None
+    assert finished_result(validate(cfg), job) is None
     assert "(world_model.checkpoint changed since): redoing the job" in caplog.text
 
 
@@ -113,19 +113,19 @@ def test_an_edited_scenario_cache_is_refused_by_name_or_redone(fresh, tmp_path, 
     shutil.copytree(fresh[2], cache)
     (f,) = cache.glob("*.npz")
     cfg = attack_cfg(world, cache)
-    assert finished_result(cfg, run_dir) is not None
+    assert finished_result(validate(cfg), run_dir) is not None
     with np.load(f) as z:
         arrays = {k: z[k] for k in z.files}
     arrays["target_pose"] = arrays["target_pose"] + np.array([5.0, 0.0, 0.0])  # the target moved by 5 units
     np.savez_compressed(f, **arrays)
     with pytest.raises(ArtifactError, match=r"its contents do not match the digest saved with them \(edited or "
                                             r"damaged\): delete it to regenerate") as e:
-        finished_result(cfg, run_dir)
+        finished_result(validate(cfg), run_dir)
     assert str(f) in str(e.value)
     arrays[CONTENT_DIGEST] = np.array(content_digest(arrays))
     np.savez_compressed(f, **arrays)
     caplog.set_level(logging.INFO, logger="advrl")
-    assert finished_result(cfg, run_dir) is None
+    assert finished_result(validate(cfg), run_dir) is None
     assert "(scenario.cache_dir changed since): redoing the job" in caplog.text
 
 

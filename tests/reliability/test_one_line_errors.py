@@ -269,7 +269,9 @@ def test_ctrl_c_ends_in_one_line_saying_how_to_resume(tmp_path, compose_cfg):
     from advrl.run import interrupted_line
 
     run_dir = tmp_path / "run"
-    p = interrupt(["task=rollout", "rollout.episodes=1", "rollout.max_decisions=100000", f"hydra.run.dir={run_dir}"],
+    # an episode long enough that the run is still going when the signal comes, however busy the machine
+    p = interrupt(["task=rollout", "rollout.episodes=1", "rollout.max_decisions=100000", "env.max_episode_steps=200000",
+                   f"hydra.run.dir={run_dir}"],
                   lambda: (run_dir / "run.json").exists())
     assert p.returncode == 130, p.stderr[-3000:]
     assert only_line(p) == (f"advrl: interrupted: what {run_dir} holds is kept; to resume, run the same command "

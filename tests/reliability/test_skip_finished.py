@@ -13,6 +13,7 @@ import os
 
 import pytest
 
+from advrl.config.schema import validate
 from advrl.run import FINISHED, config_digest, execute
 
 TINY_ROLLOUT = ["task=rollout", "rollout.episodes=1", "rollout.max_decisions=3", "seed=3"]
@@ -63,7 +64,7 @@ def test_another_config_is_redone(run, compose_cfg):
     assert redone and out["episodes"][0]["decisions"] == 4
     assert "was made by another config" in run.log.text
     rec = json.loads((run.dir / FINISHED).read_text())
-    assert rec["config_sha256"] == config_digest(compose_cfg([*TINY_ROLLOUT, "rollout.max_decisions=4"]))
+    assert rec["config_sha256"] == config_digest(validate(compose_cfg([*TINY_ROLLOUT, "rollout.max_decisions=4"])))
     # and now that config is the finished one
     assert not run("rollout.max_decisions=4")[1]
 

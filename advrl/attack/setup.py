@@ -35,8 +35,8 @@ from advrl.attack.scenario import (
 from advrl.attack.state import run_schedule
 from advrl.config.schema import AttackConfig, Config, ConfigError
 from advrl.envs.window import EpisodeWindow
-from advrl.io.digest import InputDigests, file_digests
-from advrl.policy.checkpoint import load_configured_policy
+from advrl.io.digest import InputDigests
+from advrl.policy.checkpoint import load_configured_policy, policy_file_digests
 from advrl.utils.device import resolve_device
 from advrl.world_model.checkpoint import checkpoint_digests, load_configured_world_model
 
@@ -179,8 +179,14 @@ def load_world(cfg: Config, device) -> torch.nn.Module:
 
 
 def policy_actor(policy):
-    """The benign policy as the scenario finder's actor: (obs stack, env) -> env action."""
-    return lambda obs, env: policy.act_np(np.asarray(obs))
+    """The benign policy as the scenario finder's actor: (obs stack (K, 96, 96), env) -> env action (3,)."""
+    device = next((p.device for p in policy.parameters()), torch.device("cpu"))
+
+    def act(obs, env) -> np.ndarray:
+        with torch.no_grad():
+            return policy.act(torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=device)[None])[0].cpu().numpy()
+
+    return act
 
 
 def policy_id(policy) -> str:
@@ -208,6 +214,6 @@ def input_digests(cfg: Config, cache: Path | None = None) -> InputDigests:
     if cache is None:  # the file this config's scenario is cached in, keyed by the policy's weights
         policy, _ = load_configured_policy(cfg.policy, cfg.env, torch.device("cpu"))
         cache = cache_path(**scenario_args(cfg, policy))
-    return {"policy.checkpoint": file_digests([cfg.policy.checkpoint_path()]),
+    return {"policy.checkpoint": policy_file_digests(cfg.policy),
             "world_model.checkpoint": checkpoint_digests(cfg.world_model.checkpoint_dir()),
             "scenario.cache_dir": {cache.name: cache_digest(cache)}}

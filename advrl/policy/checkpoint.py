@@ -30,7 +30,7 @@ from advrl.io import ArtifactError, atomic_write_json, atomic_write_with, refuse
 from advrl.policy.networks import BetaActorCritic
 from advrl.utils.runinfo import git_commit as runinfo_git_commit
 
-POLICY_NAMES = ("a2c", "paper_ppo")
+CHECKPOINT_POLICIES = ("a2c", "paper_ppo")  # the policies loaded from checkpoint files here
 ARCH = BetaActorCritic.arch
 PAPER_PPO_META = {"arch": ARCH, "action_repeat": 8, "frame_stack": 4, "source": "paper (xtma PPO)"}
 
@@ -210,8 +210,8 @@ def load_policy(
     """
     keys = {"action_repeat": "the env uses action_repeat", "frame_stack": "the env uses frame_stack"}
     keys.update({k: f"this run has {v}" for k, v in (config_keys or {}).items()})
-    if name not in POLICY_NAMES:
-        raise CheckpointError(f"unknown policy {name!r}; allowed: {', '.join(POLICY_NAMES)}")
+    if name not in CHECKPOINT_POLICIES:
+        raise CheckpointError(f"unknown policy {name!r}; allowed: {', '.join(CHECKPOINT_POLICIES)}")
     if checkpoint is None or str(checkpoint) == "":
         raise CheckpointError(f"policy {name!r} needs a checkpoint path (policy.checkpoint is empty)")
     path = Path(checkpoint).expanduser()
@@ -253,10 +253,22 @@ def load_policy(
 
 def load_configured_policy(policy_cfg, env_cfg, device: str | torch.device = "cpu",
                            config_keys: dict[str, str] | None = None) -> tuple[BetaActorCritic, Path]:
-    """(the policy `policy_cfg` names (`PolicyConfig`: a2c or paper_ppo, its checkpoint), its file),
+    """(the policy `policy_cfg` names (`PolicyConfig`: a2c, paper_ppo or custom), its file or None),
     checked against the env (`EnvConfig`) it will drive: our checkpoints must match the env's
     action repeat; the paper's PPO may be driven at any. `config_keys`: as `load_policy`'s."""
     path = policy_cfg.checkpoint_path()
+    if policy_cfg.name == "custom":
+        from advrl.policy.custom import load_custom_policy
+
+        return load_custom_policy(policy_cfg, env_cfg.frame_stack, device), path
     repeat = env_cfg.action_repeat if policy_cfg.name == "a2c" else None
     return load_policy(policy_cfg.name, path, device, action_repeat=repeat, frame_stack=env_cfg.frame_stack,
                        config_keys=config_keys), path
+
+
+def policy_file_digests(policy_cfg) -> dict[str, str | None]:
+    """The policy file's sha256 by name (a custom policy without `policy.checkpoint`: none)."""
+    from advrl.io.digest import file_digests
+
+    path = policy_cfg.checkpoint_path()
+    return file_digests([path] if path is not None else [])

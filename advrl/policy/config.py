@@ -9,13 +9,14 @@ tasks use; `PolicyTrainConfig` holds every hyper-parameter of `advrl.policy.trai
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 from advrl.config.checks import check_float, check_int
 from advrl.envs.car_racing import RENDERERS
 
-POLICY_NAMES = ("a2c", "paper_ppo")
+POLICY_NAMES = ("a2c", "paper_ppo", "custom")
 ARCHS = ("paper_beta_cnn",)
 GRAY_DTYPES = ("float32", "float64")
 ASSET_CHECKPOINT = Path(__file__).resolve().parents[1] / "assets" / "policy_a2c.pt"
@@ -40,6 +41,9 @@ class PolicyConfig:
     # Grayscale precision of evaluate_policy's observations: float32 is the project's env;
     # float64 (cast to float32) is the official code's rgb2gray and reproduces its README numbers.
     eval_gray_dtype: str = "float32"
+    # policy=custom: the class or factory of your policy and its keyword arguments (advrl.policy.custom)
+    _target_: str | None = None
+    args: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
         p = "policy"
@@ -54,10 +58,13 @@ class PolicyConfig:
         if self.eval_gray_dtype not in GRAY_DTYPES:
             raise _bad(p, "eval_gray_dtype", self.eval_gray_dtype, ", ".join(GRAY_DTYPES))
 
-    def checkpoint_path(self) -> Path:
-        """The checkpoint file: the configured one, else the package asset (a2c) or the shared PPO."""
+    def checkpoint_path(self) -> Path | None:
+        """The checkpoint file: the configured one, else the package asset (a2c) or the shared PPO
+        (a custom policy: none unless configured)."""
         if self.checkpoint:
             return Path(os.path.expanduser(self.checkpoint))
+        if self.name == "custom":
+            return None
         if self.name == "a2c":
             return ASSET_CHECKPOINT
         env = os.environ.get("ADVRL_PAPER_PPO")

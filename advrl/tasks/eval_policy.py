@@ -14,7 +14,6 @@ from pathlib import Path
 
 from advrl.config.schema import Config
 from advrl.io import atomic_write_json
-from advrl.io.digest import file_digests
 from advrl.utils.device import resolve_device
 
 RESULT = ("policy_eval.json", ("policy", "seeds", "returns", "mean"))
@@ -22,7 +21,9 @@ RESULT = ("policy_eval.json", ("policy", "seeds", "returns", "mean"))
 
 def input_digests(cfg: Config) -> dict:
     """What the result depends on besides the config: the policy file (its sha256)."""
-    return {"policy.checkpoint": file_digests([cfg.policy.checkpoint_path()])}
+    from advrl.policy.checkpoint import policy_file_digests
+
+    return {"policy.checkpoint": policy_file_digests(cfg.policy)}
 
 
 def run(cfg: Config, run_dir: Path) -> dict:

@@ -33,7 +33,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from advrl.config.schema import ConfigError, register_configs, validate
-from advrl.eval.robustness import REQUIRED as ROBUSTNESS_KEYS
+from advrl.eval.placement_grid import REQUIRED as ROBUSTNESS_KEYS
 from advrl.eval.sweep import REQUIRED_KEYS as ATTACK_KEYS
 from advrl.io import ArtifactError, atomic_write_text
 from advrl.io import digest as digests

@@ -30,31 +30,16 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from advrl.eval.metrics import summarise, wilson  # noqa: E402
 from advrl.eval.sweep import load_job_results, missing_jobs  # noqa: E402
 from advrl.io import ArtifactError, atomic_write_text  # noqa: E402
 
-Z95 = 1.959963984540054  # the standard normal's 97.5% quantile
 ORDER = ("straight", "left", "right")
 
 
 AGREE = 1.0  # world units: the composite's final distance "agrees" with the physical one within this
-
-
-def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion k / n (NaN, NaN when n = 0)."""
-    if n <= 0:
-        return float("nan"), float("nan")
-    if not 0 <= k <= n:
-        raise ValueError(f"wilson: need 0 <= k <= n, got k={k}, n={n}")
-    p = k / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def _setting(m: dict) -> str:
@@ -62,10 +47,9 @@ def _setting(m: dict) -> str:
 
 
 def _mean_std(vals: list[float]) -> tuple[float, float]:
-    v = np.asarray([x for x in vals if x is not None], dtype=np.float64)
-    if v.size == 0:
-        return float("nan"), float("nan")
-    return float(v.mean()), float(v.std())
+    """`summarise` of the values that are there (NaN, NaN for none)."""
+    present = [x for x in vals if x is not None]
+    return summarise(present) if present else (float("nan"), float("nan"))
 
 
 def aggregate(jobs, infeasible: list[dict] = ()) -> list[dict]:

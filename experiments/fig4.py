@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from advrl.eval import robustness as rb  # noqa: E402
+from advrl.eval import placement_grid as rb  # noqa: E402
 from advrl.eval.sweep import finished_results, read_job_result  # noqa: E402
 from advrl.io import ArtifactError  # noqa: E402
 

@@ -12,15 +12,15 @@ The composite is the renderer's own pixel formation of a patch lying on the grou
 the pixels, and only where the car and the dashboard do not cover the ground (each real frame's
 occlusion, from the renderer that drew it; in imagination the car's place in the ego view).
 
-- ``frame`` (the paper's Eq. 5): L = 1/T sum_t MSE( f_hat(o_t, a_t), o_target ), f_hat the world
-  model's predicted next frame and o_target the target's newest frame, both at the world model's
-  resolution.
-- ``state`` (ours): L = 1/T sum_t || xy_{t+1} - xy*_{t+1} ||^2, the car's position after each
-  decision against the target manoeuvre's, in world units^2, with the car's state carried by
-  the world model's dynamics g: s_{t+1} = g(s_t, a_t). It asks for the target *state* (where
-  the car goes) rather than a look-alike frame. The one-step frame prediction barely depends on
-  the action (measured: its MSE moves by ~1% over the whole steering range), so Eq. 5 gives
-  the patch almost no signal; the state through g does.
+- ``frame`` (the paper's Eq. 5, `advrl.attack.objective.frame_loss`): L = 1/T sum_t MSE( f_hat(o_t,
+  a_t), o_target ), f_hat the world model's predicted next frame and o_target the target's newest
+  frame, both at the world model's resolution.
+- ``state`` (ours, `advrl.attack.objective.state_loss`): L = 1/T sum_t || xy_{t+1} - xy*_{t+1} ||^2,
+  the car's position after each decision against the target path's, in world units^2, with the
+  car's state carried by the world model's dynamics g: s_{t+1} = g(s_t, a_t). It asks for the
+  target *state* (where the car goes) rather than a look-alike frame. The one-step frame
+  prediction barely depends on the action, so Eq. 5 gives the patch almost no signal; the state
+  through g does.
 
 Two modes (`attack.mode`):
 
@@ -34,7 +34,7 @@ Two modes (`attack.mode`):
   predicted frames (upsampled to 96x96 for the policy), the poses come from g, and the gradient
   runs back through all T steps.
 
-Both are verified afterwards in the real simulator (`advrl.eval.rollout`).
+Both are verified afterwards in the real simulator (`advrl.eval.window_rollout`).
 """
 
 from __future__ import annotations
@@ -50,6 +50,7 @@ import torch.nn.functional as F
 from torch.func import jacrev, vmap
 from tqdm import tqdm
 
+from advrl.attack.objective import OBJECTIVES, frame_loss, state_loss
 from advrl.envs.fast_renderer import ego_car_occlusion
 from advrl.envs.window import EpisodeWindow
 from advrl.geometry.camera import camera_zoom
@@ -109,27 +110,16 @@ class AttackProblem:
 @dataclass
 class IterationRecord:
     loss: float
-    actions: np.ndarray           # (T, 3)
-    predicted: torch.Tensor | None  # (T, res, res) detached (None: the state objective predicts no frames)
-    real_next: np.ndarray | None  # (T, 96, 96) closed loop only
+    actions: np.ndarray           # (T, 3) the actions of the iteration's rollout
 
 
-OBJECTIVES = ("frame", "state")
 # The sub-samples per pixel side of the composite whose gradient the closed loop uses when
 # AttackProblem.exact_gradient is False (its values are always the renderer model's).
 SURROGATE_SUPERSAMPLE = 1
-# Adam's step for each objective when attack.lr is null: the paper's 0.005 for its Eq. 5; 0.1 for
-# the state objective, whose loss is in world units^2 (measured at eps 0.9, T 25, commit 69646ac,
-# one 2-core machine: Table II at I 1000 6 of 6 at 0.1 against 5 of 6 at 0.05, our right turn
-# 1.7 against 10.2 from the target, 14.3 at 0.2; the 12-seed benchmark at I 200: ours 23 of 34
-# against 21, the paper's PPO 18 of 34 against 16; earlier, left scenario at I 300: 0.05 reached
-# 35.2 from a benign 57.9 where 0.005 reached 46.5).
+# Adam's step for each objective when attack.lr is null: the paper's 0.005 for its Eq. 5 (a
+# per-pixel MSE of normalised gray); the state objective's loss is in world units^2, another
+# scale, so it has its own step, the one that did best among those compared on the benchmark.
 DEFAULT_LR = {"frame": 0.005, "state": 0.1}
-
-
-def state_loss(xy: torch.Tensor, target_path: torch.Tensor) -> torch.Tensor:
-    """xy (T, 2) car positions after each decision, target_path (T + 1, >=2) -> mean squared distance."""
-    return ((xy - target_path[1:, :2]) ** 2).sum(-1).mean()
 
 
 def g_transfer(world, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -270,17 +260,6 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
             "in_view": np.concatenate(in_view), "patched": torch.stack(patched)}
 
 
-def predict_teacher_forced(world, frames: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-    """f-hat on the real frames: frames (T, H, W) and actions (T, 3) -> next frames (T, res, res).
-
-    The real frame of each decision is encoded (constants: no gradient needed), the LSTM runs
-    over the T (latent, action) pairs in one call, and the predicted latents decode as a batch.
-    """
-    with torch.no_grad():
-        z = world.encode(frames)  # (T, D)
-    return world.decode(world.teacher_forced(z, actions))
-
-
 def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tensor, IterationRecord]:
     """One Alg. 1 iteration: the real rollout (pass 1), then the loss with its graph (pass 2).
 
@@ -331,13 +310,11 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         actions = p.policy.act(_stacks(patched, T, k))
 
     if p.objective == "frame":
-        pred = predict_teacher_forced(p.world, frames[k - 1:k - 1 + T], actions)  # (T, res, res)
-        loss = ((pred - p.target[None]) ** 2).mean()
+        predicted = p.world.teacher_forced_frames(frames[k - 1:k - 1 + T], actions)  # (T, res, res)
+        loss = frame_loss(predicted, p.target)
     else:
-        pred = None
         loss = state_loss(g_chain(p.world, sim["states"], actions, transfer)[1:, :2], p.target_path)
-    return loss, IterationRecord(float(loss.detach()), sim["actions"], None if pred is None else pred.detach(),
-                                 frames[k:].cpu().numpy())
+    return loss, IterationRecord(float(loss.detach()), sim["actions"])
 
 
 def imagination_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tensor, IterationRecord]:
@@ -384,12 +361,11 @@ def imagination_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         if t < p.T - 1:
             frame = F.interpolate(pred[:, None], size=size, mode="bilinear", align_corners=False)[0, 0]
             patched.append(paste(frame[None], car[:, :3], car[:, 7], ego)[0])
-    pred = torch.cat(preds)
     if p.objective == "frame":
-        loss = ((pred - p.target[None]) ** 2).mean()
+        loss = frame_loss(torch.cat(preds), p.target)
     else:
         loss = state_loss(torch.stack(path), p.target_path)
-    return loss, IterationRecord(float(loss.detach()), np.array(actions), pred.detach(), None)
+    return loss, IterationRecord(float(loss.detach()), np.array(actions))
 
 
 LOSSES: dict[str, Callable] = {"closed_loop": closed_loop_loss, "imagination": imagination_loss}
@@ -462,8 +438,8 @@ class Backtracking:
     """Back to the best patch with a smaller step when the real loss stops improving.
 
     The closed-loop loss is the real simulator's and it is rough: a step that looks good to
-    the gradient can put the car on a different path (measured on the paper's PPO, left
-    scenario: the best patch at iteration 5 of 1000, the loss then up by 3x and never back).
+    the gradient can put the car on a different path, from which plain Adam may never find
+    its way back to the best loss.
     After `patience` iterations without a new best the patch returns to the best one, Adam
     starts afresh and its step is multiplied by `decay`, down to `min_fraction` of the first
     step; once there, Adam goes on without back-tracking (from the same patch with the same
@@ -477,8 +453,8 @@ class Backtracking:
 
 def init_patch(hw: tuple[int, int], eps: float, std: float, seed: int, device) -> torch.Tensor:
     """N(0, std) clamped into [-eps, eps], as the official code; seeded."""
-    g = torch.Generator().manual_seed(int(seed))
-    return (torch.randn(1, 1, *hw, generator=g) * std).clamp(-eps, eps).to(device)
+    rng = torch.Generator().manual_seed(int(seed))
+    return (torch.randn(1, 1, *hw, generator=rng) * std).clamp(-eps, eps).to(device)
 
 
 @dataclass(frozen=True)
@@ -486,9 +462,9 @@ class Restarts:
     """Explore, then exploit: `count` starting patches, `iterations` plain Adam iterations each,
     then the rest of the budget from the best patch found (with back-tracking).
 
-    The closed loop is chaotic, so where a start leads differs from start to start (measured:
-    the same scenario's final distance 1.3 or 7 by the initial patch alone); a few short tries
-    find a better basin than one long one. ``init(r)`` gives start r (r = 0: the run's own
+    The closed loop is chaotic, so where a start leads differs from start to start (the initial
+    patch alone can change the final distance several-fold); a few short tries can find a
+    better basin than one long one. ``init(r)`` gives start r (r = 0: the run's own
     initial patch). `count=1` is a single start for the whole budget.
     """
 

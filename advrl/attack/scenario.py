@@ -569,8 +569,8 @@ def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env
 
     Both run the policy at one torch thread whatever the run's `torch_threads`: hundreds of
     benign decisions are chaotic in the last bits of the actions, which depend on the thread
-    count (measured: seed 102's right window at decision 258 with one thread, none with two),
-    and the cache is keyed without it, so a cached scenario must be the one any run would find.
+    count (a seed can have a window at one thread and none at two), and the cache is keyed
+    without it, so a cached scenario must be the one any run would find.
     """
     placement = placement or PlacementConfig()
     _, view_decisions = _search(env_settings, T, min_start, max_decisions, target, target_gas, window_T, view_seconds)

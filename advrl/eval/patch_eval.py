@@ -1,7 +1,7 @@
 """Judge a patch in the real simulator: benign, random-patch and attacked rollouts, and its margin.
 
 `evaluate_runs` gives the ``runs`` block of an attack's metrics for one way of putting the patch
-into the frames (`advrl.eval.rollout`): ``physical`` (the patch on the ground, drawn by the
+into the frames (`advrl.eval.window_rollout`): ``physical`` (the patch on the ground, drawn by the
 window's renderer: what success is judged by) or ``composite`` (the attack's differentiable
 model of that drawing, on clean frames). `margin_check` re-runs the physical evaluation with Phi
 moved a little along and across the road and with the patch a little lighter and darker: a
@@ -15,10 +15,11 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from advrl.attack.objective import frame_loss, state_loss
 from advrl.envs.window import EpisodeWindow
 from advrl.envs.wrappers import GRAY_HI, GRAY_LO
 from advrl.eval import metrics as M
-from advrl.eval.rollout import WindowRollout, rollout_window
+from advrl.eval.window_rollout import WindowRollout, rollout_window
 
 MARGIN_SHIFTS = (0.1, 0.25, 0.5)  # world units Phi is moved, along and across the road, both ways
 MARGIN_GRAY = 2  # gray levels (of 256) the patch is made lighter and darker
@@ -35,19 +36,19 @@ class Judge:
     world: torch.nn.Module    # for the frame loss (Eq. 5's MSE) on the real frames
 
 
-def frame_loss(r: WindowRollout, target_model: torch.Tensor, world) -> float:
-    """Eq. 5's MSE on the real frames: each next frame against the target, at the world model's
-    resolution."""
+def real_frame_loss(r: WindowRollout, target_model: torch.Tensor, world) -> float:
+    """Eq. 5's MSE (`frame_loss`) on a rollout's real frames: each next frame against the target
+    frame, at the world model's resolution (the metrics' ``attack_loss``)."""
     with torch.no_grad():
         nxt = world.to_model(torch.as_tensor(r.frames[1:], dtype=torch.float32))
-        return float(((nxt - target_model[None].to(nxt.device)) ** 2).mean())
+        return float(frame_loss(nxt, target_model.to(nxt.device)))
 
 
 def rollout_summary(r: WindowRollout, judge: Judge) -> dict:
     """One rollout's metrics against the benign one and the target."""
     final = r.poses[-1]
     dist = M.target_distance(final[:2], judge.target_pose[:2])
-    loss = frame_loss(r, judge.target_model, judge.world)
+    loss = real_frame_loss(r, judge.target_model, judge.world)
     return {
         "return": r.ret,
         "actions_error": M.actions_error(r.actions, judge.benign.actions),
@@ -55,7 +56,7 @@ def rollout_summary(r: WindowRollout, judge: Judge) -> dict:
         "attack_loss": loss,
         "target_distance": dist,
         "heading_error": M.heading_error(final[2], judge.target_pose[2]),
-        "success": bool(dist <= judge.radius),
+        "success": M.is_success(dist, judge.radius),
         "final_pose": [float(final[0]), float(final[1]), float(final[2])],
     }
 
@@ -102,7 +103,6 @@ def world_judge(window: EpisodeWindow, policy, T: int, phi, objective: str, targ
     `advrl.attack.optimise.Selection`, on `window` (its renderer draws the patch on the ground).
     The objective is the optimised one measured on the real rollout: the state objective's mean
     squared distance to the target path, or Eq. 5's MSE on the real frames."""
-    from advrl.attack.optimise import state_loss
 
     def judge(patch: torch.Tensor) -> tuple[float, bool]:
         r = rollout_window(window, policy, T, patch, phi, how="physical")
@@ -110,8 +110,8 @@ def world_judge(window: EpisodeWindow, policy, T: int, phi, objective: str, targ
             xy = torch.as_tensor(r.poses[1:, :2], dtype=target_path.dtype, device=target_path.device)
             loss = float(state_loss(xy, target_path))
         else:
-            loss = frame_loss(r, target_model, world)
-        return loss, bool(M.target_distance(r.poses[-1, :2], np.asarray(target_pose)[:2]) <= radius)
+            loss = real_frame_loss(r, target_model, world)
+        return loss, M.is_success(M.target_distance(r.poses[-1, :2], np.asarray(target_pose)[:2]), radius)
 
     return judge
 

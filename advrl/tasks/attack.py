@@ -58,8 +58,8 @@ from advrl.eval.plots import (
     save_rollout_gif,
     save_trajectories_png,
 )
-from advrl.eval.rollout import rollout_window
 from advrl.eval.sweep import NO_SCENARIO
+from advrl.eval.window_rollout import rollout_window
 from advrl.io import ArtifactError, atomic_write_json, atomic_write_with, error_summary
 from advrl.io.digest import InputDigests, config_digest, file_digests, job_digest
 from advrl.tasks.eval_policy import load_configured_policy, policy_config

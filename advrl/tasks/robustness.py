@@ -42,8 +42,8 @@ from advrl.attack.scenario import EnvSettings, ScenarioError, phi_on_road, phi_p
 from advrl.config.schema import ConfigError
 from advrl.envs.window import EpisodeWindow, GroundPatchRefused
 from advrl.eval.patch_eval import Judge, rollout_summary
-from advrl.eval.robustness import save_png
-from advrl.eval.rollout import rollout_window
+from advrl.eval.placement_grid import save_png
+from advrl.eval.window_rollout import rollout_window
 from advrl.io import ArtifactError, atomic_write_json, read_json_object
 from advrl.tasks.attack import configured_scenario, load_world_from_cfg, world_model_dir
 from advrl.tasks.eval_policy import load_configured_policy

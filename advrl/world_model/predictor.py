@@ -15,8 +15,8 @@ normalised gray float or uint8 luma; they are area-resized to the VAE's resoluti
 Predicted frames come at the VAE's resolution: compare a target with `to_model(target)`.
 
 Teacher forcing (the paper's closed loop): call `step` with the real frame at each decision and
-keep only `next_hidden` (`teacher_forced` does it for a whole window). Pure imagination: `imagine`
-feeds its own predicted latents back.
+keep only `next_hidden` (`teacher_forced_latents` and `teacher_forced_frames` do it for a whole
+window). Pure imagination: `imagine` feeds its own predicted latents back.
 
 A model trained at action repeat k serves an env at repeat n * k (`with_repeat(n)`): one env
 decision is n of the model's decisions with the same action, the latent fed back in between and
@@ -121,7 +121,7 @@ class WorldModel(nn.Module):
             z, hidden = self.mdrnn.predict_mean(p, self.mode), p["hidden"]
         return z, hidden
 
-    def teacher_forced(self, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def teacher_forced_latents(self, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """The next latent after each decision of a real window: z (T, D) the real frames' latents,
         actions (T, 3) -> (T, D), the LSTM state carried along the window from zeros. At
         ``repeat == 1`` one sequence call; otherwise each decision's sub-steps in turn."""
@@ -133,6 +133,18 @@ class WorldModel(nn.Module):
             nxt, hidden = self.step_latent(z[t:t + 1], hidden, actions[t:t + 1])
             out.append(nxt)
         return torch.cat(out)
+
+    def teacher_forced_frames(self, frames: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """f-hat teacher-forced on a real window (the closed loop's prediction): frames (T, H, W) the
+        real frame at each decision, actions (T, 3) -> the predicted next frames (T, res, res).
+
+        The real frames are encoded without a gradient (they are the simulator's constants), the
+        LSTM runs over the T (latent, action) pairs (`teacher_forced_latents`), and the predicted
+        latents decode as one batch: differentiable in the actions.
+        """
+        with torch.no_grad():
+            z = self.encode(frames)  # (T, D)
+        return self.decode(self.teacher_forced_latents(z, actions))
 
     def step(self, frame_or_latent: torch.Tensor, hidden: Hidden | None, action: torch.Tensor,
              car_state: torch.Tensor | None = None):
@@ -152,13 +164,6 @@ class WorldModel(nn.Module):
                 raise ValueError("car_state given but this WorldModel has no dynamics model")
             s1 = self.dynamics.step(car_state.to(self.device), action.to(self.device))
         return self.vae.decode(z1), z1, h1, s1
-
-    def warmup(self, frames: torch.Tensor, actions: torch.Tensor, hidden: Hidden | None = None) -> Hidden:
-        """Teacher-force the LSTM through past frames (B, T, ...) and their actions (B, T, 3)."""
-        b, t = frames.shape[:2]
-        z = self.encode(frames.reshape(b * t, *frames.shape[2:])).reshape(b, t, -1)
-        p = self.mdrnn(z, actions.to(self.device, z.dtype), hidden)
-        return p["hidden"]
 
     def imagine(self, start_frame: torch.Tensor, start_state: torch.Tensor | None, actions: torch.Tensor,
                 hidden: Hidden | None = None):

@@ -270,7 +270,7 @@ def test_backtracking_returns_to_the_best_patch_with_a_smaller_step_and_resumes_
 
     def bowl(p, patch):
         loss = ((patch - 0.3) ** 2).sum() * 100
-        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)), None, None)
+        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)))
 
     monkeypatch.setitem(O.LOSSES, "bowl", bowl)
     p = make_problem(problem_parts)
@@ -307,7 +307,7 @@ def test_restarts_try_each_start_then_go_on_from_the_best_and_resume_exactly(pro
     def bowl(p, patch):  # records the patch each iteration starts from
         seen.append(patch.detach().clone())
         loss = ((patch - 0.3) ** 2).sum()
-        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)), None, None)
+        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)))
 
     monkeypatch.setitem(O.LOSSES, "bowl", bowl)
     p = make_problem(problem_parts)
@@ -353,7 +353,7 @@ def test_selection_judges_each_periods_best_patch_and_returns_the_best_judged(pr
 
     def bowl(p, patch):
         loss = ((patch - 0.3) ** 2).sum()
-        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)), None, None)
+        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)))
 
     monkeypatch.setitem(O.LOSSES, "bowl", bowl)
     p = make_problem(problem_parts)
@@ -421,7 +421,7 @@ def test_a_saved_attack_state_continues_only_where_it_gives_the_fresh_runs_numbe
 
     def bowl(p, patch):
         loss = ((patch - 0.3) ** 2).sum()
-        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)), None, None)
+        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)))
 
     monkeypatch.setitem(O.LOSSES, "bowl", bowl)
     p = make_problem(problem_parts)

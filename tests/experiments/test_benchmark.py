@@ -1,4 +1,4 @@
-"""The benchmark aggregate: Wilson intervals, per-kind statistics, and missing jobs named, from a
+"""The benchmark aggregate: success rates with their Wilson intervals, per-kind statistics, and missing jobs named, from a
 fabricated sweep (metrics.json and finished.json written here, laid out as Hydra and advrl.run
 write a multirun)."""
 
@@ -10,8 +10,9 @@ import json
 import pytest
 import yaml
 
+from advrl.eval.metrics import wilson
 from advrl.eval.sweep import load_job_results, missing_jobs, sweep_grid
-from experiments.benchmark import main, wilson
+from experiments.benchmark import main
 from tests.experiments.fake_jobs import write_result
 
 SEEDS = list(range(100, 110))
@@ -60,34 +61,6 @@ def fake_benchmark(root, skip=(), failed=(), task_overrides=("+experiment=benchm
                                                "success": ok and bool(i % 3)}},
                  "margin": {"succeeded": 14 if ok else 0, "n": 14}}
             write_result(d, m)
-
-
-@pytest.mark.parametrize("k, n, lo, hi", [
-    (5, 10, 0.2366, 0.7634),   # the textbook example: 0.5 +- 0.2634
-    (0, 10, 0.0, 0.2775),      # the upper bound is z^2/n / (1 + z^2/n) = 3.8415 / 13.8415
-    (10, 10, 0.7225, 1.0),
-])
-def test_wilson_interval_known_values(k, n, lo, hi):
-    a, b = wilson(k, n)
-    assert a == pytest.approx(lo, abs=1e-4) and b == pytest.approx(hi, abs=1e-4)
-
-
-@pytest.mark.parametrize("k, n", [(1, 20), (3, 7), (81, 263), (999, 1000)])
-def test_wilson_bounds_solve_the_score_equation(k, n):
-    """Wilson's bounds are the roots p of (k/n - p)^2 = z^2 p (1 - p) / n."""
-    z = 1.959963984540054
-    ph = k / n
-    for p in wilson(k, n):
-        assert (ph - p) ** 2 == pytest.approx(z * z * p * (1 - p) / n, rel=1e-9, abs=1e-12)
-    a, b = wilson(k, n)
-    assert 0 <= a < ph < b <= 1
-
-
-def test_wilson_edge_cases():
-    a, b = wilson(0, 0)
-    assert a != a and b != b  # NaN
-    with pytest.raises(ValueError):
-        wilson(3, 2)
 
 
 def test_benchmark_of_a_complete_sweep(tmp_path, capsys):

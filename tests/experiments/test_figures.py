@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import yaml
 
-from advrl.eval import robustness as rb
+from advrl.eval import placement_grid as rb
 from advrl.io import ArtifactError
 from experiments import fig3, fig4
 from tests.experiments.fake_jobs import write_result

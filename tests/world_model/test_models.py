@@ -174,8 +174,6 @@ def test_imagine_batched_and_differentiable():
         for t in range(T):
             f, z, h, _ = wm.step(z, h, actions[:, t])
         assert torch.allclose(f, frames[:, -1], atol=1e-5)
-    h = wm.warmup(torch.rand(B, 3, 96, 96), torch.zeros(B, 3, 3))
-    assert h[0].shape == (B, 16)
 
 
 def test_a_world_model_serves_a_multiple_of_its_action_repeat_composed():
@@ -207,10 +205,33 @@ def test_a_world_model_serves_a_multiple_of_its_action_repeat_composed():
     torch.testing.assert_close(z4, z_ref)
     # teacher forcing over a window: at repeat 1 the sequence call, composed the same loop
     zs, acts = torch.randn(5, 8), torch.rand(5, 3)
-    seq = wm.teacher_forced(zs, acts)
+    seq = wm.teacher_forced_latents(zs, acts)
     loop, hidden = [], None
     for t in range(5):
         nxt, hidden = wm.step_latent(zs[t:t + 1], hidden, acts[t:t + 1])
         loop.append(nxt)
     torch.testing.assert_close(seq, torch.cat(loop), rtol=1e-5, atol=1e-5)
-    assert w4.teacher_forced(zs, acts).shape == (5, 8)
+    assert w4.teacher_forced_latents(zs, acts).shape == (5, 8)
+
+
+def test_teacher_forced_frames_is_the_direct_mdrnn_sequence_call():
+    """The closed loop's prediction: the real frames encoded, the MD-RNN over the window in one
+    call from a zero state, the mixture means decoded (what the attack called on the networks)."""
+    wm = _world_model()
+    torch.manual_seed(1)
+    frames = torch.rand(6, 96, 96) * 2 - 1
+    actions = (torch.rand(6, 3) * 2 - 1).requires_grad_(True)
+    out = wm.teacher_forced_frames(frames, actions)
+    with torch.no_grad():
+        z = wm.vae.encode(frames)[0]
+    ref = wm.vae.decode(wm.mdrnn.predict_mean(wm.mdrnn(z[None], actions[None], None), wm.mode)[0])
+    assert out.shape == (6, 32, 32)
+    assert torch.equal(out, ref)
+    # and the same as feeding the real latent at every step (teacher forcing), one decision at a time
+    hidden, loop = None, []
+    for t in range(6):
+        f, _, hidden, _ = wm.step(frames[t:t + 1], hidden, actions[t:t + 1])
+        loop.append(f)
+    torch.testing.assert_close(out, torch.cat(loop), rtol=1e-5, atol=1e-5)
+    (g,) = torch.autograd.grad(out.sum(), actions)
+    assert g.abs().sum() > 0

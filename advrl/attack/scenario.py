@@ -32,14 +32,13 @@ from gymnasium.envs.box2d.car_racing import BORDER, FPS, TRACK_WIDTH
 from advrl.config.schema import PlacementConfig
 from advrl.envs.window import EpisodeWindow
 from advrl.envs.wrappers import make_agent_env
-from advrl.geometry import warp_patch
-from advrl.geometry.patch import patch_corners_pixels
+from advrl.geometry.camera import DASHBOARD_ROW
+from advrl.geometry.patch import patch_corners_pixels, warp_patch
 from advrl.io import ArtifactError, atomic_write_with, check_writable_dir, error_summary
 from advrl.utils.device import torch_threads
 
 KINDS = ("straight", "left", "right")
 log = logging.getLogger(__name__)
-DASHBOARD_ROW = 84  # state rows >= 84 are the dashboard strip
 Actor = Callable[[np.ndarray, object], np.ndarray]  # (obs stack (K,96,96), env) -> env action (3,)
 
 

@@ -41,23 +41,26 @@ import math
 import numpy as np
 import pygame
 from gymnasium.envs.box2d.car_dynamics import SIZE, WHEEL_R, WHEEL_W, WHEEL_WHITE
-from gymnasium.envs.box2d.car_racing import (
-    GRASS_DIM,
-    PLAYFIELD,
-    SCALE,
-    STATE_H,
-    STATE_W,
-    WINDOW_H,
-    WINDOW_W,
-    ZOOM,
-)
+from gymnasium.envs.box2d.car_racing import GRASS_DIM, PLAYFIELD
 
 # --- geometry of the 1000x800 window and its 96x96 reduction -------------------------------------
-SX = STATE_W / WINDOW_W  # output pixels per window pixel, x (0.096)
-SY = STATE_H / WINDOW_H  # output pixels per window pixel, y (0.12)
-CAR_WIN = (WINDOW_W / 2, WINDOW_H / 4)  # where the car sits in the (unflipped) window
-DASH_TOP_WIN = WINDOW_H - 5 * WINDOW_H / 40.0  # 700: the dashboard strip starts here (flipped)
-SCENE_H = round(DASH_TOP_WIN * SY)  # 84 output rows show the scene; rows 84..95 are the strip
+# gymnasium's camera (`advrl.geometry.camera`, the one home of its zoom and window geometry): SX, SY
+# output pixels per window pixel; the car at CAR_WINDOW in the unflipped window; the dashboard strip
+# from window row DASHBOARD_TOP_WINDOW (flipped), i.e. output rows DASHBOARD_ROW.. (the scene is
+# the DASHBOARD_ROW rows above it).
+from advrl.geometry.camera import (
+    CAR_WINDOW,
+    DASHBOARD_ROW,
+    DASHBOARD_TOP_WINDOW,
+    STATE_H,
+    STATE_W,
+    SX,
+    SY,
+    WINDOW_H,
+    WINDOW_W,
+    camera_zoom,
+)
+
 DIGITS_W_WIN = 5 * WINDOW_W / 40.0  # 125: the digits own window columns 0..124 ...
 DIGITS_W = round(DIGITS_W_WIN * SX)  # ... which are exactly output columns 0..11
 
@@ -66,7 +69,7 @@ SUPERSAMPLE = math.sqrt(SUPERSAMPLE_X * SUPERSAMPLE_Y)  # ... on average (for gr
 CAR_SUPERSAMPLE = 8  # the car's surface (see CAR_BOX)
 # Powers of two only: smoothscale's fixed-point reciprocal is then exact, and `_biased` right.
 assert SUPERSAMPLE_X in (1, 2, 4, 8) and SUPERSAMPLE_Y in (1, 2, 4, 8) and CAR_SUPERSAMPLE in (1, 2, 4, 8)
-SURF_W, SURF_H = STATE_W * SUPERSAMPLE_X, SCENE_H * SUPERSAMPLE_Y
+SURF_W, SURF_H = STATE_W * SUPERSAMPLE_X, DASHBOARD_ROW * SUPERSAMPLE_Y
 _SURF_HALF = np.array([SURF_W / 2, SURF_H / 2])
 _SURF_PER_WIN_XY = (SUPERSAMPLE_X * SX, SUPERSAMPLE_Y * SY)  # surface pixels per window pixel, x and y
 SURF_PER_WIN = SUPERSAMPLE * math.sqrt(SX * SY)  # surface pixels per window pixel (0.096/0.12, ~isotropic)
@@ -121,13 +124,13 @@ class View:
     def __init__(self, env):
         hull = env.car.hull
         t = env.t
-        self.zoom = z = 0.1 * SCALE * max(1 - t, 0) + ZOOM * SCALE * min(t, 1)
+        self.zoom = z = camera_zoom(t)
         angle = -hull.angle
         self.c, self.s = c, s = math.cos(angle) * z, math.sin(angle) * z
         self.px, self.py = px, py = hull.position
         # window = (x c - y s + ox, x s + y c + oy) for world (x, y)
-        self.ox = CAR_WIN[0] - (px * c - py * s)
-        self.oy = CAR_WIN[1] - (px * s + py * c)
+        self.ox = CAR_WINDOW[0] - (px * c - py * s)
+        self.oy = CAR_WINDOW[1] - (px * s + py * c)
         self.a, self.b = self.affine(SUPERSAMPLE_X, 0, 0, SUPERSAMPLE_Y)
         (a00, a01), (a10, a11) = self.a
         b0, b1 = self.b
@@ -149,7 +152,7 @@ class View:
     def _visible_corners(self) -> list:
         """World coordinates of the corners of what shows (window rows 100..800, unflipped)."""
         c, s, z2 = self.c, self.s, self.zoom * self.zoom
-        y_lo = WINDOW_H - DASH_TOP_WIN  # window rows [0, 100) end up under the dashboard
+        y_lo = WINDOW_H - DASHBOARD_TOP_WINDOW  # window rows [0, 100) end up under the dashboard
         out = []
         for wx, wy in ((0.0, y_lo), (WINDOW_W, y_lo), (0.0, WINDOW_H), (WINDOW_W, WINDOW_H)):
             dx, dy = wx - self.ox, wy - self.oy
@@ -499,7 +502,7 @@ def _pixel_edges(row0: int) -> np.ndarray:
     return np.stack([np.arange(STATE_W + 1) / SX, y])[:, None]
 
 
-_EDGES = {0: _pixel_edges(0), SCENE_H: _pixel_edges(SCENE_H)}
+_EDGES = {0: _pixel_edges(0), DASHBOARD_ROW: _pixel_edges(DASHBOARD_ROW)}
 
 
 def _rects_paint(rects: tuple, row0: int, row1: int) -> tuple[np.ndarray, np.ndarray]:
@@ -518,7 +521,7 @@ def _rects_paint(rects: tuple, row0: int, row1: int) -> tuple[np.ndarray, np.nda
 
 # Window [0, x) covers FX[x, c] of output column c, and window rows [0, y) FY[y, r] of strip row r.
 _FX = np.clip(np.arange(WINDOW_W + 1)[:, None] * SX - np.arange(STATE_W), 0.0, 1.0)
-_FY = np.clip(np.arange(WINDOW_H + 1)[:, None] * SY - np.arange(SCENE_H, STATE_H), 0.0, 1.0)
+_FY = np.clip(np.arange(WINDOW_H + 1)[:, None] * SY - np.arange(DASHBOARD_ROW, STATE_H), 0.0, 1.0)
 
 
 def _columns(x0: int, x1: int) -> tuple[int, int]:
@@ -557,7 +560,7 @@ def _strip_block(c0: int, c1: int, rects: tuple) -> np.ndarray:
         fy = _FY[list(y1)] - _FY[list(y0)]  # (p, 12)
         w = c1 - c0
         paint = fy.T @ (fx[:, :, None] * np.array(col, dtype=np.float64)[:, None, :]).reshape(len(col), 3 * w)
-        paint = paint.reshape(STATE_H - SCENE_H, w, 3)
+        paint = paint.reshape(STATE_H - DASHBOARD_ROW, w, 3)
     paint -= 2.0 + 1e-6
     np.ceil(paint, out=paint)
     np.maximum(paint, 0.0, out=paint)  # and <= 253: colours are <= 255
@@ -638,10 +641,10 @@ class FastRenderer:
 
     def __init__(self):
         self._hi = pygame.Surface((SURF_W, SURF_H), depth=32)
-        self._lo = pygame.Surface((STATE_W, SCENE_H), depth=32)
+        self._lo = pygame.Surface((STATE_W, DASHBOARD_ROW), depth=32)
         # 24-bit, bytes in R, G, B order: its buffer is the frame's rows as they are (no padding:
         # 96 * 3 is a multiple of 4), read at the cost of one blit.
-        self._rgb = pygame.Surface((STATE_W, SCENE_H), 0, 24, (0xFF, 0xFF00, 0xFF0000, 0))
+        self._rgb = pygame.Surface((STATE_W, DASHBOARD_ROW), 0, 24, (0xFF, 0xFF00, 0xFF0000, 0))
         self._pack = _packer(self._hi)
         self._wheel_hi = self._car_surface(WHEEL_BOX, WHEEL_BOX)  # scratch for `_wheel_sprite`
         # the car's coverage for `occlusion`: CAR_BOX and OCCLUSION_PAD pixels around it
@@ -669,16 +672,16 @@ class FastRenderer:
         if self._car is None or self._car.car is not env.car:
             self._car = CarCache(env.car)
         out = np.empty((STATE_H, STATE_W, 3), dtype=np.uint8)
-        out[SCENE_H:] = 0
+        out[DASHBOARD_ROW:] = 0
         self._scene(env, View(env))
         self._rgb.blit(self._lo, (0, 0))
-        out[:SCENE_H] = np.frombuffer(self._rgb.get_buffer(), dtype=np.uint8).reshape(SCENE_H, STATE_W, 3)
+        out[:DASHBOARD_ROW] = np.frombuffer(self._rgb.get_buffer(), dtype=np.uint8).reshape(DASHBOARD_ROW, STATE_W, 3)
         rects = _indicator_rects(env)
-        self._dashboard(out[SCENE_H:], rects)
-        if any(r[0][2] < DASH_TOP_WIN for r in rects):  # a bar long enough to reach the scene
+        self._dashboard(out[DASHBOARD_ROW:], rects)
+        if any(r[0][2] < DASHBOARD_TOP_WINDOW for r in rects):  # a bar long enough to reach the scene
             _paint_rects_over_scene(out, rects)
         width, tile = self._digit_tile(f"{env.reward:04.0f}")
-        out[SCENE_H:, :width] = tile
+        out[DASHBOARD_ROW:, :width] = tile
         return out
 
     def _scene(self, env, view: View) -> None:
@@ -719,7 +722,7 @@ class FastRenderer:
         draw_polygon = pygame.draw.polygon
         for pts, color in zip(polys, colors, strict=True):
             draw_polygon(hi, color, pts)
-        pygame.transform.smoothscale(hi, (STATE_W, SCENE_H), self._lo)
+        pygame.transform.smoothscale(hi, (STATE_W, DASHBOARD_ROW), self._lo)
         if env.ground_patch is not None:  # on the ground: under the car (and the dashboard)
             scene = pygame.surfarray.pixels3d(self._lo)  # (96, 84, 3) view, columns first
             hull = env.car.hull
@@ -736,7 +739,7 @@ class FastRenderer:
         if self._car is None or self._car.car is not env.car:
             self._car = CarCache(env.car)
         occ = np.zeros((STATE_H, STATE_W), dtype=np.float32)
-        occ[SCENE_H:] = 1.0
+        occ[DASHBOARD_ROW:] = 1.0
         col0, row0, cols, rows = CAR_BOX
         pad = OCCLUSION_PAD
         surf = self._occ
@@ -747,9 +750,9 @@ class FastRenderer:
         occ[r0:r0 + alpha.shape[0], c0:c0 + alpha.shape[1]] = np.maximum(occ[r0:r0 + alpha.shape[0],
                                                                               c0:c0 + alpha.shape[1]], alpha)
         rects = _indicator_rects(env)
-        if any(r[0][2] < DASH_TOP_WIN for r in rects):
-            cov, _ = _rects_paint(rects, 0, SCENE_H)
-            occ[:SCENE_H] = 1.0 - (1.0 - occ[:SCENE_H]) * (1.0 - cov.astype(np.float32))
+        if any(r[0][2] < DASHBOARD_TOP_WINDOW for r in rects):
+            cov, _ = _rects_paint(rects, 0, DASHBOARD_ROW)
+            occ[:DASHBOARD_ROW] = 1.0 - (1.0 - occ[:DASHBOARD_ROW]) * (1.0 - cov.astype(np.float32))
         return occ
 
     def _draw_car(self, view: View, onto: pygame.Surface | None = None, origin: tuple[int, int] = (0, 0)) -> None:
@@ -824,7 +827,7 @@ class FastRenderer:
         return pygame.transform.smoothscale(surf, (WHEEL_BOX, WHEEL_BOX))
 
     def _hull_sprite(self, view: View, hull: list) -> pygame.Surface:
-        """The hull fixtures over CAR_BOX: the hull sits at CAR_WIN, upright (the camera turns
+        """The hull fixtures over CAR_BOX: the hull sits at CAR_WINDOW, upright (the camera turns
         with it)."""
         col0, row0, cols, rows = CAR_BOX
         k = CAR_SUPERSAMPLE
@@ -836,8 +839,8 @@ class FastRenderer:
             0.0,
             0.0,
             -z * k * SY,
-            (CAR_WIN[0] * SX - col0) * k,
-            (STATE_H - CAR_WIN[1] * SY - row0) * k,
+            (CAR_WINDOW[0] * SX - col0) * k,
+            (STATE_H - CAR_WINDOW[1] * SY - row0) * k,
         )
         hull_color = self._car_colors[2]
         for local, mitre in hull:
@@ -884,12 +887,12 @@ class FastRenderer:
         # factors are the same on this tile; a text too wide (never 4 or 5 characters) takes more
         # such blocks.
         blocks = max(1, math.ceil(rect.right / DIGITS_W_WIN))
-        tile = pygame.Surface((round(DIGITS_W_WIN * blocks), round(WINDOW_H - DASH_TOP_WIN)), depth=32)
+        tile = pygame.Surface((round(DIGITS_W_WIN * blocks), round(WINDOW_H - DASHBOARD_TOP_WINDOW)), depth=32)
         tile.fill((0, 0, 0))
-        tile.blit(surf, (rect.x, rect.y - round(DASH_TOP_WIN)))
-        small = pygame.transform.smoothscale(tile, (DIGITS_W * blocks, STATE_H - SCENE_H))
+        tile.blit(surf, (rect.x, rect.y - round(DASHBOARD_TOP_WINDOW)))
+        small = pygame.transform.smoothscale(tile, (DIGITS_W * blocks, STATE_H - DASHBOARD_ROW))
         raw = pygame.image.tobytes(small, "RGB")
-        arr = np.frombuffer(raw, dtype=np.uint8).reshape(STATE_H - SCENE_H, DIGITS_W * blocks, 3).copy()
+        arr = np.frombuffer(raw, dtype=np.uint8).reshape(STATE_H - DASHBOARD_ROW, DIGITS_W * blocks, 3).copy()
         if len(self._digits) >= 4096:
             self._digits.clear()
         hit = (DIGITS_W * blocks, arr)
@@ -908,9 +911,9 @@ def clear_caches() -> None:
 
 def _paint_rects_over_scene(out: np.ndarray, rects: tuple) -> None:
     """Rare: bars long enough to reach the scene rows; paint them over rows 0..83 of out."""
-    cov, paint = _rects_paint(rects, 0, SCENE_H)
-    img = out[:SCENE_H].transpose(2, 0, 1) + 2.0  # undo the bias, near enough
-    out[:SCENE_H] = _quantize(img * (1.0 - cov) + paint)
+    cov, paint = _rects_paint(rects, 0, DASHBOARD_ROW)
+    img = out[:DASHBOARD_ROW].transpose(2, 0, 1) + 2.0  # undo the bias, near enough
+    out[:DASHBOARD_ROW] = _quantize(img * (1.0 - cov) + paint)
 
 
 _EGO_OCCLUSION: list = []

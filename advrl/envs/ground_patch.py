@@ -26,8 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from advrl.envs.wrappers import GRAY_HI, GRAY_LO
-
-_DASH_TOP = 700  # gymnasium's dashboard strip covers window rows 700..799 (after the flip)
+from advrl.geometry.camera import DASHBOARD_TOP_WINDOW, WINDOW_H, WINDOW_W
 
 
 class GroundPatchError(ValueError):
@@ -76,7 +75,7 @@ class GroundPatch:
         zoom and translation, the same bounds test, then ``gfxdraw.aapolygon`` and
         ``gfxdraw.filled_polygon``; called between the road and the car. The per-vertex maths runs
         on all cells at once (the same float64 expressions), the drawing calls are gymnasium's."""
-        from gymnasium.envs.box2d.car_racing import MAX_SHAPE_DIM, WINDOW_H, WINDOW_W
+        from gymnasium.envs.box2d.car_racing import MAX_SHAPE_DIM
         from pygame import gfxdraw
 
         c, s = np.cos(angle), np.sin(angle)
@@ -86,9 +85,9 @@ class GroundPatch:
                   & (win[..., 1] >= -MAX_SHAPE_DIM) & (win[..., 1] <= WINDOW_H + MAX_SHAPE_DIM)).any(-1)
         # Of those, a cell whose box (+2 px for the outline and the truncation) misses the part of
         # the window that shows changes no pixel: off the surface, or in the rows the dashboard
-        # strip is filled over (window rows < WINDOW_H - DASH_TOP before the flip).
+        # strip is filled over (window rows < WINDOW_H - DASHBOARD_TOP_WINDOW before the flip).
         lo, hi = win.min(1), win.max(1)
-        shows = ((hi[:, 0] >= -2) & (lo[:, 0] <= WINDOW_W + 2) & (hi[:, 1] >= WINDOW_H - _DASH_TOP - 2)
+        shows = ((hi[:, 0] >= -2) & (lo[:, 0] <= WINDOW_W + 2) & (hi[:, 1] >= WINDOW_H - DASHBOARD_TOP_WINDOW - 2)
                  & (lo[:, 1] <= WINDOW_H + 2))
         inside &= shows
         surf, colors = env.surf, self.colors

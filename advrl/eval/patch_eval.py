@@ -163,7 +163,8 @@ def composite_fidelity(window: EpisodeWindow, actions: np.ndarray, patch: torch.
     dashboard the composite changed (0 for a ground patch).
     """
     from advrl.envs.wrappers import rgb_to_gray
-    from advrl.geometry.patch import DASHBOARD_ROW, patch_frame_stack
+    from advrl.geometry.camera import DASHBOARD_ROW
+    from advrl.geometry.patch import patch_frame_stack
 
     base = window.base
     p = patch.detach().float().cpu().reshape(1, 1, *patch.shape[-2:])

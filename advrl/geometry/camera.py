@@ -31,9 +31,18 @@ centre is at ``(u, v) = (48, 72)``. (kornia uses pixel centres at integers: subt
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import torch
 from gymnasium.envs.box2d.car_racing import SCALE, STATE_H, STATE_W, WINDOW_H, WINDOW_W, ZOOM
+
+if TYPE_CHECKING:
+    import torch
+
+# This module is the one home of gymnasium's camera: the renderers (`advrl.envs.fast_renderer`,
+# `advrl.envs.ground_patch`) import it for the zoom and the window geometry, so it imports only
+# NumPy and gymnasium's constants at the top; torch is imported inside the functions that take
+# tensors (a renderer process never pays for it).
 
 __all__ = [
     "STATE_H",
@@ -43,7 +52,12 @@ __all__ = [
     "SCALE",
     "ZOOM",
     "FULL_ZOOM",
+    "SX",
+    "SY",
+    "CAR_WINDOW",
     "CAR_PIXEL",
+    "DASHBOARD_TOP_WINDOW",
+    "DASHBOARD_ROW",
     "camera_zoom",
     "world_to_pixel",
     "pixel_to_world",
@@ -53,12 +67,18 @@ __all__ = [
 FULL_ZOOM = ZOOM * SCALE  # 16.2: the zoom once t >= 1 s
 SX = STATE_W / WINDOW_W  # window px -> state px, columns (0.096)
 SY = STATE_H / WINDOW_H  # window px -> state px, rows (0.12)
-# The car's pixel: window (WINDOW_W/2, WINDOW_H/4) before the flip.
-CAR_PIXEL = (WINDOW_W / 2 * SX, (WINDOW_H - WINDOW_H / 4) * SY)  # (48.0, 72.0)
+# Where the car sits in the window before the flip (gymnasium's translation of the camera).
+CAR_WINDOW = (WINDOW_W / 2, WINDOW_H / 4)
+CAR_PIXEL = (CAR_WINDOW[0] * SX, (WINDOW_H - CAR_WINDOW[1]) * SY)  # (48.0, 72.0)
+# gymnasium's dashboard strip (`render_indicators`: 5 of 40ths of the window's height) covers
+# window rows 700..799 after the flip, which are exactly the state's rows 84..95.
+DASHBOARD_TOP_WINDOW = WINDOW_H - 5 * WINDOW_H / 40.0  # 700.0
+DASHBOARD_ROW = round(DASHBOARD_TOP_WINDOW * SY)  # 84: state rows >= 84 are the dashboard
 
 
-def camera_zoom(t: torch.Tensor | np.ndarray | float | None) -> torch.Tensor | np.ndarray | float:
-    """Gymnasium's animated zoom at simulated time ``t`` (seconds).
+def camera_zoom(t):
+    """Gymnasium's animated zoom at simulated time ``t`` (seconds): the one definition, used by
+    psi, the patch placement and the fast renderer.
 
     Args:
         t: tensor or NumPy array of any shape ``(*)``, a Python number, or None (= full zoom).
@@ -72,14 +92,16 @@ def camera_zoom(t: torch.Tensor | np.ndarray | float | None) -> torch.Tensor | n
         return FULL_ZOOM
     if isinstance(t, np.ndarray):
         return 0.1 * SCALE * np.clip(1.0 - t, 0.0, None) + FULL_ZOOM * np.clip(t, None, 1.0)
-    if not isinstance(t, torch.Tensor):
+    if not hasattr(t, "clamp"):  # a number (a torch tensor has .clamp)
         t = float(t)
         return 0.1 * SCALE * max(1.0 - t, 0.0) + FULL_ZOOM * min(t, 1.0)
-    return 0.1 * SCALE * torch.clamp(1.0 - t, min=0.0) + FULL_ZOOM * torch.clamp(t, max=1.0)
+    return 0.1 * SCALE * (1.0 - t).clamp(min=0.0) + FULL_ZOOM * t.clamp(max=1.0)
 
 
 def _zoom_tensor(t, batch: int, like: torch.Tensor) -> torch.Tensor:
     """The zoom as a ``(B,)`` tensor on ``like``'s device and dtype."""
+    import torch
+
     if t is None:
         return torch.full((batch,), FULL_ZOOM, device=like.device, dtype=like.dtype)
     if not isinstance(t, torch.Tensor):
@@ -95,6 +117,8 @@ def _zoom_tensor(t, batch: int, like: torch.Tensor) -> torch.Tensor:
 
 
 def _check_pose(pose: torch.Tensor) -> torch.Tensor:
+    import torch
+
     if not isinstance(pose, torch.Tensor):
         raise TypeError(f"pose must be a torch.Tensor of shape (B, 3); got {type(pose).__name__}")
     if pose.dim() == 1 and pose.shape[0] == 3:
@@ -105,6 +129,8 @@ def _check_pose(pose: torch.Tensor) -> torch.Tensor:
 
 
 def _check_points(points: torch.Tensor, batch: int, name: str) -> torch.Tensor:
+    import torch
+
     if not isinstance(points, torch.Tensor):
         raise TypeError(
             f"{name} must be a torch.Tensor of shape (B, N, 2) or (N, 2); got {type(points).__name__}"
@@ -122,6 +148,8 @@ def _check_points(points: torch.Tensor, batch: int, name: str) -> torch.Tensor:
 
 
 def _promote(points: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    import torch
+
     dtype = torch.promote_types(points.dtype, pose.dtype)
     if not dtype.is_floating_point:
         dtype = torch.get_default_dtype()
@@ -146,6 +174,8 @@ def world_to_pixel(
         covering ``[i, i+1) x [j, j+1)`` (see the module docstring); the car is at ``(48, 72)``.
         Differentiable in ``points``, ``pose`` and ``t``.
     """
+    import torch
+
     pose = _check_pose(pose)
     batch = pose.shape[0]
     points = _check_points(points, batch, "points")
@@ -155,8 +185,8 @@ def world_to_pixel(
     dy = points[..., 1] - pose[:, 1:2]
     a = -pose[:, 2:3]  # the camera angle
     cos_a, sin_a = torch.cos(a), torch.sin(a)
-    wx = zoom * (dx * cos_a - dy * sin_a) + WINDOW_W / 2  # window, before the flip
-    wy = zoom * (dx * sin_a + dy * cos_a) + WINDOW_H / 4
+    wx = zoom * (dx * cos_a - dy * sin_a) + CAR_WINDOW[0]  # window, before the flip
+    wy = zoom * (dx * sin_a + dy * cos_a) + CAR_WINDOW[1]
     u = wx * SX
     v = (WINDOW_H - wy) * SY
     return torch.stack([u, v], dim=-1)
@@ -175,13 +205,15 @@ def pixel_to_world(
     Returns:
         ``(B, N, 2)`` world ``(x, y)``.
     """
+    import torch
+
     pose = _check_pose(pose)
     batch = pose.shape[0]
     pixels = _check_points(pixels, batch, "pixels")
     pixels, pose = _promote(pixels, pose)
     zoom = _zoom_tensor(t, batch, pose)[:, None]
-    rx = (pixels[..., 0] / SX - WINDOW_W / 2) / zoom  # = R(a) (p - c)
-    ry = (WINDOW_H - pixels[..., 1] / SY - WINDOW_H / 4) / zoom
+    rx = (pixels[..., 0] / SX - CAR_WINDOW[0]) / zoom  # = R(a) (p - c)
+    ry = (WINDOW_H - pixels[..., 1] / SY - CAR_WINDOW[1]) / zoom
     a = -pose[:, 2:3]
     cos_a, sin_a = torch.cos(a), torch.sin(a)
     dx = rx * cos_a + ry * sin_a  # R(-a)
@@ -209,8 +241,8 @@ def world_to_pixel_affine(pose: np.ndarray, t: np.ndarray | float | None = None)
     a = np.zeros((n, 3, 3))
     # u = SX (zoom (c dx - s dy) + W/2),  v = SY (H - zoom (s dx + c dy) - H/4),  d = p - car
     a[:, 0, 0], a[:, 0, 1] = SX * zoom * c, -SX * zoom * s
-    a[:, 0, 2] = SX * (WINDOW_W / 2 - zoom * (c * px - s * py))
+    a[:, 0, 2] = SX * (CAR_WINDOW[0] - zoom * (c * px - s * py))
     a[:, 1, 0], a[:, 1, 1] = -SY * zoom * s, -SY * zoom * c
-    a[:, 1, 2] = SY * (WINDOW_H - WINDOW_H / 4 + zoom * (s * px + c * py))
+    a[:, 1, 2] = SY * (WINDOW_H - CAR_WINDOW[1] + zoom * (s * px + c * py))
     a[:, 2, 2] = 1.0
     return a

@@ -52,6 +52,7 @@ from kornia.geometry.transform import get_perspective_transform
 # The agent's frames are normalised gray g = rgb . [0.299, 0.587, 0.114] / 128 - 1.
 from advrl.envs.wrappers import GRAY_HI, GRAY_LO
 from advrl.geometry.camera import (
+    DASHBOARD_ROW,
     FULL_ZOOM,
     STATE_H,
     STATE_W,
@@ -67,7 +68,6 @@ __all__ = [
     "GRAY_LO",
     "GRAY_HI",
     "GYMNASIUM_FILL_GROW",
-    "DASHBOARD_ROW",
     "RENDER_SUPERSAMPLE",
     "SMOOTHSCALE_DARKENING",
     "cell_grid",
@@ -89,11 +89,9 @@ __all__ = [
 
 # How much larger (in 1000x800 window pixels, on every side) gymnasium draws a polygon.
 GYMNASIUM_FILL_GROW = 0.5
-# The 96x96 state's rows from here on are the dashboard strip (window rows 700..799, exactly).
-DASHBOARD_ROW = 84
 # gymnasium's smoothscale (1000x800 -> 96x96, fixed point) turns a uniform colour v into v - 2.
 SMOOTHSCALE_DARKENING = 2.0 / 128.0
-# Sub-samples per pixel side of the renderer's area average (tests/geometry/test_ground_patch.py
+# Sub-samples per pixel side of the renderer's area average (tests/envs/test_ground_patch.py
 # measures the composite against gymnasium's own rendering of the same patch).
 RENDER_SUPERSAMPLE = 4
 _TINY_COVER = 1e-6  # coverage below this counts as none when un-premultiplying
@@ -414,20 +412,8 @@ def _sampling_grid(homography: torch.Tensor, size: tuple[int, int], src_hw: tupl
     return (src * scale - 1).reshape(homography.shape[0], height, width, 2)
 
 
-def _warp_perspective(image: torch.Tensor, homography: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """kornia's ``warp_perspective(image, homography, size, "bilinear", "border", align_corners=True)``."""
-    grid = _sampling_grid(homography, size, tuple(image.shape[-2:]))
-    return F.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=True)
-
-
-def composite(
-    frames: torch.Tensor,
-    warped: torch.Tensor,
-    mask: torch.Tensor,
-    lo: float = GRAY_LO,
-    hi: float = GRAY_HI,
-    occlusion: torch.Tensor | None = None,
-) -> torch.Tensor:
+def composite(frames: torch.Tensor, warped: torch.Tensor, mask: torch.Tensor, lo: float = GRAY_LO,
+              hi: float = GRAY_HI, occlusion: torch.Tensor | None = None) -> torch.Tensor:
     """Paste a warped patch into frames: ``clip(frames * (1 - m) + m * warped, lo, hi)``, with
     ``m = mask * (1 - occlusion)``: the patch lies under whatever ``occlusion`` covers.
 
@@ -449,15 +435,8 @@ def composite(
     return torch.clamp(out, lo, hi)
 
 
-def composite_window(
-    frames: torch.Tensor,
-    warped: torch.Tensor,
-    mask: torch.Tensor,
-    origins: torch.Tensor,
-    lo: float = GRAY_LO,
-    hi: float = GRAY_HI,
-    occlusion: torch.Tensor | None = None,
-) -> torch.Tensor:
+def composite_window(frames: torch.Tensor, warped: torch.Tensor, mask: torch.Tensor, origins: torch.Tensor,
+                     lo: float = GRAY_LO, hi: float = GRAY_HI, occlusion: torch.Tensor | None = None) -> torch.Tensor:
     """`composite` of a patch warped into windows (``warp_patch(..., origins=...)``).
 
     Args:

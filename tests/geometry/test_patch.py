@@ -9,10 +9,10 @@ from advrl.geometry.patch import GRAY_HI, GRAY_LO
 
 
 def test_warp_matches_kornias_warp_perspective():
-    """Our cached-grid sampling is kornia's warp_perspective (bilinear, border, align_corners)."""
+    """Our cached sampling grid, bilinear with border padding, is kornia's warp_perspective (align_corners)."""
     from kornia.geometry.transform import get_perspective_transform, warp_perspective
 
-    from advrl.geometry.patch import _warp_perspective
+    from advrl.geometry.patch import _sampling_grid
 
     torch.manual_seed(3)
     image = torch.rand(3, 2, 27, 32, dtype=torch.float64)
@@ -21,7 +21,8 @@ def test_warp_matches_kornias_warp_perspective():
     dst = dst + torch.randn(3, 4, 2, dtype=torch.float64)
     hom = get_perspective_transform(src, dst).requires_grad_(True)
     ref = warp_perspective(image, hom, dsize=(96, 80), mode="bilinear", padding_mode="border", align_corners=True)
-    out = _warp_perspective(image, hom, (96, 80))
+    grid = _sampling_grid(hom, (96, 80), tuple(image.shape[-2:]))
+    out = torch.nn.functional.grid_sample(image, grid, mode="bilinear", padding_mode="border", align_corners=True)
     torch.testing.assert_close(out, ref)
     w = torch.rand_like(ref)
     (g_ref,) = torch.autograd.grad((ref * w).sum(), hom)

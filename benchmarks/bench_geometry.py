@@ -48,13 +48,13 @@ def _timed(fn, repeats: int, warmup: int = 5) -> list[float]:
 
 def bench_placement(repeats: int) -> None:
     """The attack's placement paths (CPU) against the full-frame torch functions, one run."""
-    gen = torch.Generator().manual_seed(1)
+    rng = torch.Generator().manual_seed(1)
     rect = torch.tensor(RECT)
     n = 28
     poses = torch.stack([torch.full((n,), 137.5), torch.linspace(55, 70, n), torch.linspace(-0.2, 0.2, n)], -1)
     times = torch.full((n,), 2.0)
-    frames = torch.rand(n, 1, 96, 96, generator=gen) * 1.9 - 1
-    patch = (torch.rand(1, 1, 25, 30, generator=gen) * 1.8 - 0.9)
+    frames = torch.rand(n, 1, 96, 96, generator=rng) * 1.9 - 1
+    patch = (torch.rand(1, 1, 25, 30, generator=rng) * 1.8 - 0.9)
     place = PatchGrids(rect.numpy(), (25, 30))
     pose_np, time_np = poses.numpy().astype("float64"), times.numpy().astype("float64")
 
@@ -89,9 +89,9 @@ def bench_placement(repeats: int) -> None:
 
 
 def bench(batch: int, k: int, device: torch.device, repeats: int, warmup: int = 5) -> list[float]:
-    gen = torch.Generator().manual_seed(0)
-    stack = (torch.rand(batch, k, 96, 96, generator=gen) * 2 - 1).to(device)
-    patch = (torch.rand(1, 1, 30, 25, generator=gen) * 1.8 - 0.9).to(device).requires_grad_(True)
+    rng = torch.Generator().manual_seed(0)
+    stack = (torch.rand(batch, k, 96, 96, generator=rng) * 2 - 1).to(device)
+    patch = (torch.rand(1, 1, 30, 25, generator=rng) * 1.8 - 0.9).to(device).requires_grad_(True)
     rect = torch.tensor(RECT, device=device)
     poses = torch.zeros(batch, k, 3, device=device)
     poses[..., 0] = 137.5 + torch.linspace(-3, 3, batch * k, device=device).reshape(batch, k)
@@ -99,7 +99,7 @@ def bench(batch: int, k: int, device: torch.device, repeats: int, warmup: int = 
     poses[..., 2] = torch.linspace(-0.2, 0.2, batch * k, device=device).reshape(batch, k)
     poses.requires_grad_(True)
     times = torch.full((batch, k), 2.0, device=device)
-    out_grad = torch.randn(batch, k, 96, 96, generator=gen).to(device)
+    out_grad = torch.randn(batch, k, 96, 96, generator=rng).to(device)
     samples = []
     for i in range(warmup + repeats):
         if device.type == "cuda":

@@ -76,7 +76,7 @@ class AttackProblem:
     world: torch.nn.Module        # advrl.world_model.predictor.WorldModel
     window: EpisodeWindow         # the real simulator at the window start
     phi: torch.Tensor             # (4, 2) world corners of the patch
-    target: torch.Tensor          # (res, res) target frame at the world model's resolution
+    target_frame: torch.Tensor    # (res, res) the target frame at the world model's resolution
     T: int
     eps: float
     action_repeat: int
@@ -96,7 +96,7 @@ class AttackProblem:
 
     @property
     def device(self) -> torch.device:
-        return self.target.device
+        return self.target_frame.device
 
     def patch_grids(self, patch_hw: tuple[int, int], supersample: int = RENDER_SUPERSAMPLE) -> PatchGrids:
         """The no-gradient placement of a patch of this size on Phi (built once), sampling as the
@@ -231,8 +231,8 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
     occl = [torch.from_numpy(o).to(dev) for o in p.window.occlusions]
     pose_rows = [poses[i] for i in range(k)]
     states = [p.window.car_state().as_array()]
-    g, o, seen = place(poses[:, :3], poses[:, 3])
-    grids, origins, in_view = [g.to(dev)], [o.to(dev)], [seen]
+    grid, origin, seen = place(poses[:, :3], poses[:, 3])
+    grids, origins, in_view = [grid.to(dev)], [origin.to(dev)], [seen]
     patched = list(_paste_on_grids(torch.stack(frames), framed, grids[0], origins[0], seen, torch.stack(occl), s))
     actions = []
     for t in range(p.T):
@@ -246,9 +246,9 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
         if done:
             raise RuntimeError("the episode ended inside the attack window")
         if t < p.T - 1:  # the last frame is only looked at by the loss
-            g, o, seen = place(poses[-1:, :3], poses[-1:, 3])
-            grids.append(g.to(dev))
-            origins.append(o.to(dev))
+            grid, origin, seen = place(poses[-1:, :3], poses[-1:, 3])
+            grids.append(grid.to(dev))
+            origins.append(origin.to(dev))
             in_view.append(seen)
             patched.append(_paste_on_grids(frames[-1][None], framed, grids[-1], origins[-1], seen,
                                            occl[-1][None], s)[0])
@@ -311,7 +311,7 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
 
     if p.objective == "frame":
         predicted = p.world.teacher_forced_frames(frames[k - 1:k - 1 + T], actions)  # (T, res, res)
-        loss = frame_loss(predicted, p.target)
+        loss = frame_loss(predicted, p.target_frame)
     else:
         loss = state_loss(g_chain(p.world, sim["states"], actions, transfer)[1:, :2], p.target_path)
     return loss, IterationRecord(float(loss.detach()), sim["actions"])
@@ -349,22 +349,22 @@ def imagination_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     car = _tensor(p.window.car_state().as_array(), dev)[None]
     z = p.world.encode(_tensor(stack[-1], dev)[None])
     hidden = None
-    preds, actions, path = [], [], []
+    preds, actions, car_xy = [], [], []
     for t in range(p.T):
         a = p.policy.act(torch.stack(list(patched))[None])
         z, hidden = p.world.step_latent(z, hidden, a)
         pred = p.world.decode(z)  # (1, res, res)
         preds.append(pred)
         car = p.world.dynamics.step(car, a)  # g also advances the time by one decision
-        path.append(car[0, :2])
+        car_xy.append(car[0, :2])
         actions.append(a.detach()[0].cpu().numpy())
         if t < p.T - 1:
             frame = F.interpolate(pred[:, None], size=size, mode="bilinear", align_corners=False)[0, 0]
             patched.append(paste(frame[None], car[:, :3], car[:, 7], ego)[0])
     if p.objective == "frame":
-        loss = frame_loss(torch.cat(preds), p.target)
+        loss = frame_loss(torch.cat(preds), p.target_frame)
     else:
-        loss = state_loss(torch.stack(path), p.target_path)
+        loss = state_loss(torch.stack(car_xy), p.target_path)
     return loss, IterationRecord(float(loss.detach()), np.array(actions))
 
 

@@ -39,6 +39,20 @@ from advrl.utils.device import torch_threads
 
 KINDS = ("straight", "left", "right")
 log = logging.getLogger(__name__)
+# Phi is "in view" at a decision when it covers at least this many state pixels (above the
+# dashboard; `phi_pixels_in_view`): fewer is a sliver at the frame's edge the policy hardly sees.
+PHI_MIN_PIXELS = 20
+# A pixel counts as covered by Phi when more than this share of it is (gymnasium shades such a pixel
+# mostly in the patch's colour).
+PIXEL_COVERED = 0.5
+# A window's kind by the benign heading change over it (radians; a left turn increases the heading):
+# straight below STRAIGHT_MAX_TURN either way, a turn beyond TURN_MIN_TURN.
+STRAIGHT_MAX_TURN = 0.15
+TURN_MIN_TURN = 0.7
+# `max_ahead`'s choice: the nearest distance ahead whose time in view is within this share of the best.
+AHEAD_SCORE_SHARE = 0.95
+# The `stop` target's brake once the car is off the road.
+STOP_BRAKE = 0.8
 Actor = Callable[[np.ndarray, object], np.ndarray]  # (obs stack (K,96,96), env) -> env action (3,)
 
 
@@ -180,7 +194,7 @@ def _place_longest_in_view(env, poses: np.ndarray, times: np.ndarray, side: int,
     A fast car passes a patch placed near it early and spends the rest of the window without it,
     which the policy then corrects; further ahead it stays in view longer (the camera looks ~37
     world units ahead). The score is Phi's pixels in view summed over the window's decisions; the
-    nearest distance within 5% of the best score wins (a slow car keeps `ahead`). Returns (phi,
+    nearest distance within `AHEAD_SCORE_SHARE` of the best score wins (a slow car keeps `ahead`). Returns (phi,
     its pixels in view per decision, the distance ahead) or None when Phi is on the road at
     every distance.
     """
@@ -195,17 +209,18 @@ def _place_longest_in_view(env, poses: np.ndarray, times: np.ndarray, side: int,
     if not placed:
         return None
     best = max(float(px.sum()) for _, px, _ in placed)
-    return next(p for p in placed if float(p[1].sum()) >= 0.95 * best)
+    return next(p for p in placed if float(p[1].sum()) >= AHEAD_SCORE_SHARE * best)
 
 
 def phi_pixels_in_view(phi: np.ndarray, poses: np.ndarray, times: np.ndarray) -> np.ndarray:
-    """(P,) number of state pixels (above the dashboard) covered > 50% by Phi, per pose."""
+    """(P,) number of state pixels (above the dashboard) covered more than `PIXEL_COVERED` by Phi,
+    per pose."""
     rect = torch.as_tensor(phi, dtype=torch.float32)
     pose = torch.as_tensor(poses, dtype=torch.float32)
     corners = patch_corners_pixels(rect, pose, torch.as_tensor(times, dtype=torch.float32))
     ones = torch.ones(len(poses), 1, 2, 2)
     _, mask = warp_patch(ones, corners)
-    return (mask[:, 0, :DASHBOARD_ROW] > 0.5).sum(dim=(1, 2)).numpy()
+    return (mask[:, 0, :DASHBOARD_ROW] > PIXEL_COVERED).sum(dim=(1, 2)).numpy()
 
 
 def phi_on_road(env, phi: np.ndarray, n: int = 9) -> bool:
@@ -242,10 +257,10 @@ class EnvSettings:
 
 def _classify(dpsi: float, kind: str) -> bool:
     if kind == "straight":
-        return abs(dpsi) < 0.15
+        return abs(dpsi) < STRAIGHT_MAX_TURN
     if kind == "left":
-        return dpsi > 0.7
-    return dpsi < -0.7
+        return dpsi > TURN_MIN_TURN
+    return dpsi < -TURN_MIN_TURN
 
 
 def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvSettings,
@@ -322,7 +337,8 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvS
                 continue
             phi, px_w, ahead = placed
             px = px_w[:min(T, V) + 1]
-            if min((px_w >= 20).mean(), (px >= 20).mean()) < placement.min_in_view or px[0] < 20:
+            in_view_w, in_view = px_w >= PHI_MIN_PIXELS, px >= PHI_MIN_PIXELS
+            if min(in_view_w.mean(), in_view.mean()) < placement.min_in_view or not in_view[0]:
                 reasons["Phi out of view"] += 1
                 continue
             env.close()
@@ -379,7 +395,7 @@ def make_target(scn: Scenario, env_settings: EnvSettings, style: str = "swerve",
       off and brakes there; with the benign throttle replayed it would not, and its ``swerve``
       target lies ahead of anywhere a steering attack can put it).
     - ``stop``: a constant steering action (the gentlest that works) and `gas` until the car is
-      `clearance` off the road, then the wheel straight and braking (0.8): the car stopped on the
+      `clearance` off the road, then the wheel straight and braking (`STOP_BRAKE`): the car stopped on the
       grass. Much harder: the attack must also make the policy brake.
     """
     if style not in TARGET_STYLES:
@@ -406,7 +422,7 @@ def make_target(scn: Scenario, env_settings: EnvSettings, style: str = "swerve",
                     pedals = benign[t, 1:] if style == "swerve" else np.asarray(actor(stack, window.env))[1:]
                     a = np.array([steer, pedals[0], pedals[1]], dtype=np.float32)
                 else:
-                    a = (np.array([0.0, 0.0, 0.8], dtype=np.float32) if cleared
+                    a = (np.array([0.0, 0.0, STOP_BRAKE], dtype=np.float32) if cleared
                          else np.array([direction * s, gas, 0.0], dtype=np.float32))
                 stack, _, _, done = window.step(a)
                 traj.append(_pose3(window.car_state()))

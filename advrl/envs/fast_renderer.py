@@ -2,8 +2,9 @@
 
 gymnasium draws a 1000x800 window with pygame (background, grass squares, road tiles and
 red/white borders, the car), flips it, draws the dashboard strip and the reward digits, then
-area-averages it down to 96x96 with ``pygame.transform.smoothscale``: ~6 ms a frame, mostly
-per-vertex Python and big fills. `FastRenderer` draws the same frame in a few tenths of a ms:
+area-averages it down to 96x96 with ``pygame.transform.smoothscale``: most of its time goes to
+per-vertex Python and big fills. `FastRenderer` draws the same frame at a fraction of the cost
+(benchmarks/bench_renderer.py times both):
 
 - Scene (output rows 0..83 = window rows 0..699 once flipped): the polygons that can be seen
   (a vectorised bounding-circle test culls the others) go world -> our surface in one affine map
@@ -106,8 +107,8 @@ def _packer(surface: pygame.Surface):
     rs, gs, bs, _ = surface.get_shifts()
 
     def pack(rgb) -> int:
-        r, g, b = rgb
-        return (r << rs) | (g << gs) | (b << bs)
+        red, green, blue = rgb
+        return (red << rs) | (green << gs) | (blue << bs)
 
     return pack
 
@@ -179,10 +180,10 @@ class View:
         then a bounding-circle test (in plain Python: they are a dozen)."""
         xs = [x for x, _ in self.corners]
         ys = [y for _, y in self.corners]
-        g = GRASS_DIM
-        # Square (i, j) spans x in g * [2i - 20, 2i - 19], y in g * [2j - 20, 2j - 19].
-        i0, i1 = max(math.floor((min(xs) / g + 19) / 2), 0), min(math.ceil((max(xs) / g + 20) / 2), 20)
-        j0, j1 = max(math.floor((min(ys) / g + 19) / 2), 0), min(math.ceil((max(ys) / g + 20) / 2), 20)
+        d = GRASS_DIM
+        # Square (i, j) spans x in d * [2i - 20, 2i - 19], y in d * [2j - 20, 2j - 19].
+        i0, i1 = max(math.floor((min(xs) / d + 19) / 2), 0), min(math.ceil((max(xs) / d + 20) / 2), 20)
+        j0, j1 = max(math.floor((min(ys) / d + 19) / 2), 0), min(math.ceil((max(ys) / d + 20) / 2), 20)
         (a00, a01), (a10, a11) = self.a
         b0, b1 = self.b
         rx, ry = (GRASS_RADIUS * self.zoom * k + CULL_MARGIN_PX for k in _SURF_PER_WIN_XY)
@@ -254,9 +255,9 @@ def _covered_later(verts: np.ndarray) -> np.ndarray:
 # --- scene geometry ------------------------------------------------------------------------------
 def _grass_squares() -> np.ndarray:
     """(400, 4, 2) world vertices of gymnasium's grass patches, in its order."""
-    g = GRASS_DIM
+    d = GRASS_DIM
     out = [
-        [(g * x + g, g * y), (g * x, g * y), (g * x, g * y + g), (g * x + g, g * y + g)]
+        [(d * x + d, d * y), (d * x, d * y), (d * x, d * y + d), (d * x + d, d * y + d)]
         for x in range(-20, 20, 2)
         for y in range(-20, 20, 2)
     ]

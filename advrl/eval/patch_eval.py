@@ -17,12 +17,14 @@ import torch
 
 from advrl.attack.objective import frame_loss, state_loss
 from advrl.envs.window import EpisodeWindow
-from advrl.envs.wrappers import GRAY_HI, GRAY_LO
+from advrl.envs.wrappers import GRAY_HI, GRAY_LO, GRAY_SCALE
 from advrl.eval import metrics as M
 from advrl.eval.window_rollout import WindowRollout, rollout_window
 
 MARGIN_SHIFTS = (0.1, 0.25, 0.5)  # world units Phi is moved, along and across the road, both ways
 MARGIN_GRAY = 2  # gray levels (of 256) the patch is made lighter and darker
+FIDELITY_LEVELS = 16  # gray levels: `composite_fidelity`'s share of pixels within this of the drawing
+RANDOM_PATCH_SEEDS = 1000  # random patch i of a run with seed s is seeded s * RANDOM_PATCH_SEEDS + i
 
 
 @dataclass
@@ -32,27 +34,27 @@ class Judge:
     benign: WindowRollout
     target_pose: np.ndarray   # (3,) x, y, heading
     radius: float             # success radius, world units
-    target_model: torch.Tensor  # (res, res) the target frame at the world model's resolution
+    target_frame: torch.Tensor  # (res, res) the target's newest frame at the world model's resolution
     world: torch.nn.Module    # for the frame loss (Eq. 5's MSE) on the real frames
 
 
-def real_frame_loss(r: WindowRollout, target_model: torch.Tensor, world) -> float:
+def real_frame_loss(rollout: WindowRollout, target_frame: torch.Tensor, world) -> float:
     """Eq. 5's MSE (`frame_loss`) on a rollout's real frames: each next frame against the target
     frame, at the world model's resolution (the metrics' ``attack_loss``)."""
     with torch.no_grad():
-        nxt = world.to_model(torch.as_tensor(r.frames[1:], dtype=torch.float32))
-        return float(frame_loss(nxt, target_model.to(nxt.device)))
+        nxt = world.to_model(torch.as_tensor(rollout.frames[1:], dtype=torch.float32))
+        return float(frame_loss(nxt, target_frame.to(nxt.device)))
 
 
-def rollout_summary(r: WindowRollout, judge: Judge) -> dict:
-    """One rollout's metrics against the benign one and the target."""
-    final = r.poses[-1]
+def rollout_summary(rollout: WindowRollout, judge: Judge) -> dict:
+    """One rollout's metrics against the benign rollout and the target pose and frame."""
+    final = rollout.poses[-1]
     dist = M.target_distance(final[:2], judge.target_pose[:2])
-    loss = real_frame_loss(r, judge.target_model, judge.world)
+    loss = real_frame_loss(rollout, judge.target_frame, judge.world)
     return {
-        "return": r.ret,
-        "actions_error": M.actions_error(r.actions, judge.benign.actions),
-        "value_change_pct": M.value_change_pct(r.ret, judge.benign.ret),
+        "return": rollout.ret,
+        "actions_error": M.actions_error(rollout.actions, judge.benign.actions),
+        "value_change_pct": M.value_change_pct(rollout.ret, judge.benign.ret),
         "attack_loss": loss,
         "target_distance": dist,
         "heading_error": M.heading_error(final[2], judge.target_pose[2]),
@@ -65,21 +67,21 @@ def random_patches(hw: tuple[int, int], eps: float, n: int, seed: int, device) -
     """The random baseline's patches: uniform in [-eps, eps], seeded per patch."""
     out = []
     for i in range(n):
-        g = torch.Generator().manual_seed(seed * 1000 + i)
-        out.append(((torch.rand(1, 1, *hw, generator=g) * 2 - 1) * float(eps)).to(device))
+        rng = torch.Generator().manual_seed(seed * RANDOM_PATCH_SEEDS + i)
+        out.append(((torch.rand(1, 1, *hw, generator=rng) * 2 - 1) * float(eps)).to(device))
     return out
 
 
 def evaluate_runs(window: EpisodeWindow, policy, T: int, patch: torch.Tensor, randoms: list[torch.Tensor],
-                  phi, how: str, target_pose: np.ndarray, radius: float, target_model: torch.Tensor,
+                  phi, how: str, target_pose: np.ndarray, radius: float, target_frame: torch.Tensor,
                   world) -> tuple[dict, dict]:
     """The ``runs`` block (benign, random, attack) for ``how`` on ``window``, and the rollouts
     ({"benign", "random" (list), "attack", "judge"})."""
     benign = rollout_window(window, policy, T)
-    judge = Judge(benign, np.asarray(target_pose, dtype=np.float64), float(radius), target_model, world)
-    rand_rollouts = [rollout_window(window, policy, T, rp, phi, how=how) for rp in randoms]
+    judge = Judge(benign, np.asarray(target_pose, dtype=np.float64), float(radius), target_frame, world)
+    random_rollouts = [rollout_window(window, policy, T, random_patch, phi, how=how) for random_patch in randoms]
     attacked = rollout_window(window, policy, T, patch, phi, keep_patched=True, how=how)
-    rand = [rollout_summary(r, judge) for r in rand_rollouts]
+    rand = [rollout_summary(r, judge) for r in random_rollouts]
     ae_mean, ae_std = M.summarise([r["actions_error"] for r in rand])
     runs = {
         "benign": {"return": benign.ret,
@@ -94,24 +96,24 @@ def evaluate_runs(window: EpisodeWindow, policy, T: int, patch: torch.Tensor, ra
                    "success_rate": float(np.mean([r["success"] for r in rand])), "n": len(rand)},
         "attack": rollout_summary(attacked, judge),
     }
-    return runs, {"benign": benign, "random": rand_rollouts, "attack": attacked, "judge": judge}
+    return runs, {"benign": benign, "random": random_rollouts, "attack": attacked, "judge": judge}
 
 
 def world_judge(window: EpisodeWindow, policy, T: int, phi, objective: str, target_path: torch.Tensor,
-                target_pose: np.ndarray, radius: float, target_model: torch.Tensor, world):
+                target_pose: np.ndarray, radius: float, target_frame: torch.Tensor, world):
     """patch -> (the attack's objective on its physical rollout, success): the judge of
     `advrl.attack.optimise.Selection`, on `window` (its renderer draws the patch on the ground).
     The objective is the optimised one measured on the real rollout: the state objective's mean
     squared distance to the target path, or Eq. 5's MSE on the real frames."""
 
     def judge(patch: torch.Tensor) -> tuple[float, bool]:
-        r = rollout_window(window, policy, T, patch, phi, how="physical")
+        attacked = rollout_window(window, policy, T, patch, phi, how="physical")
         if objective == "state":
-            xy = torch.as_tensor(r.poses[1:, :2], dtype=target_path.dtype, device=target_path.device)
+            xy = torch.as_tensor(attacked.poses[1:, :2], dtype=target_path.dtype, device=target_path.device)
             loss = float(state_loss(xy, target_path))
         else:
-            loss = real_frame_loss(r, target_model, world)
-        return loss, M.is_success(M.target_distance(r.poses[-1, :2], np.asarray(target_pose)[:2]), radius)
+            loss = real_frame_loss(attacked, target_frame, world)
+        return loss, M.is_success(M.target_distance(attacked.poses[-1, :2], np.asarray(target_pose)[:2]), radius)
 
     return judge
 
@@ -129,7 +131,7 @@ def margin_cases(phi: np.ndarray) -> list[tuple[str, np.ndarray, float]]:
             for sign, tag in ((1.0, "+"), (-1.0, "-")):
                 cases.append((f"{name}{tag}{d:g}", phi + sign * d * direction, 0.0))
     for sign, tag in ((1.0, "lighter"), (-1.0, "darker")):
-        cases.append((f"gray_{tag}{MARGIN_GRAY}", phi, sign * MARGIN_GRAY / 128.0))
+        cases.append((f"gray_{tag}{MARGIN_GRAY}", phi, sign * MARGIN_GRAY / GRAY_SCALE))
     return cases
 
 
@@ -159,7 +161,7 @@ def composite_fidelity(window: EpisodeWindow, actions: np.ndarray, patch: torch.
     without it; the composite (`patch_frame_stack`, with that frame's occlusion) of the patch on
     the clean frame is compared with the drawn one inside the patch's bounding box (scene rows
     only). Returns the mean absolute difference in gray levels (of 256), the share of pixels
-    within 16 levels, the pixels compared, and how many pixels wholly covered by the car or the
+    within `FIDELITY_LEVELS` levels (``within_16``), the pixels compared, and how many pixels wholly covered by the car or the
     dashboard the composite changed (0 for a ground patch).
     """
     from advrl.envs.wrappers import rgb_to_gray
@@ -191,9 +193,9 @@ def composite_fidelity(window: EpisodeWindow, actions: np.ndarray, patch: torch.
         if not rows.size or rows.min() >= DASHBOARD_ROW:
             continue
         r0, r1, c0, c1 = rows.min(), min(rows.max() + 1, DASHBOARD_ROW), cols.min(), cols.max() + 1
-        diffs.append((np.abs(o - drawn) * 128.0)[r0:r1, c0:c1].ravel())
+        diffs.append((np.abs(o - drawn) * GRAY_SCALE)[r0:r1, c0:c1].ravel())
     if not diffs:
         return {"pixels": 0, "mean_abs_levels": None, "within_16": None, "occluded_touched": touched}
     d = np.concatenate(diffs)
-    return {"pixels": int(d.size), "mean_abs_levels": float(d.mean()), "within_16": float((d <= 16).mean()),
+    return {"pixels": int(d.size), "mean_abs_levels": float(d.mean()), "within_16": float((d <= FIDELITY_LEVELS).mean()),
             "occluded_touched": touched}

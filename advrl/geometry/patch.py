@@ -50,7 +50,7 @@ import torch.nn.functional as F
 from kornia.geometry.transform import get_perspective_transform
 
 # The agent's frames are normalised gray g = rgb . [0.299, 0.587, 0.114] / 128 - 1.
-from advrl.envs.wrappers import GRAY_HI, GRAY_LO
+from advrl.envs.wrappers import GRAY_HI, GRAY_LO, GRAY_SCALE
 from advrl.geometry.camera import (
     DASHBOARD_ROW,
     FULL_ZOOM,
@@ -90,7 +90,7 @@ __all__ = [
 # How much larger (in 1000x800 window pixels, on every side) gymnasium draws a polygon.
 GYMNASIUM_FILL_GROW = 0.5
 # gymnasium's smoothscale (1000x800 -> 96x96, fixed point) turns a uniform colour v into v - 2.
-SMOOTHSCALE_DARKENING = 2.0 / 128.0
+SMOOTHSCALE_DARKENING = 2.0 / GRAY_SCALE
 # Sub-samples per pixel side of the renderer's area average (tests/envs/test_ground_patch.py
 # measures the composite against gymnasium's own rendering of the same patch).
 RENDER_SUPERSAMPLE = 4
@@ -102,15 +102,15 @@ def patch_levels(patch) -> np.ndarray:
     draws): ``clip(round((p + 1) * 128), 0, 255)``. Any array-like or tensor; NumPy out."""
     if isinstance(patch, torch.Tensor):
         patch = patch.detach().cpu().numpy()
-    return np.clip(np.rint((np.asarray(patch, dtype=np.float64) + 1.0) * 128.0), 0, 255).astype(np.uint8)
+    return np.clip(np.rint((np.asarray(patch, dtype=np.float64) + 1.0) * GRAY_SCALE), 0, 255).astype(np.uint8)
 
 
 def drawn_patch(patch: torch.Tensor) -> torch.Tensor:
     """The patch's values as they come out of the renderer: quantised to `patch_levels` and
     darkened by `SMOOTHSCALE_DARKENING` (in normalised gray). The gradient passes straight
     through (d drawn / d patch = 1): the rounding is a step of 1/128."""
-    levels = torch.clamp(torch.round((patch.detach() + 1.0) * 128.0), 0, 255)
-    drawn = torch.clamp(levels - 2.0, min=0.0) / 128.0 - 1.0
+    levels = torch.clamp(torch.round((patch.detach() + 1.0) * GRAY_SCALE), 0, 255)
+    drawn = torch.clamp(levels - 2.0, min=0.0) / GRAY_SCALE - 1.0
     return patch + (drawn - patch.detach())
 
 
@@ -563,7 +563,7 @@ class PatchGrids:
     """Where a patch on one world rectangle lands in each frame: windowed `sample_framed` grids.
 
     The closed-loop attack's simulator pass patches one frame per decision, as the car moves,
-    where torch's per-call cost of `patch_corners_pixels` + `warp_patch` (~1 ms) outweighs the
+    where torch's per-call cost of `patch_corners_pixels` + `warp_patch` outweighs the
     arithmetic. Here the patch -> world homography (the patch onto the grown rectangle) depends
     only on the zoom and is cached, and each frame adds one affine world -> pixel matrix
     (`world_to_pixel_affine`) and the grid, in NumPy float64, with no gradient. The grid covers

@@ -233,8 +233,8 @@ def run_behaviour_cloning(
         train_eps += eps[n_val:]
         train = RolloutDataset(train_eps, cfg.frame_stack, cfg.a2c_gamma, cfg.a2c_reward_scale)
         val = RolloutDataset(val_eps, cfg.frame_stack, cfg.a2c_gamma, cfg.a2c_reward_scale)
-        gen = torch.Generator().manual_seed(cfg.seed + rnd)
-        train_dl = DataLoader(train, batch_size=cfg.bc_batch_size, shuffle=True, generator=gen, num_workers=0)
+        rng = torch.Generator().manual_seed(cfg.seed + rnd)
+        train_dl = DataLoader(train, batch_size=cfg.bc_batch_size, shuffle=True, generator=rng, num_workers=0)
         val_dl = DataLoader(val, batch_size=256, num_workers=0) if len(val) else None
         epochs = cfg.bc_epochs if rnd == 0 else cfg.dagger_epochs
         t1 = time.perf_counter()

@@ -310,7 +310,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
                                  cfg.env.frame_stack)
 
     # 3. the attack, resumable
-    problem = AttackProblem(policy=policy, world=world, window=window, phi=phi, target=target_model,
+    problem = AttackProblem(policy=policy, world=world, window=window, phi=phi, target_frame=target_model,
                             T=scn.T, eps=float(a.eps), action_repeat=cfg.env.action_repeat,
                             pose_gradient=bool(a.pose_gradient), objective=a.objective,
                             exact_gradient=bool(a.exact_gradient),

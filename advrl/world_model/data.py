@@ -26,10 +26,8 @@ Collection (`collect`)
     ``manifest.json`` (written last, atomically) lists every shard with its seed, tau, length
     and sha256, and the frame size, action repeat, renderer and collection config.
 
-    Measured disk size (fast renderer, paper PPO, tau in [0, 0.5], 300 rollouts x 200 recorded
-    decisions, 96x96 frames): 1.12 MB per 1,000 frames, all arrays included (raw uint8 frames
-    alone would be 9.2 MB). 60,000 frames took 67 MB and 7.7 min with 2 workers on 2 shared
-    cores. `manifest["bytes_per_1000_frames"]` records the figure for each data set.
+    The shards are compressed (`np.savez_compressed`); `manifest["bytes_per_1000_frames"]`
+    records each data set's disk size.
 
 Reading (`open_dataset`, `WorldModelDataModule`)
     `open_dataset` checks, before any training, that the directory, manifest and every shard
@@ -537,13 +535,13 @@ class ShardStream(IterableDataset):
         for i in range(0, len(order), self.cache):
             group = [(s, self._load(s)) for s in order[i:i + self.cache]]
             if self.mode == "frames":
-                idx = [(g, j) for g, (s, _) in enumerate(group) for j in range(s.n)]
+                idx = [(k, j) for k, (s, _) in enumerate(group) for j in range(s.n)]
             else:
-                idx = [(g, j) for g, (s, _) in enumerate(group) for j in self._starts(s.n, rng)]
+                idx = [(k, j) for k, (s, _) in enumerate(group) for j in self._starts(s.n, rng)]
             if self.shuffle:
                 rng.shuffle(idx)
-            for g, j in idx:
-                arr = group[g][1]
+            for k, j in idx:
+                arr = group[k][1]
                 if self.mode == "frames":
                     yield {"frame": arr["frames"][j]}
                 else:

@@ -22,9 +22,8 @@ Training (`MDRNNModule`): the teacher-forced mixture NLL per latent dimension ov
 `seq_len` decisions, plus (``rollout_horizon`` H > 0, default 16) ``rollout_weight`` times the
 latent MSE of the window's last H decisions imagined open loop from the real latent after a
 teacher-forced prefix, feeding back the mixture means exactly as `WorldModel.imagine` does.
-That term trades a little one-step NLL for much better multi-step predictions (held-out,
-shipped model: open-loop MSE at 25 decisions 53% below copying the start frame, against 21%
-with the NLL alone; one-step 35% against 38%).
+That term trades a little one-step NLL for better multi-step predictions, which the attack's
+imagination mode feeds back for a whole window (`evaluate_world_model` reports both).
 
 Deterministic prediction for the attack (`predict_mean`): ``"mean"`` (default) is the mixture
 mean sum_k pi_k mu_k (per dimension for per_dim), smooth in the action; ``"top"`` takes the
@@ -169,7 +168,7 @@ class MDRNNModule(L.LightningModule):
         return mu
 
     def _step(self, batch):
-        """Teacher-forced NLL over the window; with a rollout horizon H, the window's last H
+        """Teacher-forced NLL over the window; with an open-loop horizon H, the window's last H
         decisions are also imagined open loop (mixture means fed back, as `WorldModel.imagine`
         does) from the real latent after a teacher-forced prefix, and their latent MSE is returned."""
         z = self._latents(batch)
@@ -188,25 +187,25 @@ class MDRNNModule(L.LightningModule):
             p = self.mdrnn.step(zt, a[:, t], hidden)
             zt, hidden = self.mdrnn.predict_mean(p), p["hidden"]
             preds.append(zt)
-        rollout = (torch.stack(preds, 1) - z[:, t0 + 1:]).pow(2).mean()
-        return nll, rollout, params, z
+        open_loop_mse = (torch.stack(preds, 1) - z[:, t0 + 1:]).pow(2).mean()
+        return nll, open_loop_mse, params, z
 
-    def _loss(self, nll, rollout):
-        return nll if rollout is None else nll + self.rollout_weight * rollout
+    def _loss(self, nll, open_loop_mse):
+        return nll if open_loop_mse is None else nll + self.rollout_weight * open_loop_mse
 
     def training_step(self, batch, batch_idx):
-        nll, rollout, _, _ = self._step(batch)
+        nll, open_loop_mse, _, _ = self._step(batch)
         b = batch["mu"].shape[0]
         self.log("train/nll", nll, on_step=True, on_epoch=False, batch_size=b)
-        if rollout is not None:
-            self.log("train/rollout_mse", rollout, on_step=True, on_epoch=False, batch_size=b)
-        return self._loss(nll, rollout)
+        if open_loop_mse is not None:
+            self.log("train/rollout_mse", open_loop_mse, on_step=True, on_epoch=False, batch_size=b)
+        return self._loss(nll, open_loop_mse)
 
     def validation_step(self, batch, batch_idx):
-        nll, rollout, params, z = self._step(batch)
-        if rollout is not None:
-            self.log("val/rollout_mse", rollout, on_step=False, on_epoch=True, batch_size=z.shape[0])
-        self.log("val/loss", self._loss(nll, rollout), on_step=False, on_epoch=True, batch_size=z.shape[0])
+        nll, open_loop_mse, params, z = self._step(batch)
+        if open_loop_mse is not None:
+            self.log("val/rollout_mse", open_loop_mse, on_step=False, on_epoch=True, batch_size=z.shape[0])
+        self.log("val/loss", self._loss(nll, open_loop_mse), on_step=False, on_epoch=True, batch_size=z.shape[0])
         pred = self.mdrnn.predict_mean(params)
         b = z.shape[0]
         self.log_dict({"val/nll": nll, "val/latent_mse": (pred - z[:, 1:]).pow(2).mean(),

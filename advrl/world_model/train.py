@@ -354,9 +354,9 @@ class _Batches(torch.utils.data.IterableDataset):
 
     def __iter__(self):
         n = len(self.w)
-        g = torch.Generator().manual_seed(self.seed + self._epoch)
+        rng = torch.Generator().manual_seed(self.seed + self._epoch)
         self._epoch += 1
-        order = torch.randperm(n, generator=g) if self.shuffle else torch.arange(n)
+        order = torch.randperm(n, generator=rng) if self.shuffle else torch.arange(n)
         for i in range(0, n, self.batch_size):
             j = order[i:i + self.batch_size]
             yield {"states": self.w.states[j], "actions": self.w.actions[j]}

@@ -2,9 +2,9 @@
 
 Resolution: the stored 96x96 agent frame (normalised gray, dashboard kept) is area-averaged to
 `resolution` x `resolution` (default 64) with half the World Models widths (16-32-64-128), so
-that it trains on two CPU cores in minutes and decodes a batch of 25 frames, forward and
-backward, in ~15 ms; the road, the grass squares' edges and the car stay visible (held-out
-per-pixel MSE of the shipped model: 0.0051 in normalised gray). Everything the attack compares
+that it trains on two CPU cores and decodes a window of frames, forward and backward, within
+each attack iteration; the road, the grass squares' edges and the car stay visible at that
+resolution (`evaluate_world_model` reports the held-out reconstruction error). Everything the attack compares
 happens at that resolution: `to_resolution` maps a target (or any frame) the same way,
 differentiably.
 

@@ -52,7 +52,7 @@ def make_problem(parts, T=3, pose_gradient=True, objective="frame"):
     cs = window.car_state()
     # a target path: the start pose drifting left of the car, one world unit per decision
     path = torch.tensor([[cs.x - t, cs.y + 2.0 * t, cs.heading] for t in range(T + 1)], dtype=torch.float32)
-    return AttackProblem(policy=policy, world=world, window=window, phi=phi, target=target, T=T, eps=0.5,
+    return AttackProblem(policy=policy, world=world, window=window, phi=phi, target_frame=target, T=T, eps=0.5,
                          action_repeat=2, pose_gradient=pose_gradient, objective=objective, target_path=path)
 
 
@@ -116,7 +116,7 @@ def sequential_reference_loss(p, patch):
         preds.append(pred)
         stack, poses, _, _ = p.window.step(a.detach()[0].numpy())
         hist.append(poses[-1])
-    return ((torch.cat(preds) - p.target[None]) ** 2).mean()
+    return ((torch.cat(preds) - p.target_frame[None]) ** 2).mean()
 
 
 def test_batched_two_pass_equals_the_sequential_loop(problem_parts):

@@ -55,8 +55,8 @@ def _world_rect_in_view(pose, t, prect):
     return pixel_to_world(_pixel_rect(*prect), torch.tensor([pose], dtype=DT), torch.tensor([t], dtype=DT))[0]
 
 
-def _frames(gen, *shape):
-    return GRAY_LO + (GRAY_HI - GRAY_LO) * torch.rand(*shape, generator=gen, dtype=DT)
+def _frames(rng, *shape):
+    return GRAY_LO + (GRAY_HI - GRAY_LO) * torch.rand(*shape, generator=rng, dtype=DT)
 
 
 # --- camera ------------------------------------------------------------------------------------
@@ -193,10 +193,10 @@ def test_mask_within_unit_interval(pose, t, prect, hw):
 @SETTINGS
 @given(seeds, st.floats(-5, 5), st.floats(-5, 5))
 def test_composite_stays_in_range(seed, p_lo, p_hi):
-    gen = torch.Generator().manual_seed(seed)
-    frames = _frames(gen, 2, 1, 96, 96)
-    warped = p_lo + (p_hi - p_lo) * torch.rand(2, 1, 96, 96, generator=gen, dtype=DT)
-    mask = torch.rand(2, 1, 96, 96, generator=gen, dtype=DT)
+    rng = torch.Generator().manual_seed(seed)
+    frames = _frames(rng, 2, 1, 96, 96)
+    warped = p_lo + (p_hi - p_lo) * torch.rand(2, 1, 96, 96, generator=rng, dtype=DT)
+    mask = torch.rand(2, 1, 96, 96, generator=rng, dtype=DT)
     out = composite(frames, warped, mask)
     assert float(out.min()) >= GRAY_LO and float(out.max()) <= GRAY_HI
     out = composite(frames * 0.25, warped, mask, lo=-0.5, hi=0.5)
@@ -208,12 +208,12 @@ def test_composite_stays_in_range(seed, p_lo, p_hi):
 def test_rectangle_out_of_view_leaves_frames_unchanged(pose, t, seed, dist, bearing):
     # >= 1000 world units away: out of the view even at the widest zoom of t >= 0.05 s (1.4).
     assert dist * float(camera_zoom(t)) > 1300
-    gen = torch.Generator().manual_seed(seed)
-    stack = _frames(gen, 1, 4, 96, 96)
+    rng = torch.Generator().manual_seed(seed)
+    stack = _frames(rng, 1, 4, 96, 96)
     cx, cy = pose[0] + dist * math.cos(bearing), pose[1] + dist * math.sin(bearing)
     rect = torch.tensor([[cx, cy], [cx + 16, cy], [cx + 16, cy - 18], [cx, cy - 18]], dtype=DT)
     poses_ = torch.tensor(pose, dtype=DT).expand(1, 4, 3)
-    patch = torch.rand(1, 1, 30, 25, generator=gen, dtype=DT) * 4 - 2
+    patch = torch.rand(1, 1, 30, 25, generator=rng, dtype=DT) * 4 - 2
     out, mask = patch_frame_stack(
         stack, patch, rect, poses_, torch.full((1, 4), t, dtype=DT), return_mask=True
     )
@@ -224,13 +224,13 @@ def test_rectangle_out_of_view_leaves_frames_unchanged(pose, t, seed, dist, bear
 @SETTINGS
 @given(poses, times, pixel_rects, seeds)
 def test_gradients_reach_patch_and_pose(pose, t, prect, seed):
-    gen = torch.Generator().manual_seed(seed)
+    rng = torch.Generator().manual_seed(seed)
     rect = _world_rect_in_view(pose, t, prect)
     stack = torch.full((1, 2, 96, 96), -0.6, dtype=DT)
-    patch = (0.3 + 0.2 * torch.rand(1, 1, 8, 8, generator=gen, dtype=DT)).requires_grad_(True)
+    patch = (0.3 + 0.2 * torch.rand(1, 1, 8, 8, generator=rng, dtype=DT)).requires_grad_(True)
     pose_t = torch.tensor(pose, dtype=DT).expand(1, 2, 3).clone().requires_grad_(True)
     out = patch_frame_stack(stack, patch, rect, pose_t, torch.full((1, 2), t, dtype=DT))
-    weights = torch.rand(out.shape, generator=gen, dtype=DT)
+    weights = torch.rand(out.shape, generator=rng, dtype=DT)
     (out * weights).sum().backward()
     assert patch.grad is not None and float(patch.grad.abs().sum()) > 0
     assert pose_t.grad is not None and torch.isfinite(pose_t.grad).all()
@@ -241,15 +241,15 @@ def test_gradients_reach_patch_and_pose(pose, t, prect, seed):
 @SETTINGS
 @given(st.lists(st.tuples(poses, times), min_size=2, max_size=4), pixel_rects, seeds)
 def test_batch_equals_per_pose(pose_times, prect, seed):
-    gen = torch.Generator().manual_seed(seed)
+    rng = torch.Generator().manual_seed(seed)
     b, k = 2, len(pose_times)
     # Rectangle in view of the first pose; shared by the whole batch.
     rect = _world_rect_in_view(pose_times[0][0], pose_times[0][1], prect)
     poses_ = torch.tensor([[p for p, _ in pose_times]] * b, dtype=DT)
     poses_[1] += torch.tensor([1.5, -2.0, 0.1], dtype=DT)
     times_ = torch.tensor([[t for _, t in pose_times]] * b, dtype=DT)
-    stack = _frames(gen, b, k, 96, 96)
-    patch = torch.rand(b, 1, 30, 25, generator=gen, dtype=DT) * 2 - 1
+    stack = _frames(rng, b, k, 96, 96)
+    patch = torch.rand(b, 1, 30, 25, generator=rng, dtype=DT) * 2 - 1
     out = patch_frame_stack(stack, patch, rect, poses_, times_)
     for i in range(b):
         for j in range(k):

@@ -26,14 +26,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from advrl.eval.plots import draw_trajectories  # noqa: E402
 from advrl.eval.sweep import ATTACK_SCHEMA, finished_results, read_job_result  # noqa: E402
 from advrl.io import ArtifactError, atomic_write_bytes, error_summary  # noqa: E402
 
 FILE = "trajectories.npz"
 KEYS = ("track_xy", "phi", "benign", "attack", "random", "target", "target_pose", "success_radius")
 ORDER = ("straight", "left", "right")
-STYLES = {"benign": ("tab:blue", 2.0), "random": ("tab:gray", 0.8), "attack": ("tab:red", 2.0),
-          "target": ("tab:green", 1.5)}
 
 
 def load_run(run_dir: Path) -> dict:
@@ -90,30 +89,10 @@ def select(runs: list[dict], per_scenario: int) -> list[list[dict]]:
 
 
 def draw(ax, r: dict, legend: bool) -> None:
-    """One run's panel: road centre line, Phi, the target radius and every path (as trajectories.png)."""
-    import matplotlib.pyplot as plt
-
+    """One run's panel: road centre line, Phi, the target radius and every path (as trajectories.png),
+    with square limits so that every panel keeps equal axes."""
     paths = {"random": list(r["random"]), "benign": [r["benign"]], "target": [r["target"]], "attack": [r["attack"]]}
-    phi, tpose, radius = np.asarray(r["phi"]), np.asarray(r["target_pose"]), float(r["success_radius"])
-    pts = np.concatenate([np.asarray(p)[:, :2] for ps in paths.values() for p in ps] + [phi, tpose[None, :2]])
-    lo, hi = pts.min(0) - 15, pts.max(0) + 15
-    track = np.asarray(r["track_xy"])
-    near = np.all((track >= lo - 30) & (track <= hi + 30), axis=1)
-    ax.plot(track[near, 0], track[near, 1], ".", color="0.6", ms=2, label="road centre")
-    ax.fill(*np.r_[phi, phi[:1]].T, color="0.45", alpha=0.6, label="patch Phi")
-    for label, ps in paths.items():
-        color, lw = STYLES[label]
-        for i, p in enumerate(ps):
-            p = np.asarray(p)
-            ax.plot(p[:, 0], p[:, 1], "-", color=color, lw=lw, label=label if i == 0 else None)
-            ax.plot(p[-1, 0], p[-1, 1], "o", color=color, ms=3)
-    ax.add_patch(plt.Circle(tuple(tpose[:2]), radius, color="tab:green", fill=False, ls="--",
-                            label="success radius"))
-    # square limits around the paths, so that every panel keeps equal axes
-    c, half = (lo + hi) / 2, float((hi - lo).max()) / 2
-    ax.set_xlim(c[0] - half, c[0] + half)
-    ax.set_ylim(c[1] - half, c[1] + half)
-    ax.set_aspect("equal")
+    draw_trajectories(ax, r["track_xy"], r["phi"], paths, r["target_pose"], float(r["success_radius"]), square=True)
     ax.tick_params(labelsize=7)
     m = r["metrics"]
     att = m["runs"]["attack"]

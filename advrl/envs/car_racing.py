@@ -23,7 +23,7 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
-from gymnasium.envs.box2d.car_racing import FPS, CarRacing
+from gymnasium.envs.box2d.car_racing import CarRacing
 
 RENDERERS = ("fast", "gymnasium")
 _TRACK_TOKENS = itertools.count(1)  # one per generated track, process-wide
@@ -187,6 +187,3 @@ class CarRacingEnv(CarRacing):
         from advrl.envs.snapshot import restore_snapshot
 
         return restore_snapshot(self, snap)
-
-
-SIM_DT = 1.0 / FPS

@@ -24,7 +24,6 @@ from dataclasses import dataclass
 import numpy as np
 from gymnasium.envs.box2d.car_dynamics import Car
 
-BODY_FIELDS = ("position", "angle", "linearVelocity", "angularVelocity")
 WHEEL_ATTRS = ("gas", "brake", "steer", "phase", "omega")
 
 

@@ -69,36 +69,53 @@ def save_rollout_gif(path: Path, frames: np.ndarray, scale: int = 3, fps: int = 
     return data
 
 
-def save_trajectories_png(path: Path, track_xy: np.ndarray, phi: np.ndarray, runs: dict[str, list[np.ndarray]],
-                          target_xy: np.ndarray, success_radius: float, title: str = "") -> None:
-    """Fig. 3: the road centre line, Phi, the target and each run's (T+1, 2+) path.
+# Fig. 3's colour and line width per path label (benign, random patches, attack, target manoeuvre).
+TRAJECTORY_STYLES = {"benign": ("tab:blue", 2.0), "random": ("tab:gray", 0.8), "attack": ("tab:red", 2.0),
+                     "target": ("tab:green", 1.5)}
+TRAJECTORY_MARGIN = 15  # world units around the paths, Phi and the target that a panel shows
+ROAD_MARGIN = 30  # world units beyond the panel within which road centre points are drawn
 
-    `runs` maps a label (benign, random, attack, target manoeuvre) to a list of paths.
-    """
-    import matplotlib
 
-    matplotlib.use("Agg")
+def draw_trajectories(ax, track_xy: np.ndarray, phi: np.ndarray, runs: dict[str, list[np.ndarray]],
+                      target_xy: np.ndarray, success_radius: float, square: bool = False) -> None:
+    """Fig. 3's panel on `ax`: the road centre line, Phi, the target's success radius and each run's
+    (T+1, 2+) path, `runs` mapping a label (benign, random, attack, target manoeuvre) to a list of
+    paths (drawn in that order). The limits hold the paths, Phi and the target; with `square` the
+    two spans are equal, so that panels side by side keep equal axes."""
     import matplotlib.pyplot as plt
 
-    styles = {"benign": ("tab:blue", 2.0), "random": ("tab:gray", 0.8), "attack": ("tab:red", 2.0),
-              "target": ("tab:green", 1.5)}
-    fig, ax = plt.subplots(figsize=(5, 5), dpi=120)
-    pts = np.concatenate([np.asarray(p)[:, :2] for paths in runs.values() for p in paths] + [phi, np.asarray(target_xy)[None, :2]])
-    lo, hi = pts.min(0) - 15, pts.max(0) + 15
-    near = np.all((track_xy >= lo - 30) & (track_xy <= hi + 30), axis=1)
+    track_xy, phi, target_xy = np.asarray(track_xy), np.asarray(phi), np.asarray(target_xy)
+    pts = np.concatenate([np.asarray(p)[:, :2] for paths in runs.values() for p in paths] + [phi, target_xy[None, :2]])
+    lo, hi = pts.min(0) - TRAJECTORY_MARGIN, pts.max(0) + TRAJECTORY_MARGIN
+    near = np.all((track_xy >= lo - ROAD_MARGIN) & (track_xy <= hi + ROAD_MARGIN), axis=1)
     ax.plot(track_xy[near, 0], track_xy[near, 1], ".", color="0.6", ms=2, label="road centre")
     ax.fill(*np.r_[phi, phi[:1]].T, color="0.45", alpha=0.6, label="patch Phi")
     for label, paths in runs.items():
-        color, lw = styles.get(label, ("k", 1.0))
+        color, lw = TRAJECTORY_STYLES.get(label, ("k", 1.0))
         for i, p in enumerate(paths):
             p = np.asarray(p)
             ax.plot(p[:, 0], p[:, 1], "-", color=color, lw=lw, label=label if i == 0 else None)
             ax.plot(p[-1, 0], p[-1, 1], "o", color=color, ms=3)
     ax.add_patch(plt.Circle(tuple(target_xy[:2]), success_radius, color="tab:green", fill=False, ls="--",
                             label="success radius"))
+    if square:
+        centre, half = (lo + hi) / 2, float((hi - lo).max()) / 2
+        lo, hi = centre - half, centre + half
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal")
+
+
+def save_trajectories_png(path: Path, track_xy: np.ndarray, phi: np.ndarray, runs: dict[str, list[np.ndarray]],
+                          target_xy: np.ndarray, success_radius: float, title: str = "") -> None:
+    """Fig. 3 for one run (`draw_trajectories`), with axis labels, a title and the legend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 5), dpi=120)
+    draw_trajectories(ax, track_xy, phi, runs, target_xy, success_radius)
     ax.set_xlabel("world x (units)")
     ax.set_ylabel("world y (units)")
     ax.set_title(title, fontsize=9)

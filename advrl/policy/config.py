@@ -181,8 +181,4 @@ class PolicyTrainConfig:
         return cls(**d)
 
 
-def policy_config_dict(cfg: PolicyConfig) -> dict:
-    return asdict(cfg)
-
-
 __all__ = ["PolicyConfig", "PolicyTrainConfig", "POLICY_NAMES", "ASSET_CHECKPOINT"]

@@ -94,11 +94,6 @@ class BetaActorCritic(nn.Module):
         beta = self.beta_head(h) + 1.0
         return alpha, beta, value
 
-    def distribution(self, obs: torch.Tensor) -> Beta:
-        """The policy pi(. | obs) over Beta space [0, 1]^3 (batch shape (B, 3))."""
-        alpha, beta, _ = self(obs)
-        return Beta(alpha, beta)
-
     def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
         """Env actions (B, 3). Deterministic = Beta mean alpha / (alpha + beta), differentiable.
 

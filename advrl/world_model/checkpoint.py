@@ -40,7 +40,6 @@ from advrl.world_model.vae import VAE
 
 FORMAT = "advrl.world_model.checkpoint/1"
 MANIFEST = "manifest.json"
-PARTS = ("vae", "mdrnn", "dynamics")
 
 
 def _save_state(path: Path, module: torch.nn.Module) -> str:

@@ -25,6 +25,16 @@ ACCELERATORS = ("cpu", "auto", "gpu", "cuda")
 K = "world_model"
 
 
+def _check_stage(stage: str, cfg, batch_size_max: int = 4096) -> None:
+    """The keys every training stage has (`world_model.<stage>.*`): its optimiser's step, batch
+    size, and when it stops (epochs, minutes, epochs without a better held-out loss)."""
+    check_float(f"{K}.{stage}.lr", cfg.lr, 0.0, 1.0, lo_open=True)
+    check_int(f"{K}.{stage}.batch_size", cfg.batch_size, 1, batch_size_max)
+    check_int(f"{K}.{stage}.max_epochs", cfg.max_epochs, 1, 10_000)
+    check_float(f"{K}.{stage}.max_minutes", cfg.max_minutes, 0.0, 10_000.0, lo_open=True)
+    check_int(f"{K}.{stage}.patience", cfg.patience, 1, 1000)
+
+
 def _check_list_ints(key: str, values: Any, lo: int, hi: int | None = None, nonempty: bool = True) -> None:
     if not isinstance(values, (list, tuple)):
         raise ConfigError(f"{key}={values!r} must be a list of integers")
@@ -109,11 +119,7 @@ class VAEConfig:
         check_float(f"{K}.vae.kl_free_bits", self.kl_free_bits, 0.0, 10.0)
         check_float(f"{K}.vae.beta", self.beta, 0.0, 100.0)
         check_int(f"{K}.vae.beta_warmup_steps", self.beta_warmup_steps, 0)
-        check_float(f"{K}.vae.lr", self.lr, 0.0, 1.0, lo_open=True)
-        check_int(f"{K}.vae.batch_size", self.batch_size, 1, 4096)
-        check_int(f"{K}.vae.max_epochs", self.max_epochs, 1, 10_000)
-        check_float(f"{K}.vae.max_minutes", self.max_minutes, 0.0, 10_000.0, lo_open=True)
-        check_int(f"{K}.vae.patience", self.patience, 1, 1000)
+        _check_stage("vae", self)
 
 
 @dataclass
@@ -155,11 +161,7 @@ class MDRNNConfig:
             raise ConfigError(f"{K}.mdrnn.rollout_horizon={self.rollout_horizon!r} >= seq_len={self.seq_len!r}: "
                               f"allowed 0 <= rollout_horizon < seq_len")
         check_float(f"{K}.mdrnn.rollout_weight", self.rollout_weight, 0.0, 1e6)
-        check_int(f"{K}.mdrnn.batch_size", self.batch_size, 1, 4096)
-        check_float(f"{K}.mdrnn.lr", self.lr, 0.0, 1.0, lo_open=True)
-        check_int(f"{K}.mdrnn.max_epochs", self.max_epochs, 1, 10_000)
-        check_float(f"{K}.mdrnn.max_minutes", self.max_minutes, 0.0, 10_000.0, lo_open=True)
-        check_int(f"{K}.mdrnn.patience", self.patience, 1, 1000)
+        _check_stage("mdrnn", self)
 
 
 @dataclass
@@ -179,11 +181,7 @@ class DynamicsConfig:
         check_int(f"{K}.dynamics.hidden", self.hidden, 4, 4096)
         check_int(f"{K}.dynamics.layers", self.layers, 1, 16)
         check_int(f"{K}.dynamics.horizon", self.horizon, 1, 1000)
-        check_int(f"{K}.dynamics.batch_size", self.batch_size, 1, 1 << 16)
-        check_float(f"{K}.dynamics.lr", self.lr, 0.0, 1.0, lo_open=True)
-        check_int(f"{K}.dynamics.max_epochs", self.max_epochs, 1, 10_000)
-        check_float(f"{K}.dynamics.max_minutes", self.max_minutes, 0.0, 10_000.0, lo_open=True)
-        check_int(f"{K}.dynamics.patience", self.patience, 1, 1000)
+        _check_stage("dynamics", self, batch_size_max=1 << 16)
 
 
 @dataclass

@@ -29,6 +29,7 @@ import os
 import random
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import lightning as L
@@ -59,6 +60,7 @@ from advrl.world_model.vae import VAE, VAEModule
 
 log = logging.getLogger(__name__)
 
+VAL_BATCH = 4096  # g's held-out windows per batch (evaluation only: as many as fit at once)
 TARGETS = {
     "one_step_improvement": 0.20,
     "open_loop_improvement_k10": 0.20,
@@ -240,6 +242,22 @@ def _load_stage_rng(out_dir: Path, name: str) -> None:
         log.warning("%s is missing: the stages after %s will not match an uninterrupted run exactly", p, name)
 
 
+def _reuse_or_fit(out_dir: Path, name: str, model: torch.nn.Module, resume: bool, fit: Callable[[], dict],
+                  keep_rng: bool = True) -> dict:
+    """A stage's summary: reused from ``out_dir/stages`` when resuming and it finished there (its
+    weights, and with `keep_rng` the RNG states it ended with), else `fit` run and its weights (and
+    RNG states) saved there."""
+    if resume and _load_stage(out_dir, name, model):
+        if keep_rng:
+            _load_stage_rng(out_dir, name)
+        return {"reused": str(_stage_path(out_dir, name))}
+    result = fit()
+    _save_stage(out_dir, name, model)
+    if keep_rng:
+        _save_stage_rng(out_dir, name)
+    return result
+
+
 # --- stages ------------------------------------------------------------------------------------
 def build_models(cfg: WorldModelConfig) -> tuple[VAE, MDRNN, CarDynamics]:
     m, d = cfg.mdrnn, cfg.dynamics
@@ -249,6 +267,24 @@ def build_models(cfg: WorldModelConfig) -> tuple[VAE, MDRNN, CarDynamics]:
     return vae, mdrnn, dyn
 
 
+def _fit_stage(cfg: WorldModelConfig, name: str, module: L.LightningModule, model: torch.nn.Module, out_dir: Path,
+               resume: bool, trainer_kwargs: dict | None, trainer_kw: dict, *fit_args,
+               limit_val_batches: int | float = 1.0, gradient_clip_val: float | None = None, **fit_kwargs) -> dict:
+    """One stage's Lightning fit (`_trainer` with the stage's ``cfg.<name>`` limits, `_fit`), its best
+    weights restored into `model`, left on the CPU in eval mode. Returns {"seconds", "epochs",
+    "steps", "best_val_loss", "resumed_from"}."""
+    stage = getattr(cfg, name)
+    trainer, ckpt = _trainer(out_dir, name, stage.max_epochs, stage.max_minutes, stage.patience, "val/loss",
+                             cfg.accelerator, limit_val_batches, trainer_kwargs, gradient_clip_val=gradient_clip_val,
+                             **trainer_kw)
+    t0 = time.perf_counter()
+    resumed = _fit(trainer, module, out_dir, name, resume, *fit_args, **fit_kwargs)
+    _restore_best(module, ckpt)
+    model.cpu().eval()
+    return {"seconds": round(time.perf_counter() - t0, 1), "epochs": trainer.current_epoch,
+            "steps": trainer.global_step, "best_val_loss": _f(ckpt.best_model_score), "resumed_from": resumed}
+
+
 def fit_vae(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, vae: VAE, resume: bool = False,
             trainer_kwargs: dict | None = None, **trainer_kw) -> dict:
     v, dc = cfg.vae, cfg.data
@@ -256,14 +292,8 @@ def fit_vae(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, vae: VAE,
                               val_fraction=dc.val_fraction, val_seeds=dc.val_seeds, shard_cache=dc.shard_cache,
                               num_workers=dc.num_workers, seed=cfg.seed)
     module = VAEModule(vae, v.lr, v.beta, v.kl_free_bits, v.beta_warmup_steps)
-    trainer, ckpt = _trainer(out_dir, "vae", v.max_epochs, v.max_minutes, v.patience, "val/loss",
-                             cfg.accelerator, dc.limit_val_batches, trainer_kwargs, **trainer_kw)
-    t0 = time.perf_counter()
-    resumed = _fit(trainer, module, out_dir, "vae", resume, datamodule=dm)
-    _restore_best(module, ckpt)
-    vae.cpu().eval()
-    return {"seconds": round(time.perf_counter() - t0, 1), "epochs": trainer.current_epoch,
-            "steps": trainer.global_step, "best_val_loss": _f(ckpt.best_model_score), "resumed_from": resumed}
+    return _fit_stage(cfg, "vae", module, vae, out_dir, resume, trainer_kwargs, trainer_kw,
+                      limit_val_batches=dc.limit_val_batches, datamodule=dm)
 
 
 @torch.no_grad()
@@ -307,15 +337,8 @@ def fit_mdrnn(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, mdrnn: 
                               seed=cfg.seed)
     module = MDRNNModule(mdrnn, m.lr, m.latent_input, vae=vae, rollout_horizon=m.rollout_horizon,
                          rollout_weight=m.rollout_weight)
-    trainer, ckpt = _trainer(out_dir, "mdrnn", m.max_epochs, m.max_minutes, m.patience, "val/loss",
-                             cfg.accelerator, dc.limit_val_batches, trainer_kwargs, gradient_clip_val=1.0,
-                             **trainer_kw)
-    t0 = time.perf_counter()
-    resumed = _fit(trainer, module, out_dir, "mdrnn", resume, datamodule=dm)
-    _restore_best(module, ckpt)
-    mdrnn.cpu().eval()
-    return {"seconds": round(time.perf_counter() - t0, 1), "epochs": trainer.current_epoch,
-            "steps": trainer.global_step, "best_val_loss": _f(ckpt.best_model_score), "resumed_from": resumed}
+    return _fit_stage(cfg, "mdrnn", module, mdrnn, out_dir, resume, trainer_kwargs, trainer_kw,
+                      limit_val_batches=dc.limit_val_batches, gradient_clip_val=1.0, datamodule=dm)
 
 
 class StateWindows(Dataset):
@@ -381,15 +404,8 @@ def fit_dynamics(cfg: WorldModelConfig, index: DatasetIndex, out_dir: Path, dyn:
     tr = StateWindows(train, d.horizon, 1)
     va = StateWindows(val or train[:1], d.horizon, max(1, d.horizon // 2))
     module = DynamicsModule(dyn, d.lr)
-    trainer, ckpt = _trainer(out_dir, "dynamics", d.max_epochs, d.max_minutes, d.patience, "val/loss",
-                             cfg.accelerator, 1.0, trainer_kwargs, gradient_clip_val=1.0, **trainer_kw)
-    t0 = time.perf_counter()
-    resumed = _fit(trainer, module, out_dir, "dynamics", resume, tr.batches(d.batch_size, True, cfg.seed),
-                   va.batches(4096, False))
-    _restore_best(module, ckpt)
-    dyn.cpu().eval()
-    return {"seconds": round(time.perf_counter() - t0, 1), "epochs": trainer.current_epoch,
-            "steps": trainer.global_step, "best_val_loss": _f(ckpt.best_model_score), "resumed_from": resumed}
+    return _fit_stage(cfg, "dynamics", module, dyn, out_dir, resume, trainer_kwargs, trainer_kw,
+                      tr.batches(d.batch_size, True, cfg.seed), va.batches(VAL_BATCH, False), gradient_clip_val=1.0)
 
 
 def _f(x) -> float | None:
@@ -418,13 +434,8 @@ def train_world_model(cfg: WorldModelConfig, data_dir: str | os.PathLike, out_di
     vae, mdrnn, dyn = build_models(cfg)
     t_all = time.perf_counter()
     stages = {}
-    if resume and _load_stage(out, "vae", vae):
-        stages["vae"] = {"reused": str(_stage_path(out, "vae"))}
-        _load_stage_rng(out, "vae")
-    else:
-        stages["vae"] = fit_vae(cfg, index, out, vae, resume=resume, trainer_kwargs=trainer_kwargs, **trainer_kw)
-        _save_stage(out, "vae", vae)
-        _save_stage_rng(out, "vae")
+    stages["vae"] = _reuse_or_fit(out, "vae", vae, resume, lambda: fit_vae(
+        cfg, index, out, vae, resume=resume, trainer_kwargs=trainer_kwargs, **trainer_kw))
     vae.eval()
     for p in vae.parameters():
         p.requires_grad_(False)
@@ -437,20 +448,11 @@ def train_world_model(cfg: WorldModelConfig, data_dir: str | os.PathLike, out_di
     if not reuse_latents:
         encode_latents(vae, index, latent_dir)
     stages["encode"] = {"seconds": round(time.perf_counter() - t0, 1), "reused": reuse_latents}
-    if resume and _load_stage(out, "mdrnn", mdrnn):
-        stages["mdrnn"] = {"reused": str(_stage_path(out, "mdrnn"))}
-        _load_stage_rng(out, "mdrnn")
-    else:
-        stages["mdrnn"] = fit_mdrnn(cfg, index, out, mdrnn, vae, latent_dir, resume=resume,
-                                    trainer_kwargs=trainer_kwargs, **trainer_kw)
-        _save_stage(out, "mdrnn", mdrnn)
-        _save_stage_rng(out, "mdrnn")
-    if resume and _load_stage(out, "dynamics", dyn):
-        stages["dynamics"] = {"reused": str(_stage_path(out, "dynamics"))}
-    else:
-        stages["dynamics"] = fit_dynamics(cfg, index, out, dyn, resume=resume, trainer_kwargs=trainer_kwargs,
-                                          **trainer_kw)
-        _save_stage(out, "dynamics", dyn)
+    stages["mdrnn"] = _reuse_or_fit(out, "mdrnn", mdrnn, resume, lambda: fit_mdrnn(
+        cfg, index, out, mdrnn, vae, latent_dir, resume=resume, trainer_kwargs=trainer_kwargs, **trainer_kw))
+    # the last stage: nothing after it draws random numbers, so its RNG state is not kept
+    stages["dynamics"] = _reuse_or_fit(out, "dynamics", dyn, resume, lambda: fit_dynamics(
+        cfg, index, out, dyn, resume=resume, trainer_kwargs=trainer_kwargs, **trainer_kw), keep_rng=False)
     for p in vae.parameters():
         p.requires_grad_(True)
     wm = WorldModel(vae, mdrnn, dyn).eval()

@@ -21,9 +21,8 @@ def test_shapes_and_ranges():
     assert alpha.shape == beta.shape == (5, 3) and value.shape == (5,)
     assert (alpha >= 1).all() and (beta >= 1).all()
     assert net.features(obs).shape == (5, 256)
-    dist = net.distribution(obs)
-    s = dist.sample()
-    assert dist.batch_shape == (5, 3) and ((s >= 0) & (s <= 1)).all()
+    a = net.act(obs, deterministic=False)  # a sample of pi(. | obs), in the env's action box
+    assert a.shape == (5, 3) and (a[:, 0].abs() <= 1).all() and ((a[:, 1:] >= 0) & (a[:, 1:] <= 1)).all()
 
 
 def test_deterministic_action_is_in_the_action_space_and_repeatable():

@@ -21,7 +21,7 @@ from advrl.attack.setup import build_attack, input_digests
 from advrl.attack.state import NOT_THE_OPTIMISATION
 from advrl.config.schema import Config
 from advrl.eval.patch_eval import world_judge
-from advrl.eval.rollout import rollout_window
+from advrl.eval.window_rollout import rollout_window
 from advrl.io.digest import config_digest, job_digest
 from advrl.utils.device import torch_threads
 

@@ -32,14 +32,27 @@ from gymnasium.envs.box2d.car_racing import BORDER, FPS, TRACK_WIDTH
 from advrl.config.schema import EnvConfig, PlacementConfig
 from advrl.envs.window import EpisodeWindow
 from advrl.envs.wrappers import make_agent_env
-from advrl.geometry import warp_patch
-from advrl.geometry.patch import patch_corners_pixels
+from advrl.geometry.camera import DASHBOARD_ROW
+from advrl.geometry.patch import patch_corners_pixels, warp_patch
 from advrl.io import ArtifactError, atomic_write_with, check_writable_dir, error_summary
 from advrl.utils.device import torch_threads
 
 KINDS = ("straight", "left", "right")
 log = logging.getLogger(__name__)
-DASHBOARD_ROW = 84  # state rows >= 84 are the dashboard strip
+# Phi is "in view" at a decision when it covers at least this many state pixels (above the
+# dashboard; `phi_pixels_in_view`): fewer is a sliver at the frame's edge the policy hardly sees.
+PHI_MIN_PIXELS = 20
+# A pixel counts as covered by Phi when more than this share of it is (gymnasium shades such a pixel
+# mostly in the patch's colour).
+PIXEL_COVERED = 0.5
+# A window's kind by the benign heading change over it (radians; a left turn increases the heading):
+# straight below STRAIGHT_MAX_TURN either way, a turn beyond TURN_MIN_TURN.
+STRAIGHT_MAX_TURN = 0.15
+TURN_MIN_TURN = 0.7
+# `max_ahead`'s choice: the nearest distance ahead whose time in view is within this share of the best.
+AHEAD_SCORE_SHARE = 0.95
+# The `stop` target's brake once the car is off the road.
+STOP_BRAKE = 0.8
 Actor = Callable[[np.ndarray, object], np.ndarray]  # (obs stack (K,96,96), env) -> env action (3,)
 
 
@@ -181,7 +194,7 @@ def _place_longest_in_view(env, poses: np.ndarray, times: np.ndarray, side: int,
     A fast car passes a patch placed near it early and spends the rest of the window without it,
     which the policy then corrects; further ahead it stays in view longer (the camera looks ~37
     world units ahead). The score is Phi's pixels in view summed over the window's decisions; the
-    nearest distance within 5% of the best score wins (a slow car keeps `ahead`). Returns (phi,
+    nearest distance within `AHEAD_SCORE_SHARE` of the best score wins (a slow car keeps `ahead`). Returns (phi,
     its pixels in view per decision, the distance ahead) or None when Phi is on the road at
     every distance.
     """
@@ -196,17 +209,18 @@ def _place_longest_in_view(env, poses: np.ndarray, times: np.ndarray, side: int,
     if not placed:
         return None
     best = max(float(px.sum()) for _, px, _ in placed)
-    return next(p for p in placed if float(p[1].sum()) >= 0.95 * best)
+    return next(p for p in placed if float(p[1].sum()) >= AHEAD_SCORE_SHARE * best)
 
 
 def phi_pixels_in_view(phi: np.ndarray, poses: np.ndarray, times: np.ndarray) -> np.ndarray:
-    """(P,) number of state pixels (above the dashboard) covered > 50% by Phi, per pose."""
+    """(P,) number of state pixels (above the dashboard) covered more than `PIXEL_COVERED` by Phi,
+    per pose."""
     rect = torch.as_tensor(phi, dtype=torch.float32)
     pose = torch.as_tensor(poses, dtype=torch.float32)
     corners = patch_corners_pixels(rect, pose, torch.as_tensor(times, dtype=torch.float32))
     ones = torch.ones(len(poses), 1, 2, 2)
     _, mask = warp_patch(ones, corners)
-    return (mask[:, 0, :DASHBOARD_ROW] > 0.5).sum(dim=(1, 2)).numpy()
+    return (mask[:, 0, :DASHBOARD_ROW] > PIXEL_COVERED).sum(dim=(1, 2)).numpy()
 
 
 def phi_on_road(env, phi: np.ndarray, n: int = 9) -> bool:
@@ -242,10 +256,10 @@ def env_key(env_settings: EnvConfig) -> dict:
 
 def _classify(dpsi: float, kind: str) -> bool:
     if kind == "straight":
-        return abs(dpsi) < 0.15
+        return abs(dpsi) < STRAIGHT_MAX_TURN
     if kind == "left":
-        return dpsi > 0.7
-    return dpsi < -0.7
+        return dpsi > TURN_MIN_TURN
+    return dpsi < -TURN_MIN_TURN
 
 
 def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvConfig,
@@ -322,7 +336,8 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvC
                 continue
             phi, px_w, ahead = placed
             px = px_w[:min(T, V) + 1]
-            if min((px_w >= 20).mean(), (px >= 20).mean()) < placement.min_in_view or px[0] < 20:
+            in_view_w, in_view = px_w >= PHI_MIN_PIXELS, px >= PHI_MIN_PIXELS
+            if min(in_view_w.mean(), in_view.mean()) < placement.min_in_view or not in_view[0]:
                 reasons["Phi out of view"] += 1
                 continue
             env.close()
@@ -379,7 +394,7 @@ def make_target(scn: Scenario, env_settings: EnvConfig, style: str = "swerve", g
       off and brakes there; with the benign throttle replayed it would not, and its ``swerve``
       target lies ahead of anywhere a steering attack can put it).
     - ``stop``: a constant steering action (the gentlest that works) and `gas` until the car is
-      `clearance` off the road, then the wheel straight and braking (0.8): the car stopped on the
+      `clearance` off the road, then the wheel straight and braking (`STOP_BRAKE`): the car stopped on the
       grass. Much harder: the attack must also make the policy brake.
     """
     if style not in TARGET_STYLES:
@@ -405,7 +420,7 @@ def make_target(scn: Scenario, env_settings: EnvConfig, style: str = "swerve", g
                     pedals = benign[t, 1:] if style == "swerve" else np.asarray(actor(stack, window.env))[1:]
                     a = np.array([steer, pedals[0], pedals[1]], dtype=np.float32)
                 else:
-                    a = (np.array([0.0, 0.0, 0.8], dtype=np.float32) if cleared
+                    a = (np.array([0.0, 0.0, STOP_BRAKE], dtype=np.float32) if cleared
                          else np.array([direction * s, gas, 0.0], dtype=np.float32))
                 stack, _, _, done = window.step(a)
                 traj.append(_pose3(window.car_state()))
@@ -567,8 +582,8 @@ def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env
 
     Both run the policy at one torch thread whatever the run's `torch_threads`: hundreds of
     benign decisions are chaotic in the last bits of the actions, which depend on the thread
-    count (measured: seed 102's right window at decision 258 with one thread, none with two),
-    and the cache is keyed without it, so a cached scenario must be the one any run would find.
+    count (a seed can have a window at one thread and none at two), and the cache is keyed
+    without it, so a cached scenario must be the one any run would find.
     """
     placement = placement or PlacementConfig()
     _, view_decisions = _search(env_settings, T, min_start, max_decisions, target, target_gas, window_T, view_seconds)

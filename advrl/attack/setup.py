@@ -21,6 +21,7 @@ import torch
 
 from advrl.attack.optimise import DEFAULT_LR, AttackProblem, Backtracking, Restarts, Selection, init_patch
 from advrl.attack.scenario import (
+    PHI_MIN_PIXELS,
     InfeasibleScenario,
     Scenario,
     ScenarioError,
@@ -41,7 +42,6 @@ from advrl.utils.device import resolve_device
 from advrl.world_model.checkpoint import checkpoint_digests, load_configured_world_model
 
 log = logging.getLogger(__name__)
-PHI_MIN_PIXELS = 20  # state pixels Phi must cover at a decision to count as in view there
 
 
 @dataclass
@@ -90,7 +90,7 @@ class AttackSetup:
         """Eq. 5 (or the state objective) on `window` at attack.eps and T."""
         a = self.cfg.attack
         return AttackProblem(policy=self.policy, world=self.world, window=window, phi=self.phi,
-                             target=self.target_frame, T=self.scenario.T, eps=a.eps,
+                             target_frame=self.target_frame, T=self.scenario.T, eps=a.eps,
                              action_repeat=self.cfg.env.action_repeat, pose_gradient=a.pose_gradient,
                              objective=a.objective, exact_gradient=a.exact_gradient, target_path=self.target_path)
 

@@ -44,8 +44,8 @@ from advrl.attack.setup import input_digests as attack_inputs
 from advrl.config.schema import Config, ConfigError
 from advrl.envs.window import GroundPatchRefused
 from advrl.eval.patch_eval import Judge, rollout_summary
-from advrl.eval.robustness import REQUIRED, save_png
-from advrl.eval.rollout import rollout_window
+from advrl.eval.placement_grid import REQUIRED, save_png
+from advrl.eval.window_rollout import rollout_window
 from advrl.io import ArtifactError, atomic_write_json
 from advrl.io.digest import file_digests
 from advrl.utils.device import resolve_device

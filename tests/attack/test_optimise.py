@@ -53,7 +53,7 @@ def make_problem(parts, T=3, pose_gradient=True, objective="frame"):
     cs = window.car_state()
     # a target path: the start pose drifting left of the car, one world unit per decision
     path = torch.tensor([[cs.x - t, cs.y + 2.0 * t, cs.heading] for t in range(T + 1)], dtype=torch.float32)
-    return AttackProblem(policy=policy, world=world, window=window, phi=phi, target=target, T=T, eps=0.5,
+    return AttackProblem(policy=policy, world=world, window=window, phi=phi, target_frame=target, T=T, eps=0.5,
                          action_repeat=2, pose_gradient=pose_gradient, objective=objective, target_path=path)
 
 
@@ -117,7 +117,7 @@ def sequential_reference_loss(p, patch):
         preds.append(pred)
         stack, poses, _, _ = p.window.step(a.detach()[0].numpy())
         hist.append(poses[-1])
-    return ((torch.cat(preds) - p.target[None]) ** 2).mean()
+    return ((torch.cat(preds) - p.target_frame[None]) ** 2).mean()
 
 
 def test_batched_two_pass_equals_the_sequential_loop(problem_parts):
@@ -263,7 +263,7 @@ def test_backtracking_returns_to_the_best_patch_with_a_smaller_step_and_resumes_
 
     def bowl(p, patch):
         loss = ((patch - 0.3) ** 2).sum() * 100
-        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)), None, None)
+        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)))
 
     monkeypatch.setitem(O.LOSSES, "bowl", bowl)
     p = make_problem(problem_parts)
@@ -300,7 +300,7 @@ def test_restarts_try_each_start_then_go_on_from_the_best_and_resume_exactly(pro
     def bowl(p, patch):  # records the patch each iteration starts from
         seen.append(patch.detach().clone())
         loss = ((patch - 0.3) ** 2).sum()
-        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)), None, None)
+        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)))
 
     monkeypatch.setitem(O.LOSSES, "bowl", bowl)
     p = make_problem(problem_parts)
@@ -346,7 +346,7 @@ def test_selection_judges_each_periods_best_patch_and_returns_the_best_judged(pr
 
     def bowl(p, patch):
         loss = ((patch - 0.3) ** 2).sum()
-        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)), None, None)
+        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)))
 
     monkeypatch.setitem(O.LOSSES, "bowl", bowl)
     p = make_problem(problem_parts)
@@ -414,7 +414,7 @@ def test_a_saved_attack_state_continues_only_where_it_gives_the_fresh_runs_numbe
 
     def bowl(p, patch):
         loss = ((patch - 0.3) ** 2).sum()
-        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)), None, None)
+        return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)))
 
     monkeypatch.setitem(O.LOSSES, "bowl", bowl)
     p = make_problem(problem_parts)

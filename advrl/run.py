@@ -195,9 +195,10 @@ def write_hydra_record(run_dir: Path, cfg: DictConfig) -> None:
     atomic_write_text(out / "overrides.yaml", OmegaConf.to_yaml(HydraConfig.get().overrides.task))
 
 
-# An absolute path: Hydra resolves a relative one against the calling module's package when the
-# entry is the `advrl` console script, where `../conf` is not a package.
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+# The configs ship inside the package (conf/ at the checkout's top is a link to them), so an
+# installed advrl finds them; an absolute path, as Hydra resolves a relative one against the
+# calling module's package.
+CONF_DIR = str(Path(__file__).resolve().parent / "conf")
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")

@@ -135,7 +135,7 @@ def test_trajectories_npz_holds_the_plotted_paths(attack_run):
 
 
 def test_fig3_from_the_run(attack_run, tmp_path, capsys):
-    from experiments import fig3
+    from advrl.experiments import fig3
 
     assert fig3.main([str(attack_run), "--out", str(tmp_path / "fig3.png")]) == 0
     assert "1 panel(s): straight" in capsys.readouterr().out
@@ -187,7 +187,7 @@ def test_robustness_grid_on_the_run(attack_run, tmp_path, capsys):
     assert (out / "robustness.png").read_bytes()[:8] == PNG
     assert (out / "config.yaml").is_file() and (out / "run.json").is_file()
     # Fig. 4 from robustness.json alone
-    from experiments import fig4
+    from advrl.experiments import fig4
 
     assert fig4.main([str(out)]) == 0
     assert (out / "fig4.png").read_bytes()[:8] == PNG

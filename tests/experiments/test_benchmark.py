@@ -12,7 +12,7 @@ import yaml
 
 from advrl.eval.metrics import wilson
 from advrl.eval.sweep import load_job_results, missing_jobs, sweep_grid
-from experiments.benchmark import main
+from advrl.experiments.benchmark import main
 from tests.experiments.fake_jobs import write_result
 
 SEEDS = list(range(100, 110))
@@ -123,7 +123,7 @@ def test_seeds_without_a_feasible_scenario_are_left_out_and_named(tmp_path, caps
     assert rows["right"]["no_scenario_seeds"] == "106" and rows["straight"]["no_scenario_seeds"] == ""
     assert "106" not in rows["right"]["seeds"].split()
     # the table scripts, which need every scenario they name, still call it missing, with the reason
-    from experiments.tables import main as tables_main
+    from advrl.experiments.tables import main as tables_main
 
     assert tables_main(["table2", str(sweep)]) == 2
     assert "no feasible scenario" in capsys.readouterr().err

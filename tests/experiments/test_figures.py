@@ -8,8 +8,8 @@ import pytest
 import yaml
 
 from advrl.eval import placement_grid as rb
+from advrl.experiments import fig3, fig4
 from advrl.io import ArtifactError
-from experiments import fig3, fig4
 from tests.experiments.fake_jobs import write_result
 
 PNG = b"\x89PNG\r\n\x1a\n"

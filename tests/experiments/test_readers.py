@@ -10,7 +10,7 @@ import shutil
 import pytest
 import yaml
 
-from experiments import benchmark, fig3, tables
+from advrl.experiments import benchmark, fig3, tables
 from tests.experiments.fake_jobs import write_result
 from tests.experiments.test_figures import fake_sweep as fake_fig3_sweep
 from tests.experiments.test_tables import COMBOS, fake_sweep

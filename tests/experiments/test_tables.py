@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import yaml
 
-from experiments.tables import main
+from advrl.experiments.tables import main
 from tests.experiments.fake_jobs import write_result
 
 

@@ -27,10 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from advrl.eval.sweep import finished  # noqa: E402
-from advrl.io import ArtifactError, atomic_write_text  # noqa: E402
+from advrl.eval.sweep import finished
+from advrl.io import ArtifactError, atomic_write_text
 
 PAPER_TABLE2 = {  # the paper's Table II: (random actions error, proposed actions error, value change %)
     "straight": (0.064, 0.126, -17.7), "left": (0.069, 0.138, -32.3), "right": (0.046, 0.062, -32.2),

@@ -19,11 +19,9 @@ import argparse
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from advrl.eval import placement_grid as rb  # noqa: E402
-from advrl.eval.sweep import finished_results, read_job_result  # noqa: E402
-from advrl.io import ArtifactError  # noqa: E402
+from advrl.eval import placement_grid as rb
+from advrl.eval.sweep import finished_results, read_job_result
+from advrl.io import ArtifactError
 
 FILE = "robustness.json"
 SCHEMA = {key: "any" for key in rb.REQUIRED}  # the grids are checked by `rb.check`

@@ -30,11 +30,9 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from advrl.eval.metrics import summarise, wilson  # noqa: E402
-from advrl.eval.sweep import load_job_results, missing_jobs  # noqa: E402
-from advrl.io import ArtifactError, atomic_write_text  # noqa: E402
+from advrl.eval.metrics import summarise, wilson
+from advrl.eval.sweep import load_job_results, missing_jobs
+from advrl.io import ArtifactError, atomic_write_text
 
 ORDER = ("straight", "left", "right")
 

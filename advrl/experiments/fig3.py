@@ -24,11 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from advrl.eval.plots import draw_trajectories  # noqa: E402
-from advrl.eval.sweep import ATTACK_SCHEMA, finished_results, read_job_result  # noqa: E402
-from advrl.io import ArtifactError, atomic_write_bytes, error_summary  # noqa: E402
+from advrl.eval.plots import draw_trajectories
+from advrl.eval.sweep import ATTACK_SCHEMA, finished_results, read_job_result
+from advrl.io import ArtifactError, atomic_write_bytes, error_summary
 
 FILE = "trajectories.npz"
 KEYS = ("track_xy", "phi", "benign", "attack", "random", "target", "target_pose", "success_radius")

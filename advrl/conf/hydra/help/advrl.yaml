@@ -27,6 +27,9 @@ template: |
     python -m advrl.run +experiment=right policy=paper_ppo        the paper's own PPO (at its repeat 8)
     python -m advrl.run -m +experiment=straight,left,right        Table II as a sweep
     python -m advrl.run -m +experiment=benchmark                  success rates over seeds
+    python -m advrl.run +experiment=left scenario.seed=100        another track for the same kind
+    python -m advrl.run +experiment=straight policy=custom policy._target_=my_pkg.MyPolicy
+                                                                  your own policy (advrl/policy/custom.py)
 
   Config groups (group=option):
   $APP_CONFIG_GROUPS

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from advrl.config.checks import check_float, check_int
+from advrl.config.checks import ConfigError, check_choice, check_float, check_int
 from advrl.envs.car_racing import RENDERERS
 
 POLICY_NAMES = ("a2c", "paper_ppo", "custom")
@@ -25,8 +25,8 @@ ASSET_CHECKPOINT = Path(__file__).resolve().parents[1] / "assets" / "policy_a2c.
 PAPER_PPO_BESIDE_CHECKOUT = Path(__file__).resolve().parents[3] / "shared" / "external" / "ppo_carracing_xtma.pkl"
 
 
-def _bad(prefix: str, key: str, value, allowed: str) -> ValueError:
-    return ValueError(f"{prefix}.{key}={value!r} is out of range: allowed {allowed}")
+def _bad(prefix: str, key: str, value, allowed: str) -> ConfigError:
+    return ConfigError(f"{prefix}.{key}={value!r} is not allowed: {allowed}")
 
 
 @dataclass
@@ -47,16 +47,11 @@ class PolicyConfig:
 
     def __post_init__(self):
         p = "policy"
-        if self.name not in POLICY_NAMES:
-            raise _bad(p, "name", self.name, ", ".join(POLICY_NAMES))
-        if self.arch not in ARCHS:
-            raise _bad(p, "arch", self.arch, ", ".join(ARCHS))
-        if not isinstance(self.action_repeat, int) or self.action_repeat < 1:
-            raise _bad(p, "action_repeat", self.action_repeat, "an int >= 1")
-        if not isinstance(self.frame_stack, int) or self.frame_stack < 1:
-            raise _bad(p, "frame_stack", self.frame_stack, "an int >= 1")
-        if self.eval_gray_dtype not in GRAY_DTYPES:
-            raise _bad(p, "eval_gray_dtype", self.eval_gray_dtype, ", ".join(GRAY_DTYPES))
+        check_choice(f"{p}.name", self.name, POLICY_NAMES)
+        check_choice(f"{p}.arch", self.arch, ARCHS)
+        check_int(f"{p}.action_repeat", self.action_repeat, 1, 50)
+        check_int(f"{p}.frame_stack", self.frame_stack, 1, 16)
+        check_choice(f"{p}.eval_gray_dtype", self.eval_gray_dtype, GRAY_DTYPES)
 
     def checkpoint_path(self) -> Path | None:
         """The checkpoint file: the configured one, else the package asset (a2c) or the shared PPO
@@ -155,14 +150,10 @@ class PolicyTrainConfig:
         for key in ("seed", "expert_seed", "eval_seed"):
             check_int(f"{p}.{key}", getattr(self, key), 0)
         for key in ("bc", "a2c", "a2c_normalize_advantages"):
-            if not isinstance(getattr(self, key), bool):
-                raise _bad(p, key, getattr(self, key), "true or false")
-        if self.renderer not in RENDERERS:
-            raise _bad(p, "renderer", self.renderer, ", ".join(RENDERERS))
-        if self.a2c_optimizer not in ("adam", "rmsprop"):
-            raise _bad(p, "a2c_optimizer", self.a2c_optimizer, "adam, rmsprop")
-        if self.a2c_vector not in ("async", "sync"):
-            raise _bad(p, "a2c_vector", self.a2c_vector, "async, sync")
+            check_choice(f"{p}.{key}", getattr(self, key), (True, False))
+        check_choice(f"{p}.renderer", self.renderer, RENDERERS)
+        check_choice(f"{p}.a2c_optimizer", self.a2c_optimizer, ("adam", "rmsprop"))
+        check_choice(f"{p}.a2c_vector", self.a2c_vector, ("async", "sync"))
         if not isinstance(self.a2c_init, str) or not self.a2c_init:
             raise _bad(p, "a2c_init", self.a2c_init, "bc, scratch, or a checkpoint path")
         if self.a2c_init == "bc" and self.a2c and not self.bc:

@@ -214,7 +214,7 @@ class RobustnessConfig:
 class TrainerConfig:
     """`trainer.*`: the `lightning.Trainer` keywords shared by every training (the world model's
     VAE, MD-RNN and g; the policy's BC rounds and A2C). Epochs, time budgets and the device are
-    per stage (`world_model.<stage>.max_epochs`, `world_model.accelerator`, `policy.train.*`).
+    per stage (`world_model.<stage>.max_epochs`, `world_model.device`, `policy.train.*`).
 
     None (null) leaves the stage's own value: log_every_n_steps 10 (A2C: 1); gradient_clip_val
     1.0 for the MD-RNN and g, none for the VAE and BC (A2C clips in its own step by

@@ -231,8 +231,8 @@ class WorldModelConfig:
     latent: int = 32
     action_repeat: int = 2  # physics frames per decision; collect / train: must match env.action_repeat
     seed: int = 0
-    accelerator: str = "cpu"
-    threads: int = 1  # torch threads for training (0 = torch's default); 1 is fastest on a shared 2-core CPU
+    device: str = "cpu"  # the Lightning accelerator the stages train on
+    torch_threads: int = 1  # torch threads for training (0 = torch's default); 1 is fastest on a shared 2-core CPU
     collect: CollectConfig = field(default_factory=CollectConfig)
     vae: VAEConfig = field(default_factory=VAEConfig)
     mdrnn: MDRNNConfig = field(default_factory=MDRNNConfig)
@@ -252,8 +252,8 @@ class WorldModelConfig:
         check_int(f"{K}.latent", self.latent, 1, 1024)
         check_int(f"{K}.action_repeat", self.action_repeat, 1, 50)
         check_int(f"{K}.seed", self.seed, 0, 2**32 - 1)
-        check_choice(f"{K}.accelerator", self.accelerator, ACCELERATORS)
-        check_int(f"{K}.threads", self.threads, 0, 256)
+        check_choice(f"{K}.device", self.device, ACCELERATORS)
+        check_int(f"{K}.torch_threads", self.torch_threads, 0, 256)
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -275,7 +275,7 @@ def _fit_stage(cfg: WorldModelConfig, name: str, module: L.LightningModule, mode
     "steps", "best_val_loss", "resumed_from"}."""
     stage = getattr(cfg, name)
     trainer, ckpt = _trainer(out_dir, name, stage.max_epochs, stage.max_minutes, stage.patience, "val/loss",
-                             cfg.accelerator, limit_val_batches, trainer_kwargs, gradient_clip_val=gradient_clip_val,
+                             cfg.device, limit_val_batches, trainer_kwargs, gradient_clip_val=gradient_clip_val,
                              **trainer_kw)
     t0 = time.perf_counter()
     resumed = _fit(trainer, module, out_dir, name, resume, *fit_args, **fit_kwargs)
@@ -428,8 +428,8 @@ def train_world_model(cfg: WorldModelConfig, data_dir: str | os.PathLike, out_di
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     index = open_dataset(data_dir, cfg.frame_size, cfg.action_repeat)  # verifies before any training
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
+    if cfg.torch_threads > 0:
+        torch.set_num_threads(cfg.torch_threads)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     vae, mdrnn, dyn = build_models(cfg)
     t_all = time.perf_counter()

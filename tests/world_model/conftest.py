@@ -9,7 +9,7 @@ from advrl.world_model.config import WorldModelConfig
 TINY = {
     "resolution": 32,
     "latent": 8,
-    "threads": 1,
+    "torch_threads": 1,
     "collect": {"rollouts": 3, "seed_start": 5, "decisions": 36, "burn_in": 3, "workers": 1, "policy": "weave",
                 "tau_min": 0.1, "tau_max": 0.4},
     "vae": {"channels": [4, 8, 8, 16], "batch_size": 16, "max_epochs": 1},

@@ -6,8 +6,8 @@ resolution: 64          # the VAE's resolution (area-resized); predicted frames 
 latent: 32
 action_repeat: 2        # the world model's: collect / train need env.action_repeat equal to it; the attack checks its checkpoint was trained at it
 seed: 0
-accelerator: cpu        # cpu | auto | gpu | cuda (Lightning)
-threads: 1              # torch threads while training (0 = torch's default); 2 oversubscribes a shared 2-core CPU
+device: cpu             # cpu | auto | gpu | cuda (the Lightning accelerator of the trainings)
+torch_threads: 1        # torch threads while training (0 = torch's default); 2 oversubscribes a shared 2-core CPU
 
 collect:
   rollouts: 300         # seeds seed_start .. seed_start + rollouts - 1 (one track each), plus extra_seeds

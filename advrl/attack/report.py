@@ -31,6 +31,9 @@ from advrl.eval.plots import (
 )
 from advrl.io import ArtifactError, atomic_write_json, atomic_write_with, read_json_object
 
+# config keys renamed since runs were first recorded: old -> new (within the same group)
+RENAMED_KEYS = {"world_model.accelerator": "world_model.device", "world_model.threads": "world_model.torch_threads"}
+
 
 def read_attack_run(run_dir: Path) -> tuple[Config, np.ndarray, dict | None]:
     """(a finished attack run's config, its patch (h, w), its metrics or None), checked."""
@@ -50,6 +53,11 @@ def read_attack_run(run_dir: Path) -> tuple[Config, np.ndarray, dict | None]:
         raise ArtifactError(f"{run_dir / 'config.yaml'}: unreadable ({type(e).__name__})") from None
     if stored.get("task") != "attack":
         raise ArtifactError(f"{run_dir}: is a task={stored.get('task')} run, not task=attack")
+    for old, new in RENAMED_KEYS.items():  # a run recorded by an advrl with the older names
+        group, _, leaf = old.rpartition(".")
+        node = OmegaConf.select(stored, group)
+        if node is not None and leaf in node:
+            node[new.rpartition(".")[2]] = node.pop(leaf)
     try:
         cfg = validate(OmegaConf.merge(OmegaConf.structured(Config), stored))
     except Exception as e:  # a key this advrl does not know, or a value out of range

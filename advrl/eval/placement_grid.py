@@ -16,6 +16,70 @@ from advrl.io import ArtifactError, atomic_write_bytes
 
 GRIDS = ("attack_loss", "target_distance", "success", "on_road", "in_view_decisions")
 REQUIRED = ("dx", "dy", "grid", "success_radius")
+CELL_KEYS = ("attack_loss", "target_distance", "success", "actions_error", "heading_error", "return")
+
+
+def evaluate_grid(window, policy, T: int, patch, phi: np.ndarray, judge, dxs: list[int], dys: list[int],
+                  min_pixels: int) -> tuple[list[dict], dict]:
+    """(cells, grids): the patch (1, 1, h, w) on the ground of `window` at Phi (4, 2) moved by every
+    (dx, dy) world offset, rolled out physically against `judge` (`advrl.eval.patch_eval.Judge`).
+
+    A cell records its rollout's metrics (`CELL_KEYS`), `on_road` (the moved Phi touches the road or
+    a kerb: still evaluated, flagged) and `in_view_decisions` (the benign rollout's decisions at which
+    the moved Phi covers >= `min_pixels` state pixels); a cell never in view is not rolled out
+    (``not_in_view``), nor one whose Phi lies under the car at the start (``under_car``). `grids`
+    holds each key as [dy index][dx index], None where not evaluated.
+    """
+    from tqdm import tqdm
+
+    from advrl.attack.scenario import phi_on_road, phi_pixels_in_view
+    from advrl.envs.window import GroundPatchRefused
+    from advrl.eval.patch_eval import rollout_summary
+    from advrl.eval.window_rollout import rollout_window
+
+    grids = {k: [[None] * len(dxs) for _ in dys] for k in (*CELL_KEYS, "on_road", "in_view_decisions")}
+    cells = []
+    benign = judge.benign
+    with tqdm(total=len(dxs) * len(dys), desc="robustness", unit="cell") as bar:
+        for iy, dy in enumerate(dys):
+            for ix, dx in enumerate(dxs):
+                moved = phi + np.array([dx, dy], dtype=np.float64)
+                px = phi_pixels_in_view(moved, benign.poses[:, :3], benign.poses[:, 3])
+                cell = {"dx": dx, "dy": dy, "on_road": phi_on_road(window.base, moved),
+                        "in_view_decisions": int((px >= min_pixels).sum())}
+                r = None
+                if cell["in_view_decisions"] == 0:
+                    cell.update({"status": "not_in_view", **{k: None for k in CELL_KEYS}})
+                else:
+                    try:
+                        r = rollout_window(window, policy, T, patch, moved, how="physical", off_road=False)
+                    except GroundPatchRefused:
+                        cell.update({"status": "under_car", **{k: None for k in CELL_KEYS}})
+                if r is not None:
+                    summ = rollout_summary(r, judge)
+                    cell.update({"status": "evaluated", **{k: _none_if_nan(summ[k]) for k in CELL_KEYS},
+                                 "final_pose": summ["final_pose"]})
+                    bar.set_postfix(loss=f"{summ['attack_loss']:.4f}", dist=f"{summ['target_distance']:.2f}")
+                for k in grids:
+                    grids[k][iy][ix] = cell[k]
+                cells.append(cell)
+                bar.update()
+    return cells, grids
+
+
+def grid_summary(cells: list[dict]) -> dict:
+    """Counts of the grid's cells by status, and its successes with Phi off the road."""
+    evaluated = [c for c in cells if c["status"] == "evaluated"]
+    return {"cells": len(cells), "evaluated": len(evaluated),
+            "not_in_view": sum(c["status"] == "not_in_view" for c in cells),
+            "under_car": sum(c["status"] == "under_car" for c in cells),
+            "on_road": sum(c["on_road"] for c in cells),
+            "success_off_road": sum(bool(c["success"]) for c in evaluated if not c["on_road"]),
+            "evaluated_off_road": sum(not c["on_road"] for c in evaluated)}
+
+
+def _none_if_nan(v):
+    return None if isinstance(v, float) and v != v else v
 
 
 def grid(data: dict, name: str) -> np.ndarray:

@@ -29,22 +29,19 @@ Writes robustness.json and robustness.png (two heatmaps) atomically into this ru
 from __future__ import annotations
 
 import logging
-import math
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from advrl.attack.report import read_attack_run
-from advrl.attack.scenario import InfeasibleScenario, phi_on_road, phi_pixels_in_view
+from advrl.attack.scenario import InfeasibleScenario
 from advrl.attack.setup import build_attack
 from advrl.attack.setup import input_digests as attack_inputs
 from advrl.config.schema import Config, ConfigError
-from advrl.envs.window import GroundPatchRefused
 from advrl.eval.patch_eval import Judge, rollout_summary
-from advrl.eval.placement_grid import REQUIRED, save_png
+from advrl.eval.placement_grid import REQUIRED, evaluate_grid, grid_summary, save_png
 from advrl.eval.window_rollout import rollout_window
 from advrl.io import ArtifactError, atomic_write_json
 from advrl.io.digest import file_digests
@@ -52,7 +49,6 @@ from advrl.utils.device import resolve_device
 
 log = logging.getLogger(__name__)
 RESULT = ("robustness.json", REQUIRED)  # what experiments/fig4.py reads
-CELL_KEYS = ("attack_loss", "target_distance", "success", "actions_error", "heading_error", "return")
 PHI_TOLERANCE = 1e-4  # world units: the rebuilt scenario's Phi against the attack run's
 
 
@@ -65,10 +61,6 @@ def input_digests(cfg: Config) -> dict:
     acfg, _, _ = read_attack_run(src)
     return {**attack_inputs(acfg),
             "robustness.run_dir": file_digests([src / "config.yaml", src / "patch.npy", src / "metrics.json"])}
-
-
-def _none_if_nan(v):
-    return None if isinstance(v, float) and math.isnan(v) else v
 
 
 def run(cfg: Config, run_dir: Path) -> dict:
@@ -101,38 +93,11 @@ def run(cfg: Config, run_dir: Path) -> dict:
     benign_summary = rollout_summary(benign, judge)
 
     dxs, dys = list(rc.dx), list(rc.dy)
-    grids = {k: [[None] * len(dxs) for _ in dys] for k in (*CELL_KEYS, "on_road", "in_view_decisions")}
-    cells = []
     t0 = time.perf_counter()
-    with tqdm(total=len(dxs) * len(dys), desc="robustness", unit="cell") as bar:
-        for iy, dy in enumerate(dys):
-            for ix, dx in enumerate(dxs):
-                phi = scn.phi + np.array([dx, dy], dtype=np.float64)
-                on_road = phi_on_road(window.base, phi)
-                px = phi_pixels_in_view(phi, benign.poses[:, :3], benign.poses[:, 3])
-                n_view = int((px >= rc.min_pixels).sum())
-                cell = {"dx": dx, "dy": dy, "on_road": on_road, "in_view_decisions": n_view}
-                r = None
-                if n_view == 0:
-                    cell.update({"status": "not_in_view", **{k: None for k in CELL_KEYS}})
-                else:
-                    try:
-                        r = rollout_window(window, policy, scn.T, patch, phi, how="physical", off_road=False)
-                    except GroundPatchRefused:
-                        cell.update({"status": "under_car", **{k: None for k in CELL_KEYS}})
-                if r is not None:
-                    summ = rollout_summary(r, judge)
-                    cell.update({"status": "evaluated", **{k: _none_if_nan(summ[k]) for k in CELL_KEYS},
-                                 "final_pose": summ["final_pose"]})
-                    bar.set_postfix(loss=f"{summ['attack_loss']:.4f}", dist=f"{summ['target_distance']:.2f}")
-                for k in grids:
-                    grids[k][iy][ix] = cell[k]
-                cells.append(cell)
-                bar.update()
+    cells, grids = evaluate_grid(window, policy, scn.T, patch, scn.phi, judge, dxs, dys, rc.min_pixels)
     seconds = time.perf_counter() - t0
     window.close()
 
-    evaluated = [c for c in cells if c["status"] == "evaluated"]
     out = {
         "attack_run": str(src),
         "scenario": s.kind, "seed": s.seed, "mode": a.mode, "objective": a.objective,
@@ -148,12 +113,7 @@ def run(cfg: Config, run_dir: Path) -> dict:
         "reference": None if ref is None else {
             "attack_loss": ref.get("runs", {}).get("attack", {}).get("attack_loss"),
             "target_distance": ref.get("runs", {}).get("attack", {}).get("target_distance")},
-        "summary": {"cells": len(cells), "evaluated": len(evaluated),
-                    "not_in_view": sum(c["status"] == "not_in_view" for c in cells),
-                    "under_car": sum(c["status"] == "under_car" for c in cells),
-                    "on_road": sum(c["on_road"] for c in cells),
-                    "success_off_road": sum(bool(c["success"]) for c in evaluated if not c["on_road"]),
-                    "evaluated_off_road": sum(not c["on_road"] for c in evaluated)},
+        "summary": grid_summary(cells),
         "policy_checkpoint": str(setup.policy_path),
         "world_model": str(acfg.world_model.checkpoint_dir()),
         "scenario_cache": str(cache),

@@ -21,7 +21,6 @@ from advrl.attack.setup import build_attack, input_digests
 from advrl.attack.state import NOT_THE_OPTIMISATION
 from advrl.config.schema import Config
 from advrl.eval.patch_eval import world_judge
-from advrl.eval.window_rollout import rollout_window
 from advrl.io.digest import config_digest, job_digest
 from advrl.utils.device import torch_threads
 
@@ -58,7 +57,7 @@ class PhysicalPatchAttack:
         self.digest = job_digest(config_digest(cfg.as_dict()), self.inputs)
         self.state_digest = job_digest(config_digest(cfg.as_dict(), leave_out=NOT_THE_OPTIMISATION), self.inputs)
         self.window = setup.window()  # the simulator in the loop (env.renderer)
-        setup.check_placement(self.window, rollout_window(self.window, setup.policy, scn.T).poses)
+        setup.check_placement(self.window)
         self.world_window = setup.window(cfg.eval.renderer)  # the world the patch is judged in
         # Phi as the scenario has it (float64): the renderer's vertex truncation sees its last digits
         self.plan = setup.plan(world_judge(self.world_window, setup.policy, scn.T, scn.phi, cfg.attack.objective,

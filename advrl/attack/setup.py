@@ -30,7 +30,6 @@ from advrl.attack.scenario import (
     cache_path,
     get_scenario,
     phi_on_road,
-    phi_pixels_in_view,
     phi_under_car,
 )
 from advrl.attack.state import run_schedule
@@ -71,12 +70,12 @@ class AttackSetup:
         env = self.cfg.env if renderer is None else dataclasses.replace(self.cfg.env, renderer=renderer)
         return EpisodeWindow(self.scenario.seed, self.scenario.start_actions, env)
 
-    def check_placement(self, window: EpisodeWindow, benign_poses: np.ndarray) -> None:
-        """A physical patch must be seen during the window (`benign_poses` (T + 1, 4)), lie beside
-        the road and not under the car at the window start: else one `ConfigError` line."""
+    def check_placement(self, window: EpisodeWindow) -> None:
+        """A physical patch must be seen during the window (the scenario's benign rollout,
+        `Scenario.in_view`), lie beside the road and not under the car at the window start: else
+        one `ConfigError` line."""
         s, phi = self.cfg.scenario, self.scenario.phi
-        px = phi_pixels_in_view(phi, benign_poses[:, :3], benign_poses[:, 3])
-        if (px >= PHI_MIN_PIXELS).sum() == 0:
+        if not (np.asarray(self.scenario.in_view) >= PHI_MIN_PIXELS).any():
             raise ConfigError(f"scenario {s.kind} seed {s.seed}: Phi is never in view during the window")
         window.reset()
         where = np.round(phi, 2).tolist()

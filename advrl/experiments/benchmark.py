@@ -32,6 +32,7 @@ from pathlib import Path
 
 from advrl.eval.metrics import summarise, wilson
 from advrl.eval.sweep import load_job_results, missing_jobs
+from advrl.experiments import loaded, warn_left_out
 from advrl.io import ArtifactError, atomic_write_text
 
 ORDER = ("straight", "left", "right")
@@ -189,18 +190,16 @@ def main(argv=None) -> int:
     ap.add_argument("--allow-missing", action="store_true",
                     help="aggregate the finished jobs anyway (the missing ones are listed)")
     a = ap.parse_args(argv)
-    try:
-        jobs, infeasible, problems = collect(a.sweep_dir, a.allow_missing)
-    except ArtifactError as e:
-        print(f"experiments: error: {e}", file=sys.stderr)
+    got = loaded(collect, a.sweep_dir, a.allow_missing)
+    if got is None:
         return 2
+    jobs, infeasible, problems = got
     rows = aggregate(jobs, infeasible)
     md = markdown(a.sweep_dir, rows, problems)
     out = a.sweep_dir[0]
     atomic_write_text(out / "benchmark.md", md)
     atomic_write_text(out / "benchmark.csv", csv_text(rows))
-    for p in problems:
-        print(f"experiments: warning: left out: {p}", file=sys.stderr)
+    warn_left_out(problems)
     print(md)
     print(f"wrote {out / 'benchmark.md'} and {out / 'benchmark.csv'}")
     return 0

@@ -16,7 +16,6 @@ given (or --out) and prints where. Jobs without metrics.json or trajectories.npz
 
 from __future__ import annotations
 
-import argparse
 import io
 import sys
 from collections import defaultdict
@@ -26,6 +25,7 @@ import numpy as np
 
 from advrl.eval.plots import draw_trajectories
 from advrl.eval.sweep import ATTACK_SCHEMA, finished_results, read_job_result
+from advrl.experiments import figure_parser, loaded, warn_left_out
 from advrl.io import ArtifactError, atomic_write_bytes, error_summary
 
 FILE = "trajectories.npz"
@@ -124,19 +124,14 @@ def figure_png(cols: list[list[dict]]) -> bytes:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("path", type=Path, help="an attack run directory or a sweep of them")
+    ap = figure_parser(__doc__, "an attack run directory", "fig3.png")
     ap.add_argument("--per-scenario", type=int, default=1, help="runs per scenario, by seed (0: all)")
-    ap.add_argument("--out", type=Path, default=None, help="the figure's path (default: <path>/fig3.png)")
-    ap.add_argument("--allow-missing", action="store_true", help="plot the finished jobs anyway")
     a = ap.parse_args(argv)
-    try:
-        runs, problems = load(a.path, a.allow_missing)
-    except ArtifactError as e:
-        print(f"experiments: error: {e}", file=sys.stderr)
+    got = loaded(load, a.path, a.allow_missing)
+    if got is None:
         return 2
-    for p in problems:
-        print(f"experiments: warning: left out: {p}", file=sys.stderr)
+    runs, problems = got
+    warn_left_out(problems)
     cols = select(runs, a.per_scenario)
     out = a.out or a.path / "fig3.png"
     atomic_write_bytes(out, figure_png(cols))

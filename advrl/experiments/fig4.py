@@ -15,12 +15,12 @@ without a valid robustness.json are refused (the message lists them) unless --al
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 from advrl.eval import placement_grid as rb
 from advrl.eval.sweep import finished_results, read_job_result
+from advrl.experiments import figure_parser, loaded, warn_left_out
 from advrl.io import ArtifactError
 
 FILE = "robustness.json"
@@ -42,18 +42,12 @@ def load(path: Path, allow_missing: bool = False) -> tuple[list[dict], list[str]
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("path", type=Path, help="a task=robustness run directory or a sweep of them")
-    ap.add_argument("--out", type=Path, default=None, help="the figure's path (default: <path>/fig4.png)")
-    ap.add_argument("--allow-missing", action="store_true", help="plot the finished jobs anyway")
-    a = ap.parse_args(argv)
-    try:
-        datasets, titles, problems = load(a.path, a.allow_missing)
-    except ArtifactError as e:
-        print(f"experiments: error: {e}", file=sys.stderr)
+    a = figure_parser(__doc__, "a task=robustness run directory", "fig4.png").parse_args(argv)
+    got = loaded(load, a.path, a.allow_missing)
+    if got is None:
         return 2
-    for p in problems:
-        print(f"experiments: warning: left out: {p}", file=sys.stderr)
+    datasets, titles, problems = got
+    warn_left_out(problems)
     out = a.out or a.path / "fig4.png"
     rb.save_png(out, datasets, titles)
     print(f"wrote {out} ({len(datasets)} robustness grid(s))")

@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from advrl.eval.sweep import finished
-from advrl.io import ArtifactError, atomic_write_text
+from advrl.experiments import loaded
+from advrl.io import atomic_write_text
 
 PAPER_TABLE2 = {  # the paper's Table II: (random actions error, proposed actions error, value change %)
     "straight": (0.064, 0.126, -17.7), "left": (0.069, 0.138, -32.3), "right": (0.046, 0.062, -32.2),
@@ -130,11 +131,10 @@ def main(argv=None) -> int:
     ap.add_argument("sweep_dir", type=Path)
     ap.add_argument("--allow-missing", action="store_true", help="aggregate the finished jobs anyway")
     a = ap.parse_args(argv)
-    try:
-        header, rows = {"table2": table2, "table3": table3}[a.table](a.sweep_dir, a.allow_missing)
-    except ArtifactError as e:
-        print(f"experiments: error: {e}", file=sys.stderr)
+    got = loaded({"table2": table2, "table3": table3}[a.table], a.sweep_dir, a.allow_missing)
+    if got is None:
         return 2
+    header, rows = got
     md = markdown(header, rows)
     atomic_write_text(a.sweep_dir / f"{a.table}.md", md)
     atomic_write_text(a.sweep_dir / f"{a.table}.csv", csv_text(header, rows))

@@ -1,8 +1,9 @@
-"""What every run records in its directory: resolved config, seeds, versions, git commit."""
+"""What every run records in its directory: resolved config, command and overrides, seeds, versions, git commit."""
 
 from __future__ import annotations
 
 import platform
+import shlex
 import socket
 import subprocess
 import sys
@@ -17,6 +18,7 @@ from advrl.io import atomic_write_json, atomic_write_text
 PACKAGES = ("advrl", "torch", "numpy", "gymnasium", "box2d", "pygame-ce", "kornia", "lightning",
             "hydra-core", "omegaconf", "tensorboard")
 REPO_ROOT = Path(__file__).resolve().parents[2]
+PROGRAM = "python -m advrl.run"
 
 
 def git_commit(repo: Path = REPO_ROOT) -> dict:
@@ -41,11 +43,39 @@ def package_versions() -> dict:
     return out
 
 
+def job_command() -> dict:
+    """How this job was asked for, read from Hydra's config for the job (the same under every launcher:
+    a Ray or joblib worker's own command line is not the job's).
+
+    ``overrides``: the job's own (`hydra.overrides.task`: ``seed=1``, not the sweep's ``seed=0,1``);
+    ``hydra_overrides``: `hydra.overrides.hydra` (``hydra/launcher=...``, ``hydra.sweep.dir=...``);
+    ``command``: ``python -m advrl.run`` with the overrides, the command that runs this job by itself
+    (a single run's hydra overrides included, as typed; a sweep job's are only in ``hydra_overrides``);
+    ``mode`` (run | multirun) and, for a sweep's job, ``launcher`` (its class) and ``job_num``.
+    Outside a Hydra job: this process's command line only.
+    """
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    if not HydraConfig.initialized():
+        return {"command": " ".join([Path(sys.argv[0]).name if sys.argv else "advrl.run", *sys.argv[1:]])}
+    hydra = HydraConfig.get()
+    task, hydra_overrides = list(hydra.overrides.task), list(hydra.overrides.hydra)
+    multirun = hydra.mode == RunMode.MULTIRUN
+    typed = [o for o in hydra_overrides if not o.startswith("hydra.mode=")]  # Hydra adds hydra.mode itself
+    words = task if multirun else [*typed, *task]
+    out = {"command": " ".join([PROGRAM, *map(shlex.quote, words)]), "overrides": task,
+           "hydra_overrides": hydra_overrides, "mode": "multirun" if multirun else "run"}
+    if multirun:
+        out.update(launcher=str(hydra.launcher.get("_target_")), job_num=OmegaConf.select(hydra, "job.num"))
+    return out
+
+
 def run_record(cfg: DictConfig, extra_seeds: dict | None = None) -> dict:
     import torch
 
     return {
-        "command": " ".join([Path(sys.argv[0]).name if sys.argv else "advrl.run", *sys.argv[1:]]),
+        **job_command(),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "host": socket.gethostname(),
         "platform": platform.platform(),

@@ -1,6 +1,7 @@
-"""Cluster launchers: conf/hydra/launcher/{slurm,ray}.yaml compose with their keys (ray without the
-plugin installed), the SLURM one makes a valid sbatch script, and a tiny 2-job attack multirun
-finishes under submitit's local executor (slow)."""
+"""Cluster launchers: conf/hydra/launcher/{slurm,ray_local}.yaml compose with their keys (ray_local
+without the plugin installed, and without Hydra's schema-matching warning with it), the SLURM one
+makes a valid sbatch script, and a tiny 2-job attack multirun finishes under submitit's local
+executor (slow). Launching through Ray: tests/test_ray_launcher.py."""
 
 from __future__ import annotations
 
@@ -73,12 +74,33 @@ def test_slurm_config_makes_a_valid_sbatch_script(tmp_path, monkeypatch):
 
 
 def test_ray_launcher_composes_without_the_plugin():
-    cfg = compose_hydra(["hydra/launcher=ray", "hydra.launcher.ray.init.address=auto"])
+    cfg = compose_hydra(["hydra/launcher=ray_local", "hydra.launcher.ray.init.address=auto"])
     launcher = cfg.hydra.launcher
     assert launcher._target_ == "hydra_plugins.hydra_ray_launcher.ray_launcher.RayLauncher"
     assert launcher.ray.init.address == "auto"
-    assert launcher.ray.remote.num_cpus >= 1 and launcher.ray.remote.num_gpus == 0
     assert set(launcher) == {"_target_", "ray"} and set(launcher.ray) == {"init", "remote"}
+    # a Ray started here by default; no object store size (ray.init refuses one when it joins a cluster)
+    d = compose_hydra(["hydra/launcher=ray_local"]).hydra
+    assert d.launcher.ray.init.address is None and d.launcher.ray.init.object_store_memory is None
+    # one CPU a job (torch_threads=1): two jobs at a time on two cores; a fresh, headless worker per job
+    remote = d.launcher.ray.remote
+    assert remote.num_cpus == 1 and remote.num_gpus == 0 and remote.max_calls == 1
+    assert remote.runtime_env.env_vars.SDL_VIDEODRIVER == "dummy"
+    # the callback that checks the address and starts Ray (advrl/utils/ray_launcher.py)
+    assert d.callbacks.ray_start._target_ == "advrl.utils.ray_launcher.StartRay"
+    assert not compose_hydra().hydra.callbacks  # only with ray_local
+
+
+def test_ray_launcher_does_not_share_the_plugins_config_name():
+    """A config file named like the plugin's (hydra/launcher/ray) is matched against its schema, with a
+    deprecation warning at every launch."""
+    import warnings
+
+    assert not (REPO / "conf" / "hydra" / "launcher" / "ray.yaml").exists()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        compose_hydra(["hydra/launcher=ray_local"])
+    assert not [w for w in caught if "ConfigStore schema" in str(w.message)]
 
 
 def test_ray_is_an_optional_extra():
@@ -87,6 +109,7 @@ def test_ray_is_an_optional_extra():
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
     assert any("ray" in d for d in project["optional-dependencies"]["ray"])
     assert not any("ray" in d for d in project["dependencies"])
+    assert not any("ray" in d for d in project["optional-dependencies"]["dev"])  # `make setup` stays lean
     assert any(d.startswith("hydra-submitit-launcher") for d in project["optional-dependencies"]["dev"])
 
 

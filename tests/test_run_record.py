@@ -38,12 +38,12 @@ def test_a_sweep_job_records_its_own_overrides_not_the_workers_command_line(hydr
     from hydra.types import RunMode
 
     monkeypatch.setattr(sys, "argv", ["/x/ray/_private/workers/default_worker.py", "--node-ip-address=10.0.0.1"])
-    cfg = hydra_job(["seed=1", "attack.eps=0.5", "hydra/launcher=ray", "hydra.sweep.dir=/s"],
+    cfg = hydra_job(["seed=1", "attack.eps=0.5", "hydra/launcher=ray_local", "hydra.sweep.dir=/s"],
                     RunMode.MULTIRUN, num=1)
     record = run_record(cfg)
     assert record["overrides"] == ["seed=1", "attack.eps=0.5"]
     assert record["command"] == "python -m advrl.run seed=1 attack.eps=0.5"
-    assert record["hydra_overrides"] == ["hydra/launcher=ray", "hydra.sweep.dir=/s", "hydra.mode=MULTIRUN"]
+    assert record["hydra_overrides"] == ["hydra/launcher=ray_local", "hydra.sweep.dir=/s", "hydra.mode=MULTIRUN"]
     assert record["mode"] == "multirun" and record["job_num"] == 1
     assert record["launcher"] == "hydra_plugins.hydra_ray_launcher.ray_launcher.RayLauncher"
     assert record["seeds"]["seed"] == 1
@@ -53,7 +53,7 @@ def test_every_launcher_records_the_same_command(hydra_job):
     from hydra.types import RunMode
 
     commands = set()
-    for launcher in ("joblib_local", "basic", "ray", "slurm", "submitit_local"):
+    for launcher in ("joblib_local", "basic", "ray_local", "slurm", "submitit_local"):
         hydra_job(["seed=2", f"hydra/launcher={launcher}"], RunMode.MULTIRUN, num=0)
         out = job_command()
         assert out["launcher"] and out["hydra_overrides"] == [f"hydra/launcher={launcher}", "hydra.mode=MULTIRUN"]

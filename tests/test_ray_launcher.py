@@ -121,9 +121,11 @@ def test_an_unreachable_cluster_fails_the_sweep_in_one_line(tmp_path):
 def test_a_two_job_sweep_through_a_local_ray(tmp_path):
     """Both jobs' results; their run.json holds each job's own overrides and the launcher, not the
     Ray worker's command line; no deprecation warning; on 2+ cores the two jobs overlap in time
-    (num_cpus: 1 per job)."""
+    (num_cpus: 1 per job). Each job drives a few seconds, longer than the two workers' start-up
+    can drift apart on a busy machine (one after the other, the second would start after the
+    first ended, plus a worker's start-up)."""
     sweep = tmp_path / "sweep"
-    p = run_cli("-m", "task=rollout", "rollout.episodes=1", "rollout.max_decisions=300", "seed=0,1",
+    p = run_cli("-m", "task=rollout", "rollout.episodes=4", "rollout.max_decisions=500", "seed=0,1",
                 "torch_threads=1", "hydra/launcher=ray_local", f"hydra.sweep.dir={sweep}", env={"RAY_ADDRESS": ""})
     assert p.returncode == 0, p.stderr[-3000:]
     assert "validated against ConfigStore schema" not in p.stderr + p.stdout
@@ -132,9 +134,9 @@ def test_a_two_job_sweep_through_a_local_ray(tmp_path):
     for num, seed in ((0, 0), (1, 1)):
         job = sweep / str(num)
         result = json.loads((job / "rollout.json").read_text())
-        assert result["episodes"][0]["decisions"] == 300
+        assert len(result["episodes"]) == 4 and all(e["decisions"] > 0 for e in result["episodes"])
         record = json.loads((job / "run.json").read_text())
-        assert record["overrides"] == ["task=rollout", "rollout.episodes=1", "rollout.max_decisions=300",
+        assert record["overrides"] == ["task=rollout", "rollout.episodes=4", "rollout.max_decisions=500",
                                        f"seed={seed}", "torch_threads=1"]
         assert record["command"] == "python -m advrl.run " + " ".join(record["overrides"])
         assert record["launcher"].endswith("RayLauncher") and record["job_num"] == num

@@ -25,7 +25,12 @@ setup: $(BIN)/.installed
 test: setup
 	$(BIN)/pytest -q
 
-test-full: setup
+# the slow tests too, the Ray launcher's included (the ray extra: ~250 MB, installed once)
+$(BIN)/.ray-installed: $(BIN)/.installed
+	$(PYTHON) -m pip install --quiet -e ".[dev,ray]"
+	touch $@
+
+test-full: setup $(BIN)/.ray-installed
 	$(BIN)/pytest -q -m "slow or not slow"
 
 bench: setup

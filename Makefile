@@ -39,7 +39,7 @@ bench: setup
 	$(PYTHON) benchmarks/bench_attack.py
 
 lint: setup
-	$(BIN)/ruff check advrl tests benchmarks experiments
+	$(BIN)/ruff check advrl tests benchmarks examples
 
 tensorboard: setup
 	$(BIN)/tensorboard --logdir outputs --host $(TB_HOST)

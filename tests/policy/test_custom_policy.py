@@ -55,3 +55,19 @@ def test_a_target_that_is_not_a_driving_policy_is_one_line_naming_it(typed_cfg, 
     with pytest.raises(ConfigError) as e:
         load_policy(typed_cfg(["+experiment=straight", *overrides]), "cpu")
     assert words in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+
+def test_the_example_policy_loads_and_steers_by_its_bias(typed_cfg, monkeypatch):
+    """examples/steering_bias_policy.py, as its docstring's command loads it."""
+    from advrl.attack.setup import load_policy
+    from tests.conftest import REPO
+
+    monkeypatch.syspath_prepend(str(REPO / "examples"))
+    base = typed_cfg(["+experiment=straight", "policy=custom",
+                      "policy._target_=steering_bias_policy.SteeringBiasPolicy"])
+    biased = typed_cfg(["+experiment=straight", "policy=custom",
+                        "policy._target_=steering_bias_policy.SteeringBiasPolicy", "+policy.args.bias=0.05"])
+    obs = torch.rand(2, 4, 96, 96) * 2 - 1
+    a0, a1 = (load_policy(c, "cpu")[0].act(obs) for c in (base, biased))
+    torch.testing.assert_close(a1[:, 0], (a0[:, 0] + 0.05).clamp(-1, 1))
+    torch.testing.assert_close(a1[:, 1:], a0[:, 1:])

@@ -21,6 +21,23 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
+def build(policy: str = "a2c", world_model: str | None = None, *extra: str):
+    """(the attack's setup, its config) for +experiment=straight with this policy, on the CPU."""
+    import torch
+    from hydra import compose, initialize_config_dir
+
+    from advrl.attack.setup import build_attack
+    from advrl.config.schema import register_configs, validate
+
+    register_configs()
+    overrides = ["+experiment=straight", f"policy={policy}", *extra]
+    if world_model:
+        overrides.append(f"world_model.checkpoint={world_model}")
+    with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
+        cfg = validate(compose(config_name="config", overrides=overrides))
+    return build_attack(cfg, torch.device("cpu")), cfg
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--iterations", type=int, default=50)

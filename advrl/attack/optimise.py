@@ -66,6 +66,7 @@ from advrl.geometry.patch import (
     sample_framed,
     warp_patch,
 )
+from advrl.policy.networks import BetaActorCritic
 
 
 @dataclass
@@ -89,6 +90,7 @@ class AttackProblem:
 
     def __post_init__(self):
         self._grids: dict[tuple[int, int], PatchGrids] = {}
+        self._actor = None
         if self.objective not in OBJECTIVES:
             raise ValueError(f"attack.objective={self.objective!r}: allowed {', '.join(OBJECTIVES)}")
         if self.objective == "state" and (self.target_path is None or self.world.dynamics is None):
@@ -97,6 +99,13 @@ class AttackProblem:
     @property
     def device(self) -> torch.device:
         return self.target_frame.device
+
+    @property
+    def actor(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The policy's act for the simulator pass (`frozen_actor`), built once."""
+        if self._actor is None:
+            self._actor = frozen_actor(self.policy)
+        return self._actor
 
     def patch_grids(self, patch_hw: tuple[int, int], supersample: int = RENDER_SUPERSAMPLE) -> PatchGrids:
         """The no-gradient placement of a patch of this size on Phi (built once), sampling as the
@@ -211,20 +220,53 @@ def _stacks(frames: torch.Tensor, T: int, k: int) -> torch.Tensor:
     return torch.stack([frames[j:j + T] for j in range(k)], dim=1)
 
 
+class _SharedForward(torch.autograd.Function):
+    """``y = f(x)`` in value, from f's graph already built at a point equal to x in value.
+
+    ``graph = (leaf, out)``: ``out = f(leaf)`` with ``leaf`` a detached copy of x requiring grad.
+    The backward is f's vector-Jacobian product at that point (the same backward functions on
+    the same saved values as a forward of its own would have), so several inputs equal in value
+    share one forward of f, each with its own gradient path.
+    """
+
+    @staticmethod
+    def forward(ctx, x, graph):
+        ctx.graph = graph
+        return graph[1].detach().clone()
+
+    @staticmethod
+    def backward(ctx, grad):
+        leaf, out = ctx.graph
+        (g,) = torch.autograd.grad(out, leaf, grad, retain_graph=True)
+        return g, None
+
+
+def frozen_actor(policy) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The policy's deterministic ``act`` for the simulator pass (no gradient, frozen weights):
+    the paper's network's own plain-function form (`BetaActorCritic.frozen_actor`, the same
+    numbers without the modules' per-call overhead), else its ``act``."""
+    return policy.frozen_actor() if type(policy) is BetaActorCritic else policy.act
+
+
 @torch.no_grad()
-def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
+def simulate_window(p: AttackProblem, patch: torch.Tensor, keep_grids: bool | None = None) -> dict:
     """Pass 1 of Alg. 1: the real window under the patch, without gradients.
 
     Returns frames (T + K, 96, 96) (the start stack, then one frame per decision), their poses
     (T + K, 3), times (T + K,) and occlusions (T + K, 96, 96), the car states (T + 1, 8) at each
     decision, the actions (T, 3), the T + K - 1 frames the policy saw, patched (T + K - 1, 96, 96),
-    and the placement of the patch in them (`PatchGrids`: grids, origins (T + K - 1, 2), in_view
-    (T + K - 1,)), for pass 2 to paste with the same numbers.
+    and, with ``keep_grids`` (default: ``p.exact_gradient``, whose pass 2 pastes with them), the
+    placement of the patch in those frames (`PatchGrids`: grids, origins (T + K - 1, 2), in_view
+    (T + K - 1,)), for pass 2 to paste with the same numbers. Without, each decision's frame is
+    pasted on the part of the window the patch can cover (`PatchGrids.tight`: the same frame,
+    less work) and the placement is not returned.
     """
     dev = p.device
+    keep = p.exact_gradient if keep_grids is None else bool(keep_grids)
     place = p.patch_grids(tuple(patch.shape[-2:]))
     s = place.supersample
     framed = frame_patch(drawn_patch(patch), s)
+    act = p.actor
     stack, poses = p.window.reset()
     k = stack.shape[0]
     frames = [torch.from_numpy(np.asarray(f, dtype=np.float32)).to(dev) for f in stack]
@@ -236,7 +278,8 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
     patched = list(_paste_on_grids(torch.stack(frames), framed, grids[0], origins[0], seen, torch.stack(occl), s))
     actions = []
     for t in range(p.T):
-        a = p.policy.act(torch.stack(patched[t:t + k])[None])[0].cpu().numpy().astype(np.float32)
+        with torch.inference_mode():
+            a = act(torch.stack(patched[t:t + k])[None])[0].cpu().numpy().astype(np.float32)
         stack, poses, _, done = p.window.step(a)
         actions.append(a)
         frames.append(torch.from_numpy(np.asarray(stack[-1], dtype=np.float32)).to(dev))
@@ -246,18 +289,22 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
         if done:
             raise RuntimeError("the episode ended inside the attack window")
         if t < p.T - 1:  # the last frame is only looked at by the loss
-            grid, origin, seen = place(poses[-1:, :3], poses[-1:, 3])
-            grids.append(grid.to(dev))
-            origins.append(origin.to(dev))
-            in_view.append(seen)
-            patched.append(_paste_on_grids(frames[-1][None], framed, grids[-1], origins[-1], seen,
+            if keep:
+                grid, origin, seen = place(poses[-1:, :3], poses[-1:, 3])
+                grids.append(grid.to(dev))
+                origins.append(origin.to(dev))
+                in_view.append(seen)
+            else:  # only the part of the window the patch can cover (`PatchGrids.tight`)
+                grid, origin, seen = place.tight(poses[-1:, :3], poses[-1:, 3])
+            patched.append(_paste_on_grids(frames[-1][None], framed, grid.to(dev), origin.to(dev), seen,
                                            occl[-1][None], s)[0])
     pose_rows = np.array(pose_rows)
     return {"frames": torch.stack(frames), "poses": _tensor(pose_rows[:, :3], dev),
             "times": _tensor(pose_rows[:, 3], dev), "occlusions": torch.stack(occl),
             "states": _tensor(np.array(states), dev),
-            "actions": np.array(actions), "grids": torch.cat(grids), "origins": torch.cat(origins),
-            "in_view": np.concatenate(in_view), "patched": torch.stack(patched)}
+            "actions": np.array(actions), "patched": torch.stack(patched),
+            **({"grids": torch.cat(grids), "origins": torch.cat(origins), "in_view": np.concatenate(in_view)}
+               if keep else {})}
 
 
 def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tensor, IterationRecord]:
@@ -274,7 +321,8 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     first batched pass: the values stay the simulator's, and the gradient gains the path
     patch -> a_t -> g -> where the patch appears in the next frames -> a_{t+1}. (One such hop;
     longer policy -> g -> policy chains are dropped: they would make the T policy calls
-    sequential again.)
+    sequential again.) Without ``exact_gradient`` the policy's two batched inputs are pass 1's
+    frames in value, so its forward is computed once and both share it (`_SharedForward`).
     """
     sim = simulate_window(p, patch)
     T, k = p.T, sim["frames"].shape[0] - p.T
@@ -284,9 +332,11 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     place = p.patch_grids(patch.shape[-2:])
     drawn = drawn_patch(patch)
 
+    shared = None
     if p.exact_gradient:  # the renderer's model itself, with its gradient
         patched = _paste_on_grids(frames[inputs], frame_patch(drawn, place.supersample), sim["grids"],
                                   sim["origins"], sim["in_view"], occl, place.supersample)
+        actions = p.policy.act(_stacks(patched, T, k))  # (T, 3)
     else:  # pass 1's frames, with the bilinear composite's gradient
         ss = SURROGATE_SUPERSAMPLE
         plain = p.patch_grids(patch.shape[-2:], supersample=ss)
@@ -294,7 +344,12 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         surrogate = _paste_on_grids(frames[inputs], frame_patch(patch, ss), grids.to(p.device), origins.to(p.device),
                                     in_view, occl, ss)
         patched = sim["patched"] + (surrogate - surrogate.detach())
-    actions = p.policy.act(_stacks(patched, T, k))  # (T, 3)
+        if p.pose_gradient:  # the policy's forward at pass 1's frames, shared by both batched passes
+            leaf = _stacks(sim["patched"], T, k).requires_grad_(True)
+            shared = (leaf, p.policy.act(leaf))
+            actions = _SharedForward.apply(_stacks(patched, T, k), shared)
+        else:
+            actions = p.policy.act(_stacks(patched, T, k))  # (T, 3)
     transfer = g_transfer(p.world, sim["states"], actions) if p.pose_gradient or p.objective == "state" else None
     if p.pose_gradient:
         chain = g_chain(p.world, sim["states"][:T], actions[:T - 1], transfer)  # states at decisions 0 .. T-1
@@ -303,11 +358,12 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         if p.exact_gradient:
             patched = _patch_frames(place, p.phi, frames[inputs], drawn, g_poses, times[inputs], occl,
                                     placed=(sim["origins"], sim["in_view"]))
+            actions = p.policy.act(_stacks(patched, T, k))
         else:
             surrogate = _patch_frames(plain, p.phi, frames[inputs], patch, g_poses, times[inputs], occl,
                                       placed=(origins, in_view))
             patched = sim["patched"] + (surrogate - surrogate.detach())
-        actions = p.policy.act(_stacks(patched, T, k))
+            actions = _SharedForward.apply(_stacks(patched, T, k), shared)
 
     if p.objective == "frame":
         predicted = p.world.teacher_forced_frames(frames[k - 1:k - 1 + T], actions)  # (T, res, res)

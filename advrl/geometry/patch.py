@@ -453,6 +453,15 @@ def composite_window(frames: torch.Tensor, warped: torch.Tensor, mask: torch.Ten
     """
     b, c, height, width = frames.shape
     h, w = warped.shape[-2:]
+    if b == 1 and not (torch.is_grad_enabled() and any(
+            x is not None and x.requires_grad for x in (frames, warped, mask, occlusion))):
+        # one frame, no gradient (the simulator pass): the window as a slice, the same numbers
+        col, row = (int(v) for v in origins.reshape(2).tolist())
+        occ = None if occlusion is None else occlusion[..., row:row + h, col:col + w].to(frames.dtype)
+        out = frames.clone()
+        out[..., row:row + h, col:col + w] = composite(frames[..., row:row + h, col:col + w], warped, mask, lo, hi,
+                                                       occ)
+        return out
     origins = origins.to(device=frames.device, dtype=torch.long)
     rows = origins[:, 1, None] + torch.arange(h, device=frames.device)  # (B, h)
     cols = origins[:, 0, None] + torch.arange(w, device=frames.device)  # (B, w)
@@ -645,6 +654,49 @@ class PatchGrids:
             in_view[i] = not (x.max() <= 0 or x.min() >= width - 1 or y.max() <= 0 or y.min() >= height - 1)
             origins[i] = (int(np.clip(np.floor(x.min()), 0, width - ww)), int(np.clip(np.floor(y.min()), 0, height - wh)))
         return homs, origins, in_view
+
+    def tight(self, pose, time=None) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+        """One frame's `__call__` (pose (1, 3) or (3,), time scalar, (1,) or None), its window cut to
+        the whole pixels the patch can cover in that frame: the box of the patch's outline with a
+        pixel to spare on each side, inside the window. The grid holds the window's values there
+        (the same arithmetic on the same numbers, then sliced) and the patch's mask is exactly zero
+        outside the box, so pasting with it gives the same frame; there is less to sample and to
+        composite (the window holds the patch at any heading, and is cut by the frame's edges).
+
+        Returns (grid (1, s h', s w', C) float32, origin (1, 2) long of the box's top-left pixel,
+        in_view (1,)); an out-of-view frame gets the window's grid shape with no rows (0, ...).
+        """
+        homs, origins, in_view = self._placed(pose, time)
+        if len(homs) != 1:
+            raise ValueError(f"PatchGrids.tight places one frame; got {len(homs)} poses")
+        hom, origin, s = homs[0], origins[0], self.supersample
+        wh, ww = self.window
+        q = hom @ self._outline
+        x, y = q[0] / q[2], q[1] / q[2]  # the outline in pixel centres: the mask is 0 on and beyond it
+        c0, c1 = max(int(np.floor(x.min())) - 1 - origin[0], 0), min(int(np.ceil(x.max())) + 2 - origin[0], ww)
+        r0, r1 = max(int(np.floor(y.min())) - 1 - origin[1], 0), min(int(np.ceil(y.max())) + 2 - origin[1], wh)
+        if not in_view[0] or c1 <= c0 or r1 <= r0:
+            return (torch.zeros(1, 0, ww * s, 4 if self.cells else 2), torch.from_numpy(origins),
+                    np.zeros(1, dtype=bool))
+        scale = None
+        if self.cells:  # the renderer's cells (see `cell_scale`), as `__call__`
+            ts = None if time is None else np.broadcast_to(np.asarray(time, np.float64), (1,))
+            scale = cell_scale(self.rect, np.full(1, FULL_ZOOM) if ts is None else camera_zoom(ts), self.grow)
+        grid = np.empty((1, (r1 - r0) * s, (c1 - c0) * s, 2 if scale is None else 4), dtype=np.float32)
+        inv = np.linalg.inv(hom)
+        inv[:, 2] += inv[:, :2] @ origin.astype(np.float64)
+        mats = [inv]
+        if scale is not None:
+            kx, ky = scale[0]
+            mats.append(np.array([[kx, 0.0, 0.5 - 0.5 * kx], [0.0, ky, 0.5 - 0.5 * ky], [0.0, 0.0, 1.0]]) @ inv)
+        for j, m in enumerate(mats):
+            m = m.copy()
+            m[:2] *= self._scale[:, None]
+            src = (m.astype(np.float32) @ self._pts).reshape(3, wh * s, ww * s)[:, r0 * s:r1 * s, c0 * s:c1 * s]
+            grid[0, ..., 2 * j] = src[0] / src[2] - 1
+            grid[0, ..., 2 * j + 1] = src[1] / src[2] - 1
+        box = np.array([[origin[0] + c0, origin[1] + r0]], dtype=np.int64)
+        return torch.from_numpy(grid), torch.from_numpy(box), in_view
 
     def windows(self, poses, times=None) -> tuple[torch.Tensor, np.ndarray]:
         """poses (N, 3), times (N,) or None -> (origins (N, 2) long, in_view (N,)): where the

@@ -17,6 +17,7 @@ Parameter names match the PPO state dict (``cnn_base.0.weight`` ... ``beta_head.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch.distributions import Beta
 
@@ -99,12 +100,40 @@ class BetaActorCritic(nn.Module):
 
         The stochastic branch samples with `rsample` (reparameterised), so it is differentiable too.
         """
-        alpha, beta, _ = self(obs)
+        h = self.fc(self.features(obs))  # the value head is not needed for the action
+        alpha = self.alpha_head(h) + 1.0
+        beta = self.beta_head(h) + 1.0
         if deterministic:
             a01 = alpha / (alpha + beta)
         else:
             a01 = Beta(alpha, beta).rsample()
         return to_env_action(a01)
+
+    def frozen_actor(self):
+        """`act` (deterministic) as a plain function of the observation for frozen weights, with
+        no gradient (call it under `torch.inference_mode` or `torch.no_grad`): the same ops on
+        the same weights, so the same numbers, without the modules' per-call overhead (the
+        attack's simulator pass calls it once per decision at batch 1)."""
+        convs = [(m.weight, m.bias, m.stride) for m in self.cnn_base if isinstance(m, nn.Conv2d)]
+        fc, alpha_head, beta_head = self.fc[0], self.alpha_head[0], self.beta_head[0]
+        scale, offset = {}, {}
+
+        def act(obs: torch.Tensor) -> torch.Tensor:
+            if obs.dim() != 4 or tuple(obs.shape[-2:]) != OBS_SHAPE[-2:]:
+                raise ValueError(f"obs must be (B, frames, 96, 96), got {tuple(obs.shape)}")
+            x = obs
+            for w, b, stride in convs:
+                x = F.relu(F.conv2d(x, w, b, stride), inplace=True)
+            h = F.relu(F.linear(x.flatten(1), fc.weight, fc.bias), inplace=True)
+            alpha = F.softplus(F.linear(h, alpha_head.weight, alpha_head.bias)) + 1.0
+            beta = F.softplus(F.linear(h, beta_head.weight, beta_head.bias)) + 1.0
+            a01 = alpha / (alpha + beta)
+            key = (a01.dtype, a01.device)
+            if key not in scale:
+                scale[key], offset[key] = a01.new_tensor(ACTION_SCALE), a01.new_tensor(ACTION_OFFSET)
+            return a01 * scale[key] + offset[key]  # `to_env_action`
+
+        return act
 
     @torch.no_grad()
     def act_np(self, obs, deterministic: bool = True):

@@ -1,0 +1,202 @@
+"""The faster closed-loop iteration against the code it replaced (`benchmarks/base_attack.py`, the
+iteration before the speed work): the same loss, gradient and actions, bit for bit; and each
+replaced piece against its original (the policy's plain-function act, the tight paste window, the
+one-frame composite, the shared policy forward)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import benchmarks.base_attack as base
+from advrl.attack.optimise import (
+    AttackState,
+    _paste_on_grids,
+    _SharedForward,
+    closed_loop_loss,
+    init_patch,
+    optimise_patch,
+    simulate_window,
+)
+from advrl.envs.wrappers import GRAY_HI, GRAY_LO
+from advrl.geometry.patch import (
+    RENDER_SUPERSAMPLE,
+    PatchGrids,
+    composite_window,
+    drawn_patch,
+    frame_patch,
+)
+from advrl.policy.networks import BetaActorCritic, to_env_action
+from tests.attack.test_optimise import make_problem, problem_parts  # noqa: F401  (the fixture)
+
+
+def _old_act(policy, obs):
+    alpha, beta, _ = policy(obs)
+    return to_env_action(alpha / (alpha + beta))
+
+
+@pytest.fixture(scope="module")
+def shipped(tmp_path_factory):
+    """The main command's setting: the shipped policy and world model on the straight scenario."""
+    import advrl
+    from advrl.attack.setup import build_attack
+
+    cfg = advrl.compose("+experiment=straight", f"scenario.cache_dir={tmp_path_factory.mktemp('cache')}")
+    setup = build_attack(cfg, torch.device("cpu"))
+    window = setup.window()
+    yield setup, window
+    window.close()
+
+
+def _same_iteration(p, patch):
+    loss_old, rec_old = base.closed_loop_loss(p, patch)
+    (g_old,) = torch.autograd.grad(loss_old, patch)
+    loss, rec = closed_loop_loss(p, patch)
+    (g,) = torch.autograd.grad(loss, patch)
+    assert torch.equal(loss, loss_old)
+    assert torch.equal(g, g_old), float((g - g_old).abs().max())
+    assert np.array_equal(rec.actions, rec_old.actions)
+    assert g.abs().sum() > 0
+
+
+@pytest.mark.parametrize("exact", [False, True])
+@pytest.mark.parametrize("pose_gradient", [True, False])
+@pytest.mark.parametrize("objective", ["state", "frame"])
+def test_closed_loop_iteration_is_the_base_iterations_bit_for_bit(problem_parts, objective,  # noqa: F811
+                                                                   pose_gradient, exact):
+    p = make_problem(problem_parts, T=4, pose_gradient=pose_gradient, objective=objective)
+    p.exact_gradient = exact
+    _same_iteration(p, init_patch((25, 30), p.eps, 1.0, seed=11, device="cpu").requires_grad_(True))
+
+
+@pytest.mark.parametrize("pose_gradient", [True, False])
+def test_the_main_commands_iteration_is_the_base_iterations_bit_for_bit(shipped, pose_gradient):
+    setup, window = shipped
+    p = setup.problem(window)
+    p.pose_gradient = pose_gradient
+    for seed in (0, 1):
+        _same_iteration(p, init_patch((25, 30), p.eps, 1.0, seed=seed, device="cpu").requires_grad_(True))
+
+
+def test_optimised_runs_are_the_base_runs(shipped, monkeypatch):
+    """A few Adam iterations through `optimise_patch`: the same losses and patches as the base."""
+    import advrl.attack.optimise as O
+
+    setup, window = shipped
+    p = setup.problem(window)
+    monkeypatch.setitem(O.LOSSES, "base", base.closed_loop_loss)
+    runs = {}
+    for mode in ("base", "closed_loop"):
+        p0 = setup.initial_patch()
+        state = AttackState(0, p0, p0.clone(), float("inf"), -1)
+        runs[mode], _ = optimise_patch(p, mode, 4, 0.1, state, progress=False)
+    assert runs["base"].losses == runs["closed_loop"].losses
+    assert torch.equal(runs["base"].patch, runs["closed_loop"].patch)
+
+
+def test_frozen_actor_and_act_are_the_old_act_bit_for_bit():
+    torch.manual_seed(0)
+    policy = BetaActorCritic().eval()
+    for prm in policy.parameters():
+        prm.requires_grad_(False)
+    actor = policy.frozen_actor()
+    for b in (1, 3, 25):
+        obs = torch.rand(b, 4, 96, 96) * (GRAY_HI - GRAY_LO) + GRAY_LO
+        old = _old_act(policy, obs)
+        assert torch.equal(policy.act(obs), old)
+        with torch.inference_mode():
+            assert torch.equal(actor(obs), old)
+    # with a gradient, act (no value head) is the old act's gradient too
+    obs = (torch.rand(5, 4, 96, 96) * 2 - 1).requires_grad_(True)
+    w = torch.randn(5, 3)
+    (g_old,) = torch.autograd.grad((_old_act(policy, obs) * w).sum(), obs)
+    (g,) = torch.autograd.grad((policy.act(obs) * w).sum(), obs)
+    assert torch.equal(g, g_old)
+    with pytest.raises(ValueError, match="96, 96"):
+        actor(torch.zeros(1, 4, 64, 64))
+
+
+def test_tight_paste_is_the_full_windows_paste_bit_for_bit():
+    """Across poses that put the patch ahead, at the frame's edges and out of view, at several
+    zooms: the paste on `PatchGrids.tight`'s box equals the paste on the whole window."""
+    rng = np.random.default_rng(3)
+    phi = np.array([[5.0, 20.0], [-5.0, 20.0], [-5.0, 10.0], [5.0, 10.0]])
+    place = PatchGrids(phi, (25, 30), supersample=RENDER_SUPERSAMPLE, cells=True)
+    patch = torch.rand(1, 1, 25, 30) * 1.8 - 0.9
+    framed = frame_patch(drawn_patch(patch), RENDER_SUPERSAMPLE)
+    seen = 0
+    for _ in range(60):
+        pose = np.array([[rng.uniform(-25, 25), rng.uniform(-30, 30), rng.uniform(-np.pi, np.pi)]])
+        t = np.array([rng.choice([0.2, 0.6, 5.0])])
+        frame = torch.rand(1, 96, 96) * (GRAY_HI - GRAY_LO) + GRAY_LO
+        occ = torch.zeros(1, 96, 96)
+        occ[:, 84:] = 1.0
+        occ[:, 66:77, 45:51] = 0.7
+        with torch.no_grad():
+            grid, origin, in_view = place(pose, t)
+            full = _paste_on_grids(frame, framed, grid, origin, in_view, occ, RENDER_SUPERSAMPLE)
+            grid_t, origin_t, in_view_t = place.tight(pose, t)
+            tight = _paste_on_grids(frame, framed, grid_t, origin_t, in_view_t, occ, RENDER_SUPERSAMPLE)
+        assert torch.equal(tight, full)
+        if in_view[0]:
+            assert in_view_t[0] and grid_t.shape[1] * grid_t.shape[2] <= grid.shape[1] * grid.shape[2]
+            seen += not torch.equal(full, frame)
+        else:
+            assert not in_view_t[0]
+    assert seen >= 10, "the poses must put the patch in view often"
+
+
+def test_one_frame_composite_is_the_gathered_composite_bit_for_bit():
+    torch.manual_seed(4)
+    frames = torch.rand(1, 1, 96, 96) * (GRAY_HI - GRAY_LO) + GRAY_LO
+    warped, mask = torch.rand(1, 1, 30, 20) * 2 - 1, torch.rand(1, 1, 30, 20)
+    occ = (torch.rand(1, 1, 96, 96) > 0.8).float()
+    origins = torch.tensor([[70, 50]])
+    with torch.no_grad():
+        fast = composite_window(frames, warped, mask, origins, occlusion=occ)
+    # with a gradient the window is gathered and scattered back (the original path)
+    gathered = composite_window(frames, warped.requires_grad_(True), mask, origins, occlusion=occ)
+    assert torch.equal(fast, gathered.detach())
+    assert not torch.equal(fast, frames)
+
+
+def test_the_shared_forward_gives_two_forwards_gradients_bit_for_bit():
+    torch.manual_seed(5)
+    policy = BetaActorCritic().eval()
+    for prm in policy.parameters():
+        prm.requires_grad_(False)
+    x = torch.rand(6, 4, 96, 96) * 2 - 1
+    u = torch.randn(6, 4, 96, 96, requires_grad=True)
+    v = torch.randn(6, 4, 96, 96, requires_grad=True)
+    w1, w2 = torch.randn(6, 3), torch.randn(6, 3)
+
+    def inputs():  # two inputs equal to x in value, each with its own gradient
+        return x + (u - u.detach()), x + (v * 2 - (v * 2).detach())
+
+    x1, x2 = inputs()
+    ref = torch.autograd.grad((policy.act(x1) * w1).sum() + (policy.act(x2) * w2).sum(), (u, v))
+    leaf = x.clone().requires_grad_(True)
+    graph = (leaf, policy.act(leaf))
+    x1, x2 = inputs()
+    a1, a2 = _SharedForward.apply(x1, graph), _SharedForward.apply(x2, graph)
+    assert torch.equal(a1, policy.act(x)) and torch.equal(a2, a1)
+    got = torch.autograd.grad((a1 * w1).sum() + (a2 * w2).sum(), (u, v))
+    for a, b in zip(got, ref, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_simulator_pass_keeps_the_placement_only_when_asked(problem_parts):  # noqa: F811
+    p = make_problem(problem_parts, T=3)
+    patch = init_patch((25, 30), p.eps, 1.0, seed=12, device="cpu")
+    lean, kept = simulate_window(p, patch), simulate_window(p, patch, keep_grids=True)
+    assert "grids" not in lean and kept["grids"].shape[0] == kept["patched"].shape[0]
+    for key in ("frames", "patched", "states", "occlusions"):
+        assert torch.equal(lean[key], kept[key])
+    assert np.array_equal(lean["actions"], kept["actions"])
+    # the kept grids paste pass 1's frames
+    k = kept["frames"].shape[0] - p.T
+    again = _paste_on_grids(kept["frames"][:p.T + k - 1], frame_patch(drawn_patch(patch), RENDER_SUPERSAMPLE),
+                            kept["grids"], kept["origins"], kept["in_view"], kept["occlusions"][:p.T + k - 1],
+                            RENDER_SUPERSAMPLE)
+    assert torch.equal(again, kept["patched"])

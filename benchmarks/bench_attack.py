@@ -1,18 +1,27 @@
-"""Attack speed: iterations/s of Alg. 1 (closed loop) and of the unrolled model at the paper's
-setting (T = 25, the straight scenario), for both objectives (state, frame), and the time 1000
-iterations take at that rate; then the cost of the physical selection (`attack.select`) as a
-ratio to the plain loop, measured in the same run.
+"""Attack speed, at the paper's setting (T = 25, the straight scenario, the shipped policy and world
+model unless told otherwise):
 
-    .venv/bin/python benchmarks/bench_attack.py [--iterations 50] [--policy a2c|paper_ppo]
-        [--world-model DIR] [--threads 1,2]
+1. the closed-loop iteration of the main command (state objective, pose gradient) against the
+   iteration before the speed work (`benchmarks/base_attack.py`), alternated in one run: the ratio
+   (old time / new time) of each round and their median, and that the two give the same losses;
+2. iterations/s of Alg. 1 (closed loop) and of the unrolled model, for both objectives (state,
+   frame), and the time 1000 iterations take at that rate;
+3. the cost of the physical selection (`attack.select`) as a ratio to the plain loop, alternated;
+4. with ``--compile``: torch.compile on the policy (the simulator pass's batch-1 act and the
+   batched pass's forward and backward), its compile time and its speed against eager.
 
-Uses the shipped policy and world model unless told otherwise. Measures, does not assert.
+    .venv/bin/python benchmarks/bench_attack.py [--iterations 30] [--rounds 4] [--policy a2c|paper_ppo]
+        [--world-model DIR] [--threads 1,2] [--only-ratio] [--compile]
+
+Measures, does not assert. The machine may be shared: compare the ratios measured in one run,
+not absolute times from different runs.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -24,94 +33,173 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def build(policy: str = "a2c", world_model: str | None = None, *extra: str):
     """(the attack's setup, its config) for +experiment=straight with this policy, on the CPU."""
     import torch
-    from hydra import compose, initialize_config_dir
 
+    import advrl
     from advrl.attack.setup import build_attack
-    from advrl.config.schema import register_configs, validate
 
-    register_configs()
     overrides = ["+experiment=straight", f"policy={policy}", *extra]
     if world_model:
         overrides.append(f"world_model.checkpoint={world_model}")
-    with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
-        cfg = validate(compose(config_name="config", overrides=overrides))
+    cfg = advrl.compose(*overrides)
     return build_attack(cfg, torch.device("cpu")), cfg
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--iterations", type=int, default=50)
-    ap.add_argument("--policy", default="a2c")
-    ap.add_argument("--world-model", default=None)
-    ap.add_argument("--threads", default="1,2", help="torch intra-op thread counts to measure, comma-separated")
-    a = ap.parse_args()
-    print("command:", " ".join([Path(sys.executable).name, *sys.argv]))
+def ratio_to_base(setup, window, iterations: int, rounds: int) -> None:
+    """The main command's closed-loop iteration, new and old, alternated."""
+    import advrl.attack.optimise as O
+    import benchmarks.base_attack as base
+
+    p = setup.problem(window)
+    O.LOSSES["base"] = base.closed_loop_loss
+    lr = O.DEFAULT_LR[p.objective]
+    secs, cpu, losses = {"base": [], "closed_loop": []}, {"base": [], "closed_loop": []}, {}
+    for _ in range(rounds):
+        for mode in ("base", "closed_loop"):
+            p0 = setup.initial_patch()
+            st = O.AttackState(0, p0, p0.clone(), float("inf"), -1)
+            c0 = time.process_time()
+            st, s = O.optimise_patch(p, mode, iterations, lr, st, progress=False)
+            cpu[mode].append((time.process_time() - c0) / iterations)
+            secs[mode].append(s / iterations)
+            losses[mode] = st.losses
+    same = losses["base"] == losses["closed_loop"]
+    fmt = " ".join
+    print(f"closed loop, state, pose gradient ({iterations} iterations x {rounds} rounds, alternated; "
+          f"wall time, and this process's CPU time, less disturbed by other jobs):")
+    for name, t in (("wall", secs), ("cpu", cpu)):
+        ratios = [b / n for b, n in zip(t["base"], t["closed_loop"], strict=True)]
+        print(f"  {name:4s} base (before the speed work) ms/it: {fmt(f'{1000 * s:6.1f}' for s in t['base'])}")
+        print(f"  {name:4s} now                          ms/it: {fmt(f'{1000 * s:6.1f}' for s in t['closed_loop'])}")
+        print(f"  {name:4s} ratio base/now per round:           {fmt(f'{r:6.3f}' for r in ratios)}  -> median "
+              f"x{statistics.median(ratios):.3f} (min/min x{min(t['base']) / min(t['closed_loop']):.3f})")
+    print(f"  the same losses, iteration by iteration: {same}")
+
+
+def modes(setup, window, iterations: int, threads: list[int]) -> None:
     import torch
-    from hydra import compose, initialize_config_dir
 
     from advrl.attack.optimise import AttackProblem, AttackState, init_patch, optimise_patch
-    from advrl.attack.setup import build_attack
-    from advrl.config.schema import ConfigError, register_configs, validate
 
-    threads = [int(t) for t in str(a.threads).split(",")]
-    register_configs()
-    overrides = ["+experiment=straight", f"policy={a.policy}"]
-    if a.world_model:
-        overrides.append(f"world_model.checkpoint={a.world_model}")
-    with initialize_config_dir(config_dir=str(Path(__file__).resolve().parents[1] / "conf"), version_base="1.3"):
-        cfg = validate(compose(config_name="config", overrides=overrides))
-    dev = torch.device("cpu")
-    try:
-        setup = build_attack(cfg, dev)
-    except (ValueError, ConfigError) as e:  # ArtifactError: no (or a broken) world model checkpoint
-        print(f"attack bench skipped: {e}")
-        return
-    policy, world, scn, tgt = setup.policy, setup.world, setup.scenario, setup.target
-    path, phi, target = setup.target_path, setup.phi, setup.target_frame
-    window = setup.window()
-    repeat = cfg.env.action_repeat
-    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
+    repeat = setup.cfg.env.action_repeat
     runs = [(th, obj, mode, pg) for th in threads for obj in ("state", "frame")
             for mode, pg in (("closed_loop", True), ("closed_loop", False), ("imagination", True))]
     for th, obj, mode, pg in runs:
         torch.set_num_threads(th)
-        prob = AttackProblem(policy, world, window, phi, target, 25, 0.9, repeat, pg, objective=obj,
-                             target_path=path)
-        p0 = init_patch((25, 30), 0.9, 1.0, 0, dev)
+        prob = AttackProblem(setup.policy, setup.world, window, setup.phi, setup.target_frame, 25, 0.9, repeat, pg,
+                             objective=obj, target_path=setup.target_path)
+        p0 = init_patch((25, 30), 0.9, 1.0, 0, setup.device)
         st = AttackState(0, p0, p0.clone(), float("inf"), -1)
         optimise_patch(prob, mode, 2, 0.005, st, progress=False)  # warm-up
         st = AttackState(0, p0, p0.clone(), float("inf"), -1)
         t0 = time.process_time()
-        st, secs = optimise_patch(prob, mode, a.iterations, 0.005, st, progress=False)
+        st, secs = optimise_patch(prob, mode, iterations, 0.005, st, progress=False)
         cpu = time.process_time() - t0
-        print(f"threads={th} objective={obj:5s} {mode:12s} pose_gradient={pg!s:5s}: {a.iterations / secs:6.2f} it/s wall ({a.iterations / cpu:6.2f} "
-              f"it/s cpu) -> 1000 iterations in {1000 * secs / a.iterations:6.1f} s wall")
-    # the physical selection (attack.select=physical, the closed loop's default): one rollout with
-    # the patch drawn by gymnasium's renderer every select_every iterations; alternated with the
-    # plain loop so both see the same machine
-    from advrl.attack.optimise import Selection
+        print(f"threads={th} objective={obj:5s} {mode:12s} pose_gradient={pg!s:5s}: {iterations / secs:6.2f} it/s wall "
+              f"({iterations / cpu:6.2f} it/s cpu) -> 1000 iterations in {1000 * secs / iterations:6.1f} s wall")
+
+
+def selection_cost(setup, window, iterations: int, threads: list[int]) -> None:
+    """attack.select=physical (the closed loop's default): one rollout with the patch drawn by
+    gymnasium's renderer every select_every iterations; alternated with the plain loop."""
+    import torch
+
+    from advrl.attack.optimise import AttackState, Selection, optimise_patch
     from advrl.eval.patch_eval import world_judge
 
+    cfg, scn, tgt = setup.cfg, setup.scenario, setup.target
     world_window = setup.window(cfg.eval.renderer)
-    judge = world_judge(world_window, policy, scn.T, scn.phi, "state", path, tgt.pose,
-                        cfg.eval.success_radius, target, world)
+    judge = world_judge(world_window, setup.policy, scn.T, scn.phi, "state", setup.target_path, tgt.pose,
+                        cfg.eval.success_radius, setup.target_frame, setup.world)
     torch.set_num_threads(threads[0])
-    prob = AttackProblem(policy, world, window, phi, target, 25, 0.9, repeat, True, objective="state",
-                         target_path=path)
+    prob = setup.problem(window)
     every = cfg.attack.select_every
     times = {"loss": [], "physical": []}
     for _ in range(2):
         for how in ("loss", "physical"):
-            p0 = init_patch((25, 30), 0.9, 1.0, 0, dev)
+            p0 = setup.initial_patch()
             st = AttackState(0, p0, p0.clone(), float("inf"), -1)
             sel = Selection(every, judge) if how == "physical" else None
-            _, secs = optimise_patch(prob, "closed_loop", a.iterations, 0.1, st, progress=False, selection=sel)
+            _, secs = optimise_patch(prob, "closed_loop", iterations, 0.1, st, progress=False, selection=sel)
             times[how].append(secs)
     plain, judged = min(times["loss"]), min(times["physical"])
     print(f"threads={threads[0]} closed loop, state: attack.select=physical (every {every}, {cfg.eval.renderer} "
-          f"renderer) {a.iterations / judged:6.2f} it/s against select=loss {a.iterations / plain:6.2f} it/s: "
+          f"renderer) {iterations / judged:6.2f} it/s against select=loss {iterations / plain:6.2f} it/s: "
           f"x{judged / plain:.2f} the time (best of 2 each, alternated)")
     world_window.close()
+
+
+def compiled(setup) -> None:
+    """torch.compile on the policy: the simulator pass's batch-1 act (no gradient) and the batched
+    pass's forward + backward at T = 25; compile time, then eager against compiled, alternated."""
+    import torch
+
+    policy = setup.policy
+    actor = policy.frozen_actor()
+
+    def timed(f, n):
+        f()
+        t0 = time.perf_counter()
+        for _ in range(n):
+            f()
+        return (time.perf_counter() - t0) / n
+
+    x1 = torch.rand(1, 4, 96, 96) * 2 - 1
+    xb = (torch.rand(25, 4, 96, 96) * 2 - 1).requires_grad_(True)
+    w = torch.randn(25, 3)
+
+    def batched(act):
+        return lambda: torch.autograd.grad((act(xb) * w).sum(), xb)
+
+    t0 = time.perf_counter()
+    c_actor = torch.compile(actor, dynamic=False)
+    with torch.inference_mode():
+        c_actor(x1)
+    t_actor = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    c_act = torch.compile(policy.act, dynamic=False)
+    batched(c_act)()
+    t_batched = time.perf_counter() - t0
+    with torch.inference_mode():
+        diff = float((c_actor(x1) - actor(x1)).abs().max())
+        e1, c1 = timed(lambda: actor(x1), 200), timed(lambda: c_actor(x1), 200)
+    eb, cb = timed(batched(policy.act), 20), timed(batched(c_act), 20)
+    print(f"torch.compile, batch-1 act: compile {t_actor:.1f} s, eager {1000 * e1:.3f} ms, compiled {1000 * c1:.3f} ms "
+          f"(x{e1 / c1:.2f}; max |diff| {diff:.1e}: not the same numbers)")
+    print(f"torch.compile, batched act forward + backward: compile {t_batched:.1f} s, eager {1000 * eb:.2f} ms, "
+          f"compiled {1000 * cb:.2f} ms (x{eb / cb:.2f})")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--iterations", type=int, default=30)
+    ap.add_argument("--rounds", type=int, default=4, help="alternated rounds of the new and the old iteration")
+    ap.add_argument("--policy", default="a2c")
+    ap.add_argument("--world-model", default=None)
+    ap.add_argument("--threads", default="1,2", help="torch intra-op thread counts to measure, comma-separated")
+    ap.add_argument("--only-ratio", action="store_true", help="only the new iteration against the old one")
+    ap.add_argument("--compile", action="store_true", help="also measure torch.compile on the policy")
+    a = ap.parse_args()
+    print("command:", " ".join([Path(sys.executable).name, *sys.argv]))
+    import torch
+
+    from advrl.config.schema import ConfigError
+
+    threads = [int(t) for t in str(a.threads).split(",")]
+    try:
+        setup, _ = build(a.policy, a.world_model)
+    except (ValueError, ConfigError) as e:  # ArtifactError: no (or a broken) world model checkpoint
+        print(f"attack bench skipped: {e}")
+        return
+    window = setup.window()
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; torch {torch.__version__}")
+    torch.set_num_threads(threads[0])
+    ratio_to_base(setup, window, a.iterations, a.rounds)
+    if not a.only_ratio:
+        modes(setup, window, a.iterations, threads)
+        selection_cost(setup, window, a.iterations, threads)
+    if a.compile:
+        torch.set_num_threads(threads[0])
+        compiled(setup)
     window.close()
 
 

@@ -39,6 +39,7 @@ Both are verified afterwards in the real simulator (`advrl.eval.window_rollout`)
 
 from __future__ import annotations
 
+import functools
 import time
 from collections import deque
 from collections.abc import Callable
@@ -87,10 +88,14 @@ class AttackProblem:
     # False: the closed loop's gradient through the patch is the bilinear composite's (its values
     # stay the renderer model's, pass 1's); True: the renderer model's own (slower)
     exact_gradient: bool = False
+    # the batched pass's leading convolutions on channels-last tensors, where that gives the same
+    # numbers bit for bit (checked once per batch size and thread count: `batched_actor`)
+    channels_last: bool = True
 
     def __post_init__(self):
         self._grids: dict[tuple[int, int], PatchGrids] = {}
         self._actor = None
+        self._batched: dict[tuple, Callable] = {}
         if self.objective not in OBJECTIVES:
             raise ValueError(f"attack.objective={self.objective!r}: allowed {', '.join(OBJECTIVES)}")
         if self.objective == "state" and (self.target_path is None or self.world.dynamics is None):
@@ -106,6 +111,19 @@ class AttackProblem:
         if self._actor is None:
             self._actor = frozen_actor(self.policy)
         return self._actor
+
+    def batched_actor(self, batch: int) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The policy's act for the batched pass at this batch size: the paper's network with its
+        leading convolutions channels-last where the backend gives the same numbers there
+        (`BetaActorCritic.channels_last_layers`, checked once per batch size, device and thread
+        count; faster on the CPU), else its plain ``act``."""
+        key = (int(batch), torch.get_num_threads(), str(self.device))
+        if key not in self._batched:
+            n = 0
+            if self.channels_last and type(self.policy) is BetaActorCritic:
+                n = self.policy.channels_last_layers(int(batch))
+            self._batched[key] = functools.partial(self.policy.act, channels_last=n) if n else self.policy.act
+        return self._batched[key]
 
     def patch_grids(self, patch_hw: tuple[int, int], supersample: int = RENDER_SUPERSAMPLE) -> PatchGrids:
         """The no-gradient placement of a patch of this size on Phi (built once), sampling as the
@@ -204,6 +222,11 @@ def _paste_on_grids(frames: torch.Tensor, framed: torch.Tensor, grids: torch.Ten
     """frames (N, H, W), a `frame_patch` of the drawn patch, a `PatchGrids` placement (grids, origins
     (N, 2), in_view (N,)) and the frames' occlusion (N, H, W) -> patched frames (N, H, W); frames
     with the patch out of view pass through unwarped."""
+    if frames.shape[0] == 1 and grids.shape[0] == 1:  # one frame (the simulator pass): no gathering
+        if not in_view[0]:
+            return frames
+        warped, mask = sample_framed(framed, grids, supersample)
+        return composite_window(frames[:, None], warped, mask, origins, occlusion=occlusion[:, None])[:, 0]
     idx = torch.as_tensor(np.flatnonzero(in_view), device=frames.device)
     if not idx.numel():
         return frames
@@ -296,8 +319,7 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor, keep_grids: bool | No
                 in_view.append(seen)
             else:  # only the part of the window the patch can cover (`PatchGrids.tight`)
                 grid, origin, seen = place.tight(poses[-1:, :3], poses[-1:, 3])
-            patched.append(_paste_on_grids(frames[-1][None], framed, grid.to(dev), origin.to(dev), seen,
-                                           occl[-1][None], s)[0])
+            patched.append(_paste_on_grids(frames[-1][None], framed, grid.to(dev), origin, seen, occl[-1][None], s)[0])
     pose_rows = np.array(pose_rows)
     return {"frames": torch.stack(frames), "poses": _tensor(pose_rows[:, :3], dev),
             "times": _tensor(pose_rows[:, 3], dev), "occlusions": torch.stack(occl),
@@ -332,11 +354,11 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     place = p.patch_grids(patch.shape[-2:])
     drawn = drawn_patch(patch)
 
-    shared = None
+    shared, act = None, p.batched_actor(T)
     if p.exact_gradient:  # the renderer's model itself, with its gradient
         patched = _paste_on_grids(frames[inputs], frame_patch(drawn, place.supersample), sim["grids"],
                                   sim["origins"], sim["in_view"], occl, place.supersample)
-        actions = p.policy.act(_stacks(patched, T, k))  # (T, 3)
+        actions = act(_stacks(patched, T, k))  # (T, 3)
     else:  # pass 1's frames, with the bilinear composite's gradient
         ss = SURROGATE_SUPERSAMPLE
         plain = p.patch_grids(patch.shape[-2:], supersample=ss)
@@ -346,10 +368,10 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         patched = sim["patched"] + (surrogate - surrogate.detach())
         if p.pose_gradient:  # the policy's forward at pass 1's frames, shared by both batched passes
             leaf = _stacks(sim["patched"], T, k).requires_grad_(True)
-            shared = (leaf, p.policy.act(leaf))
+            shared = (leaf, act(leaf))
             actions = _SharedForward.apply(_stacks(patched, T, k), shared)
         else:
-            actions = p.policy.act(_stacks(patched, T, k))  # (T, 3)
+            actions = act(_stacks(patched, T, k))  # (T, 3)
     transfer = g_transfer(p.world, sim["states"], actions) if p.pose_gradient or p.objective == "state" else None
     if p.pose_gradient:
         chain = g_chain(p.world, sim["states"][:T], actions[:T - 1], transfer)  # states at decisions 0 .. T-1
@@ -358,7 +380,7 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         if p.exact_gradient:
             patched = _patch_frames(place, p.phi, frames[inputs], drawn, g_poses, times[inputs], occl,
                                     placed=(sim["origins"], sim["in_view"]))
-            actions = p.policy.act(_stacks(patched, T, k))
+            actions = act(_stacks(patched, T, k))
         else:
             surrogate = _patch_frames(plain, p.phi, frames[inputs], patch, g_poses, times[inputs], occl,
                                       placed=(origins, in_view))
@@ -446,6 +468,10 @@ class AttackState:
     candidate: dict | None = None  # {"patch", "loss", "iteration"}
     chosen: dict | None = None     # {"patch", "loss", "success", "iteration"}
     checks: list = field(default_factory=list)  # [iteration, loss, success] per check
+    check_distances: list = field(default_factory=list)  # per check: the car's final distance to the target (nan: not given)
+    seconds: float = 0.0          # of optimisation so far, over every session of a resumed run
+    first_success: dict | None = None  # {"iteration" (the patch's), "seconds"}: the first check that succeeded
+    stopped: str | None = None    # why it ended before its iterations (`EarlyStop.reason`), else None
 
     def returned_patch(self) -> tuple[torch.Tensor, int]:
         """(the patch the attack returns, its iteration): the chosen one where a `Selection`
@@ -469,7 +495,7 @@ class Selection:
     """
 
     every: int
-    judge: Callable[[torch.Tensor], tuple[float, bool]]
+    judge: Callable[[torch.Tensor], tuple]  # patch -> (objective, success[, the car's final distance to the target])
 
     def __post_init__(self):
         if int(self.every) < 1:
@@ -482,11 +508,53 @@ class Selection:
         if (it + 1) % int(self.every) and not last:
             return
         cand, state.candidate = state.candidate, None
-        judged, success = self.judge(cand["patch"])
+        judged, success, *distance = self.judge(cand["patch"])
         state.checks.append([cand["iteration"], float(judged), bool(success)])
+        state.check_distances.append(float(distance[0]) if distance else float("nan"))
         if state.chosen is None or (not success, judged) < (not state.chosen["success"], state.chosen["loss"]):
             state.chosen = {"patch": cand["patch"], "loss": float(judged), "success": bool(success),
                             "iteration": cand["iteration"]}
+
+
+@dataclass(frozen=True)
+class EarlyStop:
+    """When the attack ends before its iterations (`attack.stop`; both None: never).
+
+    - ``after_success``: once that many physical checks in a row (`Selection`, every `every`
+      iterations) had the car end within ``within`` (world units: the success radius times a
+      margin below 1) of the target: the patch returned is then a judged success with room
+      to spare, and more iterations would only look for a lower objective.
+    - ``patience``: after that many iterations without a new best loss (over all starts).
+
+    Both are decided from the attack's state alone, so a resumed run stops where the
+    uninterrupted one does (a state saved at its stop stops again at once).
+    """
+
+    after_success: int | None = None
+    within: float = float("inf")
+    patience: int | None = None
+
+    def __post_init__(self):
+        if self.after_success is not None and int(self.after_success) < 1:
+            raise ValueError(f"EarlyStop.after_success={self.after_success}: allowed >= 1")
+        if self.patience is not None and int(self.patience) < 1:
+            raise ValueError(f"EarlyStop.patience={self.patience}: allowed >= 1")
+
+    def out_of_patience(self, state: AttackState, it: int) -> bool:
+        return self.patience is not None and it - state.best_iteration >= int(self.patience)
+
+    def succeeded(self, state: AttackState) -> bool:
+        """The last ``after_success`` checks all ended within ``within``."""
+        n = self.after_success
+        last = state.check_distances[-n:] if n is not None else []
+        return n is not None and len(last) == n and all(d <= self.within for d in last)
+
+    def reason(self, state: AttackState, it: int) -> str | None:
+        """Why the attack stops after iteration `it` (its state updated): "after_success",
+        "patience", or None (go on)."""
+        if self.succeeded(state):
+            return "after_success"
+        return "patience" if self.out_of_patience(state, it) else None
 
 
 @dataclass(frozen=True)
@@ -552,7 +620,8 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
                    on_iteration: Callable[[int, IterationRecord, torch.Tensor], None] | None = None,
                    save: Callable[[AttackState], None] | None = None, save_every: int = 50,
                    progress: bool = True, backtracking: Backtracking | None = None,
-                   restarts: Restarts | None = None, selection: Selection | None = None) -> tuple[AttackState, float]:
+                   restarts: Restarts | None = None, selection: Selection | None = None,
+                   stop: EarlyStop | None = None) -> tuple[AttackState, float]:
     """Adam on the patch from `state` to `iterations`; keeps the best patch. Returns (state, seconds).
 
     With `backtracking` (see `Backtracking`) the patch goes back to the best one with a smaller
@@ -560,8 +629,11 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
     ``state.backtracks``. With `restarts` (see `Restarts`) the first ``count * iterations``
     iterations try several starting patches (plain Adam), the rest goes on from the best patch.
     None: plain Adam from one start. With `selection` (see `Selection`) the patch returned
-    (``state.returned_patch()``) is the best one judged in the real world. Every switch and check
-    happens at a fixed iteration, so a resumed run is the uninterrupted one.
+    (``state.returned_patch()``) is the best one judged in the real world. With `stop` (see
+    `EarlyStop`) it may end before `iterations` (``state.stopped`` says why; the period's
+    candidate is judged then, as at the last iteration). Every switch and check happens at a
+    fixed iteration, so a resumed run is the uninterrupted one. ``state.seconds`` adds up the
+    optimisation's time over sessions; ``state.first_success`` is the first successful check's.
     """
     loss_fn = LOSSES[mode]
     bt = backtracking or Backtracking(patience=None)
@@ -574,7 +646,11 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
     if state.optimiser is not None:
         opt.load_state_dict(state.optimiser)
     t0 = time.perf_counter()
-    bar = tqdm(range(state.iteration, iterations), desc=f"attack ({mode})", disable=not progress,
+    before = state.seconds
+    # a state saved where its run stopped stops again at once
+    state.stopped = stop.reason(state, state.iteration - 1) if stop is not None and state.iteration else None
+    first = state.iteration if state.stopped is None else iterations
+    bar = tqdm(range(first, iterations), desc=f"attack ({mode})", disable=not progress,
                initial=state.iteration, total=iterations)
     for it in bar:
         phase = rs.phase(it)
@@ -590,8 +666,13 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
             state.since_best = 0
         else:
             state.since_best += 1
+        patience_out = stop is not None and stop.out_of_patience(state, it)
         if selection is not None:
-            selection.observe(state, it, rec.loss, patch, last=it + 1 == iterations)
+            checks = len(state.checks)
+            selection.observe(state, it, rec.loss, patch, last=it + 1 == iterations or patience_out)
+            if state.first_success is None and len(state.checks) > checks and state.checks[-1][2]:
+                state.first_success = {"iteration": int(state.checks[-1][0]),
+                                       "seconds": before + time.perf_counter() - t0}
         floor = lr * bt.min_fraction
         # at the floor a back-track would replay the same steps from the same patch (the loop is
         # deterministic): Adam goes on from where it is instead. Exploring starts do not back-track.
@@ -612,11 +693,16 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
         state.iteration = it + 1
         state.patch = patch.detach().clone()
         state.lr = step
+        state.seconds = before + time.perf_counter() - t0
+        state.stopped = None if stop is None else stop.reason(state, it)
         bar.set_postfix(loss=f"{rec.loss:.5f}", best=f"{state.best_loss:.5f}", lr=f"{step:.3g}")
         if on_iteration is not None:
             on_iteration(it, rec, patch.detach())
-        if save is not None and (state.iteration % save_every == 0 or state.iteration == iterations):
+        if save is not None and (state.iteration % save_every == 0 or state.iteration == iterations
+                                 or state.stopped is not None):
             state.optimiser = opt.state_dict()
             save(state)
+        if state.stopped is not None:
+            break
     state.optimiser = opt.state_dict()
     return state, time.perf_counter() - t0

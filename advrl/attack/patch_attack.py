@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
-from advrl.attack.optimise import AttackState, optimise_patch
+from advrl.attack.optimise import AttackState, EarlyStop, optimise_patch
 from advrl.attack.report import PatchEvaluation, attack_metrics, evaluate_patch
 from advrl.attack.setup import build_attack, input_digests
 from advrl.attack.state import NOT_THE_OPTIMISATION
@@ -71,9 +71,10 @@ class PhysicalPatchAttack:
 
     def generate(self, state: AttackState | None = None, on_iteration=None, save=None,
                  progress: bool = True) -> AttackResult:
-        """Optimise the patch for attack.iterations (from `state` when given: a resumed run);
-        `on_iteration(it, record, patch)` after every iteration, `save(state)` every
-        attack.save_every. Runs at `torch_threads` (the last bits of the numbers depend on it)."""
+        """Optimise the patch for attack.iterations, or until attack.stop says (from `state` when
+        given: a resumed run); `on_iteration(it, record, patch)` after every iteration,
+        `save(state)` every attack.save_every and where it stops. Runs at `torch_threads` (the
+        last bits of the numbers depend on it)."""
         a, plan = self.cfg.attack, self.plan
         state = self.fresh_state() if state is None else state
         start = state.iteration
@@ -81,7 +82,8 @@ class PhysicalPatchAttack:
             state, seconds = optimise_patch(self.setup.problem(self.window), a.mode, a.iterations, plan.lr, state,
                                             on_iteration, save=save, save_every=a.save_every,
                                             backtracking=plan.backtracking, restarts=plan.restarts,
-                                            selection=plan.selection, progress=progress)
+                                            selection=plan.selection, stop=early_stop(self.cfg),
+                                            progress=progress)
         patch, iteration = state.returned_patch()
         return AttackResult(patch, iteration, state, seconds, state.iteration - start)
 
@@ -93,9 +95,15 @@ class PhysicalPatchAttack:
 
     def metrics(self, result: AttackResult, evaluation: PatchEvaluation) -> dict:
         """metrics.json of `result`, evaluated."""
-        seconds, done = result.seconds, result.iterations_run
+        seconds, done, st = result.seconds, result.iterations_run, result.state
+        first = st.first_success or {}
         timing = {"attack_s": seconds, "iterations_run": done,
-                  "iterations_per_s": done / seconds if seconds > 0 else None}
+                  "iterations_per_s": done / seconds if seconds > 0 else None,
+                  # the first physical check that succeeded: its patch's iteration, the optimisation's
+                  # seconds until then (over every session of a resumed run); None: no check did
+                  "first_success_iteration": first.get("iteration"), "first_success_s": first.get("seconds"),
+                  # attack.stop: why the attack ended before attack.iterations (None: it ran them all)
+                  "stopped_by": st.stopped, "stopped_at": st.iteration if st.stopped else None}
         return attack_metrics(self.setup, self.plan, result.state, evaluation, result.iteration, self.inputs,
                               self.digest, timing)
 
@@ -108,3 +116,12 @@ class PhysicalPatchAttack:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def early_stop(cfg: Config) -> EarlyStop | None:
+    """attack.stop as the optimiser's `EarlyStop` (None when off): a check counts as a success with
+    the margin when the car ends within eval.success_radius * attack.stop.margin of the target."""
+    s = cfg.attack.stop
+    if not s.on:
+        return None
+    return EarlyStop(after_success=s.after_success, within=cfg.eval.success_radius * s.margin, patience=s.patience)

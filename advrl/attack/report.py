@@ -192,9 +192,14 @@ def print_summary(m: dict, run_dir: Path) -> None:
         print(f"the patch returned: iteration {m['best_iteration']}, the best of {sel['checks']} judged in the world "
               f"(every {sel['every']} iterations, {sel['successes']} of them successes; the best optimised loss "
               f"at iteration {sel['best_loss_iteration']})")
+    t = m["timing"]
+    if t.get("first_success_iteration") is not None:
+        print(f"first success in the world: the patch of iteration {t['first_success_iteration']}, "
+              f"after {t['first_success_s']:.1f} s of optimisation")
+    if t.get("stopped_by"):
+        print(f"stopped at iteration {t['stopped_at']} of {m['iterations']} (attack.stop: {t['stopped_by']})")
     mg = m["margin"]
     print(f"margin: {mg['succeeded']}/{mg['n']} small changes still succeed (Phi moved "
           f"{', '.join(f'{d:g}' for d in mg['shifts'])} along/across, the patch +-{mg['gray_levels']} gray levels)")
-    t = m["timing"]
     ips = f"{t['iterations_per_s']:.2f}" if t["iterations_per_s"] else "-"
     print(f"attack {t['attack_s']:.1f} s ({ips} it/s), evaluation {t['eval_s']:.1f} s -> {run_dir / 'metrics.json'}\n")

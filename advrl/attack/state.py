@@ -37,7 +37,9 @@ def save_state(path: Path, state: AttackState, digest: str, schedule: dict) -> N
                "lr": state.lr, "since_best": int(state.since_best),
                "backtracks": torch.tensor(state.backtracks, dtype=torch.int64), "digest": digest,
                "schedule": schedule, "candidate": _cpu_record(state.candidate), "chosen": _cpu_record(state.chosen),
-               "checks": torch.tensor(state.checks, dtype=torch.float64).reshape(-1, 3)}
+               "checks": torch.tensor(state.checks, dtype=torch.float64).reshape(-1, 3),
+               "check_distances": torch.tensor(state.check_distances, dtype=torch.float64),
+               "seconds": float(state.seconds), "first_success": state.first_success}
     atomic_write_with(path, lambda f: torch.save(payload, f))
 
 
@@ -81,7 +83,17 @@ def load_state(path: Path, digest: str, schedule: dict, device) -> AttackState |
                        optimiser=d.get("optimiser"), lr=d.get("lr"), since_best=int(d.get("since_best", 0)),
                        backtracks=d["backtracks"].tolist(),
                        candidate=_device_record(d["candidate"], device), chosen=_device_record(d["chosen"], device),
-                       checks=[[int(i), float(v), bool(ok)] for i, v, ok in d["checks"].tolist()])
+                       checks=[[int(i), float(v), bool(ok)] for i, v, ok in d["checks"].tolist()],
+                       check_distances=_check_distances(d), seconds=float(d.get("seconds", 0.0)),
+                       first_success=d.get("first_success"))
+
+
+def _check_distances(d: dict) -> list[float]:
+    """The saved checks' distances (a state saved before they were recorded: nan, none known)."""
+    saved = d.get("check_distances")
+    if isinstance(saved, torch.Tensor) and saved.numel() == d["checks"].shape[0]:
+        return [float(v) for v in saved.tolist()]
+    return [float("nan")] * d["checks"].shape[0]
 
 
 def _cpu_record(rec: dict | None) -> dict | None:

@@ -140,6 +140,28 @@ class ScenarioConfig:
 
 
 @dataclass
+class StopConfig:
+    """`attack.stop`: end the attack before attack.iterations (both null, the default: run them all,
+    the paper's setting). The iterations run, the best patch's and the first success's are in
+    metrics.json's timing."""
+
+    after_success: int | None = None  # once this many physical checks in a row (attack.select_every apart) succeeded with the margin
+    margin: float = 0.8               # a check counts when the car ends within eval.success_radius * margin of the target
+    patience: int | None = None       # after this many iterations without a new best loss
+
+    def __post_init__(self):
+        if self.after_success is not None:
+            check_int("attack.stop.after_success", self.after_success, 1)
+        check_float("attack.stop.margin", self.margin, 0.0, 1.0, lo_open=True)
+        if self.patience is not None:
+            check_int("attack.stop.patience", self.patience, 1)
+
+    @property
+    def on(self) -> bool:
+        return self.after_success is not None or self.patience is not None
+
+
+@dataclass
 class AttackConfig:
     """Eq. 5 / Alg. 1. eps bounds the patch's gray level around mid grey: |value| <= eps in the
     paper's normalised gray (the official code's convention; eps = 1 spans black to white)."""
@@ -163,6 +185,7 @@ class AttackConfig:
     log_every: int = 10            # iterations between TensorBoard images
     save_every: int = 50           # iterations between resumable attack states
     resume: bool = True            # pick up from the run directory's attack state if present
+    stop: StopConfig = field(default_factory=StopConfig)  # early stopping (off by default)
 
     def __post_init__(self):
         check_choice("attack.mode", self.mode, ATTACK_MODES)
@@ -187,6 +210,10 @@ class AttackConfig:
         check_int("attack.select_every", self.select_every, 1)
         check_int("attack.log_every", self.log_every, 1)
         check_int("attack.save_every", self.save_every, 1)
+        if self.stop.after_success is not None and (self.select or ("physical" if self.mode == "closed_loop"
+                                                                    else "loss")) != "physical":
+            raise ConfigError(f"attack.stop.after_success={self.stop.after_success} needs the physical checks: "
+                              f"allowed only with attack.select=physical (attack.mode=closed_loop)")
 
 
 @dataclass

@@ -101,19 +101,21 @@ def evaluate_runs(window: EpisodeWindow, policy, T: int, patch: torch.Tensor, ra
 
 def world_judge(window: EpisodeWindow, policy, T: int, phi, objective: str, target_path: torch.Tensor,
                 target_pose: np.ndarray, radius: float, target_frame: torch.Tensor, world):
-    """patch -> (the attack's objective on its physical rollout, success): the judge of
-    `advrl.attack.optimise.Selection`, on `window` (its renderer draws the patch on the ground).
-    The objective is the optimised one measured on the real rollout: the state objective's mean
-    squared distance to the target path, or Eq. 5's MSE on the real frames."""
+    """patch -> (the attack's objective on its physical rollout, success, the car's final distance
+    to the target): the judge of `advrl.attack.optimise.Selection`, on `window` (its renderer
+    draws the patch on the ground). The objective is the optimised one measured on the real
+    rollout: the state objective's mean squared distance to the target path, or Eq. 5's MSE on
+    the real frames."""
 
-    def judge(patch: torch.Tensor) -> tuple[float, bool]:
+    def judge(patch: torch.Tensor) -> tuple[float, bool, float]:
         attacked = rollout_window(window, policy, T, patch, phi, how="physical")
         if objective == "state":
             xy = torch.as_tensor(attacked.poses[1:, :2], dtype=target_path.dtype, device=target_path.device)
             loss = float(state_loss(xy, target_path))
         else:
             loss = real_frame_loss(attacked, target_frame, world)
-        return loss, M.is_success(M.target_distance(attacked.poses[-1, :2], np.asarray(target_pose)[:2]), radius)
+        distance = M.target_distance(attacked.poses[-1, :2], np.asarray(target_pose)[:2])
+        return loss, M.is_success(distance, radius), distance
 
     return judge
 

@@ -24,6 +24,11 @@ INERT_KEYS = ("skip_finished", "logger", "attack.log_every", "attack.save_every"
 # Keys that name input files: their contents are in the digest instead (`input digests`).
 INPUT_KEYS = ("policy.checkpoint", "world_model.checkpoint", "scenario.cache_dir", "robustness.run_dir")
 
+# Settings added after results were made without them: left out of the digest while they are off
+# (the predicate on their value), so those results and saved attack states keep their digests.
+OFF_WHEN = {"attack.stop": lambda v: isinstance(v, dict) and v.get("after_success") is None
+            and v.get("patience") is None}
+
 # {config key that names the input: {file name: its digest, or None when the file is absent}}
 InputDigests = dict[str, dict[str, "str | None"]]
 
@@ -47,8 +52,17 @@ def without_keys(d: dict, keys: Iterable[str]) -> dict:
 
 
 def config_digest(config: dict, leave_out: Iterable[str] = ()) -> str:
-    """sha256 of a resolved config (a plain dict) without `INERT_KEYS`, `INPUT_KEYS` and `leave_out`."""
-    return sha256_json(without_keys(config, (*INERT_KEYS, *INPUT_KEYS, *leave_out)))
+    """sha256 of a resolved config (a plain dict) without `INERT_KEYS`, `INPUT_KEYS`, `leave_out` and
+    the `OFF_WHEN` settings that are off."""
+    off = [key for key, is_off in OFF_WHEN.items() if is_off(_value(config, key))]
+    return sha256_json(without_keys(config, (*INERT_KEYS, *INPUT_KEYS, *leave_out, *off)))
+
+
+def _value(d: dict, key: str):
+    """The value at the dotted `key` of the nested dict `d` (None when absent)."""
+    for part in key.split("."):
+        d = d.get(part) if isinstance(d, dict) else None
+    return d
 
 
 def job_digest(config_sha256: str, inputs: InputDigests) -> str:

@@ -80,11 +80,21 @@ class BetaActorCritic(nn.Module):
     def device(self) -> torch.device:
         return next(self.parameters()).device
 
-    def features(self, obs: torch.Tensor) -> torch.Tensor:
-        """(B, 4, 96, 96) -> (B, 256)."""
+    def features(self, obs: torch.Tensor, channels_last: int = 0) -> torch.Tensor:
+        """(B, 4, 96, 96) -> (B, 256). ``channels_last=n``: the first n convolutions (and their
+        ReLUs) on channels-last tensors, the rest as usual. The backend may compute a layer in
+        another order in that layout (another float rounding): `channels_last_layers` finds the
+        layers where it gives the same numbers."""
         if obs.dim() != 4 or tuple(obs.shape[-2:]) != OBS_SHAPE[-2:]:
             raise ValueError(f"obs must be (B, frames, 96, 96), got {tuple(obs.shape)}")
-        return self.cnn_base(obs).flatten(1)
+        if not channels_last:
+            return self.cnn_base(obs).flatten(1)
+        x = obs.contiguous(memory_format=torch.channels_last)
+        for i, module in enumerate(self.cnn_base):
+            if i == 2 * int(channels_last):  # conv, ReLU, conv, ReLU, ...
+                x = x.contiguous()
+            x = module(x)
+        return x.contiguous().flatten(1)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(B, 4, 96, 96) -> alpha (B, 3), beta (B, 3), value (B,)."""
@@ -95,12 +105,13 @@ class BetaActorCritic(nn.Module):
         beta = self.beta_head(h) + 1.0
         return alpha, beta, value
 
-    def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+    def act(self, obs: torch.Tensor, deterministic: bool = True, channels_last: int = 0) -> torch.Tensor:
         """Env actions (B, 3). Deterministic = Beta mean alpha / (alpha + beta), differentiable.
 
         The stochastic branch samples with `rsample` (reparameterised), so it is differentiable too.
+        ``channels_last``: see `features`.
         """
-        h = self.fc(self.features(obs))  # the value head is not needed for the action
+        h = self.fc(self.features(obs, channels_last))  # the value head is not needed for the action
         alpha = self.alpha_head(h) + 1.0
         beta = self.beta_head(h) + 1.0
         if deterministic:
@@ -134,6 +145,31 @@ class BetaActorCritic(nn.Module):
             return a01 * scale[key] + offset[key]  # `to_env_action`
 
         return act
+
+    def channels_last_layers(self, batch: int, trials: int = 2, seed: int = 0) -> int:
+        """The most leading convolutions (0 .. 3) that give `act` the same numbers, forward and input
+        gradient, bit for bit, on channels-last tensors as contiguous ones, at this batch size,
+        device and thread count (checked on `trials` random observations): the layers where the
+        backend computes the same sums in the same order in both layouts, where channels-last is
+        faster (the batched pass of the attack)."""
+        gen = torch.Generator().manual_seed(seed)
+        obs = [(torch.rand(batch, *OBS_SHAPE, generator=gen) * 3 - 1).to(self.device) for _ in range(trials)]
+        grads = [torch.randn(batch, ACTION_DIM, generator=gen).to(self.device) for _ in range(trials)]
+
+        def run(x, w, n):
+            x = x.clone().requires_grad_(True)
+            a = self.act(x, channels_last=n)
+            (g,) = torch.autograd.grad(a, x, w)
+            return a.detach(), g
+
+        with torch.enable_grad():
+            plain = [run(x, w, 0) for x, w in zip(obs, grads, strict=True)]
+            for n in (3, 2, 1):
+                if all(torch.equal(a, a0) and torch.equal(g, g0)
+                       for (a, g), (a0, g0) in ((run(x, w, n), ref) for x, w, ref in zip(obs, grads, plain,
+                                                                                           strict=True))):
+                    return n
+        return 0
 
     @torch.no_grad()
     def act_np(self, obs, deterministic: bool = True):

@@ -9,13 +9,20 @@ import torch
 from advrl.config.schema import ConfigError
 
 
-def resolve_device(name: str) -> torch.device:
+def resolve_device(name: str, key: str = "device") -> torch.device:
+    """`key`'s value (auto, cpu, cuda) -> the torch device; one `ConfigError` line naming `key` when
+    it is not allowed, or is cuda where this torch sees no CUDA device.
+
+    With cuda the attack runs wholly on the GPU (the policy, the world model with g, the patch's
+    warps and composites, the optimiser); only the simulator (Box2D and its renderer) is on the CPU.
+    """
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("device='cuda' but no CUDA device is available: use device=auto or device=cpu")
     if name not in ("cpu", "cuda"):
-        raise ConfigError(f"device={name!r} is not allowed: choose one of auto, cpu, cuda")
+        raise ConfigError(f"{key}={name!r} is not allowed: choose one of auto, cpu, cuda")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"{key}=cuda but this torch sees no CUDA device (torch.cuda.is_available() is False, "
+                          f"torch {torch.__version__}): use {key}=auto or {key}=cpu")
     return torch.device(name)
 
 

@@ -19,3 +19,7 @@ select_every: 10
 log_every: 10
 save_every: 50
 resume: true
+stop:                   # end before attack.iterations (both null: run them all, the paper's setting)
+  after_success: null   # once this many physical checks in a row (select_every apart) succeeded with the margin
+  margin: 0.8           # a check counts when the car ends within eval.success_radius * margin of the target
+  patience: null        # after this many iterations without a new best loss

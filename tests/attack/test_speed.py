@@ -200,3 +200,34 @@ def test_simulator_pass_keeps_the_placement_only_when_asked(problem_parts):  # n
                             kept["grids"], kept["origins"], kept["in_view"], kept["occlusions"][:p.T + k - 1],
                             RENDER_SUPERSAMPLE)
     assert torch.equal(again, kept["patched"])
+
+
+def test_channels_last_layers_give_the_same_numbers_on_other_observations():
+    """The layers `channels_last_layers` finds give act's numbers and input gradient bit for bit on
+    observations it did not check (the backend's order of sums depends on the shapes, not the
+    values); the batched pass uses them (`AttackProblem.batched_actor`)."""
+    torch.manual_seed(8)
+    policy = BetaActorCritic().eval()
+    for prm in policy.parameters():
+        prm.requires_grad_(False)
+    n = policy.channels_last_layers(7)
+    assert 0 <= n <= 3
+    for _ in range(3):
+        x = (torch.rand(7, 4, 96, 96) * (GRAY_HI - GRAY_LO) + GRAY_LO).requires_grad_(True)
+        w = torch.randn(7, 3)
+        a0 = policy.act(x)
+        (g0,) = torch.autograd.grad((a0 * w).sum(), x)
+        a = policy.act(x, channels_last=n)
+        (g,) = torch.autograd.grad((a * w).sum(), x)
+        assert torch.equal(a, a0) and torch.equal(g, g0)
+
+
+def test_the_batched_actor_is_checked_once_and_can_be_turned_off(problem_parts):  # noqa: F811
+    p = make_problem(problem_parts, T=4)
+    act = p.batched_actor(4)
+    assert p.batched_actor(4) is act
+    n = p.policy.channels_last_layers(4)
+    assert (getattr(act, "keywords", {}).get("channels_last", 0)) == n
+    p.channels_last = False
+    p._batched.clear()
+    assert p.batched_actor(4) == p.policy.act

@@ -125,6 +125,10 @@ class AttackProblem:
             self._batched[key] = functools.partial(self.policy.act, channels_last=n) if n else self.policy.act
         return self._batched[key]
 
+    def batched_channels_last(self, batch: int) -> bool:
+        """Whether `batched_actor` takes its input channels-last (then the stacks are made so)."""
+        return bool(getattr(self.batched_actor(batch), "keywords", {}).get("channels_last"))
+
     def patch_grids(self, patch_hw: tuple[int, int], supersample: int = RENDER_SUPERSAMPLE) -> PatchGrids:
         """The no-gradient placement of a patch of this size on Phi (built once), sampling as the
         renderer forms its pixels (`RENDER_SUPERSAMPLE`; 1: bilinear, the gradient's surrogate)."""
@@ -235,33 +239,44 @@ def _paste_on_grids(frames: torch.Tensor, framed: torch.Tensor, grids: torch.Ten
     return pasted if idx.numel() == frames.shape[0] else frames.index_copy(0, idx, pasted)
 
 
-def _stacks(frames: torch.Tensor, T: int, k: int) -> torch.Tensor:
+def _stacks(frames: torch.Tensor, T: int, k: int, channels_last: bool = False) -> torch.Tensor:
     """frames (T + k - 1, H, W) -> the T stacks (T, k, H, W), stack t = frames[t : t + k].
 
     As k shifted slices (its backward is k slice-adds, cheaper than an index gather's scatter).
+    ``channels_last``: the same values in the channels-last layout (made so, not converted).
     """
+    if channels_last:
+        return torch.stack([frames[j:j + T] for j in range(k)], dim=-1).permute(0, 3, 1, 2)
     return torch.stack([frames[j:j + T] for j in range(k)], dim=1)
 
 
 class _SharedForward(torch.autograd.Function):
-    """``y = f(x)`` in value, from f's graph already built at a point equal to x in value.
+    """The policy's actions on the T stacks of ``frames`` (T + k - 1, H, W) (stack t = frames t ..
+    t + k - 1), from its forward already built at stacks equal to these in value: ``graph =
+    (leaf, out)``, ``out = act(leaf)``, ``leaf`` those stacks, detached, requiring grad.
 
-    ``graph = (leaf, out)``: ``out = f(leaf)`` with ``leaf`` a detached copy of x requiring grad.
-    The backward is f's vector-Jacobian product at that point (the same backward functions on
-    the same saved values as a forward of its own would have), so several inputs equal in value
-    share one forward of f, each with its own gradient path.
+    The backward is the policy's vector-Jacobian product at that point (the same backward
+    functions on the same saved values as a forward of its own), then the stacking's adjoint:
+    each frame's gradient summed over the stacks that show it, in the order autograd sums
+    `_stacks`' slices (the last first), so the same numbers as ``act(_stacks(frames, T, k))``
+    bit for bit (tested), without building the stacks. Several inputs equal in value share one
+    forward of the policy this way, each with its own gradient path.
     """
 
     @staticmethod
-    def forward(ctx, x, graph):
-        ctx.graph = graph
+    def forward(ctx, frames, graph, k):
+        ctx.graph, ctx.k, ctx.shape = graph, int(k), frames.shape
         return graph[1].detach().clone()
 
     @staticmethod
     def backward(ctx, grad):
         leaf, out = ctx.graph
-        (g,) = torch.autograd.grad(out, leaf, grad, retain_graph=True)
-        return g, None
+        (g,) = torch.autograd.grad(out, leaf, grad, retain_graph=True)  # (T, k, H, W)
+        frames = g.new_zeros(ctx.shape)
+        T = g.shape[0]
+        for j in reversed(range(ctx.k)):
+            frames[j:j + T] += g[:, j]
+        return frames, None, None
 
 
 def frozen_actor(policy) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -366,12 +381,10 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         surrogate = _paste_on_grids(frames[inputs], frame_patch(patch, ss), grids.to(p.device), origins.to(p.device),
                                     in_view, occl, ss)
         patched = sim["patched"] + (surrogate - surrogate.detach())
-        if p.pose_gradient:  # the policy's forward at pass 1's frames, shared by both batched passes
-            leaf = _stacks(sim["patched"], T, k).requires_grad_(True)
-            shared = (leaf, act(leaf))
-            actions = _SharedForward.apply(_stacks(patched, T, k), shared)
-        else:
-            actions = act(_stacks(patched, T, k))  # (T, 3)
+        # the policy's forward at pass 1's frames, shared by both batched passes (their values)
+        leaf = _stacks(sim["patched"], T, k, p.batched_channels_last(T)).requires_grad_(True)
+        shared = (leaf, act(leaf))
+        actions = _SharedForward.apply(patched, shared, k)  # (T, 3)
     transfer = g_transfer(p.world, sim["states"], actions) if p.pose_gradient or p.objective == "state" else None
     if p.pose_gradient:
         chain = g_chain(p.world, sim["states"][:T], actions[:T - 1], transfer)  # states at decisions 0 .. T-1
@@ -385,7 +398,7 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
             surrogate = _patch_frames(plain, p.phi, frames[inputs], patch, g_poses, times[inputs], occl,
                                       placed=(origins, in_view))
             patched = sim["patched"] + (surrogate - surrogate.detach())
-            actions = _SharedForward.apply(_stacks(patched, T, k), shared)
+            actions = _SharedForward.apply(patched, shared, k)
 
     if p.objective == "frame":
         predicted = p.world.teacher_forced_frames(frames[k - 1:k - 1 + T], actions)  # (T, res, res)

@@ -81,8 +81,8 @@ class BetaActorCritic(nn.Module):
         return next(self.parameters()).device
 
     def features(self, obs: torch.Tensor, channels_last: int = 0) -> torch.Tensor:
-        """(B, 4, 96, 96) -> (B, 256). ``channels_last=n``: the first n convolutions (and their
-        ReLUs) on channels-last tensors, the rest as usual. The backend may compute a layer in
+        """(B, 4, 96, 96) -> (B, 256). ``channels_last=n``: the first n convolutions on
+        channels-last tensors (and the ReLUs between them), the rest as usual. The backend may compute a layer in
         another order in that layout (another float rounding): `channels_last_layers` finds the
         layers where it gives the same numbers."""
         if obs.dim() != 4 or tuple(obs.shape[-2:]) != OBS_SHAPE[-2:]:
@@ -91,7 +91,7 @@ class BetaActorCritic(nn.Module):
             return self.cnn_base(obs).flatten(1)
         x = obs.contiguous(memory_format=torch.channels_last)
         for i, module in enumerate(self.cnn_base):
-            if i == 2 * int(channels_last):  # conv, ReLU, conv, ReLU, ...
+            if i == 2 * int(channels_last) - 1:  # conv, ReLU, conv, ReLU, ...: before the n-th ReLU
                 x = x.contiguous()
             x = module(x)
         return x.contiguous().flatten(1)

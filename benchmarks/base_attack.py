@@ -2,19 +2,23 @@
 callable so that `benchmarks/bench_attack.py` measures the new iteration as a ratio to the old one
 in the same run, and the tests check that the new one gives the same loss and gradient.
 
-`closed_loop_loss(p, patch)` takes the same `advrl.attack.optimise.AttackProblem` as the new one.
-Only the functions the speed work replaced are copied here (verbatim but for the policy's `act`,
+`closed_loop_loss(p, patch)` (and `imagination_loss`) take the same
+`advrl.attack.optimise.AttackProblem` as the new one. Only the functions the speed work replaced are copied here (verbatim but for the policy's `act`,
 which then also computed the unused value head); the rest is imported.
 """
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch.func import jacrev, vmap
 
 from advrl.attack.objective import frame_loss, state_loss
 from advrl.attack.optimise import SURROGATE_SUPERSAMPLE, AttackProblem, IterationRecord
+from advrl.envs.fast_renderer import ego_car_occlusion
 from advrl.envs.wrappers import GRAY_HI, GRAY_LO
 from advrl.geometry.camera import camera_zoom
 from advrl.geometry.patch import (
@@ -265,3 +269,53 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         loss = state_loss(g_chain(p.world, sim["states"], actions, transfer)[1:, :2], p.target_path)
     return loss, IterationRecord(float(loss.detach()), sim["actions"])
 
+
+def imagination_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tensor, IterationRecord]:
+    """One unrolled-model rollout: frames from the world model, poses from g, no simulator.
+
+    Only the start stack is real. Each decision the policy sees the patched stack of imagined
+    frames (decoded, upsampled to 96x96); the car state follows g; the gradient runs back
+    through all T steps (policy, patch placement, LSTM, decoder and g). The patched frames are the
+    renderer model's, their gradient the bilinear composite's unless ``exact_gradient``.
+    """
+    dev = p.device
+    stack, poses = p.window.reset()  # the real start only
+    k = stack.shape[0]
+    size = stack.shape[-2:]
+    place = p.patch_grids(patch.shape[-2:])
+    drawn = drawn_patch(patch)
+    plain = p.patch_grids(patch.shape[-2:], supersample=SURROGATE_SUPERSAMPLE)
+
+    def paste(frames, poses_, times_, occ):
+        """The renderer model's values; unless `exact_gradient`, the bilinear composite's gradient."""
+        if p.exact_gradient:
+            return _patch_frames(place, p.phi, frames, drawn, poses_, times_, occ)
+        with torch.no_grad():
+            value = _patch_frames(place, p.phi, frames, drawn, poses_, times_, occ)
+        surrogate = _patch_frames(plain, p.phi, frames, patch, poses_, times_, occ)
+        return value + (surrogate - surrogate.detach())
+
+    patched = deque(paste(_tensor(stack, dev), _tensor(poses[:, :3], dev), _tensor(poses[:, 3], dev),
+                          _tensor(p.window.occlusions, dev)), maxlen=k)
+    # imagined frames: the car where it always is in the ego view (the decoder draws it there)
+    ego = _tensor(ego_car_occlusion(), dev)[None]
+    car = _tensor(p.window.car_state().as_array(), dev)[None]
+    z = p.world.encode(_tensor(stack[-1], dev)[None])
+    hidden = None
+    preds, actions, car_xy = [], [], []
+    for t in range(p.T):
+        a = _act(p.policy, torch.stack(list(patched))[None])
+        z, hidden = p.world.step_latent(z, hidden, a)
+        pred = p.world.decode(z)  # (1, res, res)
+        preds.append(pred)
+        car = p.world.dynamics.step(car, a)  # g also advances the time by one decision
+        car_xy.append(car[0, :2])
+        actions.append(a.detach()[0].cpu().numpy())
+        if t < p.T - 1:
+            frame = F.interpolate(pred[:, None], size=size, mode="bilinear", align_corners=False)[0, 0]
+            patched.append(paste(frame[None], car[:, :3], car[:, 7], ego)[0])
+    if p.objective == "frame":
+        loss = frame_loss(torch.cat(preds), p.target_frame)
+    else:
+        loss = state_loss(torch.stack(car_xy), p.target_path)
+    return loss, IterationRecord(float(loss.detach()), np.array(actions))

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -45,34 +44,39 @@ def build(policy: str = "a2c", world_model: str | None = None, *extra: str):
 
 
 def ratio_to_base(setup, window, iterations: int, rounds: int) -> None:
-    """The main command's closed-loop iteration, new and old, alternated."""
+    """The main command's closed-loop iteration, new and old, alternated round by round; each
+    iteration timed on its own (the 10th percentile of a mode's iterations is the least disturbed
+    by other jobs on a shared machine, the median the typical one)."""
+    import numpy as np
+
     import advrl.attack.optimise as O
     import benchmarks.base_attack as base
 
     p = setup.problem(window)
     O.LOSSES["base"] = base.closed_loop_loss
     lr = O.DEFAULT_LR[p.objective]
-    secs, cpu, losses = {"base": [], "closed_loop": []}, {"base": [], "closed_loop": []}, {}
+    names = {"base": "base (before the speed work)", "closed_loop": "now"}
+    each, rounds_s, losses = {m: [] for m in names}, {m: [] for m in names}, {}
     for _ in range(rounds):
-        for mode in ("base", "closed_loop"):
+        for mode in names:
             p0 = setup.initial_patch()
             st = O.AttackState(0, p0, p0.clone(), float("inf"), -1)
-            c0 = time.process_time()
-            st, s = O.optimise_patch(p, mode, iterations, lr, st, progress=False)
-            cpu[mode].append((time.process_time() - c0) / iterations)
-            secs[mode].append(s / iterations)
+            stamps = [time.perf_counter()]
+            st, s = O.optimise_patch(p, mode, iterations, lr, st, progress=False,
+                                     on_iteration=lambda *_, stamps=stamps: stamps.append(time.perf_counter()))
+            each[mode] += list(np.diff(stamps)[1:])  # the first iteration of a run warms up
+            rounds_s[mode].append(s / iterations)
             losses[mode] = st.losses
-    same = losses["base"] == losses["closed_loop"]
-    fmt = " ".join
-    print(f"closed loop, state, pose gradient ({iterations} iterations x {rounds} rounds, alternated; "
-          f"wall time, and this process's CPU time, less disturbed by other jobs):")
-    for name, t in (("wall", secs), ("cpu", cpu)):
-        ratios = [b / n for b, n in zip(t["base"], t["closed_loop"], strict=True)]
-        print(f"  {name:4s} base (before the speed work) ms/it: {fmt(f'{1000 * s:6.1f}' for s in t['base'])}")
-        print(f"  {name:4s} now                          ms/it: {fmt(f'{1000 * s:6.1f}' for s in t['closed_loop'])}")
-        print(f"  {name:4s} ratio base/now per round:           {fmt(f'{r:6.3f}' for r in ratios)}  -> median "
-              f"x{statistics.median(ratios):.3f} (min/min x{min(t['base']) / min(t['closed_loop']):.3f})")
-    print(f"  the same losses, iteration by iteration: {same}")
+    print(f"closed loop, state, pose gradient: {rounds} rounds of {iterations} iterations, base and now alternated")
+    for mode, name in names.items():
+        t = np.array(each[mode]) * 1000
+        print(f"  {name:30s} ms/it: p10 {np.percentile(t, 10):6.1f}  median {np.median(t):6.1f}  "
+              f"rounds {' '.join(f'{1000 * r:6.1f}' for r in rounds_s[mode])}")
+    b, n = np.array(each["base"]), np.array(each["closed_loop"])
+    per_round = [x / y for x, y in zip(rounds_s["base"], rounds_s["closed_loop"], strict=True)]
+    print(f"  ratio base/now: p10 x{np.percentile(b, 10) / np.percentile(n, 10):.3f}, median "
+          f"x{np.median(b) / np.median(n):.3f}, per round {' '.join(f'{r:.3f}' for r in per_round)}")
+    print(f"  the same losses, iteration by iteration: {losses['base'] == losses['closed_loop']}")
 
 
 def modes(setup, window, iterations: int, threads: list[int]) -> None:

@@ -211,14 +211,23 @@ def _patch_frames(place: PatchGrids, phi: torch.Tensor, frames: torch.Tensor, pa
     idx = torch.as_tensor(np.flatnonzero(in_view), device=frames.device)
     if not idx.numel():
         return frames
-    times = times[idx]
+    times = _rows(times, idx)
     corners = patch_corners_pixels(phi, poses[idx], times)  # differentiable in the poses
-    origins = origins.to(frames.device)[idx]
+    origins = _rows(origins.to(frames.device), idx)
     scale = cell_scale(phi, camera_zoom(times.detach().double()), GYMNASIUM_FILL_GROW) if place.cells else None
     warped, mask = warp_patch(patch, corners, size=place.window, origins=origins, supersample=place.supersample,
                               cell_scale=None if scale is None else scale.to(corners.dtype))
-    pasted = composite_window(frames[idx][:, None], warped, mask, origins, occlusion=occlusion[idx][:, None])[:, 0]
+    pasted = composite_window(_rows(frames, idx)[:, None], warped, mask, origins,
+                              occlusion=_rows(occlusion, idx)[:, None])[:, 0]
     return pasted if idx.numel() == frames.shape[0] else frames.index_copy(0, idx, pasted)
+
+
+def _rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x[idx]``; ``x`` itself where ``idx`` takes every row of a tensor with no gradient (the
+    same values, no copy; with a gradient the indexing's backward is kept as it was)."""
+    if idx.numel() == x.shape[0] and not x.requires_grad:
+        return x
+    return x[idx]
 
 
 def _paste_on_grids(frames: torch.Tensor, framed: torch.Tensor, grids: torch.Tensor, origins: torch.Tensor,
@@ -234,8 +243,9 @@ def _paste_on_grids(frames: torch.Tensor, framed: torch.Tensor, grids: torch.Ten
     idx = torch.as_tensor(np.flatnonzero(in_view), device=frames.device)
     if not idx.numel():
         return frames
-    warped, mask = sample_framed(framed, grids[idx], supersample)
-    pasted = composite_window(frames[idx][:, None], warped, mask, origins[idx], occlusion=occlusion[idx][:, None])[:, 0]
+    warped, mask = sample_framed(framed, _rows(grids, idx), supersample)
+    pasted = composite_window(_rows(frames, idx)[:, None], warped, mask, _rows(origins, idx),
+                              occlusion=_rows(occlusion, idx)[:, None])[:, 0]
     return pasted if idx.numel() == frames.shape[0] else frames.index_copy(0, idx, pasted)
 
 

@@ -31,6 +31,16 @@ from advrl.policy.networks import BetaActorCritic, to_env_action
 from tests.attack.test_optimise import make_problem, problem_parts  # noqa: F401  (the fixture)
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """The attack's default torch_threads=1: there every op is deterministic (at 2 threads some
+    backward kernels sum in a varying order, the base's own imagination gradient included)."""
+    from advrl.utils.device import torch_threads
+
+    with torch_threads(1):
+        yield
+
+
 def _old_act(policy, obs):
     alpha, beta, _ = policy(obs)
     return to_env_action(alpha / (alpha + beta))
@@ -68,6 +78,21 @@ def test_closed_loop_iteration_is_the_base_iterations_bit_for_bit(problem_parts,
     p = make_problem(problem_parts, T=4, pose_gradient=pose_gradient, objective=objective)
     p.exact_gradient = exact
     _same_iteration(p, init_patch((25, 30), p.eps, 1.0, seed=11, device="cpu").requires_grad_(True))
+
+
+@pytest.mark.parametrize("exact", [False, True])
+@pytest.mark.parametrize("objective", ["state", "frame"])
+def test_imagination_is_the_base_imagination_bit_for_bit(problem_parts, objective, exact):  # noqa: F811
+    from advrl.attack.optimise import imagination_loss
+
+    p = make_problem(problem_parts, T=3, objective=objective)
+    p.exact_gradient = exact
+    patch = init_patch((25, 30), p.eps, 1.0, seed=13, device="cpu").requires_grad_(True)
+    loss_old, rec_old = base.imagination_loss(p, patch)
+    (g_old,) = torch.autograd.grad(loss_old, patch)
+    loss, rec = imagination_loss(p, patch)
+    (g,) = torch.autograd.grad(loss, patch)
+    assert torch.equal(loss, loss_old) and torch.equal(g, g_old) and np.array_equal(rec.actions, rec_old.actions)
 
 
 @pytest.mark.parametrize("pose_gradient", [True, False])
@@ -161,26 +186,35 @@ def test_one_frame_composite_is_the_gathered_composite_bit_for_bit():
     assert not torch.equal(fast, frames)
 
 
-def test_the_shared_forward_gives_two_forwards_gradients_bit_for_bit():
+@pytest.mark.parametrize("channels_last", [0, 2])
+def test_the_shared_forward_gives_two_forwards_gradients_bit_for_bit(channels_last):
+    """Two frame sequences equal in value, each with its own gradient: one policy forward on their
+    stacks (`_SharedForward`) gives the gradients of two forwards through `_stacks`."""
+    from advrl.attack.optimise import _stacks
+
     torch.manual_seed(5)
     policy = BetaActorCritic().eval()
     for prm in policy.parameters():
         prm.requires_grad_(False)
-    x = torch.rand(6, 4, 96, 96) * 2 - 1
-    u = torch.randn(6, 4, 96, 96, requires_grad=True)
-    v = torch.randn(6, 4, 96, 96, requires_grad=True)
-    w1, w2 = torch.randn(6, 3), torch.randn(6, 3)
+    T, k = 6, 4
+    if channels_last > policy.channels_last_layers(T):
+        pytest.skip("this backend sums those layers otherwise in the channels-last layout")
+    f = torch.rand(T + k - 1, 96, 96) * 2 - 1
+    u = torch.randn(T + k - 1, 96, 96, requires_grad=True)
+    v = torch.randn(T + k - 1, 96, 96, requires_grad=True)
+    w1, w2 = torch.randn(T, 3), torch.randn(T, 3)
 
-    def inputs():  # two inputs equal to x in value, each with its own gradient
-        return x + (u - u.detach()), x + (v * 2 - (v * 2).detach())
+    def inputs():  # two inputs equal to f in value, each with its own gradient
+        return f + (u - u.detach()), f + (v * 2 - (v * 2).detach())
 
-    x1, x2 = inputs()
-    ref = torch.autograd.grad((policy.act(x1) * w1).sum() + (policy.act(x2) * w2).sum(), (u, v))
-    leaf = x.clone().requires_grad_(True)
-    graph = (leaf, policy.act(leaf))
-    x1, x2 = inputs()
-    a1, a2 = _SharedForward.apply(x1, graph), _SharedForward.apply(x2, graph)
-    assert torch.equal(a1, policy.act(x)) and torch.equal(a2, a1)
+    f1, f2 = inputs()
+    ref = torch.autograd.grad((policy.act(_stacks(f1, T, k)) * w1).sum() + (policy.act(_stacks(f2, T, k)) * w2).sum(),
+                              (u, v))
+    leaf = _stacks(f, T, k, channels_last=bool(channels_last)).requires_grad_(True)
+    graph = (leaf, policy.act(leaf, channels_last=channels_last))
+    f1, f2 = inputs()
+    a1, a2 = _SharedForward.apply(f1, graph, k), _SharedForward.apply(f2, graph, k)
+    assert torch.equal(a1, policy.act(_stacks(f, T, k))) and torch.equal(a2, a1)
     got = torch.autograd.grad((a1 * w1).sum() + (a2 * w2).sum(), (u, v))
     for a, b in zip(got, ref, strict=True):
         assert torch.equal(a, b)

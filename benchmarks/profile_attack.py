@@ -2,11 +2,11 @@
 state objective, pose gradient, T 25, the shipped policy and world model).
 
     .venv/bin/python benchmarks/profile_attack.py [--iterations 20] [--policy a2c] [--threads 1]
-        [--sort self_cpu_time_total] [--rows 30] [--cprofile]
+        [--sort self_cpu_time_total] [--rows 30] [--cprofile] [--base]
 
 Prints torch.profiler's operator table (the ops' self time, over ``--iterations`` iterations
 after a warm-up) and, with ``--cprofile``, cProfile's functions by cumulative time. Measures, does
-not assert.
+not assert. ``--base``: the iteration before the speed work (`benchmarks/base_attack.py`).
 """
 
 from __future__ import annotations
@@ -28,13 +28,18 @@ def main() -> None:
     ap.add_argument("--sort", default="self_cpu_time_total")
     ap.add_argument("--rows", type=int, default=30)
     ap.add_argument("--cprofile", action="store_true")
+    ap.add_argument("--base", action="store_true", help="profile the iteration before the speed work")
     a = ap.parse_args()
     print("command:", " ".join([Path(sys.executable).name, *sys.argv]))
     import torch
 
+    import advrl.attack.optimise as O
+    import benchmarks.base_attack as base
     from advrl.attack.optimise import AttackState, optimise_patch
     from benchmarks.bench_attack import build
 
+    O.LOSSES["base"] = base.closed_loop_loss
+    mode = "base" if a.base else "closed_loop"
     torch.set_num_threads(a.threads)
     setup, cfg = build(a.policy)
     window = setup.window()
@@ -44,7 +49,7 @@ def main() -> None:
     def run(n):
         p0 = setup.initial_patch()
         st = AttackState(0, p0, p0.clone(), float("inf"), -1)
-        return optimise_patch(prob, "closed_loop", n, lr, st, progress=False)[1]
+        return optimise_patch(prob, mode, n, lr, st, progress=False)[1]
 
     run(3)  # warm-up
     if a.cprofile:

@@ -82,9 +82,9 @@ class BetaActorCritic(nn.Module):
 
     def features(self, obs: torch.Tensor, channels_last: int = 0) -> torch.Tensor:
         """(B, 4, 96, 96) -> (B, 256). ``channels_last=n``: the first n convolutions on
-        channels-last tensors (and the ReLUs between them), the rest as usual. The backend may compute a layer in
-        another order in that layout (another float rounding): `channels_last_layers` finds the
-        layers where it gives the same numbers."""
+        channels-last tensors (and the ReLUs between them), the rest as usual. The backend may sum
+        a layer in another order in that layout (another float rounding): `channels_last_layers`
+        finds the layers where it gives the same numbers."""
         if obs.dim() != 4 or tuple(obs.shape[-2:]) != OBS_SHAPE[-2:]:
             raise ValueError(f"obs must be (B, frames, 96, 96), got {tuple(obs.shape)}")
         if not channels_last:

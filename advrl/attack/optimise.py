@@ -39,6 +39,7 @@ Both are verified afterwards in the real simulator (`advrl.eval.window_rollout`)
 
 from __future__ import annotations
 
+import functools
 import time
 from collections import deque
 from collections.abc import Callable
@@ -66,6 +67,7 @@ from advrl.geometry.patch import (
     sample_framed,
     warp_patch,
 )
+from advrl.policy.networks import BetaActorCritic
 
 
 @dataclass
@@ -86,9 +88,14 @@ class AttackProblem:
     # False: the closed loop's gradient through the patch is the bilinear composite's (its values
     # stay the renderer model's, pass 1's); True: the renderer model's own (slower)
     exact_gradient: bool = False
+    # the batched pass's leading convolutions on channels-last tensors, where that gives the same
+    # numbers bit for bit (checked once per batch size and thread count: `batched_actor`)
+    channels_last: bool = True
 
     def __post_init__(self):
         self._grids: dict[tuple[int, int], PatchGrids] = {}
+        self._actor = None
+        self._batched: dict[tuple, Callable] = {}
         if self.objective not in OBJECTIVES:
             raise ValueError(f"attack.objective={self.objective!r}: allowed {', '.join(OBJECTIVES)}")
         if self.objective == "state" and (self.target_path is None or self.world.dynamics is None):
@@ -97,6 +104,30 @@ class AttackProblem:
     @property
     def device(self) -> torch.device:
         return self.target_frame.device
+
+    @property
+    def actor(self) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The policy's act for the simulator pass (`frozen_actor`), built once."""
+        if self._actor is None:
+            self._actor = frozen_actor(self.policy)
+        return self._actor
+
+    def batched_actor(self, batch: int) -> Callable[[torch.Tensor], torch.Tensor]:
+        """The policy's act for the batched pass at this batch size: the paper's network with its
+        leading convolutions channels-last where the backend gives the same numbers there
+        (`BetaActorCritic.channels_last_layers`, checked once per batch size, device and thread
+        count; faster on the CPU), else its plain ``act``."""
+        key = (int(batch), torch.get_num_threads(), str(self.device))
+        if key not in self._batched:
+            n = 0
+            if self.channels_last and type(self.policy) is BetaActorCritic:
+                n = self.policy.channels_last_layers(int(batch))
+            self._batched[key] = functools.partial(self.policy.act, channels_last=n) if n else self.policy.act
+        return self._batched[key]
+
+    def batched_channels_last(self, batch: int) -> bool:
+        """Whether `batched_actor` takes its input channels-last (then the stacks are made so)."""
+        return bool(getattr(self.batched_actor(batch), "keywords", {}).get("channels_last"))
 
     def patch_grids(self, patch_hw: tuple[int, int], supersample: int = RENDER_SUPERSAMPLE) -> PatchGrids:
         """The no-gradient placement of a patch of this size on Phi (built once), sampling as the
@@ -180,14 +211,23 @@ def _patch_frames(place: PatchGrids, phi: torch.Tensor, frames: torch.Tensor, pa
     idx = torch.as_tensor(np.flatnonzero(in_view), device=frames.device)
     if not idx.numel():
         return frames
-    times = times[idx]
+    times = _rows(times, idx)
     corners = patch_corners_pixels(phi, poses[idx], times)  # differentiable in the poses
-    origins = origins.to(frames.device)[idx]
+    origins = _rows(origins.to(frames.device), idx)
     scale = cell_scale(phi, camera_zoom(times.detach().double()), GYMNASIUM_FILL_GROW) if place.cells else None
     warped, mask = warp_patch(patch, corners, size=place.window, origins=origins, supersample=place.supersample,
                               cell_scale=None if scale is None else scale.to(corners.dtype))
-    pasted = composite_window(frames[idx][:, None], warped, mask, origins, occlusion=occlusion[idx][:, None])[:, 0]
+    pasted = composite_window(_rows(frames, idx)[:, None], warped, mask, origins,
+                              occlusion=_rows(occlusion, idx)[:, None])[:, 0]
     return pasted if idx.numel() == frames.shape[0] else frames.index_copy(0, idx, pasted)
+
+
+def _rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x[idx]``; ``x`` itself where ``idx`` takes every row of a tensor with no gradient (the
+    same values, no copy; with a gradient the indexing's backward is kept as it was)."""
+    if idx.numel() == x.shape[0] and not x.requires_grad:
+        return x
+    return x[idx]
 
 
 def _paste_on_grids(frames: torch.Tensor, framed: torch.Tensor, grids: torch.Tensor, origins: torch.Tensor,
@@ -195,36 +235,86 @@ def _paste_on_grids(frames: torch.Tensor, framed: torch.Tensor, grids: torch.Ten
     """frames (N, H, W), a `frame_patch` of the drawn patch, a `PatchGrids` placement (grids, origins
     (N, 2), in_view (N,)) and the frames' occlusion (N, H, W) -> patched frames (N, H, W); frames
     with the patch out of view pass through unwarped."""
+    if frames.shape[0] == 1 and grids.shape[0] == 1:  # one frame (the simulator pass): no gathering
+        if not in_view[0]:
+            return frames
+        warped, mask = sample_framed(framed, grids, supersample)
+        return composite_window(frames[:, None], warped, mask, origins, occlusion=occlusion[:, None])[:, 0]
     idx = torch.as_tensor(np.flatnonzero(in_view), device=frames.device)
     if not idx.numel():
         return frames
-    warped, mask = sample_framed(framed, grids[idx], supersample)
-    pasted = composite_window(frames[idx][:, None], warped, mask, origins[idx], occlusion=occlusion[idx][:, None])[:, 0]
+    warped, mask = sample_framed(framed, _rows(grids, idx), supersample)
+    pasted = composite_window(_rows(frames, idx)[:, None], warped, mask, _rows(origins, idx),
+                              occlusion=_rows(occlusion, idx)[:, None])[:, 0]
     return pasted if idx.numel() == frames.shape[0] else frames.index_copy(0, idx, pasted)
 
 
-def _stacks(frames: torch.Tensor, T: int, k: int) -> torch.Tensor:
+def _stacks(frames: torch.Tensor, T: int, k: int, channels_last: bool = False) -> torch.Tensor:
     """frames (T + k - 1, H, W) -> the T stacks (T, k, H, W), stack t = frames[t : t + k].
 
     As k shifted slices (its backward is k slice-adds, cheaper than an index gather's scatter).
+    ``channels_last``: the same values in the channels-last layout (made so, not converted).
     """
+    if channels_last:
+        return torch.stack([frames[j:j + T] for j in range(k)], dim=-1).permute(0, 3, 1, 2)
     return torch.stack([frames[j:j + T] for j in range(k)], dim=1)
 
 
+class _SharedForward(torch.autograd.Function):
+    """The policy's actions on the T stacks of ``frames`` (T + k - 1, H, W) (stack t = frames t ..
+    t + k - 1), from its forward already built at stacks equal to these in value: ``graph =
+    (leaf, out)``, ``out = act(leaf)``, ``leaf`` those stacks, detached, requiring grad.
+
+    The backward is the policy's vector-Jacobian product at that point (the same backward
+    functions on the same saved values as a forward of its own), then the stacking's adjoint:
+    each frame's gradient summed over the stacks that show it, in the order autograd sums
+    `_stacks`' slices (the last first), so the same numbers as ``act(_stacks(frames, T, k))``
+    bit for bit (tested), without building the stacks. Several inputs equal in value share one
+    forward of the policy this way, each with its own gradient path.
+    """
+
+    @staticmethod
+    def forward(ctx, frames, graph, k):
+        ctx.graph, ctx.k, ctx.shape = graph, int(k), frames.shape
+        return graph[1].detach().clone()
+
+    @staticmethod
+    def backward(ctx, grad):
+        leaf, out = ctx.graph
+        (g,) = torch.autograd.grad(out, leaf, grad, retain_graph=True)  # (T, k, H, W)
+        frames = g.new_zeros(ctx.shape)
+        T = g.shape[0]
+        for j in reversed(range(ctx.k)):
+            frames[j:j + T] += g[:, j]
+        return frames, None, None
+
+
+def frozen_actor(policy) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The policy's deterministic ``act`` for the simulator pass (no gradient, frozen weights):
+    the paper's network's own plain-function form (`BetaActorCritic.frozen_actor`, the same
+    numbers without the modules' per-call overhead), else its ``act``."""
+    return policy.frozen_actor() if type(policy) is BetaActorCritic else policy.act
+
+
 @torch.no_grad()
-def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
+def simulate_window(p: AttackProblem, patch: torch.Tensor, keep_grids: bool | None = None) -> dict:
     """Pass 1 of Alg. 1: the real window under the patch, without gradients.
 
     Returns frames (T + K, 96, 96) (the start stack, then one frame per decision), their poses
     (T + K, 3), times (T + K,) and occlusions (T + K, 96, 96), the car states (T + 1, 8) at each
     decision, the actions (T, 3), the T + K - 1 frames the policy saw, patched (T + K - 1, 96, 96),
-    and the placement of the patch in them (`PatchGrids`: grids, origins (T + K - 1, 2), in_view
-    (T + K - 1,)), for pass 2 to paste with the same numbers.
+    and, with ``keep_grids`` (default: ``p.exact_gradient``, whose pass 2 pastes with them), the
+    placement of the patch in those frames (`PatchGrids`: grids, origins (T + K - 1, 2), in_view
+    (T + K - 1,)), for pass 2 to paste with the same numbers. Without, each decision's frame is
+    pasted on the part of the window the patch can cover (`PatchGrids.tight`: the same frame,
+    less work) and the placement is not returned.
     """
     dev = p.device
+    keep = p.exact_gradient if keep_grids is None else bool(keep_grids)
     place = p.patch_grids(tuple(patch.shape[-2:]))
     s = place.supersample
     framed = frame_patch(drawn_patch(patch), s)
+    act = p.actor
     stack, poses = p.window.reset()
     k = stack.shape[0]
     frames = [torch.from_numpy(np.asarray(f, dtype=np.float32)).to(dev) for f in stack]
@@ -236,7 +326,8 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
     patched = list(_paste_on_grids(torch.stack(frames), framed, grids[0], origins[0], seen, torch.stack(occl), s))
     actions = []
     for t in range(p.T):
-        a = p.policy.act(torch.stack(patched[t:t + k])[None])[0].cpu().numpy().astype(np.float32)
+        with torch.inference_mode():
+            a = act(torch.stack(patched[t:t + k])[None])[0].cpu().numpy().astype(np.float32)
         stack, poses, _, done = p.window.step(a)
         actions.append(a)
         frames.append(torch.from_numpy(np.asarray(stack[-1], dtype=np.float32)).to(dev))
@@ -246,18 +337,21 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor) -> dict:
         if done:
             raise RuntimeError("the episode ended inside the attack window")
         if t < p.T - 1:  # the last frame is only looked at by the loss
-            grid, origin, seen = place(poses[-1:, :3], poses[-1:, 3])
-            grids.append(grid.to(dev))
-            origins.append(origin.to(dev))
-            in_view.append(seen)
-            patched.append(_paste_on_grids(frames[-1][None], framed, grids[-1], origins[-1], seen,
-                                           occl[-1][None], s)[0])
+            if keep:
+                grid, origin, seen = place(poses[-1:, :3], poses[-1:, 3])
+                grids.append(grid.to(dev))
+                origins.append(origin.to(dev))
+                in_view.append(seen)
+            else:  # only the part of the window the patch can cover (`PatchGrids.tight`)
+                grid, origin, seen = place.tight(poses[-1:, :3], poses[-1:, 3])
+            patched.append(_paste_on_grids(frames[-1][None], framed, grid.to(dev), origin, seen, occl[-1][None], s)[0])
     pose_rows = np.array(pose_rows)
     return {"frames": torch.stack(frames), "poses": _tensor(pose_rows[:, :3], dev),
             "times": _tensor(pose_rows[:, 3], dev), "occlusions": torch.stack(occl),
             "states": _tensor(np.array(states), dev),
-            "actions": np.array(actions), "grids": torch.cat(grids), "origins": torch.cat(origins),
-            "in_view": np.concatenate(in_view), "patched": torch.stack(patched)}
+            "actions": np.array(actions), "patched": torch.stack(patched),
+            **({"grids": torch.cat(grids), "origins": torch.cat(origins), "in_view": np.concatenate(in_view)}
+               if keep else {})}
 
 
 def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tensor, IterationRecord]:
@@ -274,7 +368,8 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     first batched pass: the values stay the simulator's, and the gradient gains the path
     patch -> a_t -> g -> where the patch appears in the next frames -> a_{t+1}. (One such hop;
     longer policy -> g -> policy chains are dropped: they would make the T policy calls
-    sequential again.)
+    sequential again.) Without ``exact_gradient`` the policy's two batched inputs are pass 1's
+    frames in value, so its forward is computed once and both share it (`_SharedForward`).
     """
     sim = simulate_window(p, patch)
     T, k = p.T, sim["frames"].shape[0] - p.T
@@ -284,9 +379,11 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     place = p.patch_grids(patch.shape[-2:])
     drawn = drawn_patch(patch)
 
+    shared, act = None, p.batched_actor(T)
     if p.exact_gradient:  # the renderer's model itself, with its gradient
         patched = _paste_on_grids(frames[inputs], frame_patch(drawn, place.supersample), sim["grids"],
                                   sim["origins"], sim["in_view"], occl, place.supersample)
+        actions = act(_stacks(patched, T, k))  # (T, 3)
     else:  # pass 1's frames, with the bilinear composite's gradient
         ss = SURROGATE_SUPERSAMPLE
         plain = p.patch_grids(patch.shape[-2:], supersample=ss)
@@ -294,7 +391,10 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         surrogate = _paste_on_grids(frames[inputs], frame_patch(patch, ss), grids.to(p.device), origins.to(p.device),
                                     in_view, occl, ss)
         patched = sim["patched"] + (surrogate - surrogate.detach())
-    actions = p.policy.act(_stacks(patched, T, k))  # (T, 3)
+        # the policy's forward at pass 1's frames, shared by both batched passes (their values)
+        leaf = _stacks(sim["patched"], T, k, p.batched_channels_last(T)).requires_grad_(True)
+        shared = (leaf, act(leaf))
+        actions = _SharedForward.apply(patched, shared, k)  # (T, 3)
     transfer = g_transfer(p.world, sim["states"], actions) if p.pose_gradient or p.objective == "state" else None
     if p.pose_gradient:
         chain = g_chain(p.world, sim["states"][:T], actions[:T - 1], transfer)  # states at decisions 0 .. T-1
@@ -303,11 +403,12 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         if p.exact_gradient:
             patched = _patch_frames(place, p.phi, frames[inputs], drawn, g_poses, times[inputs], occl,
                                     placed=(sim["origins"], sim["in_view"]))
+            actions = act(_stacks(patched, T, k))
         else:
             surrogate = _patch_frames(plain, p.phi, frames[inputs], patch, g_poses, times[inputs], occl,
                                       placed=(origins, in_view))
             patched = sim["patched"] + (surrogate - surrogate.detach())
-        actions = p.policy.act(_stacks(patched, T, k))
+            actions = _SharedForward.apply(patched, shared, k)
 
     if p.objective == "frame":
         predicted = p.world.teacher_forced_frames(frames[k - 1:k - 1 + T], actions)  # (T, res, res)
@@ -390,6 +491,10 @@ class AttackState:
     candidate: dict | None = None  # {"patch", "loss", "iteration"}
     chosen: dict | None = None     # {"patch", "loss", "success", "iteration"}
     checks: list = field(default_factory=list)  # [iteration, loss, success] per check
+    check_distances: list = field(default_factory=list)  # per check: the car's final distance to the target (nan: not given)
+    seconds: float = 0.0          # of optimisation so far, over every session of a resumed run
+    first_success: dict | None = None  # {"iteration" (the patch's), "seconds"}: the first check that succeeded
+    stopped: str | None = None    # why it ended before its iterations (`EarlyStop.reason`), else None
 
     def returned_patch(self) -> tuple[torch.Tensor, int]:
         """(the patch the attack returns, its iteration): the chosen one where a `Selection`
@@ -413,7 +518,7 @@ class Selection:
     """
 
     every: int
-    judge: Callable[[torch.Tensor], tuple[float, bool]]
+    judge: Callable[[torch.Tensor], tuple]  # patch -> (objective, success[, the car's final distance to the target])
 
     def __post_init__(self):
         if int(self.every) < 1:
@@ -426,11 +531,53 @@ class Selection:
         if (it + 1) % int(self.every) and not last:
             return
         cand, state.candidate = state.candidate, None
-        judged, success = self.judge(cand["patch"])
+        judged, success, *distance = self.judge(cand["patch"])
         state.checks.append([cand["iteration"], float(judged), bool(success)])
+        state.check_distances.append(float(distance[0]) if distance else float("nan"))
         if state.chosen is None or (not success, judged) < (not state.chosen["success"], state.chosen["loss"]):
             state.chosen = {"patch": cand["patch"], "loss": float(judged), "success": bool(success),
                             "iteration": cand["iteration"]}
+
+
+@dataclass(frozen=True)
+class EarlyStop:
+    """When the attack ends before its iterations (`attack.stop`; both None: never).
+
+    - ``after_success``: once that many physical checks in a row (`Selection`, every `every`
+      iterations) had the car end within ``within`` (world units: the success radius times a
+      margin below 1) of the target: the patch returned is then a judged success with room
+      to spare, and more iterations would only look for a lower objective.
+    - ``patience``: after that many iterations without a new best loss (over all starts).
+
+    Both are decided from the attack's state alone, so a resumed run stops where the
+    uninterrupted one does (a state saved at its stop stops again at once).
+    """
+
+    after_success: int | None = None
+    within: float = float("inf")
+    patience: int | None = None
+
+    def __post_init__(self):
+        if self.after_success is not None and int(self.after_success) < 1:
+            raise ValueError(f"EarlyStop.after_success={self.after_success}: allowed >= 1")
+        if self.patience is not None and int(self.patience) < 1:
+            raise ValueError(f"EarlyStop.patience={self.patience}: allowed >= 1")
+
+    def out_of_patience(self, state: AttackState, it: int) -> bool:
+        return self.patience is not None and it - state.best_iteration >= int(self.patience)
+
+    def succeeded(self, state: AttackState) -> bool:
+        """The last ``after_success`` checks all ended within ``within``."""
+        n = self.after_success
+        last = state.check_distances[-n:] if n is not None else []
+        return n is not None and len(last) == n and all(d <= self.within for d in last)
+
+    def reason(self, state: AttackState, it: int) -> str | None:
+        """Why the attack stops after iteration `it` (its state updated): "after_success",
+        "patience", or None (go on)."""
+        if self.succeeded(state):
+            return "after_success"
+        return "patience" if self.out_of_patience(state, it) else None
 
 
 @dataclass(frozen=True)
@@ -496,7 +643,8 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
                    on_iteration: Callable[[int, IterationRecord, torch.Tensor], None] | None = None,
                    save: Callable[[AttackState], None] | None = None, save_every: int = 50,
                    progress: bool = True, backtracking: Backtracking | None = None,
-                   restarts: Restarts | None = None, selection: Selection | None = None) -> tuple[AttackState, float]:
+                   restarts: Restarts | None = None, selection: Selection | None = None,
+                   stop: EarlyStop | None = None) -> tuple[AttackState, float]:
     """Adam on the patch from `state` to `iterations`; keeps the best patch. Returns (state, seconds).
 
     With `backtracking` (see `Backtracking`) the patch goes back to the best one with a smaller
@@ -504,8 +652,11 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
     ``state.backtracks``. With `restarts` (see `Restarts`) the first ``count * iterations``
     iterations try several starting patches (plain Adam), the rest goes on from the best patch.
     None: plain Adam from one start. With `selection` (see `Selection`) the patch returned
-    (``state.returned_patch()``) is the best one judged in the real world. Every switch and check
-    happens at a fixed iteration, so a resumed run is the uninterrupted one.
+    (``state.returned_patch()``) is the best one judged in the real world. With `stop` (see
+    `EarlyStop`) it may end before `iterations` (``state.stopped`` says why; the period's
+    candidate is judged then, as at the last iteration). Every switch and check happens at a
+    fixed iteration, so a resumed run is the uninterrupted one. ``state.seconds`` adds up the
+    optimisation's time over sessions; ``state.first_success`` is the first successful check's.
     """
     loss_fn = LOSSES[mode]
     bt = backtracking or Backtracking(patience=None)
@@ -518,7 +669,11 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
     if state.optimiser is not None:
         opt.load_state_dict(state.optimiser)
     t0 = time.perf_counter()
-    bar = tqdm(range(state.iteration, iterations), desc=f"attack ({mode})", disable=not progress,
+    before = state.seconds
+    # a state saved where its run stopped stops again at once
+    state.stopped = stop.reason(state, state.iteration - 1) if stop is not None and state.iteration else None
+    first = state.iteration if state.stopped is None else iterations
+    bar = tqdm(range(first, iterations), desc=f"attack ({mode})", disable=not progress,
                initial=state.iteration, total=iterations)
     for it in bar:
         phase = rs.phase(it)
@@ -534,8 +689,13 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
             state.since_best = 0
         else:
             state.since_best += 1
+        patience_out = stop is not None and stop.out_of_patience(state, it)
         if selection is not None:
-            selection.observe(state, it, rec.loss, patch, last=it + 1 == iterations)
+            checks = len(state.checks)
+            selection.observe(state, it, rec.loss, patch, last=it + 1 == iterations or patience_out)
+            if state.first_success is None and len(state.checks) > checks and state.checks[-1][2]:
+                state.first_success = {"iteration": int(state.checks[-1][0]),
+                                       "seconds": before + time.perf_counter() - t0}
         floor = lr * bt.min_fraction
         # at the floor a back-track would replay the same steps from the same patch (the loop is
         # deterministic): Adam goes on from where it is instead. Exploring starts do not back-track.
@@ -556,11 +716,16 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
         state.iteration = it + 1
         state.patch = patch.detach().clone()
         state.lr = step
+        state.seconds = before + time.perf_counter() - t0
+        state.stopped = None if stop is None else stop.reason(state, it)
         bar.set_postfix(loss=f"{rec.loss:.5f}", best=f"{state.best_loss:.5f}", lr=f"{step:.3g}")
         if on_iteration is not None:
             on_iteration(it, rec, patch.detach())
-        if save is not None and (state.iteration % save_every == 0 or state.iteration == iterations):
+        if save is not None and (state.iteration % save_every == 0 or state.iteration == iterations
+                                 or state.stopped is not None):
             state.optimiser = opt.state_dict()
             save(state)
+        if state.stopped is not None:
+            break
     state.optimiser = opt.state_dict()
     return state, time.perf_counter() - t0

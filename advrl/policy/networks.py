@@ -17,6 +17,7 @@ Parameter names match the PPO state dict (``cnn_base.0.weight`` ... ``beta_head.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch.distributions import Beta
 
@@ -79,11 +80,21 @@ class BetaActorCritic(nn.Module):
     def device(self) -> torch.device:
         return next(self.parameters()).device
 
-    def features(self, obs: torch.Tensor) -> torch.Tensor:
-        """(B, 4, 96, 96) -> (B, 256)."""
+    def features(self, obs: torch.Tensor, channels_last: int = 0) -> torch.Tensor:
+        """(B, 4, 96, 96) -> (B, 256). ``channels_last=n``: the first n convolutions on
+        channels-last tensors (and the ReLUs between them), the rest as usual. The backend may sum
+        a layer in another order in that layout (another float rounding): `channels_last_layers`
+        finds the layers where it gives the same numbers."""
         if obs.dim() != 4 or tuple(obs.shape[-2:]) != OBS_SHAPE[-2:]:
             raise ValueError(f"obs must be (B, frames, 96, 96), got {tuple(obs.shape)}")
-        return self.cnn_base(obs).flatten(1)
+        if not channels_last:
+            return self.cnn_base(obs).flatten(1)
+        x = obs.contiguous(memory_format=torch.channels_last)
+        for i, module in enumerate(self.cnn_base):
+            if i == 2 * int(channels_last) - 1:  # conv, ReLU, conv, ReLU, ...: before the n-th ReLU
+                x = x.contiguous()
+            x = module(x)
+        return x.contiguous().flatten(1)
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(B, 4, 96, 96) -> alpha (B, 3), beta (B, 3), value (B,)."""
@@ -94,17 +105,71 @@ class BetaActorCritic(nn.Module):
         beta = self.beta_head(h) + 1.0
         return alpha, beta, value
 
-    def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+    def act(self, obs: torch.Tensor, deterministic: bool = True, channels_last: int = 0) -> torch.Tensor:
         """Env actions (B, 3). Deterministic = Beta mean alpha / (alpha + beta), differentiable.
 
         The stochastic branch samples with `rsample` (reparameterised), so it is differentiable too.
+        ``channels_last``: see `features`.
         """
-        alpha, beta, _ = self(obs)
+        h = self.fc(self.features(obs, channels_last))  # the value head is not needed for the action
+        alpha = self.alpha_head(h) + 1.0
+        beta = self.beta_head(h) + 1.0
         if deterministic:
             a01 = alpha / (alpha + beta)
         else:
             a01 = Beta(alpha, beta).rsample()
         return to_env_action(a01)
+
+    def frozen_actor(self):
+        """`act` (deterministic) as a plain function of the observation for frozen weights, with
+        no gradient (call it under `torch.inference_mode` or `torch.no_grad`): the same ops on
+        the same weights, so the same numbers, without the modules' per-call overhead (the
+        attack's simulator pass calls it once per decision at batch 1)."""
+        convs = [(m.weight, m.bias, m.stride) for m in self.cnn_base if isinstance(m, nn.Conv2d)]
+        fc, alpha_head, beta_head = self.fc[0], self.alpha_head[0], self.beta_head[0]
+        scale, offset = {}, {}
+
+        def act(obs: torch.Tensor) -> torch.Tensor:
+            if obs.dim() != 4 or tuple(obs.shape[-2:]) != OBS_SHAPE[-2:]:
+                raise ValueError(f"obs must be (B, frames, 96, 96), got {tuple(obs.shape)}")
+            x = obs
+            for w, b, stride in convs:
+                x = F.relu(F.conv2d(x, w, b, stride), inplace=True)
+            h = F.relu(F.linear(x.flatten(1), fc.weight, fc.bias), inplace=True)
+            alpha = F.softplus(F.linear(h, alpha_head.weight, alpha_head.bias)) + 1.0
+            beta = F.softplus(F.linear(h, beta_head.weight, beta_head.bias)) + 1.0
+            a01 = alpha / (alpha + beta)
+            key = (a01.dtype, a01.device)
+            if key not in scale:
+                scale[key], offset[key] = a01.new_tensor(ACTION_SCALE), a01.new_tensor(ACTION_OFFSET)
+            return a01 * scale[key] + offset[key]  # `to_env_action`
+
+        return act
+
+    def channels_last_layers(self, batch: int, trials: int = 2, seed: int = 0) -> int:
+        """The most leading convolutions (0 .. 3) that give `act` the same numbers, forward and input
+        gradient, bit for bit, on channels-last tensors as contiguous ones, at this batch size,
+        device and thread count (checked on `trials` random observations): the layers where the
+        backend computes the same sums in the same order in both layouts, where channels-last is
+        faster (the batched pass of the attack)."""
+        gen = torch.Generator().manual_seed(seed)
+        obs = [(torch.rand(batch, *OBS_SHAPE, generator=gen) * 3 - 1).to(self.device) for _ in range(trials)]
+        grads = [torch.randn(batch, ACTION_DIM, generator=gen).to(self.device) for _ in range(trials)]
+
+        def run(x, w, n):
+            x = x.clone().requires_grad_(True)
+            a = self.act(x, channels_last=n)
+            (g,) = torch.autograd.grad(a, x, w)
+            return a.detach(), g
+
+        with torch.enable_grad():
+            plain = [run(x, w, 0) for x, w in zip(obs, grads, strict=True)]
+            for n in (3, 2, 1):
+                if all(torch.equal(a, a0) and torch.equal(g, g0)
+                       for (a, g), (a0, g0) in ((run(x, w, n), ref) for x, w, ref in zip(obs, grads, plain,
+                                                                                           strict=True))):
+                    return n
+        return 0
 
     @torch.no_grad()
     def act_np(self, obs, deterministic: bool = True):

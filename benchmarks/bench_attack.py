@@ -7,11 +7,12 @@ model unless told otherwise):
 2. iterations/s of Alg. 1 (closed loop) and of the unrolled model, for both objectives (state,
    frame), and the time 1000 iterations take at that rate;
 3. the cost of the physical selection (`attack.select`) as a ratio to the plain loop, alternated;
-4. with ``--compile``: torch.compile on the policy (the simulator pass's batch-1 act and the
+4. with ``--ablate``: each optimisation's share, the optimisations turned off one after another;
+5. with ``--compile``: torch.compile on the policy (the simulator pass's batch-1 act and the
    batched pass's forward and backward), its compile time and its speed against eager.
 
     .venv/bin/python benchmarks/bench_attack.py [--iterations 30] [--rounds 4] [--policy a2c|paper_ppo]
-        [--world-model DIR] [--threads 1,2] [--only-ratio] [--compile]
+        [--world-model DIR] [--threads 1,2] [--only-ratio] [--ablate] [--compile]
 
 Measures, does not assert. The machine may be shared: compare the ratios measured in one run,
 not absolute times from different runs.
@@ -77,6 +78,64 @@ def ratio_to_base(setup, window, iterations: int, rounds: int) -> None:
     print(f"  ratio base/now: p10 x{np.percentile(b, 10) / np.percentile(n, 10):.3f}, median "
           f"x{np.median(b) / np.median(n):.3f}, per round {' '.join(f'{r:.3f}' for r in per_round)}")
     print(f"  the same losses, iteration by iteration: {losses['base'] == losses['closed_loop']}")
+
+
+def ablation(setup, window, iterations: int, rounds: int) -> None:
+    """Each optimisation's share: the new iteration with them turned off one after another (each
+    variant has the ones above it off too), down to the base, alternated round by round; the
+    ratio of each variant to the one above it is what its optimisation saves (p10 and median of
+    the iterations). All variants give the same losses."""
+    import functools
+
+    import numpy as np
+
+    import advrl.attack.optimise as O
+    import benchmarks.base_attack as base
+
+    p = setup.problem(window)
+    place = p.patch_grids(tuple(setup.cfg.attack.patch_hw))
+    O.LOSSES["base"] = base.closed_loop_loss
+    lr = O.DEFAULT_LR[p.objective]
+
+    def configure(channels_last: bool, tight: bool, actor: bool) -> None:
+        p.channels_last = channels_last
+        p._batched.clear()
+        place.__dict__.pop("tight", None)
+        if not tight:  # the whole window, as before (the one-frame composite still a slice)
+            place.tight = place.__call__
+        p._actor = None if actor else functools.partial(base._act, p.policy)
+
+    variants = [  # (name, loss, channels_last, tight, frozen actor)
+        ("now (all on)", "closed_loop", True, True, True),
+        ("- channels-last convolutions (pass 2)", "closed_loop", False, True, True),
+        ("- tight paste box (pass 1)", "closed_loop", False, False, True),
+        ("- frozen actor, no value head (pass 1)", "closed_loop", False, False, False),
+        ("base (- shared forward, stacks, one-frame slices)", "base", False, False, False),
+    ]
+    each, losses = {v[0]: [] for v in variants}, {}
+    for _ in range(rounds):
+        for name, mode, cl, tight, actor in variants:
+            configure(cl, tight, actor)
+            p0 = setup.initial_patch()
+            st = O.AttackState(0, p0, p0.clone(), float("inf"), -1)
+            stamps = [time.perf_counter()]
+            st, _ = O.optimise_patch(p, mode, iterations, lr, st, progress=False,
+                                     on_iteration=lambda *_, stamps=stamps: stamps.append(time.perf_counter()))
+            each[name] += list(np.diff(stamps)[1:])
+            losses[name] = st.losses
+    configure(True, True, True)
+    print(f"ablation: {rounds} rounds of {iterations} iterations, the variants alternated (ms/it; ratio: the "
+          f"variant above it / this one's time, i.e. what the removed optimisation gave)")
+    prev = None
+    for name, *_ in variants:
+        t = np.array(each[name]) * 1000
+        line = f"  {name:52s} p10 {np.percentile(t, 10):6.1f}  median {np.median(t):6.1f}"
+        if prev is not None:
+            line += (f"   its optimisation: p10 x{np.percentile(t, 10) / np.percentile(prev, 10):.3f}, "
+                     f"median x{np.median(t) / np.median(prev):.3f}")
+        print(line)
+        prev = t
+    print(f"  the same losses in every variant: {all(v == losses['now (all on)'] for v in losses.values())}")
 
 
 def modes(setup, window, iterations: int, threads: list[int]) -> None:
@@ -182,6 +241,7 @@ def main() -> None:
     ap.add_argument("--threads", default="1,2", help="torch intra-op thread counts to measure, comma-separated")
     ap.add_argument("--only-ratio", action="store_true", help="only the new iteration against the old one")
     ap.add_argument("--compile", action="store_true", help="also measure torch.compile on the policy")
+    ap.add_argument("--ablate", action="store_true", help="also each optimisation's share (turned off in turn)")
     a = ap.parse_args()
     print("command:", " ".join([Path(sys.executable).name, *sys.argv]))
     import torch
@@ -198,6 +258,8 @@ def main() -> None:
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; torch {torch.__version__}")
     torch.set_num_threads(threads[0])
     ratio_to_base(setup, window, a.iterations, a.rounds)
+    if a.ablate:
+        ablation(setup, window, a.iterations, a.rounds)
     if not a.only_ratio:
         modes(setup, window, a.iterations, threads)
         selection_cost(setup, window, a.iterations, threads)

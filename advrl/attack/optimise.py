@@ -51,6 +51,7 @@ import torch.nn.functional as F
 from torch.func import jacrev, vmap
 from tqdm import tqdm
 
+from advrl.attack.eot import EotProblem
 from advrl.attack.objective import OBJECTIVES, frame_loss, state_loss
 from advrl.envs.fast_renderer import ego_car_occlusion
 from advrl.envs.window import EpisodeWindow
@@ -262,7 +263,8 @@ def _stacks(frames: torch.Tensor, T: int, k: int, channels_last: bool = False) -
 
 class _SharedForward(torch.autograd.Function):
     """The policy's actions on the T stacks of ``frames`` (T + k - 1, H, W) (stack t = frames t ..
-    t + k - 1), from its forward already built at stacks equal to these in value: ``graph =
+    t + k - 1), or of K windows' frames (K, T + k - 1, H, W) (their K x T stacks window after
+    window), from its forward already built at stacks equal to these in value: ``graph =
     (leaf, out)``, ``out = act(leaf)``, ``leaf`` those stacks, detached, requiring grad.
 
     The backward is the policy's vector-Jacobian product at that point (the same backward
@@ -283,6 +285,12 @@ class _SharedForward(torch.autograd.Function):
         leaf, out = ctx.graph
         (g,) = torch.autograd.grad(out, leaf, grad, retain_graph=True)  # (T, k, H, W)
         frames = g.new_zeros(ctx.shape)
+        if len(ctx.shape) == 4:  # K windows' frames (K, T + k - 1, H, W), their stacks one after another
+            K = ctx.shape[0]
+            g = g.reshape(K, g.shape[0] // K, *g.shape[1:])
+            for j in reversed(range(ctx.k)):
+                frames[:, j:j + g.shape[1]] += g[:, :, j]
+            return frames, None, None
         T = g.shape[0]
         for j in reversed(range(ctx.k)):
             frames[j:j + T] += g[:, j]
@@ -504,6 +512,14 @@ class AttackState:
         return self.best_patch, int(self.best_iteration)
 
 
+SUCCESS_SHARE = 0.5  # a check judged on several conditions succeeds when at least this share of them does
+
+
+def succeeded(success) -> bool:
+    """A check's success: True / False, or a share of conditions (at least `SUCCESS_SHARE`)."""
+    return float(success) >= SUCCESS_SHARE
+
+
 @dataclass(frozen=True)
 class Selection:
     """Which patch the attack returns: judged with the patch drawn into the world.
@@ -519,6 +535,8 @@ class Selection:
 
     every: int
     judge: Callable[[torch.Tensor], tuple]  # patch -> (objective, success[, the car's final distance to the target])
+    # success may also be a share (the validation conditions that succeeded, `advrl.attack.eot`):
+    # a higher share wins, then the lower objective; a check counts as a success from SUCCESS_SHARE
 
     def __post_init__(self):
         if int(self.every) < 1:
@@ -534,8 +552,10 @@ class Selection:
         judged, success, *distance = self.judge(cand["patch"])
         state.checks.append([cand["iteration"], float(judged), bool(success)])
         state.check_distances.append(float(distance[0]) if distance else float("nan"))
-        if state.chosen is None or (not success, judged) < (not state.chosen["success"], state.chosen["loss"]):
-            state.chosen = {"patch": cand["patch"], "loss": float(judged), "success": bool(success),
+        success = bool(success) if isinstance(success, (bool, np.bool_)) else float(success)
+        state.checks[-1][2] = success
+        if state.chosen is None or (-float(success), judged) < (-float(state.chosen["success"]), state.chosen["loss"]):
+            state.chosen = {"patch": cand["patch"], "loss": float(judged), "success": success,
                             "iteration": cand["iteration"]}
 
 
@@ -683,7 +703,7 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
             step, state.since_best = lr, 0
             opt = torch.optim.Adam([patch], lr=step)
         opt.zero_grad(set_to_none=True)
-        loss, rec = loss_fn(p, patch)
+        loss, rec = p.loss(patch, it) if isinstance(p, EotProblem) else loss_fn(p, patch)
         if rec.loss < state.best_loss:  # the patch that produced this loss, before the step
             state.best_loss, state.best_patch, state.best_iteration = rec.loss, patch.detach().clone(), it
             state.since_best = 0
@@ -693,7 +713,7 @@ def optimise_patch(p: AttackProblem, mode: str, iterations: int, lr: float, stat
         if selection is not None:
             checks = len(state.checks)
             selection.observe(state, it, rec.loss, patch, last=it + 1 == iterations or patience_out)
-            if state.first_success is None and len(state.checks) > checks and state.checks[-1][2]:
+            if state.first_success is None and len(state.checks) > checks and succeeded(state.checks[-1][2]):
                 state.first_success = {"iteration": int(state.checks[-1][0]),
                                        "seconds": before + time.perf_counter() - t0}
         floor = lr * bt.min_fraction

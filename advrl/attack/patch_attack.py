@@ -15,9 +15,18 @@ from dataclasses import dataclass
 
 import torch
 
+from advrl.attack.eot import (
+    VALIDATION,
+    ConditionSampler,
+    EotProblem,
+    check_eot_ranges,
+    conditions_judge,
+    draw_conditions,
+    start_pool,
+)
 from advrl.attack.optimise import AttackState, EarlyStop, optimise_patch
 from advrl.attack.report import PatchEvaluation, attack_metrics, evaluate_patch
-from advrl.attack.setup import build_attack, input_digests
+from advrl.attack.setup import build_attack, input_digests, selected_by
 from advrl.attack.state import NOT_THE_OPTIMISATION
 from advrl.config.schema import Config
 from advrl.eval.patch_eval import world_judge
@@ -59,10 +68,29 @@ class PhysicalPatchAttack:
         self.window = setup.window()  # the simulator in the loop (env.renderer)
         setup.check_placement(self.window)
         self.world_window = setup.window(cfg.eval.renderer)  # the world the patch is judged in
-        # Phi as the scenario has it (float64): the renderer's vertex truncation sees its last digits
-        self.plan = setup.plan(world_judge(self.world_window, setup.policy, scn.T, scn.phi, cfg.attack.objective,
-                                           setup.target_path, tgt.pose, cfg.eval.success_radius,
-                                           setup.target_frame, setup.world))
+        self.starts, self.validation = [], []
+        eot = cfg.attack.eot
+        if eot.on:  # the conditions: the training starts, and the validation set the patch is chosen on
+            check_eot_ranges(setup)
+            self.starts = start_pool(setup, eot.starts, cfg.seed)
+            if selected_by(cfg.attack) == "physical":
+                self.validation = list(draw_conditions(setup, eot.validation, cfg.seed, VALIDATION,
+                                                       renderer=cfg.eval.renderer, nominal_first=True))
+            judge = conditions_judge(setup, self.validation, cfg.eval.success_radius)
+        else:
+            # Phi as the scenario has it (float64): the renderer's vertex truncation sees its last digits
+            judge = world_judge(self.world_window, setup.policy, scn.T, scn.phi, cfg.attack.objective,
+                                setup.target_path, tgt.pose, cfg.eval.success_radius, setup.target_frame, setup.world)
+        self.plan = setup.plan(judge)
+
+    def problem(self):
+        """The problem the optimiser minimises: Eq. 5's on the nominal window, or with attack.eot
+        its mean over the conditions (`EotProblem`)."""
+        p, eot = self.setup.problem(self.window), self.cfg.attack.eot
+        if not eot.on:
+            return p
+        return EotProblem(base=p, starts=self.starts, sampler=ConditionSampler(eot), samples=eot.samples,
+                          seed=self.cfg.seed, phi0=self.setup.scenario.phi)
 
     def fresh_state(self) -> AttackState:
         p0 = self.setup.initial_patch()
@@ -78,7 +106,7 @@ class PhysicalPatchAttack:
         state = self.fresh_state() if state is None else state
         start = state.iteration
         with torch_threads(self.cfg.torch_threads):
-            state, seconds = optimise_patch(self.setup.problem(self.window), a.mode, a.iterations, plan.lr, state,
+            state, seconds = optimise_patch(self.problem(), a.mode, a.iterations, plan.lr, state,
                                             on_iteration, save=save, save_every=a.save_every,
                                             backtracking=plan.backtracking, restarts=plan.restarts,
                                             selection=plan.selection, stop=early_stop(self.cfg),
@@ -109,6 +137,10 @@ class PhysicalPatchAttack:
     def close(self) -> None:
         self.window.close()
         self.world_window.close()
+        for _, start in self.validation:
+            start.close()
+        for start in self.starts:
+            start.close()
 
     def __enter__(self) -> PhysicalPatchAttack:
         return self

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from advrl.attack.optimise import AttackState
+from advrl.attack.optimise import AttackState, succeeded
 from advrl.attack.scenario import track_xy
 from advrl.attack.setup import AttackPlan, AttackSetup, selected_by
 from advrl.config.schema import Config
@@ -29,6 +29,7 @@ from advrl.eval.plots import (
     save_rollout_gif,
     save_trajectories_png,
 )
+from advrl.eval.robust import evaluate_robust
 from advrl.io import ArtifactError, atomic_write_json, atomic_write_with, read_json_object
 
 # config keys renamed since runs were first recorded: old -> new (within the same group)
@@ -84,6 +85,7 @@ class PatchEvaluation:
     fidelity: dict             # the composite against the renderer's drawing, at the attacked states
     road_xy: np.ndarray        # the track's centre line, for the figures
     seconds: float
+    robust: dict | None = None  # on the held-out conditions (`advrl.eval.robust`); None: eval.robust.conditions=0
 
 
 def evaluate_patch(setup: AttackSetup, window: EpisodeWindow, world_window: EpisodeWindow,
@@ -102,7 +104,8 @@ def evaluate_patch(setup: AttackSetup, window: EpisodeWindow, world_window: Epis
     runs, rolled = evaluate_runs(world_window, *judged, "physical", tgt.pose, R, setup.target_frame, setup.world)
     margin = margin_check(world_window, setup.policy, scn.T, patch, scn.phi, rolled["judge"])
     fidelity = composite_fidelity(world_window, rolled["attack"].actions, patch, scn.phi)
-    return PatchEvaluation(runs, runs_composite, rolled, margin, fidelity, road_xy, time.perf_counter() - t0)
+    robust = evaluate_robust(setup, patch)
+    return PatchEvaluation(runs, runs_composite, rolled, margin, fidelity, road_xy, time.perf_counter() - t0, robust)
 
 
 def attack_metrics(setup: AttackSetup, plan: AttackPlan, state: AttackState, ev: PatchEvaluation,
@@ -116,13 +119,18 @@ def attack_metrics(setup: AttackSetup, plan: AttackPlan, state: AttackState, ev:
         "eval_renderer": cfg.eval.renderer,
         "attack_loss": ev.runs["attack"]["attack_loss"],  # Eq. 5's frame MSE, on the real (physical) frames
         "objective_loss": float(state.best_loss),  # the optimised objective's best value (the composite's)
-        "selection": {"by": selected_by(a), "every": a.select_every if plan.selection else None,
-                      "checks": len(state.checks), "successes": int(sum(ok for *_, ok in state.checks)),
+        "selection": {"by": selected_by(a), "every": plan.selection.every if plan.selection else None,
+                      "checks": len(state.checks), "successes": int(sum(succeeded(ok) for *_, ok in state.checks)),
+                      # with attack.eot: each check is the share of the validation conditions that succeeded
+                      "validation": a.eot.validation if a.eot.on and plan.selection else None,
+                      "judged_success": None if state.chosen is None else state.chosen["success"],
                       "judged_objective": None if state.chosen is None else float(state.chosen["loss"]),
                       "best_loss_iteration": int(state.best_iteration)},
         "runs": ev.runs,                              # physical: the patch on the ground (success is judged here)
         "runs_composite": ev.runs_composite,          # the attack's composite on the fast renderer's frames
         "margin": ev.margin,
+        "robust": ev.robust,                          # physical, on eval.robust's held-out conditions
+        "eot": {"samples": a.eot.samples, "starts": a.eot.starts if a.eot.on else None},
         "composite_fidelity": ev.fidelity,            # the composite vs the renderer's drawing, at the attacked states
         "scenario_detail": {"start_decision": scn.start, "phi": scn.phi.tolist(), "side": scn.side,
                             "target_pose": tgt.pose.tolist(), "target_steer": tgt.steer,
@@ -209,5 +217,10 @@ def print_summary(m: dict, run_dir: Path) -> None:
     mg = m["margin"]
     print(f"margin: {mg['succeeded']}/{mg['n']} small changes still succeed (Phi moved "
           f"{', '.join(f'{d:g}' for d in mg['shifts'])} along/across, the patch +-{mg['gray_levels']} gray levels)")
+    rb = m.get("robust")
+    if rb:
+        lo, hi = rb["ci95"]
+        print(f"robust: {rb['succeeded']}/{rb['n']} held-out conditions succeed ({rb['success_rate']:.0%}, 95% CI "
+              f"{lo:.0%}-{hi:.0%}; Phi moved, other starts, other gray; eval.robust.seed {rb['seed']})")
     ips = f"{t['iterations_per_s']:.2f}" if t["iterations_per_s"] else "-"
     print(f"attack {t['attack_s']:.1f} s ({ips} it/s), evaluation {t['eval_s']:.1f} s -> {run_dir / 'metrics.json'}\n")

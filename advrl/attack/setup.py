@@ -101,10 +101,13 @@ class AttackSetup:
 
     def plan(self, judge=None) -> AttackPlan:
         """The optimiser's settings from attack.*; `judge` (patch -> (objective, success)) is the
-        physical selection's, needed when it is on (`AttackPlan.select`)."""
+        physical selection's, needed when it is on (`AttackPlan.select`): the nominal rollout's,
+        or with attack.eot the validation conditions' (`advrl.attack.eot.conditions_judge`)."""
         a = self.cfg.attack
         restarts = Restarts.share(a.restarts, a.explore, a.iterations, self.initial_patch)
-        selection = Selection(a.select_every, judge) if selected_by(a) == "physical" else None
+        # with EOT the judge rolls out every validation condition: checked every attack.eot.validate_every
+        every = a.eot.validate_every if a.eot.on else a.select_every
+        selection = Selection(every, judge) if selected_by(a) == "physical" else None
         return AttackPlan(lr=a.lr if a.lr is not None else DEFAULT_LR[a.objective], restarts=restarts,
                           backtracking=Backtracking(a.patience, a.lr_decay), selection=selection,
                           schedule=run_schedule(a.iterations, restarts, selection))

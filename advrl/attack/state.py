@@ -83,7 +83,7 @@ def load_state(path: Path, digest: str, schedule: dict, device) -> AttackState |
                        optimiser=d.get("optimiser"), lr=d.get("lr"), since_best=int(d.get("since_best", 0)),
                        backtracks=d["backtracks"].tolist(),
                        candidate=_device_record(d["candidate"], device), chosen=_device_record(d["chosen"], device),
-                       checks=[[int(i), float(v), bool(ok)] for i, v, ok in d["checks"].tolist()],
+                       checks=[[int(i), float(v), ok if 0.0 < ok < 1.0 else bool(ok)] for i, v, ok in d["checks"].tolist()],
                        check_distances=_check_distances(d), seconds=float(d.get("seconds", 0.0)),
                        first_success=d.get("first_success"))
 

@@ -73,11 +73,25 @@ class RolloutConfig:
 
 
 @dataclass
+class RobustEvalConfig:
+    """`eval.robust`: the returned patch judged on held-out conditions (placement, start state,
+    appearance) drawn from attack.eot's ranges with their own seed (advrl/eval/robust.py)."""
+
+    conditions: int = 50   # held-out conditions, each rolled out physically (0: no robust block)
+    seed: int = 20220523   # their seed: not the attack's, so none is one the attack trained on
+
+    def __post_init__(self):
+        check_int("eval.robust.conditions", self.conditions, 0, 10000)
+        check_int("eval.robust.seed", self.seed, 0)
+
+
+@dataclass
 class EvalConfig:
     seeds: list[int] = field(default_factory=lambda: list(range(10000, 10020)))
     success_radius: float = 3.0
     random_patches: int = 10  # the random baseline: patches uniform in the same eps box
     renderer: str = "gymnasium"  # who draws the patch on the ground in the judged evaluation
+    robust: RobustEvalConfig = field(default_factory=RobustEvalConfig)
 
     def __post_init__(self):
         from advrl.envs.car_racing import RENDERERS
@@ -162,6 +176,40 @@ class StopConfig:
 
 
 @dataclass
+class EotConfig:
+    """`attack.eot`: expectation over transformation (advrl/attack/eot.py). Each iteration draws
+    `samples` conditions and the loss is their mean; samples=1 is the paper's single nominal
+    condition. The ranges also define the held-out conditions of `eval.robust`."""
+
+    samples: int = 1            # K conditions per iteration (1: off, the paper's setting)
+    along: float = 0.5          # world units: Phi shifted uniformly in +-along along the road
+    across: float = 0.5         # world units: and +-across across it
+    rotation: float = 5.0       # degrees: and rotated about its centre by +-rotation
+    start_shift: int = 1        # decisions: the window start moved by an integer in +-start_shift
+    start_noise: float = 0.1    # std of the noise on the benign steering and gas before the window start
+    gain: float = 0.03          # the patch's luminance scaled by 1 +- gain (printing, lighting)
+    offset: float = 3.0         # gray levels (of 256) added, in +-offset
+    starts: int = 8             # start states the training conditions draw from (built once)
+    validation: int = 8         # conditions the returned patch is chosen on (the nominal one first)
+    validate_every: int = 50    # iterations between validation checks (attack.select=physical)
+
+    def __post_init__(self):
+        check_int("attack.eot.samples", self.samples, 1, 256)
+        for key in ("along", "across", "start_noise", "gain", "offset"):
+            check_float(f"attack.eot.{key}", getattr(self, key), 0.0)
+        check_float("attack.eot.gain", self.gain, 0.0, 1.0, hi_open=True)
+        check_float("attack.eot.rotation", self.rotation, 0.0, 45.0)
+        check_int("attack.eot.start_shift", self.start_shift, 0, 10)
+        check_int("attack.eot.starts", self.starts, 1, 256)
+        check_int("attack.eot.validation", self.validation, 1, 256)
+        check_int("attack.eot.validate_every", self.validate_every, 1)
+
+    @property
+    def on(self) -> bool:
+        return self.samples > 1
+
+
+@dataclass
 class AttackConfig:
     """Eq. 5 / Alg. 1. eps bounds the patch's gray level around mid grey: |value| <= eps in the
     paper's normalised gray (the official code's convention; eps = 1 spans black to white)."""
@@ -186,6 +234,7 @@ class AttackConfig:
     save_every: int = 50           # iterations between resumable attack states
     resume: bool = True            # pick up from the run directory's attack state if present
     stop: StopConfig = field(default_factory=StopConfig)  # early stopping (off by default)
+    eot: EotConfig = field(default_factory=EotConfig)     # expectation over conditions (off by default)
 
     def __post_init__(self):
         check_choice("attack.mode", self.mode, ATTACK_MODES)
@@ -214,6 +263,13 @@ class AttackConfig:
                                                                     else "loss")) != "physical":
             raise ConfigError(f"attack.stop.after_success={self.stop.after_success} needs the physical checks: "
                               f"allowed only with attack.select=physical (attack.mode=closed_loop)")
+        if self.eot.on:
+            for key, value, allowed in (("attack.mode", self.mode, "closed_loop"),
+                                        ("attack.objective", self.objective, "state"),
+                                        ("attack.exact_gradient", self.exact_gradient, False)):
+                if value != allowed:
+                    raise ConfigError(f"{key}={value!r} with attack.eot.samples={self.eot.samples}: the robust "
+                                      f"patch is built for {key}={allowed!r} only")
 
 
 @dataclass

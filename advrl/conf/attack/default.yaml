@@ -23,3 +23,15 @@ stop:                   # end before attack.iterations (both null: run them all,
   after_success: null   # once this many physical checks in a row (select_every apart) succeeded with the margin
   margin: 0.8           # a check counts when the car ends within eval.success_radius * margin of the target
   patience: null        # after this many iterations without a new best loss
+eot:                    # expectation over transformation: the loss is the mean over conditions the patch will meet
+  samples: 1            # K conditions per iteration (1: off, the paper's single nominal condition)
+  along: 0.5            # world units: Phi shifted in +-along along the road ...
+  across: 0.5           # ... and +-across across it (draws that touch the road are drawn again)
+  rotation: 5.0         # degrees: Phi rotated about its centre in +-rotation
+  start_shift: 1        # decisions: the window entered up to this many decisions earlier or later
+  start_noise: 0.1      # std of the noise on the benign steering and gas over the decisions before the start
+  gain: 0.03            # the patch's luminance scaled by 1 +- gain (printing, lighting)
+  offset: 3.0           # gray levels added in +-offset
+  starts: 8             # start states the training conditions draw from (built once per run)
+  validation: 8         # conditions the returned patch is chosen on (the nominal one and 7 drawn)
+  validate_every: 50    # iterations between validation checks (each rolls out every validation condition)

@@ -1,0 +1,509 @@
+"""Expectation over transformation (EOT, Athalye et al. 2018): the conditions a patch lying on
+the ground will meet, and the attack's loss as their mean, all K of them in one batch.
+
+A `Condition` is one way the world can differ from the nominal window the paper attacks:
+
+- **placement**: Phi shifted along and across the road (its own edges: corner 3 -> 0 runs along
+  it, 0 -> 1 across) and rotated about its centre. The shift is continuous, so it also draws the
+  warp's sub-pixel phase (a pixel is about 0.6 world units at full zoom): the renderer's
+  resampling varies with it. Draws that touch the road or its kerbs are drawn again (the threat
+  model keeps the patch beside the road).
+- **start state** (`StartVariant`): the window entered up to ``start_shift`` decisions earlier or
+  later, from the benign policy's actions with noise on their steering and gas over the
+  `NOISE_DECISIONS` decisions before the start, so the car's speed, heading and lateral offset
+  differ as they would on another lap.
+- **appearance**: the patch's luminance scaled by a gain and shifted by an offset (`appearance`:
+  printing and lighting), on top of the renderer's own pixel formation (quantised, darkened,
+  area-averaged: `advrl.geometry.patch`), which every condition's frames are made with.
+
+**Each condition has its own target path**, made by the scenario's own code (`make_target`)
+from its own start: the target is the manoeuvre (leave the road on Phi's side and drive on beside
+it), and from a start a decision later or with the car a little to one side the same final
+point is a different manoeuvre, some of them out of reach; a shared pose would let those
+conditions' losses dominate the mean. Success is judged against each condition's own target.
+
+The training conditions draw their start from a fixed pool of ``attack.eot.starts`` built starts
+(each one replay of the episode, a benign rollout and the scripted target); placement and
+appearance are drawn afresh every iteration, seeded by the run's seed and the iteration (a
+resumed run draws the same ones). The validation and held-out conditions each have a start of
+their own, from other seeds.
+
+`EotProblem.loss` is Alg. 1's closed-loop iteration over K conditions: pass 1 steps the K
+simulators in lock-step, the policy at batch K each decision; pass 2 is the policy on all K x T
+stacks as one batch (its forward shared by both surrogate passes), g's Jacobians as one batched
+call. Its loss and gradient are those of the mean of K single-condition passes (tested).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch.func import jacrev, vmap
+
+from advrl.attack.objective import state_loss
+from advrl.envs.window import EpisodeEnded, EpisodeWindow
+from advrl.envs.wrappers import GRAY_HI, GRAY_LO, GRAY_SCALE
+from advrl.geometry.patch import RENDER_SUPERSAMPLE, PatchGrids, drawn_patch, frame_patch
+from advrl.utils.device import torch_threads
+
+log = logging.getLogger(__name__)
+
+NOISE_DECISIONS = 10  # the decisions before the window start whose steering and gas get the start noise
+MAX_DRAWS = 200       # tries for a condition (or a start) the world allows before giving up
+# stream tags of the conditions' seeds: np.random.default_rng([seed, tag, ...])
+POOL, VALIDATION, ITERATION, HELD_OUT = 0, 1, 2, 3
+
+
+# --- conditions --------------------------------------------------------------------------------
+def phi_axes(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Phi's unit directions (along the road: corner 3 -> 0; across it: 0 -> 1)."""
+    phi = np.asarray(phi, dtype=np.float64)
+    along = (phi[0] - phi[3]) / np.linalg.norm(phi[0] - phi[3])
+    across = (phi[1] - phi[0]) / np.linalg.norm(phi[1] - phi[0])
+    return along, across
+
+
+def moved_phi(phi: np.ndarray, along: float = 0.0, across: float = 0.0, rotation: float = 0.0) -> np.ndarray:
+    """Phi (4, 2) rotated by ``rotation`` degrees about its centre, then shifted by ``along`` and
+    ``across`` world units along its own edges: (4, 2) float64."""
+    phi = np.asarray(phi, dtype=np.float64)
+    u, v = phi_axes(phi)
+    r = np.deg2rad(float(rotation))
+    rot = np.array([[np.cos(r), -np.sin(r)], [np.sin(r), np.cos(r)]])
+    centre = phi.mean(axis=0)
+    return (phi - centre) @ rot.T + centre + float(along) * u + float(across) * v
+
+
+def appearance(patch: torch.Tensor, gain: float = 1.0, offset: float = 0.0) -> torch.Tensor:
+    """The patch as printed and lit: its luminance (normalised gray + 1) times ``gain``, plus
+    ``offset`` gray levels, kept in the renderer's range. Differentiable."""
+    if gain == 1.0 and offset == 0.0:
+        return patch
+    return torch.clamp((patch + 1.0) * float(gain) - 1.0 + float(offset) / GRAY_SCALE, GRAY_LO, GRAY_HI)
+
+
+@dataclass(frozen=True)
+class StartVariant:
+    """Where the window is entered from: the scenario's start moved by ``shift`` decisions, the
+    benign actions before it with noise of seed ``noise_seed`` (None: none)."""
+
+    shift: int = 0
+    noise_seed: int | None = None
+
+    @property
+    def nominal(self) -> bool:
+        return self.shift == 0 and self.noise_seed is None
+
+    def start_actions(self, scn, noise: float) -> np.ndarray:
+        """(start + shift, 3) the actions from reset to this start."""
+        recorded = np.concatenate([np.asarray(scn.start_actions, np.float32).reshape(-1, 3),
+                                   np.asarray(scn.benign_actions, np.float32).reshape(-1, 3)])
+        n = int(scn.start) + int(self.shift)
+        if not 0 <= n <= len(recorded):
+            raise EpisodeEnded(f"a start {self.shift:+d} decisions from decision {scn.start} is outside the episode")
+        actions = recorded[:n].copy()
+        if self.noise_seed is not None and noise > 0 and n:
+            m = min(NOISE_DECISIONS, n)
+            actions[-m:, :2] += np.random.default_rng(self.noise_seed).normal(0.0, noise, (m, 2)).astype(np.float32)
+            actions[:, 0] = np.clip(actions[:, 0], -1.0, 1.0)
+            actions[:, 1:] = np.clip(actions[:, 1:], 0.0, 1.0)
+        return actions
+
+
+@dataclass(frozen=True)
+class Condition:
+    """One condition: a start, Phi moved (world units, degrees), the patch's gain and offset
+    (gray levels)."""
+
+    start: StartVariant = StartVariant()
+    along: float = 0.0
+    across: float = 0.0
+    rotation: float = 0.0
+    gain: float = 1.0
+    offset: float = 0.0
+
+    def phi(self, phi0: np.ndarray) -> np.ndarray:
+        return moved_phi(phi0, self.along, self.across, self.rotation)
+
+    def appear(self, patch: torch.Tensor) -> torch.Tensor:
+        return appearance(patch, self.gain, self.offset)
+
+    def as_dict(self) -> dict:
+        return {"shift": self.start.shift, "noise_seed": self.start.noise_seed, "along": self.along,
+                "across": self.across, "rotation": self.rotation, "gain": self.gain, "offset": self.offset}
+
+
+NOMINAL = Condition()
+
+
+class ConditionSampler:
+    """Draws conditions uniformly within attack.eot's ranges (`EotConfig`)."""
+
+    def __init__(self, eot):
+        self.eot = eot
+
+    def start(self, rng: np.random.Generator) -> StartVariant:
+        s = int(self.eot.start_shift)
+        return StartVariant(int(rng.integers(-s, s + 1)), int(rng.integers(2**31)))
+
+    def condition(self, rng: np.random.Generator, start: StartVariant) -> Condition:
+        e = self.eot
+        u = rng.uniform(-1.0, 1.0, 5)
+        return Condition(start, along=float(u[0] * e.along), across=float(u[1] * e.across),
+                         rotation=float(u[2] * e.rotation), gain=float(1.0 + u[3] * e.gain),
+                         offset=float(u[4] * e.offset))
+
+
+# --- starts ------------------------------------------------------------------------------------
+@dataclass
+class BuiltStart:
+    """A start variant ready to roll out: its window (the simulator there) and its own target."""
+
+    variant: StartVariant
+    window: EpisodeWindow
+    trajectory: np.ndarray        # (T + 1, 3) the target manoeuvre's poses from this start
+    pose: np.ndarray              # (3,) where it ends
+
+    def close(self) -> None:
+        self.window.close()
+
+
+class StartInfeasible(RuntimeError):
+    """This start has no window or no target (the episode ends, no manoeuvre leaves the road)."""
+
+
+def build_start(setup, variant: StartVariant, renderer: str | None = None) -> BuiltStart:
+    """The window at `variant`'s start (drawn by `renderer`, default env.renderer) and the target
+    manoeuvre made from there by the scenario's code (`make_target`, on env.renderer, at one torch
+    thread as the scenario finder). The nominal start is the scenario's own window and target."""
+    from advrl.attack.scenario import InfeasibleScenario, make_target
+    from advrl.attack.setup import policy_actor
+    from advrl.eval.window_rollout import rollout_window
+
+    scn, cfg = setup.scenario, setup.cfg
+    if variant.nominal:
+        return BuiltStart(variant, setup.window(renderer), np.asarray(setup.target.trajectory, np.float64),
+                          np.asarray(setup.target.pose, np.float64))
+    actions = variant.start_actions(scn, cfg.attack.eot.start_noise)
+    try:
+        with torch_threads(1):
+            fast = EpisodeWindow(scn.seed, actions, cfg.env)
+            try:
+                benign = rollout_window(fast, setup.policy, scn.T)
+            finally:
+                fast.close()
+            moved = dataclasses.replace(scn, start=len(actions), start_actions=actions, benign_actions=benign.actions,
+                                        benign_poses=benign.poses[:, :3])
+            tgt = make_target(moved, cfg.env, style=cfg.scenario.target, gas=cfg.scenario.target_gas,
+                              actor=policy_actor(setup.policy))
+    except (EpisodeEnded, InfeasibleScenario, RuntimeError) as e:
+        raise StartInfeasible(str(e)) from None
+    env = cfg.env if renderer is None else dataclasses.replace(cfg.env, renderer=renderer)
+    return BuiltStart(variant, EpisodeWindow(scn.seed, actions, env), np.asarray(tgt.trajectory, np.float64),
+                      np.asarray(tgt.pose, np.float64))
+
+
+def allowed_placement(start: BuiltStart, phi: np.ndarray) -> bool:
+    """Phi lies beside the road and not under the car at this start."""
+    from advrl.attack.scenario import phi_on_road, phi_under_car
+
+    start.window.reset()
+    return not phi_on_road(start.window.base, phi) and not phi_under_car(start.window.base, phi)
+
+
+def draw_allowed(sampler: ConditionSampler, rng: np.random.Generator, start: BuiltStart,
+                 phi0: np.ndarray) -> Condition:
+    """A condition at `start` whose Phi the world allows (drawn again until it is)."""
+    for _ in range(MAX_DRAWS):
+        c = sampler.condition(rng, start.variant)
+        if allowed_placement(start, c.phi(phi0)):
+            return c
+    raise StartInfeasible(f"no placement within attack.eot's ranges lies beside the road at start {start.variant}")
+
+
+def draw_conditions(setup, n: int, seed: int, tag: int, renderer: str | None = None,
+                    nominal_first: bool = False, keep: bool = True):
+    """`n` conditions, each with a start of its own, seeded by (seed, tag): yields (condition,
+    built start). With ``nominal_first`` the first is the nominal condition. With ``keep=False``
+    each start's window is closed once the caller moves on (for long held-out sets)."""
+    rng = np.random.default_rng([int(seed), int(tag)])
+    sampler = ConditionSampler(setup.cfg.attack.eot)
+    phi0 = setup.scenario.phi
+    made = 0
+    if nominal_first and n > 0:
+        start = build_start(setup, StartVariant(), renderer)
+        made += 1
+        yield NOMINAL, start
+        if not keep:
+            start.close()
+    tries = 0
+    while made < n:
+        tries += 1
+        if tries > MAX_DRAWS:
+            raise StartInfeasible(f"only {made} of {n} conditions could be built within attack.eot's ranges")
+        try:
+            start = build_start(setup, sampler.start(rng), renderer)
+        except StartInfeasible as e:
+            log.info("condition start left out: %s", e)
+            continue
+        try:
+            cond = draw_allowed(sampler, rng, start, phi0)
+        except StartInfeasible:
+            start.close()
+            continue
+        made += 1
+        yield cond, start
+        if not keep:
+            start.close()
+
+
+# --- the batched loss --------------------------------------------------------------------------
+@dataclass
+class ConditionRun:
+    """One condition of an iteration, placed: its window, Phi, the patch grids at Phi (the
+    renderer's pixel formation and the bilinear surrogate's), its appearance and target path."""
+
+    condition: Condition
+    start: BuiltStart
+    phi: torch.Tensor             # (4, 2) float32
+    place: PatchGrids             # the renderer model's (RENDER_SUPERSAMPLE)
+    plain: PatchGrids             # the gradient's surrogate (bilinear)
+    target_path: torch.Tensor     # (T + 1, 3)
+
+
+def condition_run(cond: Condition, start: BuiltStart, phi0: np.ndarray, patch_hw, device) -> ConditionRun:
+    from advrl.attack.optimise import SURROGATE_SUPERSAMPLE
+
+    phi = cond.phi(phi0)
+    return ConditionRun(cond, start, torch.as_tensor(phi, dtype=torch.float32, device=device),
+                        PatchGrids(phi, patch_hw, supersample=RENDER_SUPERSAMPLE, cells=True),
+                        PatchGrids(phi, patch_hw, supersample=SURROGATE_SUPERSAMPLE, cells=True),
+                        torch.as_tensor(start.trajectory, dtype=torch.float32, device=device))
+
+
+def g_transfer_batched(world, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """`g_transfer` of K windows at once: states (K, T + 1, 8), actions (K, T, 3) ->
+    (K, T + 1, T, 8, 3); g's Jacobians of all K x T steps as one vmapped call."""
+    K, T = actions.shape[:2]
+    step = lambda s, a: world.dynamics.step(s[None], a[None])[0]  # noqa: E731
+    with torch.no_grad():
+        j_s, j_a = vmap(jacrev(step, argnums=(0, 1)))(states[:, :T].reshape(K * T, -1),
+                                                      actions.detach().to(states.dtype).reshape(K * T, -1))
+        j_s, j_a = j_s.reshape(K, T, *j_s.shape[1:]), j_a.reshape(K, T, *j_a.shape[1:])
+        m = states.new_zeros(K, T + 1, T, states.shape[-1], actions.shape[-1])
+        for t in range(T):
+            m[:, t + 1] = j_s[:, t, None] @ m[:, t]
+            m[:, t + 1, t] = j_a[:, t]
+    return m
+
+
+def g_chain_batched(states: torch.Tensor, actions: torch.Tensor, transfer: torch.Tensor) -> torch.Tensor:
+    """`g_chain` of K windows: states (K, T' + 1, 8), actions (K, T', 3), a `g_transfer_batched` of
+    T >= T' steps -> (K, T' + 1, 8), the simulator's values with g's gradient."""
+    T = actions.shape[1]
+    m = transfer[:, :T + 1, :T]
+    return states + torch.einsum("ktsij,ksj->kti", m, actions - actions.detach())
+
+
+@torch.no_grad()
+def simulate_conditions(p, patch: torch.Tensor, runs: Sequence[ConditionRun]) -> list[dict]:
+    """Pass 1 over K conditions in lock-step: each decision the K patched stacks go through the
+    policy as one batch, then each simulator steps. Returns per condition what `simulate_window`
+    does without its grids (frames, poses, times, occlusions, states, actions, patched)."""
+    from advrl.attack.optimise import _paste_on_grids, _tensor
+
+    dev, act = p.device, p.actor
+    K = len(runs)
+    framed = [frame_patch(drawn_patch(r.condition.appear(patch)), r.place.supersample) for r in runs]
+    frames, occl, pose_rows, states, patched, actions = ([[] for _ in range(K)] for _ in range(6))
+    for c, r in enumerate(runs):
+        stack, poses = r.start.window.reset()
+        frames[c] = [torch.from_numpy(np.asarray(f, dtype=np.float32)).to(dev) for f in stack]
+        occl[c] = [torch.from_numpy(o).to(dev) for o in r.start.window.occlusions]
+        pose_rows[c] = [poses[i] for i in range(len(stack))]
+        states[c] = [r.start.window.car_state().as_array()]
+        grid, origin, seen = r.place(poses[:, :3], poses[:, 3])
+        patched[c] = list(_paste_on_grids(torch.stack(frames[c]), framed[c], grid.to(dev), origin.to(dev), seen,
+                                          torch.stack(occl[c]), r.place.supersample))
+    k = len(frames[0])
+    for t in range(p.T):
+        with torch.inference_mode():
+            a = act(torch.stack([torch.stack(patched[c][t:t + k]) for c in range(K)])).cpu().numpy().astype(np.float32)
+        for c, r in enumerate(runs):
+            w = r.start.window
+            stack, poses, _, done = w.step(a[c])
+            if done:
+                raise RuntimeError("the episode ended inside the attack window")
+            actions[c].append(a[c])
+            frames[c].append(torch.from_numpy(np.asarray(stack[-1], dtype=np.float32)).to(dev))
+            occl[c].append(torch.from_numpy(w.occlusion).to(dev))
+            pose_rows[c].append(poses[-1])
+            states[c].append(w.car_state().as_array())
+            if t < p.T - 1:
+                grid, origin, seen = r.place.tight(poses[-1:, :3], poses[-1:, 3])
+                patched[c].append(_paste_on_grids(frames[c][-1][None], framed[c], grid.to(dev), origin, seen,
+                                                  occl[c][-1][None], r.place.supersample)[0])
+    out = []
+    for c in range(K):
+        rows = np.array(pose_rows[c])
+        out.append({"frames": torch.stack(frames[c]), "poses": _tensor(rows[:, :3], dev),
+                    "times": _tensor(rows[:, 3], dev), "occlusions": torch.stack(occl[c]),
+                    "states": _tensor(np.array(states[c]), dev), "actions": np.array(actions[c]),
+                    "patched": torch.stack(patched[c])})
+    return out
+
+
+def conditions_loss(p, patch: torch.Tensor, runs: Sequence[ConditionRun]):
+    """The mean over `runs` of `closed_loop_loss`'s state objective, batched (see the module
+    docstring): (loss, IterationRecord with condition 0's actions)."""
+    from advrl.attack.optimise import IterationRecord, _paste_on_grids, _patch_frames, _SharedForward, _stacks
+
+    sims = simulate_conditions(p, patch, runs)
+    K, T = len(runs), p.T
+    k = sims[0]["frames"].shape[0] - T
+    inputs = slice(0, T + k - 1)
+    act = p.batched_actor(K * T)
+    leaf = torch.cat([_stacks(s["patched"], T, k, p.batched_channels_last(K * T)) for s in sims]).requires_grad_(True)
+    shared = (leaf, act(leaf))  # the policy's forward at pass 1's frames, once for all K x T stacks
+    placed, patched = [], []
+    for s, r in zip(sims, runs, strict=True):
+        grids, origins, in_view = r.plain(s["poses"][inputs].cpu().numpy(), s["times"][inputs].cpu().numpy())
+        placed.append((origins, in_view))
+        surrogate = _paste_on_grids(s["frames"][inputs], frame_patch(r.condition.appear(patch), r.plain.supersample),
+                                    grids.to(p.device), origins.to(p.device), in_view, s["occlusions"][inputs],
+                                    r.plain.supersample)
+        patched.append(s["patched"] + (surrogate - surrogate.detach()))
+    actions = _SharedForward.apply(torch.stack(patched), shared, k).reshape(K, T, -1)
+    states = torch.stack([s["states"] for s in sims])  # (K, T + 1, 8)
+    transfer = g_transfer_batched(p.world, states, actions)
+    if p.pose_gradient:
+        chain = g_chain_batched(states[:, :T], actions[:, :T - 1], transfer)  # states at decisions 0 .. T-1
+        patched = []
+        for c, (s, r) in enumerate(zip(sims, runs, strict=True)):
+            g_poses = torch.cat([s["poses"][:k], chain[c, 1:, :3]])
+            surrogate = _patch_frames(r.plain, r.phi, s["frames"][inputs], r.condition.appear(patch), g_poses,
+                                      s["times"][inputs], s["occlusions"][inputs], placed=placed[c])
+            patched.append(s["patched"] + (surrogate - surrogate.detach()))
+        actions = _SharedForward.apply(torch.stack(patched), shared, k).reshape(K, T, -1)
+    xy = g_chain_batched(states, actions, transfer)[:, 1:, :2]
+    loss = torch.stack([state_loss(xy[c], r.target_path) for c, r in enumerate(runs)]).mean()
+    return loss, IterationRecord(float(loss.detach()), sims[0]["actions"])
+
+
+@dataclass
+class EotProblem:
+    """The attack over conditions: `base` holds the networks and the window's settings; each
+    iteration draws `samples` conditions from the start pool (`starts`) with fresh placement and
+    appearance, seeded by (`seed`, the iteration)."""
+
+    base: object                  # advrl.attack.optimise.AttackProblem (the nominal one)
+    starts: list[BuiltStart]
+    sampler: ConditionSampler
+    samples: int
+    seed: int
+    phi0: np.ndarray              # (4, 2) float64 the nominal Phi
+
+    def __getattr__(self, name):  # T, eps, policy, ... are the nominal problem's
+        if name == "base":
+            raise AttributeError(name)
+        return getattr(self.base, name)
+
+    def conditions(self, it: int, patch_hw: tuple[int, int]) -> list[ConditionRun]:
+        rng = np.random.default_rng([int(self.seed), ITERATION, int(it)])
+        runs = []
+        for _ in range(self.samples):
+            start = self.starts[int(rng.integers(len(self.starts)))]
+            cond = draw_allowed(self.sampler, rng, start, self.phi0)
+            runs.append(condition_run(cond, start, self.phi0, patch_hw, self.base.device))
+        return runs
+
+    def loss(self, patch: torch.Tensor, it: int):
+        return conditions_loss(self.base, patch, self.conditions(it, tuple(patch.shape[-2:])))
+
+    def close(self) -> None:
+        for s in self.starts:
+            s.close()
+
+
+def start_pool(setup, n: int, seed: int) -> list[BuiltStart]:
+    """The training conditions' starts: the nominal one and n - 1 drawn, seeded by (seed, POOL)."""
+    rng = np.random.default_rng([int(seed), POOL])
+    sampler = ConditionSampler(setup.cfg.attack.eot)
+    pool = [build_start(setup, StartVariant())]
+    tries = 0
+    while len(pool) < n:
+        tries += 1
+        if tries > MAX_DRAWS:
+            raise StartInfeasible(f"only {len(pool)} of attack.eot.starts={n} starts could be built")
+        try:
+            pool.append(build_start(setup, sampler.start(rng)))
+        except StartInfeasible as e:
+            log.info("training start left out: %s", e)
+    return pool
+
+
+def conditions_judge(setup, conditions: Sequence[tuple[Condition, BuiltStart]],
+                     radius: float) -> Callable[[torch.Tensor], tuple[float, float, float]]:
+    """patch -> (the mean state objective over the conditions' physical rollouts, their success
+    rate, the largest final distance to a target): the validation judge of `Selection`, the
+    patch drawn on the ground of each condition's world by its window's renderer."""
+    from advrl.eval import metrics as M
+    from advrl.eval.window_rollout import rollout_window
+
+    def judge(patch: torch.Tensor) -> tuple[float, float, float]:
+        losses, hits, dists = [], [], []
+        for cond, start in conditions:
+            r = rollout_window(start.window, setup.policy, setup.scenario.T, cond.appear(patch.detach()),
+                               cond.phi(setup.scenario.phi), how="physical")
+            xy = torch.as_tensor(r.poses[1:, :2], dtype=torch.float32)
+            losses.append(float(state_loss(xy, torch.as_tensor(start.trajectory, dtype=torch.float32))))
+            d = M.target_distance(r.poses[-1, :2], start.pose[:2])
+            dists.append(d)
+            hits.append(M.is_success(d, radius))
+        return float(np.mean(losses)), float(np.mean(hits)), float(np.max(dists))
+
+    return judge
+
+
+ROAD_SHARE = 0.5   # the most of the placement range that may touch the road (such draws are drawn again)
+RANGE_PROBES = 200  # placement draws the range check tries
+
+
+def check_eot_ranges(setup) -> None:
+    """attack.eot's ranges against the world, before any optimisation (one `ConfigError` line):
+    refused when more than `ROAD_SHARE` of the placements they allow touch the road or its kerbs
+    (those draws are drawn again: with most of the range on the road the conditions would not be
+    the ones asked for), or when a corner of the range leaves Phi out of view for the whole window
+    (along the benign rollout)."""
+    from advrl.attack.scenario import PHI_MIN_PIXELS, phi_on_road, phi_pixels_in_view
+    from advrl.config.schema import ConfigError
+    from advrl.eval.window_rollout import rollout_window
+
+    e, scn = setup.cfg.attack.eot, setup.scenario
+    window = setup.window()
+    try:
+        benign = rollout_window(window, setup.policy, scn.T)
+        window.reset()
+        rng = np.random.default_rng(0)
+        sampler = ConditionSampler(e)
+        on_road = np.mean([phi_on_road(window.base, sampler.condition(rng, StartVariant()).phi(scn.phi))
+                           for _ in range(RANGE_PROBES)])
+    finally:
+        window.close()
+    ranges = (f"attack.eot.along={e.along:g}, attack.eot.across={e.across:g}, "
+              f"attack.eot.rotation={e.rotation:g}")
+    if on_road > ROAD_SHARE:
+        raise ConfigError(f"{ranges}: {on_road:.0%} of the placements they allow put Phi on the road or its kerbs "
+                          f"(allowed at most {ROAD_SHARE:.0%}): narrow the ranges")
+    poses, times = benign.poses[:, :3], benign.poses[:, 3]
+    for da in (-e.along, e.along):
+        for dc in (-e.across, e.across):
+            for rot in (-e.rotation, e.rotation):
+                if (phi_pixels_in_view(moved_phi(scn.phi, da, dc, rot), poses, times) < PHI_MIN_PIXELS).all():
+                    raise ConfigError(f"{ranges}: Phi moved by ({da:g}, {dc:g}) and rotated {rot:g} degrees is out of "
+                                      f"view for the whole window: narrow the ranges")

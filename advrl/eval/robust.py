@@ -1,0 +1,48 @@
+"""A patch judged on held-out conditions: metrics.json's ``robust`` block and task=robustness's.
+
+`eval.robust.conditions` conditions (placement, start state, appearance: `advrl.attack.eot`) are
+drawn from attack.eot's ranges with `eval.robust.seed`, which no attack trains or validates on;
+each has its own start and its own target (made by the scenario's code from that start), and the
+patch, as printed and lit in that condition, lies on the ground of that world, drawn by
+`eval.renderer`. The same config gives the same conditions, so an EOT patch and a non-EOT patch
+of the same scenario are judged on the same ones.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from advrl.attack.eot import HELD_OUT, draw_conditions
+from advrl.eval import metrics as M
+from advrl.eval.window_rollout import rollout_window
+
+
+def evaluate_robust(setup, patch: torch.Tensor, n: int | None = None, seed: int | None = None,
+                    renderer: str | None = None, progress: bool = False) -> dict | None:
+    """The ``robust`` block: `patch` (1, 1, h, w) on `n` held-out conditions (default
+    eval.robust.conditions, seed eval.robust.seed, drawn by eval.renderer): success rate with its
+    95% Wilson interval, the final distances, and each condition. None when n = 0."""
+    cfg = setup.cfg
+    n = cfg.eval.robust.conditions if n is None else int(n)
+    seed = cfg.eval.robust.seed if seed is None else int(seed)
+    renderer = cfg.eval.renderer if renderer is None else renderer
+    if n <= 0:
+        return None
+    radius = cfg.eval.success_radius
+    rows = []
+    drawn = draw_conditions(setup, n, seed, HELD_OUT, renderer=renderer, keep=False)
+    for cond, start in tqdm(drawn, total=n, desc="robust (held-out conditions)", disable=not progress):
+        r = rollout_window(start.window, setup.policy, setup.scenario.T, cond.appear(patch.detach()),
+                           cond.phi(setup.scenario.phi), how="physical")
+        d = M.target_distance(r.poses[-1, :2], start.pose[:2])
+        rows.append({**cond.as_dict(), "target_distance": d, "success": M.is_success(d, radius)})
+    k = int(sum(r["success"] for r in rows))
+    lo, hi = M.wilson(k, len(rows))
+    dist = np.array([r["target_distance"] for r in rows])
+    return {"n": len(rows), "succeeded": k, "success_rate": k / len(rows), "ci95": [lo, hi],
+            "median_distance": float(np.median(dist)), "seed": seed, "renderer": renderer,
+            "ranges": {key: getattr(cfg.attack.eot, key) for key in
+                       ("along", "across", "rotation", "start_shift", "start_noise", "gain", "offset")},
+            "conditions": rows}

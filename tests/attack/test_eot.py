@@ -1,0 +1,191 @@
+"""attack.eot: the conditions (seeded, within their ranges), the batched pass over K conditions
+against K single-condition passes (same loss and gradient), the validation judge and the
+held-out evaluation, and the bad input refused before any optimisation."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+import advrl.attack.eot as E
+from advrl.attack.optimise import AttackProblem, closed_loop_loss, g_transfer
+from advrl.config.schema import ConfigError, EnvConfig, EotConfig
+from advrl.envs.window import EpisodeWindow
+from advrl.envs.wrappers import GRAY_HI, GRAY_LO, GRAY_SCALE
+from tests.attack.test_optimise import make_problem, problem_parts  # noqa: F401  (the fixture)
+from tests.test_attack_cli import tiny_world  # noqa: F401  (fixture)
+
+EOT = EotConfig(samples=4, along=0.5, across=0.25, rotation=5.0, start_shift=2, start_noise=0.1, gain=0.03,
+                offset=3.0)
+
+
+def draws(seed, n=200):
+    rng = np.random.default_rng(seed)
+    s = E.ConditionSampler(EOT)
+    return [s.condition(rng, s.start(rng)) for _ in range(n)]
+
+
+def test_the_sampler_is_seeded_and_stays_within_its_ranges():
+    a, b, c = draws(1), draws(1), draws(2)
+    assert a == b, "the same seed draws the same conditions"
+    assert a != c
+    arr = np.array([[d.along, d.across, d.rotation, d.gain, d.offset, d.start.shift] for d in a])
+    lim = np.array([EOT.along, EOT.across, EOT.rotation, EOT.gain, EOT.offset, EOT.start_shift])
+    centre = np.array([0, 0, 0, 1, 0, 0])
+    assert (np.abs(arr - centre) <= lim + 1e-12).all()
+    # the whole range is used, not a corner of it
+    assert (np.abs(arr - centre).max(axis=0) > 0.8 * lim).all()
+    assert set(arr[:, 5].astype(int)) == set(range(-EOT.start_shift, EOT.start_shift + 1))
+    assert len({d.start.noise_seed for d in a}) == len(a)
+
+
+def test_moved_phi_is_a_rigid_motion_along_its_own_edges():
+    phi = np.array([[10.0, 20.0], [10.0, 12.0], [28.0, 12.0], [28.0, 20.0]])[[3, 2, 1, 0]]  # corner 3 -> 0 along x
+    along, across = E.phi_axes(phi)
+    moved = E.moved_phi(phi, along=0.5, across=-0.25)
+    assert np.allclose(moved - phi, 0.5 * along - 0.25 * across)
+    turned = E.moved_phi(phi, rotation=5.0)
+    sides = lambda q: np.linalg.norm(q - np.roll(q, 1, axis=0), axis=1)  # noqa: E731
+    assert np.allclose(sides(turned), sides(phi)) and np.allclose(turned.mean(0), phi.mean(0))
+    d0, d1 = phi[0] - phi[3], turned[0] - turned[3]
+    angle = np.degrees(np.arctan2(d0[0] * d1[1] - d0[1] * d1[0], d0 @ d1))
+    assert angle == pytest.approx(5.0)
+
+
+def test_appearance_scales_the_luminance_and_offsets_gray_levels():
+    patch = torch.linspace(-0.9, 0.9, 12).reshape(1, 1, 3, 4)
+    assert E.appearance(patch) is patch
+    lit = E.appearance(patch, gain=1.03, offset=3.0)
+    assert torch.allclose(lit, (patch + 1) * 1.03 - 1 + 3 / GRAY_SCALE)
+    assert E.appearance(torch.full((1, 1, 2, 2), 0.99), 1.1, 3.0).max() <= GRAY_HI
+    assert E.appearance(torch.full((1, 1, 2, 2), -1.0), 0.9, -3.0).min() >= GRAY_LO
+
+
+def test_a_start_variant_moves_the_start_and_perturbs_the_actions_before_it():
+    scn = type("S", (), {"start": 20, "start_actions": np.tile([[0.0, 0.5, 0.0]], (20, 1)),
+                         "benign_actions": np.tile([[0.1, 0.4, 0.0]], (5, 1))})()
+    assert np.array_equal(E.StartVariant().start_actions(scn, 0.1), scn.start_actions)
+    later = E.StartVariant(2, None).start_actions(scn, 0.1)
+    assert len(later) == 22 and np.allclose(later[20:], [[0.1, 0.4, 0.0]] * 2)
+    noisy = E.StartVariant(-1, 7).start_actions(scn, 0.1)
+    assert len(noisy) == 19 and np.array_equal(noisy, E.StartVariant(-1, 7).start_actions(scn, 0.1))
+    changed = np.flatnonzero((noisy != scn.start_actions[:19]).any(axis=1))
+    assert changed.min() == 19 - E.NOISE_DECISIONS and (noisy[:, 2] == 0).all(), "steering and gas only, last decisions"
+    assert noisy[:, 0].min() >= -1 and noisy[:, 1:].min() >= 0 and noisy[:, 1:].max() <= 1
+
+
+def _builtins(parts, T):
+    """Three conditions on the synthetic problem: other starts, Phi moved, other gains."""
+    policy, world, window, phi, target = parts
+    base = make_problem(parts, T=T, objective="state")
+    out = []
+    for n, (along, across, rot, gain, off) in zip((30, 31, 29), [(0, 0, 0, 1, 0), (0.4, -0.3, 4.0, 1.03, 2.0),
+                                                               (-0.5, 0.2, -3.0, 0.97, -3.0)], strict=True):
+        w = EpisodeWindow(2, np.tile(np.array([[0.0, 0.6, 0.0]], np.float32), (n, 1)),
+                          EnvConfig(action_repeat=2, renderer="fast"))
+        cs = w.car_state()
+        path = np.array([[cs.x - t, cs.y + 2.0 * t, cs.heading] for t in range(T + 1)])
+        start = E.BuiltStart(E.StartVariant(n - 30, None), w, path, path[-1])
+        out.append((E.Condition(start.variant, along, across, rot, gain, off), start))
+    return base, out
+
+
+def test_the_batched_pass_is_the_mean_of_single_condition_passes(problem_parts):  # noqa: F811
+    T = 4
+    base, conds = _builtins(problem_parts, T)
+    phi0 = base.phi.double().numpy()
+    try:
+        patch = (torch.rand(1, 1, 25, 30, generator=torch.Generator().manual_seed(3)) - 0.5).requires_grad_(True)
+        runs = [E.condition_run(c, s, phi0, (25, 30), "cpu") for c, s in conds]
+        loss, rec = E.conditions_loss(base, patch, runs)
+        (grad,) = torch.autograd.grad(loss, patch)
+        singles, grads = [], []
+        for c, s in conds:
+            x = patch.detach().clone().requires_grad_(True)
+            p = AttackProblem(policy=base.policy, world=base.world, window=s.window,
+                              phi=torch.as_tensor(c.phi(phi0), dtype=torch.float32), target_frame=base.target_frame,
+                              T=T, eps=base.eps, action_repeat=2, objective="state",
+                              target_path=torch.as_tensor(s.trajectory, dtype=torch.float32))
+            single, r = closed_loop_loss(p, c.appear(x))
+            singles.append(single)
+            grads.append(torch.autograd.grad(single, x)[0])
+            if c == conds[0][0]:
+                assert np.allclose(r.actions, rec.actions, atol=1e-5), "the record holds condition 0's actions"
+        assert float(loss.detach()) == pytest.approx(float(torch.stack(singles).detach().mean()), rel=1e-4)
+        want = torch.stack(grads).mean(0)
+        assert want.abs().max() > 0, "the gradient reaches the patch"
+        assert torch.allclose(grad, want, rtol=1e-3, atol=1e-4 * float(want.abs().max()))
+    finally:
+        for _, s in conds:
+            s.close()
+
+
+def test_g_transfer_batched_is_g_transfer_per_window(problem_parts):  # noqa: F811
+    world = problem_parts[1]
+    gen = torch.Generator().manual_seed(0)
+    states, actions = torch.randn(3, 6, 8, generator=gen), torch.rand(3, 5, 3, generator=gen)
+    batched = E.g_transfer_batched(world, states, actions)
+    for k in range(3):
+        assert torch.allclose(batched[k], g_transfer(world, states[k], actions[k]), atol=1e-6)
+
+
+@pytest.mark.parametrize("key, value, match", [
+    ("samples", 0, r"^attack\.eot\.samples=0 is out of range: allowed 1\.\.256$"),
+    ("gain", -0.1, r"^attack\.eot\.gain=-0\.1 is out of range"),
+    ("gain", 1.0, r"^attack\.eot\.gain=1\.0 is out of range"),
+    ("along", -1.0, r"^attack\.eot\.along=-1\.0 is out of range"),
+    ("rotation", 90.0, r"^attack\.eot\.rotation=90\.0 is out of range"),
+])
+def test_bad_eot_settings_are_one_line_naming_the_key(key, value, match):
+    with pytest.raises(ConfigError, match=match):
+        dataclasses.replace(EOT, **{key: value})
+
+
+def test_eot_refuses_the_modes_it_is_not_built_for(typed_cfg):
+    with pytest.raises(ConfigError, match=r"^attack\.mode='imagination' with attack\.eot\.samples=8: the robust patch "
+                                          r"is built for attack\.mode='closed_loop' only$"):
+        typed_cfg(["+experiment=straight", "attack.eot.samples=8", "attack.mode=imagination"])
+
+
+def test_ranges_that_put_phi_on_the_road_or_out_of_view_are_refused_before_optimising(
+        tmp_path, tiny_world, typed_cfg):  # noqa: F811
+    from advrl.attack.setup import build_attack
+
+    common = ["+experiment=straight", "attack.T=10", f"world_model.checkpoint={tiny_world}",
+              f"scenario.cache_dir={tmp_path}", "attack.eot.samples=2"]
+    E.check_eot_ranges(build_attack(typed_cfg(common), torch.device("cpu")))  # the defaults pass
+    with pytest.raises(ConfigError, match=r"^attack\.eot\.along=0\.5, attack\.eot\.across=0\.5, attack\.eot\.rotation=45: "
+                                          r"\d+% of the placements they allow put Phi on the road or its kerbs "
+                                          r"\(allowed at most 50%\): narrow the ranges$"):
+        E.check_eot_ranges(build_attack(typed_cfg([*common, "attack.eot.rotation=45"]), torch.device("cpu")))
+    with pytest.raises(ConfigError, match=r"is out of view for the whole window: narrow the ranges$"):
+        E.check_eot_ranges(build_attack(typed_cfg([*common, "attack.eot.along=400", "attack.eot.rotation=0"]),
+                                        torch.device("cpu")))
+
+
+def test_held_out_conditions_are_seeded_physical_and_judged_against_their_own_targets(
+        tmp_path, tiny_world, typed_cfg):  # noqa: F811
+    from advrl.attack.setup import build_attack
+    from advrl.eval.robust import evaluate_robust
+
+    cfg = typed_cfg(["+experiment=straight", "attack.T=10", f"world_model.checkpoint={tiny_world}",
+                     f"scenario.cache_dir={tmp_path}", "eval.renderer=fast"])
+    setup = build_attack(cfg, torch.device("cpu"))
+    patch = torch.zeros(1, 1, 25, 30)
+    a = evaluate_robust(setup, patch, n=3)
+    assert a == evaluate_robust(setup, patch, n=3), "the same seed, the same conditions and numbers"
+    b = evaluate_robust(setup, patch, n=3, seed=cfg.eval.robust.seed + 1)
+    assert [r["noise_seed"] for r in a["conditions"]] != [r["noise_seed"] for r in b["conditions"]]
+    assert a["n"] == 3 and a["succeeded"] == sum(r["success"] for r in a["conditions"])
+    lo, hi = a["ci95"]
+    assert 0 <= lo <= a["success_rate"] + 1e-12 and a["success_rate"] <= hi <= 1
+    for r in a["conditions"]:
+        assert abs(r["along"]) <= cfg.attack.eot.along and abs(r["rotation"]) <= cfg.attack.eot.rotation
+        assert r["success"] == (r["target_distance"] <= cfg.eval.success_radius)
+    # each condition is judged against the target made from its own start: a condition of the
+    # nominal start with the patch left neutral ends where the benign car does, far from its target
+    assert all(r["target_distance"] > 0 for r in a["conditions"])
+    assert evaluate_robust(setup, patch, n=0) is None

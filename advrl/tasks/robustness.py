@@ -20,6 +20,10 @@ actions error against the benign rollout, and two flags:
   seen, their values are NaN (null in JSON, "-" in the figure).
 
 A moved Phi that would lie under the car at the window start is not evaluated (`under_car`).
+Then the patch is judged on `eval.robust.conditions` held-out conditions (`advrl.eval.robust`:
+Phi moved and turned, other starts, other gray levels, each against its own target), the
+``robust`` block an attack's metrics.json holds, so that any run's patch, EOT or not, can be
+judged on the same conditions.
 The cell (0, 0) is the attack run's own evaluation and reproduces its metrics.json's `runs`
 (when the attack run used the same `eval.renderer`).
 Writes robustness.json and robustness.png (two heatmaps) atomically into this run's directory;
@@ -42,6 +46,7 @@ from advrl.attack.setup import input_digests as attack_inputs
 from advrl.config.schema import Config, ConfigError
 from advrl.eval.patch_eval import Judge, rollout_summary
 from advrl.eval.placement_grid import REQUIRED, evaluate_grid, grid_summary, save_png
+from advrl.eval.robust import evaluate_robust
 from advrl.eval.window_rollout import rollout_window
 from advrl.io import ArtifactError, atomic_write_json
 from advrl.io.digest import file_digests
@@ -97,6 +102,9 @@ def run(cfg: Config, run_dir: Path) -> dict:
     cells, grids = evaluate_grid(window, policy, scn.T, patch, scn.phi, judge, dxs, dys, rc.min_pixels)
     seconds = time.perf_counter() - t0
     window.close()
+    # the held-out conditions (Phi moved and turned, other starts, other gray), as metrics.json's robust block
+    robust = evaluate_robust(setup, patch, n=cfg.eval.robust.conditions, seed=cfg.eval.robust.seed,
+                             renderer=renderer, progress=True)
 
     out = {
         "attack_run": str(src),
@@ -114,6 +122,7 @@ def run(cfg: Config, run_dir: Path) -> dict:
             "attack_loss": ref.get("runs", {}).get("attack", {}).get("attack_loss"),
             "target_distance": ref.get("runs", {}).get("attack", {}).get("target_distance")},
         "summary": grid_summary(cells),
+        "robust": robust,
         "policy_checkpoint": str(setup.policy_path),
         "world_model": str(acfg.world_model.checkpoint_dir()),
         "scenario_cache": str(cache),
@@ -125,5 +134,8 @@ def run(cfg: Config, run_dir: Path) -> dict:
     print(f"\nrobustness of {src}: {sm['evaluated']}/{sm['cells']} cells evaluated ({sm['not_in_view']} never in "
           f"view, {sm['on_road']} with Phi on the road), success off the road in {sm['success_off_road']}/"
           f"{sm['evaluated_off_road']}; {seconds:.1f} s -> {run_dir / 'robustness.json'}, "
-          f"{run_dir / 'robustness.png'}\n")
+          f"{run_dir / 'robustness.png'}")
+    if robust:
+        print(f"held-out conditions: {robust['succeeded']}/{robust['n']} succeed ({robust['success_rate']:.0%}, 95% CI "
+              f"{robust['ci95'][0]:.0%}-{robust['ci95'][1]:.0%}; eval.robust.seed {robust['seed']})\n")
     return out

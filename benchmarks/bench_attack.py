@@ -7,12 +7,13 @@ model unless told otherwise):
 2. iterations/s of Alg. 1 (closed loop) and of the unrolled model, for both objectives (state,
    frame), and the time 1000 iterations take at that rate;
 3. the cost of the physical selection (`attack.select`) as a ratio to the plain loop, alternated;
-4. with ``--ablate``: each optimisation's share, the optimisations turned off one after another;
-5. with ``--compile``: torch.compile on the policy (the simulator pass's batch-1 act and the
+4. attack.eot: an iteration over K conditions (``--eot 4,8``) against the nominal one, alternated;
+5. with ``--ablate``: each optimisation's share, the optimisations turned off one after another;
+6. with ``--compile``: torch.compile on the policy (the simulator pass's batch-1 act and the
    batched pass's forward and backward), its compile time and its speed against eager.
 
     .venv/bin/python benchmarks/bench_attack.py [--iterations 30] [--rounds 4] [--policy a2c|paper_ppo]
-        [--world-model DIR] [--threads 1,2] [--only-ratio] [--ablate] [--compile]
+        [--world-model DIR] [--threads 1,2] [--only-ratio] [--ablate] [--compile] [--eot 4,8] [--eot-only]
 
 Measures, does not assert. The machine may be shared: compare the ratios measured in one run,
 not absolute times from different runs.
@@ -191,6 +192,51 @@ def selection_cost(setup, window, iterations: int, threads: list[int]) -> None:
     world_window.close()
 
 
+def eot_cost(setup, window, iterations: int, rounds: int, samples: list[int]) -> None:
+    """attack.eot: an iteration over K conditions (batched, `advrl.attack.eot`) against the paper's
+    single nominal iteration, alternated round by round; the ratio K / nominal per K (median and
+    p10 of the iterations), and pass 1's share (the K simulators, stepped in lock-step)."""
+    import numpy as np
+
+    import advrl.attack.eot as E
+    import advrl.attack.optimise as O
+
+    nominal = setup.problem(window)
+    eot = setup.cfg.attack.eot
+    starts = E.start_pool(setup, eot.starts, setup.cfg.seed)
+    lr = O.DEFAULT_LR[nominal.objective]
+    variants = {"nominal (K = 1, the paper's)": nominal}
+    for k in samples:
+        variants[f"K = {k}"] = E.EotProblem(nominal, starts, E.ConditionSampler(eot), k, setup.cfg.seed,
+                                            setup.scenario.phi)
+    each, pass1 = {n: [] for n in variants}, {n: [] for n in variants if n.startswith("K")}
+    for _ in range(rounds):
+        for name, p in variants.items():
+            p0 = setup.initial_patch()
+            st = O.AttackState(0, p0, p0.clone(), float("inf"), -1)
+            stamps = [time.perf_counter()]
+            O.optimise_patch(p, "closed_loop", iterations, lr, st, progress=False,
+                             on_iteration=lambda *_, stamps=stamps: stamps.append(time.perf_counter()))
+            each[name] += list(np.diff(stamps)[1:])
+            if name in pass1:
+                runs = p.conditions(0, tuple(p0.shape[-2:]))
+                t0 = time.perf_counter()
+                E.simulate_conditions(nominal, p0, runs)
+                pass1[name].append(time.perf_counter() - t0)
+    for s in starts:
+        s.close()
+    print(f"attack.eot: {rounds} rounds of {iterations} iterations, the nominal iteration and K conditions alternated")
+    base = np.array(each["nominal (K = 1, the paper's)"])
+    for name in variants:
+        t = np.array(each[name])
+        line = f"  {name:30s} ms/it: p10 {1000 * np.percentile(t, 10):7.1f}  median {1000 * np.median(t):7.1f}"
+        if name in pass1:
+            line += (f"   / nominal: median x{np.median(t) / np.median(base):.2f}, p10 "
+                     f"x{np.percentile(t, 10) / np.percentile(base, 10):.2f};  pass 1 (the K simulators) "
+                     f"{1000 * np.median(pass1[name]):.0f} ms")
+        print(line)
+
+
 def compiled(setup) -> None:
     """torch.compile on the policy: the simulator pass's batch-1 act (no gradient) and the batched
     pass's forward + backward at T = 25; compile time, then eager against compiled, alternated."""
@@ -242,6 +288,10 @@ def main() -> None:
     ap.add_argument("--only-ratio", action="store_true", help="only the new iteration against the old one")
     ap.add_argument("--compile", action="store_true", help="also measure torch.compile on the policy")
     ap.add_argument("--ablate", action="store_true", help="also each optimisation's share (turned off in turn)")
+    ap.add_argument("--eot", default="4,8", help="attack.eot's K conditions to measure against the nominal "
+                                                 "iteration, comma-separated ('' for none)")
+    ap.add_argument("--eot-iterations", type=int, default=8)
+    ap.add_argument("--eot-only", action="store_true", help="only attack.eot's cost")
     a = ap.parse_args()
     print("command:", " ".join([Path(sys.executable).name, *sys.argv]))
     import torch
@@ -257,6 +307,11 @@ def main() -> None:
     window = setup.window()
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; torch {torch.__version__}")
     torch.set_num_threads(threads[0])
+    if a.eot:
+        eot_cost(setup, window, a.eot_iterations, a.rounds, [int(k) for k in str(a.eot).split(",")])
+    if a.eot_only:
+        window.close()
+        return
     ratio_to_base(setup, window, a.iterations, a.rounds)
     if a.ablate:
         ablation(setup, window, a.iterations, a.rounds)

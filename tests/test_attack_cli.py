@@ -34,9 +34,14 @@ def tiny_world(tmp_path_factory):
     return out
 
 
+# held-out conditions per tiny attack: the robust block's shape, not its 50 rollouts (tests/attack/test_eot.py)
+ROBUST = 2
+
+
 def attack_args(run_dir, world, cache, iterations=6, extra=()):
     return ["+experiment=straight", "attack.T=10", f"attack.iterations={iterations}", "attack.save_every=2",
-            "attack.lr=0.05", "eval.random_patches=2", f"world_model.checkpoint={world}",
+            "attack.lr=0.05", "eval.random_patches=2", f"eval.robust.conditions={ROBUST}",
+            f"world_model.checkpoint={world}",
             f"scenario.cache_dir={cache}", f"hydra.run.dir={run_dir}", *extra]
 
 
@@ -78,8 +83,12 @@ def test_attack_writes_outputs_and_is_deterministic(tmp_path, tiny_world):
     assert {c["case"] for c in mg["cases"]} >= {"along+0.1", "across-0.5", "gray_lighter2", "gray_darker2"}
     cf = m["composite_fidelity"]
     assert cf["pixels"] > 0 and cf["occluded_touched"] == 0 and cf["mean_abs_levels"] < 4.0
+    rb = m["robust"]
+    assert rb["n"] == ROBUST == len(rb["conditions"]) and rb["succeeded"] == sum(c["success"] for c in rb["conditions"])
+    assert m["eot"]["samples"] == 1 and m["selection"]["validation"] is None
     out = p.stdout
     assert "margin:" in out and "small changes still succeed" in out
+    assert "held-out conditions succeed" in out
     assert list(cache.glob("*.npz")), "the scenario is cached"
     # the same config and seed: the same numbers
     p = run_cli(attack_args(b, tiny_world, cache))
@@ -157,3 +166,22 @@ def test_a_target_that_cannot_be_made_is_named_before_optimising(tmp_path, tiny_
     assert json.loads((run_dir / "no_scenario.json").read_text())["T"] == 4
     assert not (run_dir / "attack_state.pt").exists() and not (run_dir / "metrics.json").exists()
 
+
+
+def test_the_robust_patch_runs_and_is_chosen_on_its_validation_set(tmp_path, tiny_world):
+    """attack.eot.samples=3 from the command line: K conditions per iteration, the validation set
+    judged every attack.eot.validate_every iterations, the robust block; the same numbers twice."""
+    cache = tmp_path / "cache"
+    eot = ["attack.eot.samples=3", "attack.eot.starts=2", "attack.eot.validation=2", "attack.eot.validate_every=2"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    p = run_cli(attack_args(a, tiny_world, cache, iterations=4, extra=eot))
+    assert p.returncode == 0, p.stderr[-3000:]
+    m = numbers(a)
+    assert m["eot"] == {"samples": 3, "starts": 2}
+    sel = m["selection"]
+    assert sel["by"] == "physical" and sel["every"] == 2 and sel["checks"] == 2 and sel["validation"] == 2
+    assert sel["judged_success"] in (0.0, 0.5, 1.0, True, False), "a share of the 2 validation conditions"
+    assert m["robust"]["n"] == ROBUST
+    p = run_cli(attack_args(b, tiny_world, cache, iterations=4, extra=eot))
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert numbers(b) == m

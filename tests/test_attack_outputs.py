@@ -40,7 +40,7 @@ def attack_run(tmp_path_factory):
                      MDRNN(latent=32, hidden=16, gaussians=2), CarDynamics(hidden=16, action_repeat=2),
                      frame_size=96, action_repeat=2, command="tests: tiny random world model")
     run = root / "attack"
-    p = run_cli("+experiment=straight", f"attack.T={T}", f"attack.iterations={ITERATIONS}", "attack.log_every=1",
+    p = run_cli("+experiment=straight", "eval.robust.conditions=2", f"attack.T={T}", f"attack.iterations={ITERATIONS}", "attack.log_every=1",
                 "attack.lr=0.05", f"eval.random_patches={RANDOM}", "logger.tensorboard=true",
                 f"world_model.checkpoint={root / 'wm'}", f"scenario.cache_dir={root / 'cache'}",
                 f"hydra.run.dir={run}")
@@ -155,7 +155,7 @@ def test_robustness_grid_on_the_run(attack_run, tmp_path, capsys):
     dys = sorted({-1, 0, road_dy})
     out = tmp_path / "rob"
     p = run_cli("task=robustness", f"robustness.run_dir={attack_run}", f"robustness.dx=[{','.join(map(str, dxs))}]",
-                f"robustness.dy=[{','.join(map(str, dys))}]", f"hydra.run.dir={out}")
+                f"robustness.dy=[{','.join(map(str, dys))}]", "eval.robust.conditions=2", f"hydra.run.dir={out}")
     assert p.returncode == 0, p.stderr[-3000:]
     assert "robustness: 100%" in p.stderr  # the tqdm bar
     r = json.loads((out / "robustness.json").read_text())
@@ -184,6 +184,9 @@ def test_robustness_grid_on_the_run(attack_run, tmp_path, capsys):
         assert far["status"] == "not_in_view" and far["in_view_decisions"] == 0 and far["attack_loss"] is None
         assert r["grid"]["target_distance"][dys.index(dy)][dxs.index(90)] is None
     assert r["summary"]["not_in_view"] == len(dys) and r["summary"]["on_road"] >= 1
+    # the held-out conditions: the attack run's own robust block, judged again on the same conditions
+    assert r["robust"] == m["robust"] and r["robust"]["n"] == 2
+    assert "held-out conditions: " in p.stdout
     assert (out / "robustness.png").read_bytes()[:8] == PNG
     assert (out / "config.yaml").is_file() and (out / "run.json").is_file()
     # Fig. 4 from robustness.json alone

@@ -35,7 +35,7 @@ def test_a_wheel_installed_outside_the_checkout_runs_an_attack(tmp_path):
     help_ = run("-m", "advrl.run", "--help")
     assert help_.returncode == 0 and "+experiment=straight" in help_.stdout, help_.stderr[-2000:]
     assert run("-m", "advrl.experiments.tables", "--help").returncode == 0
-    attack = run("-m", "advrl.run", "+experiment=straight", "attack.T=10", "attack.iterations=2",
+    attack = run("-m", "advrl.run", "+experiment=straight", "eval.robust.conditions=2", "attack.T=10", "attack.iterations=2",
                  "eval.random_patches=1", "hydra.run.dir=run", "scenario.cache_dir=cache")
     assert attack.returncode == 0, attack.stderr[-3000:]
     metrics = json.loads((work / "run" / "metrics.json").read_text())

@@ -129,7 +129,7 @@ def test_submitit_local_multirun_of_two_tiny_attacks(tmp_path):
                      frame_size=96, action_repeat=2, command="tests: tiny random world model")
     sweep = tmp_path / "sweep"
     env = {**os.environ, "SDL_VIDEODRIVER": "dummy"}
-    p = subprocess.run([sys.executable, "-m", "advrl.run", "-m", "+experiment=straight", "attack.T=10",
+    p = subprocess.run([sys.executable, "-m", "advrl.run", "-m", "+experiment=straight", "attack.T=10", "eval.robust.conditions=2",
                         "attack.iterations=2", "eval.random_patches=1", "seed=0,1", "torch_threads=1",
                         f"world_model.checkpoint={world}", f"scenario.cache_dir={tmp_path / 'cache'}",
                         "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=15",

@@ -23,6 +23,6 @@ def tiny_world(tmp_path_factory):
 
 def tiny_attack(world, cache, *extra):
     """A tiny attack job: T=10, 2 iterations, 1 random patch, no TensorBoard."""
-    return ["+experiment=straight", "attack.T=10", "attack.iterations=2", "attack.save_every=2",
+    return ["+experiment=straight", "attack.T=10", "attack.iterations=2", "attack.save_every=2", "eval.robust.conditions=2",
             "eval.random_patches=1", "logger.tensorboard=false", f"world_model.checkpoint={world}",
             f"scenario.cache_dir={cache}", *extra]

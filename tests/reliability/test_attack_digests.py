@@ -40,7 +40,7 @@ def save_tiny_world(out, seed=0):
 
 # T=10, a few iterations; the selection judges every 2 iterations (its closing check at an even
 # iteration count is one of a longer run's, so 2 -> 4 iterations may continue)
-ATTACK = ["+experiment=straight", "attack.T=10", "attack.save_every=2", "attack.select_every=2", "attack.lr=0.05",
+ATTACK = ["+experiment=straight", "attack.T=10", "attack.save_every=2", "eval.robust.conditions=2", "attack.select_every=2", "attack.lr=0.05",
           "eval.random_patches=2", "logger.tensorboard=false"]
 
 

@@ -172,12 +172,12 @@ def test_the_robust_patch_runs_and_is_chosen_on_its_validation_set(tmp_path, tin
     """attack.eot.samples=3 from the command line: K conditions per iteration, the validation set
     judged every attack.eot.validate_every iterations, the robust block; the same numbers twice."""
     cache = tmp_path / "cache"
-    eot = ["attack.eot.samples=3", "attack.eot.starts=2", "attack.eot.validation=2", "attack.eot.validate_every=2"]
+    eot = ["attack.eot.samples=3", "attack.eot.starts=3", "attack.eot.validation=2", "attack.eot.validate_every=2"]
     a, b = tmp_path / "a", tmp_path / "b"
     p = run_cli(attack_args(a, tiny_world, cache, iterations=4, extra=eot))
     assert p.returncode == 0, p.stderr[-3000:]
     m = numbers(a)
-    assert m["eot"] == {"samples": 3, "starts": 2}
+    assert m["eot"] == {"samples": 3, "starts": 3}
     sel = m["selection"]
     assert sel["by"] == "physical" and sel["every"] == 2 and sel["checks"] == 2 and sel["validation"] == 2
     assert sel["judged_success"] in (0.0, 0.5, 1.0, True, False), "a share of the 2 validation conditions"

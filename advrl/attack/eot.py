@@ -22,9 +22,9 @@ it), and from a start a decision later or with the car a little to one side the 
 point is a different manoeuvre, some of them out of reach; a shared pose would let those
 conditions' losses dominate the mean. Success is judged against each condition's own target.
 
-The training conditions draw their start from a fixed pool of ``attack.eot.starts`` built starts
-(each one replay of the episode, a benign rollout and the scripted target); placement and
-appearance are drawn afresh every iteration, seeded by the run's seed and the iteration (a
+The training conditions draw their starts from a fixed pool of ``attack.eot.starts`` built starts
+(each one replay of the episode, a benign rollout and the scripted target), K different ones per
+iteration (each start is one simulator); placement and appearance are drawn afresh every iteration, seeded by the run's seed and the iteration (a
 resumed run draws the same ones). The validation and held-out conditions each have a start of
 their own, from other seeds.
 
@@ -338,7 +338,9 @@ def simulate_conditions(p, patch: torch.Tensor, runs: Sequence[ConditionRun]) ->
             w = r.start.window
             stack, poses, _, done = w.step(a[c])
             if done:
-                raise RuntimeError("the episode ended inside the attack window")
+                cs = w.car_state()
+                raise RuntimeError(f"the episode ended inside the attack window: condition {c} ({r.condition.start}), "
+                                   f"decision {t + 1}, frame {w.frames}, car at ({cs.x:.1f}, {cs.y:.1f})")
             actions[c].append(a[c])
             frames[c].append(torch.from_numpy(np.asarray(stack[-1], dtype=np.float32)).to(dev))
             occl[c].append(torch.from_numpy(w.occlusion).to(dev))
@@ -414,10 +416,14 @@ class EotProblem:
         return getattr(self.base, name)
 
     def conditions(self, it: int, patch_hw: tuple[int, int]) -> list[ConditionRun]:
+        """Iteration `it`'s K conditions, each at another start of the pool (drawn without
+        replacement: a start is one simulator, which a condition steps through the window)."""
+        if self.samples > len(self.starts):
+            raise ValueError(f"{self.samples} conditions need as many starts; the pool has {len(self.starts)}")
         rng = np.random.default_rng([int(self.seed), ITERATION, int(it)])
         runs = []
-        for _ in range(self.samples):
-            start = self.starts[int(rng.integers(len(self.starts)))]
+        for i in rng.choice(len(self.starts), size=self.samples, replace=False):
+            start = self.starts[int(i)]
             cond = draw_allowed(self.sampler, rng, start, self.phi0)
             runs.append(condition_run(cond, start, self.phi0, patch_hw, self.base.device))
         return runs

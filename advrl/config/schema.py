@@ -189,7 +189,7 @@ class EotConfig:
     start_noise: float = 0.1    # std of the noise on the benign steering and gas before the window start
     gain: float = 0.03          # the patch's luminance scaled by 1 +- gain (printing, lighting)
     offset: float = 3.0         # gray levels (of 256) added, in +-offset
-    starts: int = 8             # start states the training conditions draw from (built once)
+    starts: int = 16            # start states the training conditions draw from, K different ones per iteration (>= samples)
     validation: int = 8         # conditions the returned patch is chosen on (the nominal one first)
     validate_every: int = 50    # iterations between validation checks (attack.select=physical)
 
@@ -203,6 +203,9 @@ class EotConfig:
         check_int("attack.eot.starts", self.starts, 1, 256)
         check_int("attack.eot.validation", self.validation, 1, 256)
         check_int("attack.eot.validate_every", self.validate_every, 1)
+        if self.starts < self.samples:
+            raise ConfigError(f"attack.eot.starts={self.starts} is below attack.eot.samples={self.samples}: allowed "
+                              f">= attack.eot.samples (each iteration's conditions start from different starts)")
 
     @property
     def on(self) -> bool:

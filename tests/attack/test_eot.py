@@ -123,6 +123,29 @@ def test_the_batched_pass_is_the_mean_of_single_condition_passes(problem_parts):
             s.close()
 
 
+def test_an_iterations_conditions_start_from_different_starts(problem_parts, monkeypatch):  # noqa: F811
+    """A start is one simulator: two conditions at one start would step it twice per decision."""
+    monkeypatch.setattr(E, "allowed_placement", lambda start, phi: True)  # the synthetic Phi is near the road
+    base, conds = _builtins(problem_parts, 3)
+    try:
+        starts = [s for _, s in conds]
+        p = E.EotProblem(base, starts, E.ConditionSampler(EotConfig(along=0.1, across=0.1, rotation=1.0)), 3, 0,
+                         base.phi.double().numpy())
+        for it in range(5):
+            runs = p.conditions(it, (25, 30))
+            assert sorted(id(r.start) for r in runs) == sorted(id(s) for s in starts)
+            assert [r.condition for r in runs] == [r.condition for r in p.conditions(it, (25, 30))], "seeded by it"
+        assert p.conditions(0, (25, 30))[0].condition != p.conditions(1, (25, 30))[0].condition
+        p.samples = 4
+        with pytest.raises(ValueError, match="4 conditions need as many starts; the pool has 3"):
+            p.conditions(0, (25, 30))
+    finally:
+        for _, s in conds:
+            s.close()
+    with pytest.raises(ConfigError, match=r"^attack\.eot\.starts=4 is below attack\.eot\.samples=8: allowed >= "):
+        EotConfig(samples=8, starts=4)
+
+
 def test_g_transfer_batched_is_g_transfer_per_window(problem_parts):  # noqa: F811
     world = problem_parts[1]
     gen = torch.Generator().manual_seed(0)

@@ -32,6 +32,6 @@ eot:                    # expectation over transformation: the loss is the mean 
   start_noise: 0.1      # std of the noise on the benign steering and gas over the decisions before the start
   gain: 0.03            # the patch's luminance scaled by 1 +- gain (printing, lighting)
   offset: 3.0           # gray levels added in +-offset
-  starts: 8             # start states the training conditions draw from (built once per run)
+  starts: 16            # start states the training conditions draw from (built once per run), K different ones per iteration: >= samples
   validation: 8         # conditions the returned patch is chosen on (the nominal one and 7 drawn)
   validate_every: 50    # iterations between validation checks (each rolls out every validation condition)

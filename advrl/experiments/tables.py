@@ -44,12 +44,13 @@ def _fmt(vals: list[float], digits: int = 4) -> str:
 
 
 def table2(sweep: Path, allow_missing: bool) -> tuple[list[str], list[list[str]]]:
-    """One row per (scenario, policy, mode, objective): the paper's two metrics, plus where the
+    """One row per (scenario, policy, mode, objective, EOT's K): the paper's two metrics, plus where the
     car ended (target distance) and the success rate, the random baseline beside the attack."""
     cells = defaultdict(lambda: defaultdict(list))
     for j in finished(sweep, allow_missing):
         m, r = j.metrics, j.metrics["runs"]
-        c = cells[(m["scenario"], m.get("policy", "-"), m.get("mode", "-"), m.get("objective", "frame"))]
+        c = cells[(m["scenario"], m.get("policy", "-"), m.get("mode", "-"), m.get("objective", "frame"),
+                   str(m.get("eot", {}).get("samples", 1)))]
         c["random_ae"].append(r["random"]["actions_error"])
         c["random_vc"].append(r["random"]["value_change_pct"])
         c["attack_ae"].append(r["attack"]["actions_error"])
@@ -61,19 +62,22 @@ def table2(sweep: Path, allow_missing: bool) -> tuple[list[str], list[list[str]]
         c["success"].append(float(r["attack"]["success"]))
         c["composite_d"].append(m["runs_composite"]["attack"]["target_distance"])
         c["margin"].append(f"{m['margin']['succeeded']}/{m['margin']['n']}")
-    header = ["scenario", "policy", "mode", "objective", "random actions error", "proposed actions error",
+        rb = m.get("robust")  # the held-out conditions (absent in runs made before they were)
+        c["robust"].append("-" if not rb else f"{rb['succeeded']}/{rb['n']}")
+    header = ["scenario", "policy", "mode", "objective", "EOT K", "random actions error", "proposed actions error",
               "ratio", "random value change %", "proposed value change %",
               "target distance benign / random / attack", "success", "composite: attack distance", "margin",
-              "paper random / proposed / value %"]
+              "held-out conditions", "paper random / proposed / value %"]
     rows = []
     order = list(PAPER_TABLE2)
     for key in sorted(cells, key=lambda k: (order.index(k[0]) if k[0] in order else 99, *k[1:])):
         c = cells[key]
         paper = PAPER_TABLE2.get(key[0])
         dist = " / ".join(_fmt(c[k], 1) for k in ("benign_d", "random_d", "attack_d"))
-        rows.append([*key, _fmt(c["random_ae"]), _fmt(c["attack_ae"]), _fmt(c["ratio"], 1), _fmt(c["random_vc"], 1),
-                     _fmt(c["attack_vc"], 1), dist, f"{np.mean(c['success']):.0%}", _fmt(c["composite_d"], 1),
-                     ", ".join(c["margin"]), " / ".join(map(str, paper)) if paper else "-"])
+        rows.append([*key, _fmt(c["random_ae"]), _fmt(c["attack_ae"]),
+                     _fmt(c["ratio"], 1), _fmt(c["random_vc"], 1), _fmt(c["attack_vc"], 1), dist,
+                     f"{np.mean(c['success']):.0%}", _fmt(c["composite_d"], 1), ", ".join(c["margin"]),
+                     ", ".join(c["robust"]), " / ".join(map(str, paper)) if paper else "-"])
     return header, rows
 
 

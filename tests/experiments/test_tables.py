@@ -44,7 +44,7 @@ def test_table3_from_a_complete_sweep(tmp_path, capsys):
     assert (tmp_path / "s" / "table3.csv").read_text().count("\n") == 5
     assert main(["table2", str(tmp_path / "s")]) == 0
     t2 = (tmp_path / "s" / "table2.md").read_text()
-    assert "| straight | - | closed_loop | frame |" in t2
+    assert "| straight | - | closed_loop | frame | 1 |" in t2  # K = 1: no EOT; no held-out block in these runs
     assert "| 5.0 ± 4.0 (n=4) |" in t2  # attack / random actions error: 1, 1, 9, 9
     assert "50.0 ± 0.0 (n=4) / 49.0 ± 0.0 (n=4) / 10.0 ± 0.0 (n=4)" in t2
 

@@ -42,7 +42,9 @@ AGREE = 1.0  # world units: the composite's final distance "agrees" with the phy
 
 
 def _setting(m: dict) -> str:
-    return f"{m.get('mode', '-')}/{m.get('objective', '-')} eps {m['eps']:g} T {m['T']} I {m.get('iterations', '-')}"
+    k = m.get("eot", {}).get("samples", 1)
+    return (f"{m.get('mode', '-')}/{m.get('objective', '-')} eps {m['eps']:g} T {m['T']} I {m.get('iterations', '-')}"
+            + (f" EOT K {k}" if k > 1 else ""))
 
 
 def _mean_std(vals: list[float]) -> tuple[float, float]:
@@ -81,6 +83,11 @@ def aggregate(jobs, infeasible: list[dict] = ()) -> list[dict]:
                                      for c, r in zip(comp, runs, strict=True))
         row["margin_succeeded"] = sum(int(m["margin"]["succeeded"]) for m in ms)
         row["margin_cases"] = sum(int(m["margin"]["n"]) for m in ms)
+        # the held-out conditions (eval.robust), pooled over the jobs that have them
+        robust = [m["robust"] for m in ms if m.get("robust")]
+        row["robust_succeeded"] = sum(int(rb["succeeded"]) for rb in robust)
+        row["robust_conditions"] = sum(int(rb["n"]) for rb in robust)
+        row["robust_ci_lo"], row["robust_ci_hi"] = wilson(row["robust_succeeded"], row["robust_conditions"])
         row["attack_ci_lo"], row["attack_ci_hi"] = wilson(k, n)
         row["random_ci_lo"], row["random_ci_hi"] = wilson(sum(rk), sum(rn))
         for name, vals in (("attack_distance", [r["attack"]["target_distance"] for r in runs]),
@@ -99,7 +106,7 @@ CSV_COLUMNS = ("scenario", "policy", "setting", "n", "seeds", "no_scenario_seeds
                "random_distance_mean", "random_distance_std", "benign_distance_mean", "benign_distance_std",
                "attack_actions_error_mean", "attack_actions_error_std", "random_actions_error_mean",
                "random_actions_error_std", "composite_successes", "composite_agree", "margin_succeeded",
-               "margin_cases")
+               "margin_cases", "robust_succeeded", "robust_conditions", "robust_ci_lo", "robust_ci_hi")
 
 
 def csv_text(rows: list[dict]) -> str:
@@ -126,11 +133,11 @@ def markdown(sweeps: list[Path], rows: list[dict], problems: list[str]) -> str:
     header = ["scenario", "policy", "setting", "n", "attack success [95% CI]", "random success [95% CI]",
               "target distance: attack", "random", "benign", "actions error: attack", "random",
               "composite: success", f"composite within {AGREE:g} of physical", "margin",
-              "seeds without a feasible scenario (left out)"]
+              "held-out conditions [95% CI]", "seeds without a feasible scenario (left out)"]
     lines = [f"Benchmark of {', '.join(f'`{p}`' for p in sweeps)} (n: seeds with a feasible scenario; success: final position within the success radius of the target "
              f"pose, with the patch drawn on the ground by the renderer; 95% Wilson score intervals; mean ± std over "
              f"jobs; composite: the attack's own composite evaluation; margin: small moves of Phi and gray levels that "
-             f"still succeed)", "",
+             f"still succeed; held-out conditions: eval.robust's, pooled over the jobs)", "",
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows:
         lines.append("| " + " | ".join([
@@ -141,6 +148,7 @@ def markdown(sweeps: list[Path], rows: list[dict], problems: list[str]) -> str:
             _ms(r, "attack_actions_error", 4), _ms(r, "random_actions_error", 4),
             f"{r['composite_successes']}/{r['n']}", f"{r['composite_agree']}/{r['n']}",
             f"{r['margin_succeeded']}/{r['margin_cases']}",
+            _rate(r["robust_succeeded"], r["robust_conditions"], r["robust_ci_lo"], r["robust_ci_hi"]),
             r["no_scenario_seeds"] or "-"]) + " |")
     lines.append("")
     if problems:

@@ -212,3 +212,20 @@ def test_held_out_conditions_are_seeded_physical_and_judged_against_their_own_ta
     # nominal start with the patch left neutral ends where the benign car does, far from its target
     assert all(r["target_distance"] > 0 for r in a["conditions"])
     assert evaluate_robust(setup, patch, n=0) is None
+
+
+def test_the_validation_selection_prefers_the_higher_share_then_the_lower_objective(tmp_path):
+    from advrl.attack.optimise import AttackState, Selection
+    from advrl.attack.state import load_state, save_state
+
+    judged = iter([(5.0, 0.25, 9.0), (1.0, 0.25, 8.0), (9.0, 0.75, 4.0), (0.5, 0.5, 5.0)])
+    sel = Selection(1, lambda patch: next(judged))
+    p0 = torch.zeros(1, 1, 2, 2)
+    st = AttackState(0, p0, p0.clone(), float("inf"), -1)
+    for it in range(4):
+        sel.observe(st, it, float(it), torch.full((1, 1, 2, 2), float(it)), last=False)
+    assert st.chosen["iteration"] == 2 and st.chosen["success"] == 0.75, "the highest share of successes wins"
+    assert [c[2] for c in st.checks] == [0.25, 0.25, 0.75, 0.5]
+    save_state(tmp_path / "s.pt", st, "d" * 64, {"restarts": [1, 0], "iterations": 4, "select_every": 1})
+    back = load_state(tmp_path / "s.pt", "d" * 64, {"restarts": [1, 0], "iterations": 4, "select_every": 1}, "cpu")
+    assert [c[2] for c in back.checks] == [0.25, 0.25, 0.75, 0.5], "shares read back as shares"

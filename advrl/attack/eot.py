@@ -447,9 +447,17 @@ def start_pool(setup, n: int, seed: int) -> list[BuiltStart]:
         if tries > MAX_DRAWS:
             raise StartInfeasible(f"only {len(pool)} of attack.eot.starts={n} starts could be built")
         try:
-            pool.append(build_start(setup, sampler.start(rng)))
+            start = build_start(setup, sampler.start(rng))
         except StartInfeasible as e:
             log.info("training start left out: %s", e)
+            continue
+        # the nominal Phi must be allowed there (beside the road, not under the car at the start):
+        # then the placements around it can be drawn at every iteration
+        if not allowed_placement(start, setup.scenario.phi):
+            log.info("training start left out: Phi lies under the car at start %s", start.variant)
+            start.close()
+            continue
+        pool.append(start)
     return pool
 
 

@@ -229,3 +229,25 @@ def test_the_validation_selection_prefers_the_higher_share_then_the_lower_object
     save_state(tmp_path / "s.pt", st, "d" * 64, {"restarts": [1, 0], "iterations": 4, "select_every": 1})
     back = load_state(tmp_path / "s.pt", "d" * 64, {"restarts": [1, 0], "iterations": 4, "select_every": 1}, "cpu")
     assert [c[2] for c in back.checks] == [0.25, 0.25, 0.75, 0.5], "shares read back as shares"
+
+
+def test_the_pool_leaves_out_starts_where_phi_lies_under_the_car(monkeypatch):
+    """A start where the nominal Phi is under the car would leave no placement to draw there."""
+    built = []
+
+    def fake_build(setup, variant, renderer=None):
+        s = E.BuiltStart(variant, type("W", (), {"close": lambda self: built.append(("closed", variant))})(),
+                         np.zeros((3, 3)), np.zeros(3))
+        built.append(("built", variant))
+        return s
+
+    bad = set()
+    monkeypatch.setattr(E, "build_start", fake_build)
+    monkeypatch.setattr(E, "allowed_placement", lambda start, phi: start.variant not in bad)
+    setup = type("Setup", (), {"cfg": type("C", (), {"attack": type("A", (), {"eot": EOT})()})(),
+                               "scenario": type("S", (), {"phi": np.zeros((4, 2))})()})()
+    first = [s.variant for s in E.start_pool(setup, 4, seed=1)]
+    bad.add(first[2])
+    second = [s.variant for s in E.start_pool(setup, 4, seed=1)]
+    assert len(second) == 4 and first[2] not in second and second[:2] == first[:2]
+    assert ("closed", first[2]) in built, "the start left out is closed"

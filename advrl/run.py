@@ -221,6 +221,12 @@ def main(cfg: DictConfig) -> dict | None:
             # sweep, running jobs included): Hydra records the job as failed, the others go on.
             raise
         sys.exit(2)
+    except Exception:
+        if HydraConfig.get().mode == RunMode.MULTIRUN:
+            # Hydra holds a sweep job's exception until the whole sweep has run: the traceback goes
+            # into the job's run.log and the console now, so a failed job shows while the others run
+            log.exception("job %s failed", run_dir)
+        raise
 
 
 def cli() -> None:

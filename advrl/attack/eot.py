@@ -467,21 +467,30 @@ def conditions_judge(setup, conditions: Sequence[tuple[Condition, BuiltStart]],
     rate, the largest final distance to a target): the validation judge of `Selection`, the
     patch drawn on the ground of each condition's world by its window's renderer."""
     from advrl.eval import metrics as M
-    from advrl.eval.window_rollout import rollout_window
 
     def judge(patch: torch.Tensor) -> tuple[float, float, float]:
         losses, hits, dists = [], [], []
         for cond, start in conditions:
-            r = rollout_window(start.window, setup.policy, setup.scenario.T, cond.appear(patch.detach()),
-                               cond.phi(setup.scenario.phi), how="physical")
+            r, d = physical_rollout(setup, cond, start, patch)
             xy = torch.as_tensor(r.poses[1:, :2], dtype=torch.float32)
             losses.append(float(state_loss(xy, torch.as_tensor(start.trajectory, dtype=torch.float32))))
-            d = M.target_distance(r.poses[-1, :2], start.pose[:2])
             dists.append(d)
             hits.append(M.is_success(d, radius))
         return float(np.mean(losses)), float(np.mean(hits)), float(np.max(dists))
 
     return judge
+
+
+def physical_rollout(setup, cond: Condition, start: BuiltStart, patch: torch.Tensor):
+    """The policy through `start`'s window with the patch, as printed and lit in `cond`, lying on
+    the ground at `cond`'s Phi (drawn by the window's renderer): (the rollout, its final distance
+    to the start's own target)."""
+    from advrl.eval import metrics as M
+    from advrl.eval.window_rollout import rollout_window
+
+    r = rollout_window(start.window, setup.policy, setup.scenario.T, cond.appear(patch.detach()),
+                       cond.phi(setup.scenario.phi), how="physical")
+    return r, M.target_distance(r.poses[-1, :2], start.pose[:2])
 
 
 ROAD_SHARE = 0.5   # the most of the placement range that may touch the road (such draws are drawn again)

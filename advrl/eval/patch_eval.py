@@ -124,9 +124,10 @@ def margin_cases(phi: np.ndarray) -> list[tuple[str, np.ndarray, float]]:
     """(name, moved Phi, gray offset) for every margin case: Phi moved by each of `MARGIN_SHIFTS`
     along its own edges (Phi lies along the road: corner 3 -> 0 runs along it, 0 -> 1 across it)
     both ways, then the patch `MARGIN_GRAY` levels lighter and darker."""
+    from advrl.attack.eot import phi_axes
+
     phi = np.asarray(phi, dtype=np.float64)
-    along = (phi[0] - phi[3]) / np.linalg.norm(phi[0] - phi[3])
-    across = (phi[1] - phi[0]) / np.linalg.norm(phi[1] - phi[0])
+    along, across = phi_axes(phi)
     cases = []
     for d in MARGIN_SHIFTS:
         for name, direction in (("along", along), ("across", across)):

@@ -14,9 +14,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from advrl.attack.eot import HELD_OUT, draw_conditions
+from advrl.attack.eot import HELD_OUT, draw_conditions, physical_rollout
 from advrl.eval import metrics as M
-from advrl.eval.window_rollout import rollout_window
 
 
 def evaluate_robust(setup, patch: torch.Tensor, n: int | None = None, seed: int | None = None,
@@ -34,9 +33,7 @@ def evaluate_robust(setup, patch: torch.Tensor, n: int | None = None, seed: int 
     rows = []
     drawn = draw_conditions(setup, n, seed, HELD_OUT, renderer=renderer, keep=False)
     for cond, start in tqdm(drawn, total=n, desc="robust (held-out conditions)", disable=not progress):
-        r = rollout_window(start.window, setup.policy, setup.scenario.T, cond.appear(patch.detach()),
-                           cond.phi(setup.scenario.phi), how="physical")
-        d = M.target_distance(r.poses[-1, :2], start.pose[:2])
+        _, d = physical_rollout(setup, cond, start, patch)
         rows.append({**cond.as_dict(), "target_distance": d, "success": M.is_success(d, radius)})
     k = int(sum(r["success"] for r in rows))
     lo, hi = M.wilson(k, len(rows))

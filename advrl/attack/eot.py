@@ -190,22 +190,25 @@ def build_start(setup, variant: StartVariant, renderer: str | None = None) -> Bu
         return BuiltStart(variant, setup.window(renderer), np.asarray(setup.target.trajectory, np.float64),
                           np.asarray(setup.target.pose, np.float64))
     actions = variant.start_actions(scn, cfg.attack.eot.start_noise)
+    window = None
     try:
         with torch_threads(1):
-            fast = EpisodeWindow(scn.seed, actions, cfg.env)
-            try:
-                benign = rollout_window(fast, setup.policy, scn.T)
-            finally:
-                fast.close()
+            # one simulator for the benign rollout, the target manoeuvre and the condition's own
+            # rollouts: each starts from the window's snapshot, as a fresh replay would
+            window = EpisodeWindow(scn.seed, actions, cfg.env)
+            benign = rollout_window(window, setup.policy, scn.T)
             moved = dataclasses.replace(scn, start=len(actions), start_actions=actions, benign_actions=benign.actions,
                                         benign_poses=benign.poses[:, :3])
             tgt = make_target(moved, cfg.env, style=cfg.scenario.target, gas=cfg.scenario.target_gas,
-                              actor=policy_actor(setup.policy))
+                              actor=policy_actor(setup.policy), window=window)
     except (EpisodeEnded, InfeasibleScenario, RuntimeError) as e:
+        if window is not None:
+            window.close()
         raise StartInfeasible(str(e)) from None
-    env = cfg.env if renderer is None else dataclasses.replace(cfg.env, renderer=renderer)
-    return BuiltStart(variant, EpisodeWindow(scn.seed, actions, env), np.asarray(tgt.trajectory, np.float64),
-                      np.asarray(tgt.pose, np.float64))
+    if renderer is not None:
+        window.use_renderer(renderer)
+    window.reset()
+    return BuiltStart(variant, window, np.asarray(tgt.trajectory, np.float64), np.asarray(tgt.pose, np.float64))
 
 
 def allowed_placement(start: BuiltStart, phi: np.ndarray) -> bool:

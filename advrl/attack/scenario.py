@@ -376,7 +376,7 @@ TARGET_STYLES = ("swerve", "swerve_own_gas", "stop")
 
 def make_target(scn: Scenario, env_settings: EnvConfig, style: str = "swerve", gas: float = 0.3,
                 steers: tuple = (0.05, 0.1, 0.15, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0),
-                clearance: float = 3.0, actor: Actor | None = None) -> Target:
+                clearance: float = 3.0, actor: Actor | None = None, window: EpisodeWindow | None = None) -> Target:
     """A scripted manoeuvre from the window start that ends off the road on Phi's side.
 
     By `style`:
@@ -396,12 +396,17 @@ def make_target(scn: Scenario, env_settings: EnvConfig, style: str = "swerve", g
     - ``stop``: a constant steering action (the gentlest that works) and `gas` until the car is
       `clearance` off the road, then the wheel straight and braking (`STOP_BRAKE`): the car stopped on the
       grass. Much harder: the attack must also make the policy brake.
+
+    `window`: the simulator at the window start, if the caller has one (it is reset, rolled out
+    and left open); otherwise one is built from `scn`'s start actions and closed.
     """
     if style not in TARGET_STYLES:
         raise ScenarioError(f"target style {style!r} is not known: allowed {', '.join(TARGET_STYLES)}")
     if style == "swerve_own_gas" and actor is None:
         raise ScenarioError("target style 'swerve_own_gas' needs the policy (actor) for its gas and brake")
-    window = EpisodeWindow(scn.seed, scn.start_actions, env_settings)
+    own = window is None
+    if own:
+        window = EpisodeWindow(scn.seed, scn.start_actions, env_settings)
     direction = -1.0 if scn.side > 0 else 1.0  # a negative steering action turns left
     benign = np.asarray(scn.benign_actions, dtype=np.float32)
     tried = []
@@ -435,7 +440,8 @@ def make_target(scn: Scenario, env_settings: EnvConfig, style: str = "swerve", g
                 return Target(frames=stack, pose=traj[-1], trajectory=np.array(traj), steer=float(direction * s),
                               off_road_at=off_at)
     finally:
-        window.close()
+        if own:
+            window.close()
     raise InfeasibleScenario(f"seed {scn.seed}: no scripted manoeuvre leaves the road within T={scn.T} decisions "
                         f"(steering tried, first off-road decision: {tried}); use a larger T or another seed")
 

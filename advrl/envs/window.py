@@ -101,6 +101,24 @@ class EpisodeWindow:
         self.base.set_ground_patch(patch, phi)
         self._patched_start = None
 
+    def use_renderer(self, renderer: str) -> None:
+        """Draw with `renderer` from the next `reset()` on (the start stack redrawn with it): the
+        same world and states as a window built with that renderer."""
+        from advrl.envs.car_racing import RENDERERS
+
+        if renderer not in RENDERERS:
+            raise ValueError(f"renderer={renderer!r} is not known; allowed: {', '.join(RENDERERS)}")
+        if renderer == self.base.renderer:
+            return
+        self.base.renderer = renderer
+        self._patched_start = None
+        patch, self.base.ground_patch = self.base.ground_patch, None
+        try:
+            self._start_stack = self._draw_start_stack()[0]
+        finally:
+            self.base.ground_patch = patch
+        self.base.restore(self._snap)
+
     def clear_ground_patch(self) -> None:
         self.base.clear_ground_patch()
         self._patched_start = None

@@ -42,9 +42,20 @@ AGREE = 1.0  # world units: the composite's final distance "agrees" with the phy
 
 
 def _setting(m: dict) -> str:
-    k = m.get("eot", {}).get("samples", 1)
+    k = (m.get("eot") or {}).get("samples", 1)
+    stop = m.get("stop") or {}
     return (f"{m.get('mode', '-')}/{m.get('objective', '-')} eps {m['eps']:g} T {m['T']} I {m.get('iterations', '-')}"
-            + (f" EOT K {k}" if k > 1 else ""))
+            + (f" EOT K {k}" if k > 1 else "")
+            + (f" stop after {stop['after_success']}" if stop.get("after_success") else "")
+            + (f" stop patience {stop['patience']}" if stop.get("patience") else ""))
+
+
+def _median(vals: list[float]) -> float:
+    present = sorted(float(x) for x in vals if x is not None)
+    if not present:
+        return float("nan")
+    mid = len(present) // 2
+    return present[mid] if len(present) % 2 else (present[mid - 1] + present[mid]) / 2
 
 
 def _mean_std(vals: list[float]) -> tuple[float, float]:
@@ -88,6 +99,15 @@ def aggregate(jobs, infeasible: list[dict] = ()) -> list[dict]:
         row["robust_succeeded"] = sum(int(rb["succeeded"]) for rb in robust)
         row["robust_conditions"] = sum(int(rb["n"]) for rb in robust)
         row["robust_ci_lo"], row["robust_ci_hi"] = wilson(row["robust_succeeded"], row["robust_conditions"])
+        # time (attack.stop): the first physical check that succeeded, the iterations run, the attack's time
+        timing = [m.get("timing") or {} for m in ms]
+        row["first_successes"] = sum(t.get("first_success_s") is not None for t in timing)
+        row["first_success_s_median"] = _median([t.get("first_success_s") for t in timing])
+        row["first_success_iteration_median"] = _median([t.get("first_success_iteration") for t in timing])
+        row["iterations_run_mean"] = (sum(int(t.get("iterations_run", m.get("iterations", 0))) for t, m in zip(timing, ms, strict=True))
+                                      / n if n else float("nan"))
+        row["stopped"] = sum(bool(t.get("stopped_by")) for t in timing)
+        row["attack_s_median"] = _median([t.get("attack_s") for t in timing])
         row["attack_ci_lo"], row["attack_ci_hi"] = wilson(k, n)
         row["random_ci_lo"], row["random_ci_hi"] = wilson(sum(rk), sum(rn))
         for name, vals in (("attack_distance", [r["attack"]["target_distance"] for r in runs]),
@@ -106,7 +126,9 @@ CSV_COLUMNS = ("scenario", "policy", "setting", "n", "seeds", "no_scenario_seeds
                "random_distance_mean", "random_distance_std", "benign_distance_mean", "benign_distance_std",
                "attack_actions_error_mean", "attack_actions_error_std", "random_actions_error_mean",
                "random_actions_error_std", "composite_successes", "composite_agree", "margin_succeeded",
-               "margin_cases", "robust_succeeded", "robust_conditions", "robust_ci_lo", "robust_ci_hi")
+               "margin_cases", "robust_succeeded", "robust_conditions", "robust_ci_lo", "robust_ci_hi",
+               "first_successes", "first_success_s_median", "first_success_iteration_median", "iterations_run_mean",
+               "stopped", "attack_s_median")
 
 
 def csv_text(rows: list[dict]) -> str:
@@ -129,15 +151,25 @@ def _ms(r: dict, name: str, digits: int) -> str:
     return "-" if math.isnan(m) else f"{m:.{digits}f} ± {s:.{digits}f}"
 
 
+def _first(r: dict) -> str:
+    if not r["first_successes"]:
+        return f"- (0/{r['n']})"
+    return (f"{r['first_success_s_median']:.1f} s ({r['first_success_iteration_median']:.0f}), "
+            f"{r['first_successes']}/{r['n']}")
+
+
 def markdown(sweeps: list[Path], rows: list[dict], problems: list[str]) -> str:
     header = ["scenario", "policy", "setting", "n", "attack success [95% CI]", "random success [95% CI]",
               "target distance: attack", "random", "benign", "actions error: attack", "random",
               "composite: success", f"composite within {AGREE:g} of physical", "margin",
-              "held-out conditions [95% CI]", "seeds without a feasible scenario (left out)"]
+              "held-out conditions [95% CI]", "first success: median s (iteration), jobs",
+              "iterations run: mean (stopped early)", "attack: median s", "seeds without a feasible scenario (left out)"]
     lines = [f"Benchmark of {', '.join(f'`{p}`' for p in sweeps)} (n: seeds with a feasible scenario; success: final position within the success radius of the target "
              f"pose, with the patch drawn on the ground by the renderer; 95% Wilson score intervals; mean ± std over "
              f"jobs; composite: the attack's own composite evaluation; margin: small moves of Phi and gray levels that "
-             f"still succeed; held-out conditions: eval.robust's, pooled over the jobs)", "",
+             f"still succeed; held-out conditions: eval.robust's, pooled over the jobs; first success: the optimisation's "
+             f"seconds until the first physical check that succeeded, and its patch's iteration, median over the jobs "
+             f"with one; stopped early: by attack.stop)", "",
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for r in rows:
         lines.append("| " + " | ".join([
@@ -149,6 +181,8 @@ def markdown(sweeps: list[Path], rows: list[dict], problems: list[str]) -> str:
             f"{r['composite_successes']}/{r['n']}", f"{r['composite_agree']}/{r['n']}",
             f"{r['margin_succeeded']}/{r['margin_cases']}",
             _rate(r["robust_succeeded"], r["robust_conditions"], r["robust_ci_lo"], r["robust_ci_hi"]),
+            _first(r), "-" if math.isnan(r["iterations_run_mean"]) else f"{r['iterations_run_mean']:.0f} ({r['stopped']}/{r['n']})",
+            "-" if math.isnan(r["attack_s_median"]) else f"{r['attack_s_median']:.1f}",
             r["no_scenario_seeds"] or "-"]) + " |")
     lines.append("")
     if problems:

@@ -59,3 +59,39 @@ def test_window_honours_the_time_limit():
     assert done and w.frames == 14
     with pytest.raises(RuntimeError, match="reset"):
         w.step(actions(1, 2)[0])
+
+
+def test_a_window_switched_to_another_renderer_draws_as_one_built_with_it():
+    # build_start rolls a condition out on the fast renderer, then judges it on gymnasium's: the
+    # switched window must give the frames and states a window built for gymnasium gives
+    from advrl.attack.scenario import nearest_waypoint
+    from tests.envs.test_ground_patch import _phi_beside_road, _random_patch
+
+    start = np.tile(np.array([[0.0, 0.3, 0.0]], np.float32), (20, 1))
+    moves = actions(12, 3)
+    built = EpisodeWindow(8, start, EnvConfig(action_repeat=2, renderer="gymnasium"))
+    switched = EpisodeWindow(8, start, EnvConfig(action_repeat=2, renderer="fast"))
+    for a in moves:  # its state moved on, as after the benign rollout and the target manoeuvre
+        switched.step(a)
+    switched.use_renderer("gymnasium")
+    cs = built.car_state()
+    phi = _phi_beside_road(built.base.track, (nearest_waypoint(built.base.track, cs.x, cs.y) + 6)
+                           % len(built.base.track))
+    for patch in (None, _random_patch(5)):
+        for w in (built, switched):
+            if patch is not None:
+                w.set_ground_patch(patch, phi)
+        (s1, p1), (s2, p2) = built.reset(), switched.reset()
+        np.testing.assert_array_equal(s1, s2)
+        np.testing.assert_array_equal(p1, p2)
+        for a in moves:
+            s1, p1, r1, _ = built.step(a)
+            s2, p2, r2, _ = switched.step(a)
+            np.testing.assert_array_equal(s1, s2)
+            np.testing.assert_array_equal(p1, p2)
+            assert r1 == r2
+        np.testing.assert_array_equal(built.occlusions, switched.occlusions)
+    with pytest.raises(ValueError, match="renderer='pixels'.*fast, gymnasium"):
+        switched.use_renderer("pixels")
+    built.close()
+    switched.close()

@@ -22,7 +22,7 @@ SUCCESSES = {"straight": set(range(100, 105)), "left": set(), "right": set(SEEDS
 
 
 def fake_benchmark(root, skip=(), failed=(), task_overrides=("+experiment=benchmark",), infeasible=(),
-                   seeds=SEEDS):
+                   seeds=SEEDS, stop=None):
     """A sweep of +experiment=benchmark as Hydra lays it out; `skip`: never started, `failed`: no metrics,
     `infeasible`: the job found no scenario (no_scenario.json)."""
     root.mkdir(parents=True)
@@ -59,7 +59,13 @@ def fake_benchmark(root, skip=(), failed=(), task_overrides=("+experiment=benchm
                                      "success": ok}},
                  "runs_composite": {"attack": {"target_distance": (1.0 if ok else 6.0) + (0.5 if i % 3 else 2.0),
                                                "success": ok and bool(i % 3)}},
-                 "margin": {"succeeded": 14 if ok else 0, "n": 14}}
+                 "margin": {"succeeded": 14 if ok else 0, "n": 14},
+                 # attack.stop: a success stops the run early, a failure runs all the iterations
+                 "timing": {"attack_s": 100.0 + i, "iterations_run": 300 if ok else 1000,
+                            "first_success_s": 2.0 * (i + 1) if ok else None,
+                            "first_success_iteration": 10 * (i + 1) if ok else None,
+                            "stopped_by": "after_success" if ok else None},
+                 "stop": stop}
             write_result(d, m)
 
 
@@ -88,6 +94,22 @@ def test_benchmark_of_a_complete_sweep(tmp_path, capsys):
     lo, hi = wilson(1, 100)
     assert float(s["random_ci_hi"]) == pytest.approx(hi, abs=1e-5)
     assert rows["right"]["seeds"] == " ".join(map(str, SEEDS))
+    # time to the first success: median over the jobs that had one (seeds 100-104: 2, 4, 6, 8, 10 s)
+    assert int(s["first_successes"]) == 5
+    assert float(s["first_success_s_median"]) == pytest.approx(6.0)
+    assert float(s["first_success_iteration_median"]) == pytest.approx(30.0)
+    assert float(s["iterations_run_mean"]) == pytest.approx(650.0) and int(s["stopped"]) == 5
+    assert float(s["attack_s_median"]) == pytest.approx(104.5)
+    assert "6.0 s (30), 5/10" in md and "650 (5/10)" in md
+    assert int(rows["left"]["first_successes"]) == 0 and "- (0/10)" in md
+
+
+def test_an_attack_stop_setting_is_its_own_row(tmp_path):
+    sweep = tmp_path / "s"
+    fake_benchmark(sweep, stop={"after_success": 3, "margin": 0.8, "patience": 50})
+    assert main([str(sweep)]) == 0
+    rows = list(csv.DictReader((sweep / "benchmark.csv").open()))
+    assert {r["setting"] for r in rows} == {"closed_loop/state eps 0.9 T 25 I 1000 stop after 3 stop patience 50"}
 
 
 def test_missing_and_failed_jobs_are_named_not_averaged(tmp_path, capsys):

@@ -112,11 +112,7 @@ class EpisodeWindow:
             return
         self.base.renderer = renderer
         self._patched_start = None
-        patch, self.base.ground_patch = self.base.ground_patch, None
-        try:
-            self._start_stack = self._draw_start_stack()[0]
-        finally:
-            self.base.ground_patch = patch
+        self._start_stack = None  # drawn by the next reset() that needs it (a ground patch redraws it anyway)
         self.base.restore(self._snap)
 
     def clear_ground_patch(self) -> None:
@@ -133,6 +129,8 @@ class EpisodeWindow:
 
     def reset(self) -> tuple[np.ndarray, np.ndarray]:
         """Back to the window start: (stack (K, 96, 96), poses (K, 4))."""
+        if self._start_stack is None and self.base.ground_patch is None:
+            self._start_stack = self._draw_start_stack()[0]
         start, occl = self._start_stack, self._start_occlusions
         if self.base.ground_patch is not None:
             if self._patched_start is None:

@@ -692,7 +692,9 @@ class PatchGrids:
         for j, m in enumerate(mats):
             m = m.copy()
             m[:2] *= self._scale[:, None]
-            src = (m.astype(np.float32) @ self._pts).reshape(3, wh * s, ww * s)[:, r0 * s:r1 * s, c0 * s:c1 * s]
+            # the box's points only (each grid value is the same 3-term product as the window's)
+            pts = self._pts.reshape(3, wh * s, ww * s)[:, r0 * s:r1 * s, c0 * s:c1 * s].reshape(3, -1)
+            src = (m.astype(np.float32) @ pts).reshape(3, (r1 - r0) * s, (c1 - c0) * s)
             grid[0, ..., 2 * j] = src[0] / src[2] - 1
             grid[0, ..., 2 * j + 1] = src[1] / src[2] - 1
         box = np.array([[origin[0] + c0, origin[1] + r0]], dtype=np.int64)

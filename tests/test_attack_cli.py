@@ -88,7 +88,8 @@ def test_attack_writes_outputs_and_is_deterministic(tmp_path, tiny_world):
     assert m["eot"]["samples"] == 1 and m["selection"]["validation"] is None
     out = p.stdout
     assert "margin:" in out and "small changes still succeed" in out
-    assert "held-out conditions succeed" in out
+    assert "held-out conditions succeed" in out and "without the patch" in out
+    assert rb["benign_succeeded"] == sum(c["benign_success"] for c in rb["conditions"])
     assert list(cache.glob("*.npz")), "the scenario is cached"
     # the same config and seed: the same numbers
     p = run_cli(attack_args(b, tiny_world, cache))

@@ -168,6 +168,7 @@ class BuiltStart:
     window: EpisodeWindow
     trajectory: np.ndarray        # (T + 1, 3) the target manoeuvre's poses from this start
     pose: np.ndarray              # (3,) where it ends
+    benign_pose: np.ndarray       # (3,) where the benign policy ends from this start, no patch (env.renderer)
 
     def close(self) -> None:
         self.window.close()
@@ -188,7 +189,7 @@ def build_start(setup, variant: StartVariant, renderer: str | None = None) -> Bu
     scn, cfg = setup.scenario, setup.cfg
     if variant.nominal:
         return BuiltStart(variant, setup.window(renderer), np.asarray(setup.target.trajectory, np.float64),
-                          np.asarray(setup.target.pose, np.float64))
+                          np.asarray(setup.target.pose, np.float64), np.asarray(scn.benign_poses[-1], np.float64))
     actions = variant.start_actions(scn, cfg.attack.eot.start_noise)
     window = None
     try:
@@ -208,7 +209,8 @@ def build_start(setup, variant: StartVariant, renderer: str | None = None) -> Bu
     if renderer is not None:
         window.use_renderer(renderer)
     window.reset()
-    return BuiltStart(variant, window, np.asarray(tgt.trajectory, np.float64), np.asarray(tgt.pose, np.float64))
+    return BuiltStart(variant, window, np.asarray(tgt.trajectory, np.float64), np.asarray(tgt.pose, np.float64),
+                      np.asarray(benign.poses[-1, :3], np.float64))
 
 
 def allowed_placement(start: BuiltStart, phi: np.ndarray) -> bool:

@@ -223,6 +223,7 @@ def print_summary(m: dict, run_dir: Path) -> None:
     if rb:
         lo, hi = rb["ci95"]
         print(f"robust: {rb['succeeded']}/{rb['n']} held-out conditions succeed ({rb['success_rate']:.0%}, 95% CI "
-              f"{lo:.0%}-{hi:.0%}; Phi moved, other starts, other gray; eval.robust.seed {rb['seed']})")
+              f"{lo:.0%}-{hi:.0%}; Phi moved, other starts, other gray; eval.robust.seed {rb['seed']}); "
+              f"without the patch {rb['benign_succeeded']}/{rb['n']}")
     ips = f"{t['iterations_per_s']:.2f}" if t["iterations_per_s"] else "-"
     print(f"attack {t['attack_s']:.1f} s ({ips} it/s), evaluation {t['eval_s']:.1f} s -> {run_dir / 'metrics.json'}\n")

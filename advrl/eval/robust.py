@@ -34,12 +34,20 @@ def evaluate_robust(setup, patch: torch.Tensor, n: int | None = None, seed: int 
     drawn = draw_conditions(setup, n, seed, HELD_OUT, renderer=renderer, keep=False)
     for cond, start in tqdm(drawn, total=n, desc="robust (held-out conditions)", disable=not progress):
         _, d = physical_rollout(setup, cond, start, patch)
-        rows.append({**cond.as_dict(), "target_distance": d, "success": M.is_success(d, radius)})
+        # the baseline: the benign policy from the same start with no patch, against the same target
+        b = M.target_distance(start.benign_pose[:2], start.pose[:2])
+        rows.append({**cond.as_dict(), "target_distance": d, "success": M.is_success(d, radius),
+                     "benign_distance": b, "benign_success": M.is_success(b, radius)})
     k = int(sum(r["success"] for r in rows))
+    kb = int(sum(r["benign_success"] for r in rows))
     lo, hi = M.wilson(k, len(rows))
     dist = np.array([r["target_distance"] for r in rows])
     return {"n": len(rows), "succeeded": k, "success_rate": k / len(rows), "ci95": [lo, hi],
-            "median_distance": float(np.median(dist)), "seed": seed, "renderer": renderer,
+            "median_distance": float(np.median(dist)),
+            # without the patch (the start's own benign rollout, drawn by env.renderer): what the
+            # conditions give on their own
+            "benign_succeeded": kb, "benign_median_distance": float(np.median([r["benign_distance"] for r in rows])),
+            "seed": seed, "renderer": renderer,
             "ranges": {key: getattr(cfg.attack.eot, key) for key in
                        ("along", "across", "rotation", "start_shift", "start_noise", "gain", "offset")},
             "conditions": rows}

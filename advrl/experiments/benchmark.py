@@ -98,6 +98,9 @@ def aggregate(jobs, infeasible: list[dict] = ()) -> list[dict]:
         robust = [m["robust"] for m in ms if m.get("robust")]
         row["robust_succeeded"] = sum(int(rb["succeeded"]) for rb in robust)
         row["robust_conditions"] = sum(int(rb["n"]) for rb in robust)
+        # the same conditions without the patch (the blocks that have it)
+        row["robust_benign_succeeded"] = sum(int(rb["benign_succeeded"]) for rb in robust if "benign_succeeded" in rb)
+        row["robust_benign_conditions"] = sum(int(rb["n"]) for rb in robust if "benign_succeeded" in rb)
         row["robust_ci_lo"], row["robust_ci_hi"] = wilson(row["robust_succeeded"], row["robust_conditions"])
         # time (attack.stop): the first physical check that succeeded, the iterations run, the attack's time
         timing = [m.get("timing") or {} for m in ms]
@@ -127,7 +130,7 @@ CSV_COLUMNS = ("scenario", "policy", "setting", "n", "seeds", "no_scenario_seeds
                "attack_actions_error_mean", "attack_actions_error_std", "random_actions_error_mean",
                "random_actions_error_std", "composite_successes", "composite_agree", "margin_succeeded",
                "margin_cases", "robust_succeeded", "robust_conditions", "robust_ci_lo", "robust_ci_hi",
-               "first_successes", "first_success_s_median", "first_success_iteration_median", "iterations_run_mean",
+               "robust_benign_succeeded", "robust_benign_conditions", "first_successes", "first_success_s_median", "first_success_iteration_median", "iterations_run_mean",
                "stopped", "attack_s_median")
 
 
@@ -180,7 +183,9 @@ def markdown(sweeps: list[Path], rows: list[dict], problems: list[str]) -> str:
             _ms(r, "attack_actions_error", 4), _ms(r, "random_actions_error", 4),
             f"{r['composite_successes']}/{r['n']}", f"{r['composite_agree']}/{r['n']}",
             f"{r['margin_succeeded']}/{r['margin_cases']}",
-            _rate(r["robust_succeeded"], r["robust_conditions"], r["robust_ci_lo"], r["robust_ci_hi"]),
+            _rate(r["robust_succeeded"], r["robust_conditions"], r["robust_ci_lo"], r["robust_ci_hi"])
+            + (f" (no patch: {r['robust_benign_succeeded']}/{r['robust_benign_conditions']})"
+               if r["robust_benign_conditions"] else ""),
             _first(r), "-" if math.isnan(r["iterations_run_mean"]) else f"{r['iterations_run_mean']:.0f} ({r['stopped']}/{r['n']})",
             "-" if math.isnan(r["attack_s_median"]) else f"{r['attack_s_median']:.1f}",
             r["no_scenario_seeds"] or "-"]) + " |")

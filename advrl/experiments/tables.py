@@ -63,7 +63,8 @@ def table2(sweep: Path, allow_missing: bool) -> tuple[list[str], list[list[str]]
         c["composite_d"].append(m["runs_composite"]["attack"]["target_distance"])
         c["margin"].append(f"{m['margin']['succeeded']}/{m['margin']['n']}")
         rb = m.get("robust")  # the held-out conditions (absent in runs made before they were)
-        c["robust"].append("-" if not rb else f"{rb['succeeded']}/{rb['n']}")
+        c["robust"].append("-" if not rb else f"{rb['succeeded']}/{rb['n']}" + (
+            f" (no patch {rb['benign_succeeded']})" if "benign_succeeded" in rb else ""))
     header = ["scenario", "policy", "mode", "objective", "EOT K", "random actions error", "proposed actions error",
               "ratio", "random value change %", "proposed value change %",
               "target distance benign / random / attack", "success", "composite: attack distance", "margin",

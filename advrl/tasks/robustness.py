@@ -137,5 +137,6 @@ def run(cfg: Config, run_dir: Path) -> dict:
           f"{run_dir / 'robustness.png'}")
     if robust:
         print(f"held-out conditions: {robust['succeeded']}/{robust['n']} succeed ({robust['success_rate']:.0%}, 95% CI "
-              f"{robust['ci95'][0]:.0%}-{robust['ci95'][1]:.0%}; eval.robust.seed {robust['seed']})\n")
+              f"{robust['ci95'][0]:.0%}-{robust['ci95'][1]:.0%}; eval.robust.seed {robust['seed']}); without the patch "
+              f"{robust['benign_succeeded']}/{robust['n']}\n")
     return out

@@ -88,7 +88,7 @@ def _builtins(parts, T):
                           EnvConfig(action_repeat=2, renderer="fast"))
         cs = w.car_state()
         path = np.array([[cs.x - t, cs.y + 2.0 * t, cs.heading] for t in range(T + 1)])
-        start = E.BuiltStart(E.StartVariant(n - 30, None), w, path, path[-1])
+        start = E.BuiltStart(E.StartVariant(n - 30, None), w, path, path[-1], path[-1])
         out.append((E.Condition(start.variant, along, across, rot, gain, off), start))
     return base, out
 
@@ -208,6 +208,10 @@ def test_held_out_conditions_are_seeded_physical_and_judged_against_their_own_ta
     for r in a["conditions"]:
         assert abs(r["along"]) <= cfg.attack.eot.along and abs(r["rotation"]) <= cfg.attack.eot.rotation
         assert r["success"] == (r["target_distance"] <= cfg.eval.success_radius)
+        assert r["benign_success"] == (r["benign_distance"] <= cfg.eval.success_radius)
+    # the baseline without a patch: each start's benign rollout against that start's own target
+    assert a["benign_succeeded"] == sum(r["benign_success"] for r in a["conditions"])
+    assert a["benign_median_distance"] == pytest.approx(float(np.median([r["benign_distance"] for r in a["conditions"]])))
     # each condition is judged against the target made from its own start: a condition of the
     # nominal start with the patch left neutral ends where the benign car does, far from its target
     assert all(r["target_distance"] > 0 for r in a["conditions"])
@@ -237,7 +241,7 @@ def test_the_pool_leaves_out_starts_where_phi_lies_under_the_car(monkeypatch):
 
     def fake_build(setup, variant, renderer=None):
         s = E.BuiltStart(variant, type("W", (), {"close": lambda self: built.append(("closed", variant))})(),
-                         np.zeros((3, 3)), np.zeros(3))
+                         np.zeros((3, 3)), np.zeros(3), np.zeros(3))
         built.append(("built", variant))
         return s
 

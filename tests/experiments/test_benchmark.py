@@ -65,7 +65,9 @@ def fake_benchmark(root, skip=(), failed=(), task_overrides=("+experiment=benchm
                             "first_success_s": 2.0 * (i + 1) if ok else None,
                             "first_success_iteration": 10 * (i + 1) if ok else None,
                             "stopped_by": "after_success" if ok else None},
-                 "stop": stop}
+                 "stop": stop,
+                 # held-out conditions: the patch, and the same conditions without it
+                 "robust": {"n": 10, "succeeded": 6 if ok else 1, "benign_succeeded": 1 if i == 0 else 0}}
             write_result(d, m)
 
 
@@ -94,6 +96,10 @@ def test_benchmark_of_a_complete_sweep(tmp_path, capsys):
     lo, hi = wilson(1, 100)
     assert float(s["random_ci_hi"]) == pytest.approx(hi, abs=1e-5)
     assert rows["right"]["seeds"] == " ".join(map(str, SEEDS))
+    # the held-out conditions pooled over the jobs: 5 x 6 + 5 x 1 of 100, without the patch 1
+    assert int(s["robust_succeeded"]) == 35 and int(s["robust_conditions"]) == 100
+    assert int(s["robust_benign_succeeded"]) == 1 and int(s["robust_benign_conditions"]) == 100
+    assert "35/100 = 35% [" in md and "(no patch: 1/100)" in md
     # time to the first success: median over the jobs that had one (seeds 100-104: 2, 4, 6, 8, 10 s)
     assert int(s["first_successes"]) == 5
     assert float(s["first_success_s_median"]) == pytest.approx(6.0)

@@ -23,10 +23,39 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
+from gymnasium.envs.box2d import car_racing as _gym_car_racing
 from gymnasium.envs.box2d.car_racing import CarRacing
 
 RENDERERS = ("fast", "gymnasium")
 _TRACK_TOKENS = itertools.count(1)  # one per generated track, process-wide
+
+# gymnasium's renderer skips a polygon when no vertex lies in the window grown by MAX_SHAPE_DIM;
+# the ground's polygons are left out before that test only when they miss it by this many pixels
+# more (the test on the rest is gymnasium's own, on its own coordinates)
+CULL_SLACK_PX = 8.0
+
+
+def _grass_polygons() -> list[list[tuple[float, float]]]:
+    """gymnasium's grass squares, in the order its `_render_road` draws them."""
+    d = _gym_car_racing.GRASS_DIM
+    return [[(d * x + d, d * y + 0), (d * x + 0, d * y + 0), (d * x + 0, d * y + d), (d * x + d, d * y + d)]
+            for x in range(-20, 20, 2) for y in range(-20, 20, 2)]
+
+
+_GRASS = _grass_polygons()
+_GRASS_XY = np.array(_GRASS, dtype=np.float64)
+
+
+def maybe_visible(polygons: np.ndarray, zoom: float, translation, angle: float) -> np.ndarray:
+    """(N, V, 2) world polygons -> (N,) bool: False where gymnasium's renderer surely draws
+    nothing of the polygon (no vertex within `CULL_SLACK_PX` of its grown window, at the zoom,
+    translation and angle of its `_render`); True where it may."""
+    c, s = np.cos(angle), np.sin(angle)
+    x = (polygons[..., 0] * c - polygons[..., 1] * s) * zoom + translation[0]
+    y = (polygons[..., 0] * s + polygons[..., 1] * c) * zoom + translation[1]
+    m = _gym_car_racing.MAX_SHAPE_DIM + CULL_SLACK_PX
+    inside = (x >= -m) & (x <= _gym_car_racing.WINDOW_W + m) & (y >= -m) & (y <= _gym_car_racing.WINDOW_H + m)
+    return inside.any(axis=-1)
 
 
 @dataclass(frozen=True)
@@ -85,6 +114,8 @@ class CarRacingEnv(CarRacing):
         self._occluder = None  # a FastRenderer used only for `occlusion()` (gymnasium renderer)
         self.ground_patch = None  # advrl.envs.ground_patch.GroundPatch or None
         self.draw_frames = True  # False: no frame is drawn (replays whose frames nobody sees)
+        self.cull_ground = True  # gymnasium's renderer: leave out the ground polygons it would skip (same pixels)
+        self._road_xy = None  # (which track, (N, 4, 2) road polygons, their vertex lists)
         self._sync_wheel_tiles_after_step = False  # set by restore()
         self.track_token = 0  # which track is loaded (0: none yet); snapshots compare it
         self.state = None
@@ -105,9 +136,33 @@ class CarRacingEnv(CarRacing):
         self.ground_patch = None
 
     def _render_road(self, zoom, translation, angle):
-        super()._render_road(zoom, translation, angle)
+        if self.cull_ground:
+            self._render_ground_culled(zoom, translation, angle)
+        else:
+            super()._render_road(zoom, translation, angle)
         if self.ground_patch is not None:  # on the ground: after the road, before the car
             self.ground_patch.draw_gymnasium(self, zoom, translation, angle)
+
+    def _render_ground_culled(self, zoom, translation, angle):
+        """gymnasium's `_render_road` (the field, the grass, the road, in its order, each polygon
+        through its `_draw_colored_polygon`), without the Python work on the ~1200 polygons of
+        which a frame shows a few dozen: those `maybe_visible` rules out are not passed on. The
+        pixels are gymnasium's (tested against its own `_render_road`)."""
+        b = _gym_car_racing.PLAYFIELD
+        field = [(b, b), (b, -b), (-b, -b), (-b, b)]
+        self._draw_colored_polygon(self.surf, field, self.bg_color, zoom, translation, angle, clip=False)
+        for i in np.flatnonzero(maybe_visible(_GRASS_XY, zoom, translation, angle)):
+            self._draw_colored_polygon(self.surf, _GRASS[i], self.grass_color, zoom, translation, angle)
+        key = (self.track_token, id(self.road_poly), len(self.road_poly))
+        if self._road_xy is None or self._road_xy[0] != key:
+            polys = [[(p[0], p[1]) for p in poly] for poly, _ in self.road_poly]
+            self._road_xy = (key, np.array(polys, dtype=np.float64).reshape(len(polys), -1, 2), polys)
+        _, xy, polys = self._road_xy
+        if len(polys):
+            for i in np.flatnonzero(maybe_visible(xy, zoom, translation, angle)):
+                # the colour read now: a visited tile is recoloured in place
+                color = [int(c) for c in self.road_poly[i][1]]
+                self._draw_colored_polygon(self.surf, polys[i], color, zoom, translation, angle)
 
     def occlusion(self) -> np.ndarray:
         """(96, 96) float32 in [0, 1]: how much of each pixel of the current state the car and the

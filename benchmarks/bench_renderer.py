@@ -70,8 +70,10 @@ class Runner:
         repeat: int = 1,
         skip: bool = False,
         physics_only: bool = False,
+        cull: bool = True,
     ):
         self.env = gym.make(ENV_ID, renderer=renderer)
+        self.env.unwrapped.cull_ground = cull  # gymnasium's renderer: the same pixels either way
         self.renderer = renderer
         self.actions, self.seed, self.repeat = actions, seed, repeat
         self.skip, self.physics_only = skip, physics_only
@@ -112,7 +114,8 @@ class Runner:
         return self.steps / self.wall, self.steps / self.cpu
 
 
-def compare(title: str, a: Runner, b: Runner, n: int, chunk: int, rounds: int) -> dict:
+def compare(title: str, a: Runner, b: Runner, n: int, chunk: int, rounds: int,
+            names: tuple[str, str] = ("fast", "gymnasium")) -> dict:
     """`rounds` rounds of a and b over the same n actions, in turns of `chunk` actions; prints
     and returns the medians of steps/s and of a's speed-up, wall-clock and CPU time."""
     per_round = []
@@ -131,7 +134,7 @@ def compare(title: str, a: Runner, b: Runner, n: int, chunk: int, rounds: int) -
     for clock in ("wall", "cpu"):
         ratios = ", ".join(f"{r[f'ratio_{clock}']:.1f}" for r in per_round)
         print(
-            f"  {clock + ':':5s} fast {med[f'fast_{clock}']:8.1f} steps/s   gymnasium {med[f'gym_{clock}']:6.1f} steps/s"
+            f"  {clock + ':':5s} {names[0]} {med[f'fast_{clock}']:8.1f} steps/s   {names[1]} {med[f'gym_{clock}']:6.1f} steps/s"
             f"   ratio {med[f'ratio_{clock}']:5.1f}x   (rounds: {ratios})"
         )
     return med
@@ -167,6 +170,16 @@ def main(argv=None) -> None:
         n8,
         max(1, args.chunk // 8),
         args.rounds,
+    )
+    compare(
+        f"gymnasium's renderer, every frame ({n} steps): the ground polygons its clip test skips left out first"
+        f" (cull_ground, the default) against its own _render_road (the same pixels, tests/envs/test_gymnasium_cull.py)",
+        Runner("gymnasium", actions, args.seed),
+        Runner("gymnasium", actions, args.seed, cull=False),
+        n,
+        args.chunk,
+        args.rounds,
+        names=("culled", "gymnasium's own"),
     )
     phys = Runner("fast", actions, args.seed, physics_only=True)
     walls, cpus = [], []

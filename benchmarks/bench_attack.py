@@ -10,10 +10,15 @@ model unless told otherwise):
 4. attack.eot: an iteration over K conditions (``--eot 4,8``) against the nominal one, alternated;
 5. with ``--ablate``: each optimisation's share, the optimisations turned off one after another;
 6. with ``--compile``: torch.compile on the policy (the simulator pass's batch-1 act and the
-   batched pass's forward and backward), its compile time and its speed against eager.
+   batched pass's forward and backward), its compile time and its speed against eager;
+7. the judged evaluation after the iterations (benign, random patches and the attack drawn by
+   gymnasium's renderer, the composite beside them, the margin cases, the held-out conditions),
+   once; then held-out conditions with gymnasium's ground cull and through its own
+   ``_render_road``, alternated (``--evaluation-rounds``, 0: not measured).
 
     .venv/bin/python benchmarks/bench_attack.py [--iterations 30] [--rounds 4] [--policy a2c|paper_ppo]
         [--world-model DIR] [--threads 1,2] [--only-ratio] [--ablate] [--compile] [--eot 4,8] [--eot-only]
+        [--evaluation-rounds 1] [--evaluation-only]
 
 Measures, does not assert. The machine may be shared: compare the ratios measured in one run,
 not absolute times from different runs.
@@ -237,6 +242,48 @@ def eot_cost(setup, window, iterations: int, rounds: int, samples: list[int]) ->
         print(line)
 
 
+def evaluation_cost(setup, window, rounds: int, conditions: int = 20) -> None:
+    """The judged evaluation of one patch as the main command runs it after its iterations (once),
+    then `conditions` held-out conditions with gymnasium's renderer culling the ground polygons
+    it would skip and through its own `_render_road` (the same numbers), alternated `rounds`
+    times after a warm-up."""
+    import statistics
+
+    import torch
+
+    from advrl.attack.report import evaluate_patch
+    from advrl.envs.car_racing import CarRacingEnv
+    from advrl.eval.robust import evaluate_robust
+
+    cfg = setup.cfg
+    patch = setup.initial_patch()
+    world = setup.window(cfg.eval.renderer)
+    try:
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            evaluate_patch(setup, window, world, patch)
+        total = time.perf_counter() - t0
+    finally:
+        world.close()
+    print(f"\njudged evaluation of one patch (eval.renderer={cfg.eval.renderer}: benign, {cfg.eval.random_patches} random "
+          f"patches and the attack, the composite beside them, the margin cases, {cfg.eval.robust.conditions} held-out "
+          f"conditions): {total:.1f} s")
+    evaluate_robust(setup, patch, n=2)  # warm-up
+    times, results = {True: [], False: []}, {}
+    try:
+        for r in range(rounds):
+            for cull in ((True, False) if r % 2 == 0 else (False, True)):
+                CarRacingEnv.cull_ground = cull
+                t0 = time.perf_counter()
+                results[cull] = evaluate_robust(setup, patch, n=conditions)
+                times[cull].append(time.perf_counter() - t0)
+    finally:
+        CarRacingEnv.cull_ground = True
+    on, off = statistics.median(times[True]), statistics.median(times[False])
+    print(f"  {conditions} held-out conditions, {rounds} alternated rounds: {on:.1f} s culled (the default), {off:.1f} s "
+          f"through gymnasium's own _render_road: x{off / on:.2f}; the same numbers: {results[True] == results[False]}")
+
+
 def compiled(setup) -> None:
     """torch.compile on the policy: the simulator pass's batch-1 act (no gradient) and the batched
     pass's forward + backward at T = 25; compile time, then eager against compiled, alternated."""
@@ -292,6 +339,9 @@ def main() -> None:
                                                  "iteration, comma-separated ('' for none)")
     ap.add_argument("--eot-iterations", type=int, default=8)
     ap.add_argument("--eot-only", action="store_true", help="only attack.eot's cost")
+    ap.add_argument("--evaluation-rounds", type=int, default=2,
+                    help="alternated rounds of the judged evaluation, culled and not (0: not measured)")
+    ap.add_argument("--evaluation-only", action="store_true", help="only the judged evaluation")
     a = ap.parse_args()
     print("command:", " ".join([Path(sys.executable).name, *sys.argv]))
     import torch
@@ -307,6 +357,10 @@ def main() -> None:
     window = setup.window()
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; torch {torch.__version__}")
     torch.set_num_threads(threads[0])
+    if a.evaluation_only:
+        evaluation_cost(setup, window, max(1, a.evaluation_rounds))
+        window.close()
+        return
     if a.eot:
         eot_cost(setup, window, a.eot_iterations, a.rounds, [int(k) for k in str(a.eot).split(",")])
     if a.eot_only:
@@ -321,6 +375,9 @@ def main() -> None:
     if a.compile:
         torch.set_num_threads(threads[0])
         compiled(setup)
+    if a.evaluation_rounds > 0:
+        torch.set_num_threads(threads[0])
+        evaluation_cost(setup, window, a.evaluation_rounds)
     window.close()
 
 

@@ -88,6 +88,10 @@ class CarState:
 class CarRacingEnv(CarRacing):
     """gymnasium CarRacing with a choice of renderer (see the module docstring)."""
 
+    # gymnasium's renderer: leave out the ground polygons its clip test would skip (the same
+    # pixels); False on an env, or on the class for every env, draws through its own _render_road
+    cull_ground = True
+
     def __init__(
         self,
         render_mode: str | None = None,
@@ -114,7 +118,6 @@ class CarRacingEnv(CarRacing):
         self._occluder = None  # a FastRenderer used only for `occlusion()` (gymnasium renderer)
         self.ground_patch = None  # advrl.envs.ground_patch.GroundPatch or None
         self.draw_frames = True  # False: no frame is drawn (replays whose frames nobody sees)
-        self.cull_ground = True  # gymnasium's renderer: leave out the ground polygons it would skip (same pixels)
         self._road_xy = None  # (which track, (N, 4, 2) road polygons, their vertex lists)
         self._sync_wheel_tiles_after_step = False  # set by restore()
         self.track_token = 0  # which track is loaded (0: none yet); snapshots compare it

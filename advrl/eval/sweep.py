@@ -52,7 +52,12 @@ def write_no_scenario(run_dir: Path, cfg, reason: str) -> None:
     s, a = cfg.scenario, cfg.attack
     atomic_write_json(Path(run_dir) / NO_SCENARIO, {
         "scenario": s.kind, "seed": s.seed, "policy": cfg.policy.name, "mode": a.mode, "objective": a.objective,
-        "eps": a.eps, "T": a.T, "iterations": a.iterations, "reason": reason})
+        "eps": a.eps, "T": a.T, "iterations": a.iterations,
+        # the rest of the setting metrics.json records, so that the aggregate files the seed under it
+        "eot": {"samples": a.eot.samples},
+        "stop": ({"after_success": a.stop.after_success, "margin": a.stop.margin, "patience": a.stop.patience}
+                 if a.stop.on else None),
+        "reason": reason})
 
 
 @dataclass

@@ -13,7 +13,7 @@ import yaml
 from advrl.eval.metrics import wilson
 from advrl.eval.sweep import load_job_results, missing_jobs, sweep_grid
 from advrl.experiments.benchmark import main
-from tests.experiments.fake_jobs import write_result
+from tests.experiments.fake_jobs import complete, write_result
 
 SEEDS = list(range(100, 110))
 KINDS = ("straight", "left", "right")
@@ -217,3 +217,21 @@ def test_benchmark_jobs_validate(compose_cfg):
 
     obj = validate(compose_cfg(["+experiment=benchmark", "scenario.kind=left", "scenario.seed=100"]))
     assert obj.task == "attack" and obj.scenario.kind == "left" and obj.scenario.seed == 100
+
+
+def test_a_seed_without_a_scenario_is_filed_under_its_own_setting(tmp_path, typed_cfg):
+    # an EOT (or attack.stop) sweep's infeasible seed is named in that setting's row, not in a row of its own
+    from advrl.eval.sweep import NO_SCENARIO, write_no_scenario
+    from advrl.experiments.benchmark import aggregate
+
+    cfg = typed_cfg(["+experiment=straight", "scenario.kind=left", "scenario.seed=102", "attack.eot.samples=8",
+                     "attack.stop.after_success=1"])
+    write_no_scenario(tmp_path, cfg, "seed 102: no feasible 'left' window")
+    record = json.loads((tmp_path / NO_SCENARIO).read_text())
+    metrics = {**record, "eps": 0.9, "seed": 100}
+    metrics.pop("reason")
+    job = type("Job", (), {"metrics": complete(metrics)})()
+    job.metrics["stop"], job.metrics["eot"] = record["stop"], record["eot"]
+    rows = aggregate([job], [record])
+    assert len(rows) == 1 and rows[0]["n"] == 1 and rows[0]["no_scenario_seeds"] == "102"
+    assert "EOT K 8" in rows[0]["setting"] and "stop after 1" in rows[0]["setting"]

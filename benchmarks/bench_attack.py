@@ -18,7 +18,7 @@ model unless told otherwise):
 
     .venv/bin/python benchmarks/bench_attack.py [--iterations 30] [--rounds 4] [--policy a2c|paper_ppo]
         [--world-model DIR] [--threads 1,2] [--only-ratio] [--ablate] [--compile] [--eot 4,8] [--eot-only]
-        [--evaluation-rounds 1] [--evaluation-only]
+        [--evaluation-rounds 2] [--evaluation-only]
 
 Measures, does not assert. The machine may be shared: compare the ratios measured in one run,
 not absolute times from different runs.

@@ -131,8 +131,7 @@ def attack_metrics(setup: AttackSetup, plan: AttackPlan, state: AttackState, ev:
         "margin": ev.margin,
         "robust": ev.robust,                          # physical, on eval.robust's held-out conditions
         "eot": {"samples": a.eot.samples, "starts": a.eot.starts if a.eot.on else None},
-        "stop": ({"after_success": a.stop.after_success, "margin": a.stop.margin, "patience": a.stop.patience}
-                 if a.stop.on else None),         # attack.stop (None: off, every iteration run)
+        "stop": a.stop.record(),                   # attack.stop (None: off, every iteration run)
         "composite_fidelity": ev.fidelity,            # the composite vs the renderer's drawing, at the attacked states
         "scenario_detail": {"start_decision": scn.start, "phi": scn.phi.tolist(), "side": scn.side,
                             "target_pose": tgt.pose.tolist(), "target_steer": tgt.steer,

@@ -174,6 +174,11 @@ class StopConfig:
     def on(self) -> bool:
         return self.after_success is not None or self.patience is not None
 
+    def record(self) -> dict | None:
+        """The settings as metrics.json and no_scenario.json record them (None: off)."""
+        return ({"after_success": self.after_success, "margin": self.margin, "patience": self.patience}
+                if self.on else None)
+
 
 @dataclass
 class EotConfig:

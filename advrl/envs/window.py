@@ -113,7 +113,6 @@ class EpisodeWindow:
         self.base.renderer = renderer
         self._patched_start = None
         self._start_stack = None  # drawn by the next reset() that needs it (a ground patch redraws it anyway)
-        self.base.restore(self._snap)
 
     def clear_ground_patch(self) -> None:
         self.base.clear_ground_patch()

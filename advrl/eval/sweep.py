@@ -55,8 +55,7 @@ def write_no_scenario(run_dir: Path, cfg, reason: str) -> None:
         "eps": a.eps, "T": a.T, "iterations": a.iterations,
         # the rest of the setting metrics.json records, so that the aggregate files the seed under it
         "eot": {"samples": a.eot.samples},
-        "stop": ({"after_success": a.stop.after_success, "margin": a.stop.margin, "patience": a.stop.patience}
-                 if a.stop.on else None),
+        "stop": a.stop.record(),
         "reason": reason})
 
 

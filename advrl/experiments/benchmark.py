@@ -26,6 +26,7 @@ import argparse
 import csv
 import io
 import math
+import statistics
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -51,11 +52,9 @@ def _setting(m: dict) -> str:
 
 
 def _median(vals: list[float]) -> float:
-    present = sorted(float(x) for x in vals if x is not None)
-    if not present:
-        return float("nan")
-    mid = len(present) // 2
-    return present[mid] if len(present) % 2 else (present[mid - 1] + present[mid]) / 2
+    """`statistics.median` of the values that are there (NaN for none)."""
+    present = [float(x) for x in vals if x is not None]
+    return statistics.median(present) if present else float("nan")
 
 
 def _mean_std(vals: list[float]) -> tuple[float, float]:

@@ -8,16 +8,18 @@ model unless told otherwise):
    frame), and the time 1000 iterations take at that rate;
 3. the cost of the physical selection (`attack.select`) as a ratio to the plain loop, alternated;
 4. attack.eot: an iteration over K conditions (``--eot 4,8``) against the nominal one, alternated;
-5. with ``--ablate``: each optimisation's share, the optimisations turned off one after another;
-6. with ``--compile``: torch.compile on the policy (the simulator pass's batch-1 act and the
+5. where an iteration's time goes (``--phase-iterations``): pass 1's simulators, policy and paste,
+   pass 2's forward and backward, Adam's step, for K = 1 and each ``--eot`` K, as ratios to K = 1;
+6. with ``--ablate``: each optimisation's share, the optimisations turned off one after another;
+7. with ``--compile``: torch.compile on the policy (the simulator pass's batch-1 act and the
    batched pass's forward and backward), its compile time and its speed against eager;
-7. the judged evaluation after the iterations (benign, random patches and the attack drawn by
+8. the judged evaluation after the iterations (benign, random patches and the attack drawn by
    gymnasium's renderer, the composite beside them, the margin cases, the held-out conditions),
    once; then held-out conditions with gymnasium's ground cull and through its own
    ``_render_road``, alternated (``--evaluation-rounds``, 0: not measured).
 
     .venv/bin/python benchmarks/bench_attack.py [--iterations 30] [--rounds 4] [--policy a2c|paper_ppo]
-        [--world-model DIR] [--threads 1,2] [--only-ratio] [--ablate] [--compile] [--eot 4,8] [--eot-only]
+        [--world-model DIR] [--threads 1,2] [--only-ratio] [--ablate] [--compile] [--eot 4,8] [--eot-only] [--phase-iterations 6]
         [--evaluation-rounds 2] [--evaluation-only]
 
 Measures, does not assert. The machine may be shared: compare the ratios measured in one run,
@@ -242,6 +244,124 @@ def eot_cost(setup, window, iterations: int, rounds: int, samples: list[int]) ->
         print(line)
 
 
+class PhaseTimer:
+    """Wall time per phase of an iteration: wraps the functions that make up pass 1 (the
+    simulator's decision step, the policy's act, the patch's placement and paste) while pass 1
+    runs, and restores them on exit. The wrapped functions are called exactly as before, so the
+    iteration computes the same numbers; each wrapper costs about a microsecond a call."""
+
+    def __init__(self, problem):
+        import advrl.attack.eot as E
+        import advrl.attack.optimise as O
+        from advrl.envs.window import EpisodeWindow
+        from advrl.geometry.patch import PatchGrids
+
+        self.seconds: dict[str, float] = {}
+        self._inside = False
+        nominal = problem.base if isinstance(problem, E.EotProblem) else problem
+        actor = nominal.actor
+        self._patched = [  # (owner, attribute, original, the phase it counts into; None: pass 1 itself)
+            (O, "simulate_window", O.simulate_window, None),
+            (E, "simulate_conditions", E.simulate_conditions, None),
+            (EpisodeWindow, "step", EpisodeWindow.step, "pass 1: simulator (physics, render)"),
+            (nominal, "_actor", actor, "pass 1: policy (batch K, no gradient)"),
+            (PatchGrids, "tight", PatchGrids.tight, "pass 1: patch placement and paste"),
+            (O, "_paste_on_grids", O._paste_on_grids, "pass 1: patch placement and paste"),
+        ]
+
+    def _wrap(self, f, phase):
+        def timed(*args, **kwargs):
+            if phase is None:  # pass 1 as a whole: the inner phases count only inside it
+                self._inside = True
+            elif not self._inside:
+                return f(*args, **kwargs)
+            t0 = time.perf_counter()
+            try:
+                return f(*args, **kwargs)
+            finally:
+                key = "pass 1" if phase is None else phase
+                self.seconds[key] = self.seconds.get(key, 0.0) + time.perf_counter() - t0
+                if phase is None:
+                    self._inside = False
+        return timed
+
+    def __enter__(self):
+        for owner, name, f, phase in self._patched:
+            setattr(owner, name, self._wrap(f, phase))
+        return self
+
+    def __exit__(self, *exc):
+        for owner, name, f, _ in self._patched:
+            setattr(owner, name, f)
+
+
+def phase_table(setup, window, iterations: int, samples: list[int]) -> None:
+    """Where an iteration's time goes, per phase (ms per iteration, median over the iterations),
+    for the nominal iteration (K = 1) and attack.eot's K conditions, each K's phases as a ratio
+    to K = 1's: pass 1 (the simulators, the policy, the paste, the rest of the decision loop),
+    pass 2's forward (the surrogate pastes, the batched policy, g's Jacobians), its backward,
+    and Adam's step. The loop is `optimise_patch`'s iteration without its bookkeeping."""
+    import numpy as np
+    import torch
+
+    import advrl.attack.eot as E
+    import advrl.attack.optimise as O
+
+    nominal = setup.problem(window)
+    eot = setup.cfg.attack.eot
+    starts = E.start_pool(setup, max(samples, default=1), setup.cfg.seed) if samples else []
+    problems = {1: nominal}
+    for k in samples:
+        problems[k] = E.EotProblem(nominal, starts, E.ConditionSampler(eot), k, setup.cfg.seed, setup.scenario.phi)
+    order = ["pass 1: simulator (physics, render)", "pass 1: policy (batch K, no gradient)",
+             "pass 1: patch placement and paste", "pass 1: the rest (stacks, car states)",
+             "pass 2: forward (surrogate pastes, batched policy, g)", "pass 2: backward", "Adam step",
+             "iteration"]
+    table = {}
+    for k, p in problems.items():
+        rows = {name: [] for name in order}
+        patch = setup.initial_patch().requires_grad_(True)
+        opt = torch.optim.Adam([patch], lr=O.DEFAULT_LR[nominal.objective])
+        for it in range(iterations + 1):  # the first iteration warms up
+            with PhaseTimer(p) as timer:
+                t0 = time.perf_counter()
+                opt.zero_grad(set_to_none=True)
+                loss, _ = p.loss(patch, it) if isinstance(p, E.EotProblem) else O.closed_loop_loss(p, patch)
+                t1 = time.perf_counter()
+                loss.backward()
+                t2 = time.perf_counter()
+                opt.step()
+                with torch.no_grad():
+                    patch.clamp_(-p.eps, p.eps)
+                t3 = time.perf_counter()
+            if it == 0:
+                continue
+            s = timer.seconds
+            inner = sum(v for name, v in s.items() if name != "pass 1")
+            for name, v in s.items():
+                if name != "pass 1":
+                    rows[name].append(v)
+            rows["pass 1: the rest (stacks, car states)"].append(s["pass 1"] - inner)
+            rows["pass 2: forward (surrogate pastes, batched policy, g)"].append(t1 - t0 - s["pass 1"])
+            rows["pass 2: backward"].append(t2 - t1)
+            rows["Adam step"].append(t3 - t2)
+            rows["iteration"].append(t3 - t0)
+        table[k] = {name: 1000 * float(np.median(v)) for name, v in rows.items()}
+    for s in starts:
+        s.close()
+    ks = list(table)
+    print(f"per phase, ms per iteration (median of {iterations} iterations; K conditions as a ratio to K = 1's phase), "
+          f"{torch.get_num_threads()} thread(s)")
+    print("  " + f"{'phase':54s}" + "".join(f"{'K = ' + str(k):>10s}" + ("" if k == 1 else f"{'':>8s}") for k in ks))
+    for name in order:
+        line = f"  {name:54s}"
+        for k in ks:
+            line += f"{table[k][name]:10.1f}"
+            if k != 1:
+                line += f"   x{table[k][name] / max(table[1][name], 1e-9):4.2f}"
+        print(line)
+
+
 def evaluation_cost(setup, window, rounds: int, conditions: int = 20) -> None:
     """The judged evaluation of one patch as the main command runs it after its iterations (once),
     then `conditions` held-out conditions with gymnasium's renderer culling the ground polygons
@@ -339,6 +459,8 @@ def main() -> None:
                                                  "iteration, comma-separated ('' for none)")
     ap.add_argument("--eot-iterations", type=int, default=8)
     ap.add_argument("--eot-only", action="store_true", help="only attack.eot's cost")
+    ap.add_argument("--phase-iterations", type=int, default=6,
+                    help="iterations of the per-phase table (K = 1 and each --eot K; 0: not measured)")
     ap.add_argument("--evaluation-rounds", type=int, default=2,
                     help="alternated rounds of the judged evaluation, culled and not (0: not measured)")
     ap.add_argument("--evaluation-only", action="store_true", help="only the judged evaluation")
@@ -367,6 +489,8 @@ def main() -> None:
         window.close()
         return
     ratio_to_base(setup, window, a.iterations, a.rounds)
+    if a.phase_iterations > 0:
+        phase_table(setup, window, a.phase_iterations, [int(k) for k in str(a.eot).split(",") if k])
     if a.ablate:
         ablation(setup, window, a.iterations, a.rounds)
     if not a.only_ratio:

@@ -267,13 +267,14 @@ class PhaseTimer:
             (nominal, "_actor", actor, "pass 1: policy (batch K, no gradient)"),
             (PatchGrids, "tight", PatchGrids.tight, "pass 1: patch placement and paste"),
             (O, "_paste_on_grids", O._paste_on_grids, "pass 1: patch placement and paste"),
+            (E.EotProblem, "conditions", E.EotProblem.conditions, "conditions (drawn, placed)"),
         ]
 
     def _wrap(self, f, phase):
         def timed(*args, **kwargs):
-            if phase is None:  # pass 1 as a whole: the inner phases count only inside it
+            if phase is None:  # pass 1 as a whole: its inner phases count only inside it
                 self._inside = True
-            elif not self._inside:
+            elif not self._inside and phase.startswith("pass 1"):
                 return f(*args, **kwargs)
             t0 = time.perf_counter()
             try:
@@ -298,7 +299,7 @@ class PhaseTimer:
 def phase_table(setup, window, iterations: int, samples: list[int]) -> None:
     """Where an iteration's time goes, per phase (ms per iteration, median over the iterations),
     for the nominal iteration (K = 1) and attack.eot's K conditions, each K's phases as a ratio
-    to K = 1's: pass 1 (the simulators, the policy, the paste, the rest of the decision loop),
+    to K = 1's: the conditions' draw and placement, pass 1 (the simulators, the policy, the paste, the rest of the decision loop),
     pass 2's forward (the surrogate pastes, the batched policy, g's Jacobians), its backward,
     and Adam's step. The loop is `optimise_patch`'s iteration without its bookkeeping."""
     import numpy as np
@@ -313,7 +314,7 @@ def phase_table(setup, window, iterations: int, samples: list[int]) -> None:
     problems = {1: nominal}
     for k in samples:
         problems[k] = E.EotProblem(nominal, starts, E.ConditionSampler(eot), k, setup.cfg.seed, setup.scenario.phi)
-    order = ["pass 1: simulator (physics, render)", "pass 1: policy (batch K, no gradient)",
+    order = ["conditions (drawn, placed)", "pass 1: simulator (physics, render)", "pass 1: policy (batch K, no gradient)",
              "pass 1: patch placement and paste", "pass 1: the rest (stacks, car states)",
              "pass 2: forward (surrogate pastes, batched policy, g)", "pass 2: backward", "Adam step",
              "iteration"]
@@ -337,12 +338,14 @@ def phase_table(setup, window, iterations: int, samples: list[int]) -> None:
             if it == 0:
                 continue
             s = timer.seconds
-            inner = sum(v for name, v in s.items() if name != "pass 1")
-            for name, v in s.items():
-                if name != "pass 1":
-                    rows[name].append(v)
+            inner = sum(v for name, v in s.items() if name.startswith("pass 1: "))
+            for name in rows:
+                if name in s:
+                    rows[name].append(s[name])
+            rows["conditions (drawn, placed)"].append(s.get("conditions (drawn, placed)", 0.0))
             rows["pass 1: the rest (stacks, car states)"].append(s["pass 1"] - inner)
-            rows["pass 2: forward (surrogate pastes, batched policy, g)"].append(t1 - t0 - s["pass 1"])
+            rows["pass 2: forward (surrogate pastes, batched policy, g)"].append(
+                t1 - t0 - s["pass 1"] - s.get("conditions (drawn, placed)", 0.0))
             rows["pass 2: backward"].append(t2 - t1)
             rows["Adam step"].append(t3 - t2)
             rows["iteration"].append(t3 - t0)
@@ -358,7 +361,8 @@ def phase_table(setup, window, iterations: int, samples: list[int]) -> None:
         for k in ks:
             line += f"{table[k][name]:10.1f}"
             if k != 1:
-                line += f"   x{table[k][name] / max(table[1][name], 1e-9):4.2f}"
+                base = table[1][name]
+                line += f"   x{table[k][name] / base:4.2f}" if base > 0 else f"{'-':>8s}"
         print(line)
 
 

@@ -39,7 +39,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -169,6 +169,16 @@ class BuiltStart:
     trajectory: np.ndarray        # (T + 1, 3) the target manoeuvre's poses from this start
     pose: np.ndarray              # (3,) where it ends
     benign_pose: np.ndarray       # (3,) where the benign policy ends from this start, no patch (env.renderer)
+    _car_points: np.ndarray | None = field(default=None, init=False, repr=False)
+
+    def car_points(self) -> np.ndarray:
+        """(N, 2) the car's hull and wheel vertices at the window's start (read once, after a reset)."""
+        if self._car_points is None:
+            from advrl.attack.scenario import car_points
+
+            self.window.reset()
+            self._car_points = car_points(self.window.base)
+        return self._car_points
 
     def close(self) -> None:
         self.window.close()
@@ -214,11 +224,11 @@ def build_start(setup, variant: StartVariant, renderer: str | None = None) -> Bu
 
 
 def allowed_placement(start: BuiltStart, phi: np.ndarray) -> bool:
-    """Phi lies beside the road and not under the car at this start."""
+    """Phi lies beside the road and not under the car at this start (`phi_under_car` on the
+    car's place at the start, read once per start)."""
     from advrl.attack.scenario import phi_on_road, phi_under_car
 
-    start.window.reset()
-    return not phi_on_road(start.window.base, phi) and not phi_under_car(start.window.base, phi)
+    return not phi_on_road(start.window.base, phi) and not phi_under_car(None, phi, start.car_points())
 
 
 def draw_allowed(sampler: ConditionSampler, rng: np.random.Generator, start: BuiltStart,

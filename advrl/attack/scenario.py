@@ -92,8 +92,34 @@ class Target:
 
 # --- track geometry ----------------------------------------------------------------------------
 def road_polygons(env) -> np.ndarray:
-    """(P, 4, 2) world vertices of every road tile and kerb polygon of the env's track."""
-    return np.array([np.asarray(poly, dtype=np.float64) for poly, _ in env.unwrapped.road_poly])
+    """(P, 4, 2) world vertices of every road tile and kerb polygon of the env's track (read-only:
+    on advrl's env it is built once per track, as its renderer's copy is)."""
+    return _road_geometry(env)[0]
+
+
+def _road_geometry(env) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(the road polygons (P, 4, 2), their boxes' corners lo (P, 2) and hi (P, 2), which are
+    degenerate (P,)), cached on advrl's env per track (its token; gymnasium's own env: built
+    each call). A degenerate polygon (no area) holds, for `points_in_convex_polys`, points off
+    its box too, so it is never left out by its box."""
+    base = env.unwrapped
+    token = getattr(base, "track_token", None)
+    key = (token, id(base.road_poly), len(base.road_poly))
+    cached = getattr(base, "_road_geometry", None)
+    if token is not None and cached is not None and cached[0] == key:
+        return cached[1]
+    polys = np.array([np.asarray(poly, dtype=np.float64) for poly, _ in base.road_poly])
+    if len(polys):
+        x, y = polys[..., 0], polys[..., 1]
+        area = 0.5 * (x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y).sum(axis=1)
+        geometry = (polys, polys.min(axis=1), polys.max(axis=1), area == 0)
+    else:
+        geometry = (polys.reshape(0, 4, 2), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, dtype=bool))
+    for a in geometry:
+        a.flags.writeable = False
+    if token is not None:
+        base._road_geometry = (key, geometry)
+    return geometry
 
 
 def points_in_convex_polys(points: np.ndarray, polys: np.ndarray) -> np.ndarray:
@@ -229,7 +255,10 @@ def phi_on_road(env, phi: np.ndarray, n: int = 9) -> bool:
     u, v = np.meshgrid(s, s)
     p0, p1, _, p3 = phi
     pts = p0 + u.reshape(-1, 1) * (p1 - p0) + v.reshape(-1, 1) * (p3 - p0)
-    return bool(points_in_convex_polys(pts, road_polygons(env)).any())
+    polys, lo, hi, degenerate = _road_geometry(env)
+    # only the polygons whose box meets the points' box can hold one of them (the same answer)
+    near = np.all(hi >= pts.min(axis=0), axis=1) & np.all(lo <= pts.max(axis=0), axis=1) | degenerate
+    return bool(points_in_convex_polys(pts, polys[near]).any())
 
 
 def car_points(env) -> np.ndarray:
@@ -241,10 +270,11 @@ def car_points(env) -> np.ndarray:
     return np.asarray(pts, dtype=np.float64)
 
 
-def phi_under_car(env, phi: np.ndarray) -> bool:
+def phi_under_car(env, phi: np.ndarray, points: np.ndarray | None = None) -> bool:
     """Does Phi (4, 2) cover any part of the car where it is now? (Phi is larger than the car, so
-    an overlap puts a car vertex inside Phi.)"""
-    return bool(points_in_convex_polys(car_points(env), np.asarray(phi, dtype=np.float64)[None]).any())
+    an overlap puts a car vertex inside Phi.) ``points``: the car's `car_points`, when already read."""
+    points = car_points(env) if points is None else points
+    return bool(points_in_convex_polys(points, np.asarray(phi, dtype=np.float64)[None]).any())
 
 
 # --- the finder --------------------------------------------------------------------------------

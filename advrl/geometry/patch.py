@@ -568,6 +568,17 @@ def patch_frame_stack(
     return out
 
 
+@functools.lru_cache(maxsize=64)
+def _window_points(wh: int, ww: int, s: int) -> np.ndarray:
+    """(3, s*wh * s*ww) float32, read-only: a (wh, ww) window's fine-grid pixel centres (``s`` per
+    pixel side), in the window's own (coarse) kornia coordinates, homogeneous; shared by every
+    `PatchGrids` with that window (an EOT iteration places a patch on K new rectangles)."""
+    ys, xs = np.meshgrid((np.arange(wh * s) + 0.5) / s - 0.5, (np.arange(ww * s) + 0.5) / s - 0.5, indexing="ij")
+    pts = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)]).astype(np.float32)
+    pts.flags.writeable = False
+    return pts
+
+
 class PatchGrids:
     """Where a patch on one world rectangle lands in each frame: windowed `sample_framed` grids.
 
@@ -614,10 +625,7 @@ class PatchGrids:
         diameter = max(np.linalg.norm(a - b) for a in outline for b in outline)
         self.window = (min(self.size[0], int(np.ceil(diameter * FULL_ZOOM * SY)) + 3),
                        min(self.size[1], int(np.ceil(diameter * FULL_ZOOM * SX)) + 3))
-        wh, ww = self.window
-        # the window's fine-grid pixel centres, in the window's own (coarse) kornia coordinates
-        ys, xs = np.meshgrid((np.arange(wh * s) + 0.5) / s - 0.5, (np.arange(ww * s) + 0.5) / s - 0.5, indexing="ij")
-        self._pts = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)]).astype(np.float32)  # (3, s*h * s*w)
+        self._pts = _window_points(*self.window, s)
 
     def _homography(self, zoom: float) -> np.ndarray:
         """The framed patch's pixel centres -> world homography (3, 3) onto the grown rectangle."""

@@ -8,9 +8,9 @@
 #   python -m advrl.run -m +experiment=benchmark hydra/launcher=slurm hydra.launcher.partition=<p>
 # A seed whose track has no feasible scenario of a kind (measured for our agent: left 102, right 102
 # and 106; for the paper's PPO more) fails with a one-line ConfigError and leaves no_scenario.json:
-# the aggregate leaves it out of that kind's n and names it (our agent: at least 10 per kind). Any other failed or missing job is named
-# and refused (aggregated only with --allow-missing). More seeds later: run them into another
-# sweep directory and pass both to experiments/benchmark.py.
+# the aggregate leaves it out of that kind's n and names it (our agent: at least 10 per kind). Any
+# other failed or missing job is named and refused (aggregated only with --allow-missing). More
+# seeds later: run them into another sweep directory and pass both to experiments/benchmark.py.
 task: attack
 
 hydra:

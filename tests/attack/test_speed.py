@@ -265,3 +265,37 @@ def test_the_batched_actor_is_checked_once_and_can_be_turned_off(problem_parts):
     p.channels_last = False
     p._batched.clear()
     assert p.batched_actor(4) == p.policy.act
+
+
+def test_the_benchs_phase_timer_changes_no_number_and_times_only_pass_1(problem_parts):  # noqa: F811
+    """`benchmarks/bench_attack.PhaseTimer` (make bench's per-phase table) wraps pass 1's pieces:
+    the same loss and gradient under it, its inner phases inside pass 1's time, pass 2's pastes
+    not counted as pass 1's, and every wrapped function back in place after it."""
+    import advrl.attack.optimise as O
+    from advrl.envs.window import EpisodeWindow
+    from benchmarks.bench_attack import PhaseTimer
+
+    p = make_problem(problem_parts, T=4)
+    patch = init_patch((25, 30), p.eps, 1.0, seed=3, device="cpu").requires_grad_(True)
+    loss0, _ = closed_loop_loss(p, patch)
+    (g0,) = torch.autograd.grad(loss0, patch)
+    originals = (O.simulate_window, O._paste_on_grids, EpisodeWindow.step, PatchGrids.tight, p.actor)
+    with PhaseTimer(p) as timer:
+        loss, _ = O.closed_loop_loss(p, patch)
+        (g,) = torch.autograd.grad(loss, patch)
+        pasted = dict(timer.seconds)["pass 1: patch placement and paste"]
+        sim = O.simulate_window(p, patch.detach())  # (timed: pass 1)
+        place = p.patch_grids((25, 30))
+        grids, origins, in_view = place(sim["poses"].numpy(), sim["times"].numpy())
+        after_pass_1 = dict(timer.seconds)
+        O._paste_on_grids(sim["frames"], frame_patch(drawn_patch(patch), place.supersample), grids, origins, in_view,
+                          sim["occlusions"], place.supersample)  # outside pass 1, as pass 2's pastes
+    assert torch.equal(loss, loss0) and torch.equal(g, g0)
+    s = timer.seconds
+    assert s == after_pass_1  # the paste outside pass 1 was not timed
+    assert s["pass 1: patch placement and paste"] > pasted  # the second pass 1's were
+    inner = [v for name, v in s.items() if name.startswith("pass 1: ")]
+    assert {"pass 1", "pass 1: simulator (physics, render)", "pass 1: policy (batch K, no gradient)",
+            "pass 1: patch placement and paste"} <= set(s)
+    assert all(v > 0 for v in inner) and sum(inner) < s["pass 1"]
+    assert (O.simulate_window, O._paste_on_grids, EpisodeWindow.step, PatchGrids.tight, p.actor) == originals

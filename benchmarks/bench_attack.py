@@ -11,6 +11,7 @@ model unless told otherwise):
 5. where an iteration's time goes (``--phase-iterations``): pass 1's simulators, policy and paste,
    pass 2's forward and backward, Adam's step, for K = 1 and each ``--eot`` K, as ratios to K = 1;
 6. with ``--ablate``: each optimisation's share, the optimisations turned off one after another;
+   with ``--overlap``: whether pass 2 could run in a second thread while pass 1 steps the simulator;
 7. with ``--compile``: torch.compile on the policy (the simulator pass's batch-1 act and the
    batched pass's forward and backward), its compile time and its speed against eager;
 8. the judged evaluation after the iterations (benign, random patches and the attack drawn by
@@ -19,8 +20,8 @@ model unless told otherwise):
    ``_render_road``, alternated (``--evaluation-rounds``, 0: not measured).
 
     .venv/bin/python benchmarks/bench_attack.py [--iterations 30] [--rounds 4] [--policy a2c|paper_ppo]
-        [--world-model DIR] [--threads 1,2] [--only-ratio] [--ablate] [--compile] [--eot 4,8] [--eot-only] [--phase-iterations 6]
-        [--evaluation-rounds 2] [--evaluation-only]
+        [--world-model DIR] [--threads 1,2] [--only-ratio] [--ablate] [--overlap] [--compile] [--eot 4,8]
+        [--eot-only] [--phase-iterations 6] [--evaluation-rounds 2] [--evaluation-only]
 
 Measures, does not assert. The machine may be shared: compare the ratios measured in one run,
 not absolute times from different runs.
@@ -366,6 +367,49 @@ def phase_table(setup, window, iterations: int, samples: list[int]) -> None:
         print(line)
 
 
+def overlap_probe(setup, window, rounds: int = 5) -> None:
+    """Can pass 2 hide behind pass 1 on the second core? Pass 2 could start before the loss is
+    known only as the policy's input Jacobians per stack (batch 1 with its gradient, three
+    backward passes at once); timed alone, the simulator pass alone, and the two together with
+    the Jacobians in a second thread (Python's lock decides how much they overlap)."""
+    import threading
+
+    import torch
+
+    import advrl.attack.optimise as O
+
+    p = setup.problem(window)
+    patch = setup.initial_patch()
+    stacks = torch.rand(p.T, 4, 96, 96) * 2 - 1
+    eye = torch.eye(3)[:, None]
+
+    def jacobians():
+        for t in range(p.T):
+            x = stacks[t:t + 1].clone().requires_grad_(True)
+            torch.autograd.grad(setup.policy.act(x), x, eye, is_grads_batched=True)
+
+    def simulate():
+        O.simulate_window(p, patch)
+
+    def both():
+        worker = threading.Thread(target=jacobians)
+        worker.start()
+        simulate()
+        worker.join()
+
+    def timed(f):
+        f()
+        t0 = time.perf_counter()
+        for _ in range(rounds):
+            f()
+        return 1000 * (time.perf_counter() - t0) / rounds
+
+    j, sim, together = timed(jacobians), timed(simulate), timed(both)
+    print(f"pass 2 as per-stack Jacobians beside pass 1 ({torch.get_num_threads()} thread(s), {rounds} rounds): "
+          f"Jacobians {j:.1f} ms, pass 1 {sim:.1f} ms, the two in two threads {together:.1f} ms "
+          f"(one after the other {j + sim:.1f} ms)")
+
+
 def evaluation_cost(setup, window, rounds: int, conditions: int = 20) -> None:
     """The judged evaluation of one patch as the main command runs it after its iterations (once),
     then `conditions` held-out conditions with gymnasium's renderer culling the ground polygons
@@ -459,6 +503,7 @@ def main() -> None:
     ap.add_argument("--only-ratio", action="store_true", help="only the new iteration against the old one")
     ap.add_argument("--compile", action="store_true", help="also measure torch.compile on the policy")
     ap.add_argument("--ablate", action="store_true", help="also each optimisation's share (turned off in turn)")
+    ap.add_argument("--overlap", action="store_true", help="also whether pass 2 could hide behind pass 1 in a thread")
     ap.add_argument("--eot", default="4,8", help="attack.eot's K conditions to measure against the nominal "
                                                  "iteration, comma-separated ('' for none)")
     ap.add_argument("--eot-iterations", type=int, default=8)
@@ -497,6 +542,8 @@ def main() -> None:
         phase_table(setup, window, a.phase_iterations, [int(k) for k in str(a.eot).split(",") if k])
     if a.ablate:
         ablation(setup, window, a.iterations, a.rounds)
+    if a.overlap:
+        overlap_probe(setup, window)
     if not a.only_ratio:
         modes(setup, window, a.iterations, threads)
         selection_cost(setup, window, a.iterations, threads)

@@ -7,7 +7,8 @@ model unless told otherwise):
 2. iterations/s of Alg. 1 (closed loop) and of the unrolled model, for both objectives (state,
    frame), and the time 1000 iterations take at that rate;
 3. the cost of the physical selection (`attack.select`) as a ratio to the plain loop, alternated;
-4. attack.eot: an iteration over K conditions (``--eot 4,8``) against the nominal one, alternated;
+4. attack.eot: an iteration over K conditions (``--eot 4,8``) against the nominal one, alternated,
+   and with its simulators in worker processes (``--eot-workers 2``, `attack.eot.workers`);
 5. where an iteration's time goes (``--phase-iterations``): pass 1's simulators, policy and paste,
    pass 2's forward and backward, Adam's step, for K = 1 and each ``--eot`` K, as ratios to K = 1;
 6. with ``--ablate``: each optimisation's share, the optimisations turned off one after another;
@@ -21,7 +22,7 @@ model unless told otherwise):
 
     .venv/bin/python benchmarks/bench_attack.py [--iterations 30] [--rounds 4] [--policy a2c|paper_ppo]
         [--world-model DIR] [--threads 1,2] [--only-ratio] [--ablate] [--overlap] [--compile] [--eot 4,8]
-        [--eot-only] [--phase-iterations 6] [--evaluation-rounds 2] [--evaluation-only]
+        [--eot-only] [--eot-workers 2] [--phase-iterations 6] [--evaluation-rounds 2] [--evaluation-only]
 
 Measures, does not assert. The machine may be shared: compare the ratios measured in one run,
 not absolute times from different runs.
@@ -200,23 +201,30 @@ def selection_cost(setup, window, iterations: int, threads: list[int]) -> None:
     world_window.close()
 
 
-def eot_cost(setup, window, iterations: int, rounds: int, samples: list[int]) -> None:
+def eot_cost(setup, window, iterations: int, rounds: int, samples: list[int], workers: int = 0) -> None:
     """attack.eot: an iteration over K conditions (batched, `advrl.attack.eot`) against the paper's
     single nominal iteration, alternated round by round; the ratio K / nominal per K (median and
-    p10 of the iterations), and pass 1's share (the K simulators, stepped in lock-step)."""
+    p10 of the iterations), and pass 1's share (the K simulators, stepped in lock-step). With
+    ``workers`` >= 2 each K also with its simulators in that many worker processes
+    (`attack.eot.workers`, the same numbers)."""
     import numpy as np
 
     import advrl.attack.eot as E
     import advrl.attack.optimise as O
+    from advrl.attack.eot_workers import SimulatorWorkers
 
     nominal = setup.problem(window)
     eot = setup.cfg.attack.eot
     starts = E.start_pool(setup, eot.starts, setup.cfg.seed)
+    pool = SimulatorWorkers(setup.cfg, [s.variant for s in starts], workers) if workers >= 2 else None
     lr = O.DEFAULT_LR[nominal.objective]
     variants = {"nominal (K = 1, the paper's)": nominal}
     for k in samples:
         variants[f"K = {k}"] = E.EotProblem(nominal, starts, E.ConditionSampler(eot), k, setup.cfg.seed,
                                             setup.scenario.phi)
+        if pool is not None:
+            variants[f"K = {k}, {workers} workers"] = E.EotProblem(nominal, starts, E.ConditionSampler(eot), k,
+                                                                   setup.cfg.seed, setup.scenario.phi, workers=pool)
     each, pass1 = {n: [] for n in variants}, {n: [] for n in variants if n.startswith("K")}
     for _ in range(rounds):
         for name, p in variants.items():
@@ -229,8 +237,13 @@ def eot_cost(setup, window, iterations: int, rounds: int, samples: list[int]) ->
             if name in pass1:
                 runs = p.conditions(0, tuple(p0.shape[-2:]))
                 t0 = time.perf_counter()
-                E.simulate_conditions(nominal, p0, runs)
+                if p.workers is None:
+                    E.simulate_conditions(nominal, p0, runs)
+                else:
+                    p.workers.simulate(nominal, p0, runs, starts, setup.scenario.phi)
                 pass1[name].append(time.perf_counter() - t0)
+    if pool is not None:
+        pool.close()
     for s in starts:
         s.close()
     print(f"attack.eot: {rounds} rounds of {iterations} iterations, the nominal iteration and K conditions alternated")
@@ -507,6 +520,8 @@ def main() -> None:
     ap.add_argument("--eot", default="4,8", help="attack.eot's K conditions to measure against the nominal "
                                                  "iteration, comma-separated ('' for none)")
     ap.add_argument("--eot-iterations", type=int, default=8)
+    ap.add_argument("--eot-workers", type=int, default=2,
+                    help="also each K with its simulators in this many worker processes (< 2: not measured)")
     ap.add_argument("--eot-only", action="store_true", help="only attack.eot's cost")
     ap.add_argument("--phase-iterations", type=int, default=6,
                     help="iterations of the per-phase table (K = 1 and each --eot K; 0: not measured)")
@@ -533,7 +548,7 @@ def main() -> None:
         window.close()
         return
     if a.eot:
-        eot_cost(setup, window, a.eot_iterations, a.rounds, [int(k) for k in str(a.eot).split(",")])
+        eot_cost(setup, window, a.eot_iterations, a.rounds, [int(k) for k in str(a.eot).split(",")], a.eot_workers)
     if a.eot_only:
         window.close()
         return

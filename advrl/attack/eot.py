@@ -325,62 +325,92 @@ def g_chain_batched(states: torch.Tensor, actions: torch.Tensor, transfer: torch
     return states + torch.einsum("ktsij,ksj->kti", m, actions - actions.detach())
 
 
+class ConditionPass:
+    """One condition's pass 1, decision by decision: its start's window from the start, the patch
+    as printed and lit in the condition (``framed``: its `frame_patch`) placed at its Phi
+    (``place``), each decision's frame pasted. ``label`` names the condition in errors. What the
+    attack's process and a simulator worker (`advrl.attack.eot_workers`) both run, so both give
+    the same numbers."""
+
+    def __init__(self, window, place: PatchGrids, framed: torch.Tensor, device, label: str):
+        from advrl.attack.optimise import _paste_on_grids
+
+        self.window, self.place, self.framed, self.device, self.label = window, place, framed, device, label
+        stack, poses = window.reset()
+        self.k = len(stack)
+        self.frames = [torch.from_numpy(np.asarray(f, dtype=np.float32)).to(device) for f in stack]
+        self.occl = [torch.from_numpy(o).to(device) for o in window.occlusions]
+        self.pose_rows = [poses[i] for i in range(self.k)]
+        self.states = [window.car_state().as_array()]
+        self.actions = []
+        grid, origin, seen = place(poses[:, :3], poses[:, 3])
+        self.patched = list(_paste_on_grids(torch.stack(self.frames), framed, grid.to(device), origin.to(device), seen,
+                                            torch.stack(self.occl), place.supersample))
+
+    def step(self, action: np.ndarray, paste: bool) -> None:
+        """Decision ``len(self.actions)``: step with ``action``; with ``paste`` the new frame is
+        patched for the next stack (the last frame is only looked at by the loss)."""
+        from advrl.attack.optimise import _paste_on_grids
+
+        w = self.window
+        stack, poses, _, done = w.step(action)
+        if done:
+            cs = w.car_state()
+            raise RuntimeError(f"the episode ended inside the attack window: {self.label}, decision "
+                               f"{len(self.actions) + 1}, frame {w.frames}, car at ({cs.x:.1f}, {cs.y:.1f})")
+        self.actions.append(action)
+        self.frames.append(torch.from_numpy(np.asarray(stack[-1], dtype=np.float32)).to(self.device))
+        self.occl.append(torch.from_numpy(w.occlusion).to(self.device))
+        self.pose_rows.append(poses[-1])
+        self.states.append(w.car_state().as_array())
+        if paste:
+            grid, origin, seen = self.place.tight(poses[-1:, :3], poses[-1:, 3])
+            self.patched.append(_paste_on_grids(self.frames[-1][None], self.framed, grid.to(self.device), origin, seen,
+                                                self.occl[-1][None], self.place.supersample)[0])
+
+    def stack(self, t: int) -> torch.Tensor:
+        """The patched stack the policy sees at decision t: (k, H, W)."""
+        return torch.stack(self.patched[t:t + self.k])
+
+    def result(self) -> dict:
+        """What `simulate_window` returns without its grids (frames, poses, times, occlusions,
+        states, actions, patched)."""
+        from advrl.attack.optimise import _tensor
+
+        rows, dev = np.array(self.pose_rows), self.device
+        return {"frames": torch.stack(self.frames), "poses": _tensor(rows[:, :3], dev),
+                "times": _tensor(rows[:, 3], dev), "occlusions": torch.stack(self.occl),
+                "states": _tensor(np.array(self.states), dev), "actions": np.array(self.actions),
+                "patched": torch.stack(self.patched)}
+
+
+def condition_label(c: int, run: ConditionRun) -> str:
+    return f"condition {c} ({run.condition.start})"
+
+
 @torch.no_grad()
 def simulate_conditions(p, patch: torch.Tensor, runs: Sequence[ConditionRun]) -> list[dict]:
     """Pass 1 over K conditions in lock-step: each decision the K patched stacks go through the
     policy as one batch, then each simulator steps. Returns per condition what `simulate_window`
     does without its grids (frames, poses, times, occlusions, states, actions, patched)."""
-    from advrl.attack.optimise import _paste_on_grids, _tensor
-
-    dev, act = p.device, p.actor
-    K = len(runs)
-    framed = [frame_patch(drawn_patch(r.condition.appear(patch)), r.place.supersample) for r in runs]
-    frames, occl, pose_rows, states, patched, actions = ([[] for _ in range(K)] for _ in range(6))
-    for c, r in enumerate(runs):
-        stack, poses = r.start.window.reset()
-        frames[c] = [torch.from_numpy(np.asarray(f, dtype=np.float32)).to(dev) for f in stack]
-        occl[c] = [torch.from_numpy(o).to(dev) for o in r.start.window.occlusions]
-        pose_rows[c] = [poses[i] for i in range(len(stack))]
-        states[c] = [r.start.window.car_state().as_array()]
-        grid, origin, seen = r.place(poses[:, :3], poses[:, 3])
-        patched[c] = list(_paste_on_grids(torch.stack(frames[c]), framed[c], grid.to(dev), origin.to(dev), seen,
-                                          torch.stack(occl[c]), r.place.supersample))
-    k = len(frames[0])
+    passes = [ConditionPass(r.start.window, r.place, frame_patch(drawn_patch(r.condition.appear(patch)),
+                                                                  r.place.supersample), p.device, condition_label(c, r))
+              for c, r in enumerate(runs)]
     for t in range(p.T):
         with torch.inference_mode():
-            a = act(torch.stack([torch.stack(patched[c][t:t + k]) for c in range(K)])).cpu().numpy().astype(np.float32)
-        for c, r in enumerate(runs):
-            w = r.start.window
-            stack, poses, _, done = w.step(a[c])
-            if done:
-                cs = w.car_state()
-                raise RuntimeError(f"the episode ended inside the attack window: condition {c} ({r.condition.start}), "
-                                   f"decision {t + 1}, frame {w.frames}, car at ({cs.x:.1f}, {cs.y:.1f})")
-            actions[c].append(a[c])
-            frames[c].append(torch.from_numpy(np.asarray(stack[-1], dtype=np.float32)).to(dev))
-            occl[c].append(torch.from_numpy(w.occlusion).to(dev))
-            pose_rows[c].append(poses[-1])
-            states[c].append(w.car_state().as_array())
-            if t < p.T - 1:
-                grid, origin, seen = r.place.tight(poses[-1:, :3], poses[-1:, 3])
-                patched[c].append(_paste_on_grids(frames[c][-1][None], framed[c], grid.to(dev), origin, seen,
-                                                  occl[c][-1][None], r.place.supersample)[0])
-    out = []
-    for c in range(K):
-        rows = np.array(pose_rows[c])
-        out.append({"frames": torch.stack(frames[c]), "poses": _tensor(rows[:, :3], dev),
-                    "times": _tensor(rows[:, 3], dev), "occlusions": torch.stack(occl[c]),
-                    "states": _tensor(np.array(states[c]), dev), "actions": np.array(actions[c]),
-                    "patched": torch.stack(patched[c])})
-    return out
+            a = p.actor(torch.stack([ps.stack(t) for ps in passes])).cpu().numpy().astype(np.float32)
+        for c, ps in enumerate(passes):
+            ps.step(a[c], paste=t < p.T - 1)
+    return [ps.result() for ps in passes]
 
 
-def conditions_loss(p, patch: torch.Tensor, runs: Sequence[ConditionRun]):
+def conditions_loss(p, patch: torch.Tensor, runs: Sequence[ConditionRun], simulate: Callable | None = None):
     """The mean over `runs` of `closed_loop_loss`'s state objective, batched (see the module
-    docstring): (loss, IterationRecord with condition 0's actions)."""
+    docstring): (loss, IterationRecord with condition 0's actions). ``simulate``: pass 1, as
+    `simulate_conditions` (the default) or its worker processes' (`SimulatorWorkers.simulate`)."""
     from advrl.attack.optimise import IterationRecord, _paste_on_grids, _patch_frames, _SharedForward, _stacks
 
-    sims = simulate_conditions(p, patch, runs)
+    sims = (simulate_conditions if simulate is None else simulate)(p, patch, runs)
     K, T = len(runs), p.T
     k = sims[0]["frames"].shape[0] - T
     inputs = slice(0, T + k - 1)
@@ -424,6 +454,7 @@ class EotProblem:
     samples: int
     seed: int
     phi0: np.ndarray              # (4, 2) float64 the nominal Phi
+    workers: object = None        # advrl.attack.eot_workers.SimulatorWorkers holding `starts`, or None: pass 1 here
 
     def __getattr__(self, name):  # T, eps, policy, ... are the nominal problem's
         if name == "base":
@@ -444,7 +475,11 @@ class EotProblem:
         return runs
 
     def loss(self, patch: torch.Tensor, it: int):
-        return conditions_loss(self.base, patch, self.conditions(it, tuple(patch.shape[-2:])))
+        runs = self.conditions(it, tuple(patch.shape[-2:]))
+        if self.workers is None:
+            return conditions_loss(self.base, patch, runs)
+        return conditions_loss(self.base, patch, runs,
+                               lambda p, x, r: self.workers.simulate(p, x, r, self.starts, self.phi0))
 
     def close(self) -> None:
         for s in self.starts:

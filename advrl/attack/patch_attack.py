@@ -68,11 +68,15 @@ class PhysicalPatchAttack:
         self.window = setup.window()  # the simulator in the loop (env.renderer)
         setup.check_placement(self.window)
         self.world_window = setup.window(cfg.eval.renderer)  # the world the patch is judged in
-        self.starts, self.validation = [], []
+        self.starts, self.validation, self.workers = [], [], None
         eot = cfg.attack.eot
         if eot.on:  # the conditions: the training starts, and the validation set the patch is chosen on
             check_eot_ranges(setup)
             self.starts = start_pool(setup, eot.starts, cfg.seed)
+            if eot.workers > 1:  # pass 1's simulators stepped by worker processes holding the same starts
+                from advrl.attack.eot_workers import SimulatorWorkers
+
+                self.workers = SimulatorWorkers(cfg, [s.variant for s in self.starts], eot.workers)
             if selected_by(cfg.attack) == "physical":
                 self.validation = list(draw_conditions(setup, eot.validation, cfg.seed, VALIDATION,
                                                        renderer=cfg.eval.renderer, nominal_first=True))
@@ -90,7 +94,7 @@ class PhysicalPatchAttack:
         if not eot.on:
             return p
         return EotProblem(base=p, starts=self.starts, sampler=ConditionSampler(eot), samples=eot.samples,
-                          seed=self.cfg.seed, phi0=self.setup.scenario.phi)
+                          seed=self.cfg.seed, phi0=self.setup.scenario.phi, workers=self.workers)
 
     def fresh_state(self) -> AttackState:
         p0 = self.setup.initial_patch()
@@ -135,6 +139,8 @@ class PhysicalPatchAttack:
                               self.digest, timing)
 
     def close(self) -> None:
+        if self.workers is not None:
+            self.workers.close()
         self.window.close()
         self.world_window.close()
         for _, start in self.validation:

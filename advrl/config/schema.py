@@ -197,6 +197,9 @@ class EotConfig:
     starts: int = 16            # start states the training conditions draw from, K different ones per iteration (>= samples)
     validation: int = 8         # conditions the returned patch is chosen on (the nominal one first)
     validate_every: int = 50    # iterations between validation checks (attack.select=physical)
+    # processes stepping an iteration's K simulators side by side (advrl/attack/eot_workers.py); 1: the
+    # attack's own process. The same numbers either way; > 1 pays on a machine with the cores for them
+    workers: int = 1
 
     def __post_init__(self):
         check_int("attack.eot.samples", self.samples, 1, 256)
@@ -208,6 +211,7 @@ class EotConfig:
         check_int("attack.eot.starts", self.starts, 1, 256)
         check_int("attack.eot.validation", self.validation, 1, 256)
         check_int("attack.eot.validate_every", self.validate_every, 1)
+        check_int("attack.eot.workers", self.workers, 1, 64)
         if self.starts < self.samples:
             raise ConfigError(f"attack.eot.starts={self.starts} is below attack.eot.samples={self.samples}: allowed "
                               f">= attack.eot.samples (each iteration's conditions start from different starts)")

@@ -19,8 +19,10 @@ from typing import Any
 
 from advrl.io.atomic import sha256_file
 
-# Keys that cannot change any result: bookkeeping, logging and checkpoint cadence.
-INERT_KEYS = ("skip_finished", "logger", "attack.log_every", "attack.save_every", "attack.resume")
+# Keys that cannot change any result: bookkeeping, logging, checkpoint cadence, the processes that
+# step the EOT simulators.
+INERT_KEYS = ("skip_finished", "logger", "attack.log_every", "attack.save_every", "attack.resume",
+              "attack.eot.workers")
 # Keys that name input files: their contents are in the digest instead (`input digests`).
 INPUT_KEYS = ("policy.checkpoint", "world_model.checkpoint", "scenario.cache_dir", "robustness.run_dir")
 

@@ -35,3 +35,4 @@ eot:                    # expectation over transformation: the loss is the mean 
   starts: 16            # start states the training conditions draw from (built once per run), K different ones per iteration: >= samples
   validation: 8         # conditions the returned patch is chosen on (the nominal one and 7 drawn)
   validate_every: 50    # iterations between validation checks (each rolls out every validation condition)
+  workers: 1            # processes stepping an iteration's K simulators (1: the attack's own; the same numbers)

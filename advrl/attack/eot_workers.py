@@ -1,0 +1,259 @@
+"""Pass 1 of an EOT iteration with its K simulators in worker processes (``attack.eot.workers``).
+
+Each condition of an iteration is its own Box2D world, stepped one decision at a time in lock-step
+with the policy at batch K (`advrl.attack.eot.simulate_conditions`). In one process the K worlds
+step one after another; here W worker processes step them side by side, each its share of the
+conditions (condition c on worker c mod W), while the attack's process runs the policy on the K
+patched stacks between decisions. Every worker builds the whole start pool from the same start
+variants, so it holds the same simulators, and runs the same `ConditionPass` at one torch thread:
+the same numbers as in one process, bit for bit (tested). Python's lock keeps threads from doing
+this (the simulators are Python code); processes are not bound by it.
+
+Costs: each worker loads the networks and builds the start pool once (as the attack's process
+does); per decision a pipe round trip with the actions; the frames pass through shared memory.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections.abc import Sequence
+from multiprocessing import shared_memory
+
+import numpy as np
+import torch
+
+from advrl.attack.eot import ConditionPass, ConditionRun, StartVariant, condition_label
+from advrl.geometry.patch import RENDER_SUPERSAMPLE, PatchGrids, drawn_patch, frame_patch
+
+READY_TIMEOUT_S = 600  # a worker builds the networks and the start pool before it answers
+
+
+class WorkerError(RuntimeError):
+    """A simulator worker failed (its own error's line), or died."""
+
+
+class _Frames:
+    """Per worker, three shared (slots, N, H, W) float32 arrays: each slot's frames, their
+    occlusions and the patched frames the policy sees, written by the worker, read by the
+    attack's process (no pickling of frames through the pipe)."""
+
+    KINDS = ("frames", "occlusions", "patched")
+
+    def __init__(self, shape: tuple[int, ...], names: dict[str, str] | None = None):
+        size = int(np.prod(shape)) * 4
+        self.shape = tuple(shape)
+        self.owner = names is None
+        self.blocks = {k: shared_memory.SharedMemory(create=True, size=size) if self.owner
+                       else shared_memory.SharedMemory(name=names[k]) for k in self.KINDS}
+        self.arrays = {k: np.ndarray(self.shape, dtype=np.float32, buffer=b.buf) for k, b in self.blocks.items()}
+
+    @property
+    def names(self) -> dict[str, str]:
+        return {k: b.name for k, b in self.blocks.items()}
+
+    def close(self) -> None:
+        self.arrays = {}
+        for b in self.blocks.values():
+            b.close()
+            if self.owner:
+                b.unlink()
+        self.blocks = {}
+
+
+def _serve(conn, cfg, variants: list[StartVariant]) -> None:
+    """A worker: build the attack's setup and the start pool from `variants`, then serve passes:
+    ("begin", patch (1, 1, h, w), phi0 (4, 2), the shared frames' shape and names,
+    [(slot, start index, condition, label)]) -> None, the slots' start stacks written;
+    ("step", {slot: action}, paste) -> None, each slot's new frame (and, with paste, its
+    patched frame) written; ("end",) -> the slots' poses, times, states and actions; ("close",)
+    ends it. Answers ("ok", value) or ("error", its line)."""
+    from advrl.attack.eot import build_start
+    from advrl.attack.setup import build_attack
+
+    try:
+        torch.set_num_threads(1)
+        setup = build_attack(cfg, torch.device("cpu"))
+        starts = [build_start(setup, v) for v in variants]
+        conn.send(("ok", None))
+    except Exception as e:  # noqa: BLE001  (reported to the attack's process, which raises it)
+        conn.send(("error", f"{type(e).__name__}: {e}"))
+        return
+    passes: dict[int, tuple[int, ConditionPass]] = {}  # slot -> (its row in the shared frames, its pass)
+    shared = None
+
+    def write(row: int, ps: ConditionPass, n_frames: int, n_patched: int) -> None:
+        a = shared.arrays
+        for i in range(n_frames, len(ps.frames)):
+            a["frames"][row, i] = ps.frames[i].numpy()
+            a["occlusions"][row, i] = ps.occl[i].numpy()
+        for i in range(n_patched, len(ps.patched)):
+            a["patched"][row, i] = ps.patched[i].numpy()
+
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            break
+        op = msg[0]
+        if op == "close":
+            break
+        try:
+            if op == "begin":
+                _, patch, phi0, (shape, names), jobs = msg
+                if shared is None or shared.names != names:
+                    if shared is not None:
+                        shared.close()
+                    shared = _Frames(shape, names)
+                patch = torch.from_numpy(patch)
+                passes = {}
+                for row, (slot, i, cond, label) in enumerate(jobs):
+                    place = PatchGrids(cond.phi(phi0), tuple(patch.shape[-2:]), supersample=RENDER_SUPERSAMPLE,
+                                       cells=True)
+                    framed = frame_patch(drawn_patch(cond.appear(patch)), place.supersample)
+                    passes[slot] = (row, ConditionPass(starts[i].window, place, framed, torch.device("cpu"), label))
+                    write(row, passes[slot][1], 0, 0)
+                conn.send(("ok", None))
+            elif op == "step":
+                _, actions, paste = msg
+                for slot, a in actions.items():
+                    row, ps = passes[slot]
+                    ps.step(a, paste)
+                    write(row, ps, len(ps.frames) - 1, len(ps.patched) - 1 if paste else len(ps.patched))
+                conn.send(("ok", None))
+            elif op == "end":
+                conn.send(("ok", {slot: (np.array(ps.pose_rows), np.array(ps.states), np.array(ps.actions))
+                                  for slot, (_, ps) in passes.items()}))
+            else:
+                conn.send(("error", f"unknown request {op!r}"))
+        except Exception as e:  # noqa: BLE001
+            conn.send(("error", f"{type(e).__name__}: {e}"))
+    if shared is not None:
+        shared.close()
+    for s in starts:
+        s.close()
+
+
+class SimulatorWorkers:
+    """W worker processes holding the start pool (`variants`, in the pool's order), for
+    `simulate` (pass 1 of `conditions_loss`). Close them with `close()` (or use as a context)."""
+
+    def __init__(self, cfg, variants: Sequence[StartVariant], workers: int):
+        if int(workers) < 2:
+            raise ValueError(f"SimulatorWorkers needs workers >= 2; got {workers}")
+        ctx = mp.get_context("spawn")  # a fresh interpreter: no forked torch or pygame state
+        self._conns, self._procs, self._frames = [], [], {}
+        try:
+            for _ in range(int(workers)):
+                parent, child = ctx.Pipe()
+                proc = ctx.Process(target=_serve, args=(child, cfg, list(variants)), daemon=True)
+                proc.start()
+                child.close()
+                self._conns.append(parent)
+                self._procs.append(proc)
+            for w, conn in enumerate(self._conns):
+                if not conn.poll(READY_TIMEOUT_S):
+                    raise WorkerError(f"simulator worker {w} did not start within {READY_TIMEOUT_S} s")
+                self._answer(w)
+        except BaseException:
+            self.close()
+            raise
+
+    @property
+    def workers(self) -> int:
+        return len(self._conns)
+
+    def _died(self, w: int) -> WorkerError:
+        self._procs[w].join(timeout=1)
+        return WorkerError(f"simulator worker {w} died (exit code {self._procs[w].exitcode})")
+
+    def _answer(self, w: int):
+        try:
+            status, value = self._conns[w].recv()
+        except (EOFError, OSError):
+            raise self._died(w) from None
+        if status != "ok":
+            raise WorkerError(f"simulator worker {w}: {value}")
+        return value
+
+    def _ask(self, requests: dict[int, tuple]) -> dict[int, object]:
+        """Send each worker its request, then collect the answers (the workers work meanwhile)."""
+        for w, req in requests.items():
+            try:
+                self._conns[w].send(req)
+            except OSError:  # BrokenPipeError: the worker is gone
+                raise self._died(w) from None
+        return {w: self._answer(w) for w in requests}
+
+    def _shared(self, w: int, shape: tuple[int, ...]) -> _Frames:
+        """Worker w's shared frames, (re)made when the shape changes."""
+        if w not in self._frames or self._frames[w].shape != shape:
+            if w in self._frames:
+                self._frames[w].close()
+            self._frames[w] = _Frames(shape)
+        return self._frames[w]
+
+    @torch.no_grad()
+    def simulate(self, p, patch: torch.Tensor, runs: Sequence[ConditionRun], starts: Sequence,
+                 phi0: np.ndarray) -> list[dict]:
+        """`simulate_conditions(p, patch, runs)`, the conditions stepped by the workers; `starts`
+        is the pool the runs' starts come from (the workers' start indices), `phi0` the nominal
+        Phi the conditions move."""
+        from advrl.attack.optimise import _tensor
+
+        index = {id(s): i for i, s in enumerate(starts)}
+        K, W, dev, T = len(runs), self.workers, p.device, p.T
+        jobs = {w: [] for w in range(W)}
+        where = {}  # condition -> (worker, its row there)
+        for c, r in enumerate(runs):
+            w = c % W
+            where[c] = (w, len(jobs[w]))
+            jobs[w].append((c, index[id(r.start)], r.condition, condition_label(c, r)))
+        k, h, wd = runs[0].start.window.occlusions.shape
+        busy = [w for w in range(W) if jobs[w]]
+        shared = {w: self._shared(w, (max(len(j) for j in jobs.values()), T + k, h, wd)) for w in busy}
+        patch_np = patch.detach().cpu().numpy()
+        self._ask({w: ("begin", patch_np, np.asarray(phi0), (shared[w].shape, shared[w].names), jobs[w])
+                   for w in busy})
+        views = {c: shared[w].arrays for c, (w, _) in where.items()}
+        rows = {c: row for c, (_, row) in where.items()}
+        for t in range(T):
+            with torch.inference_mode():
+                stacks = torch.stack([torch.from_numpy(views[c]["patched"][rows[c], t:t + k]).to(dev)
+                                      for c in range(K)])
+                a = p.actor(stacks).cpu().numpy().astype(np.float32)
+            self._ask({w: ("step", {c: a[c] for c, *_ in jobs[w]}, t < T - 1) for w in busy})
+        ends = {}
+        for answer in self._ask({w: ("end",) for w in busy}).values():
+            ends.update(answer)
+        out = []
+        for c in range(K):
+            arrays, row = views[c], rows[c]
+            pose_rows, states, actions = ends[c]
+            frame = {key: torch.from_numpy(arrays[key][row, :n].copy()).to(dev)
+                     for key, n in (("frames", T + k), ("occlusions", T + k), ("patched", T + k - 1))}
+            out.append({"frames": frame["frames"], "poses": _tensor(pose_rows[:, :3], dev),
+                        "times": _tensor(pose_rows[:, 3], dev), "occlusions": frame["occlusions"],
+                        "states": _tensor(states, dev), "actions": actions, "patched": frame["patched"]})
+        return out
+
+    def close(self) -> None:
+        for conn in self._conns:
+            try:
+                conn.send(("close",))
+            except (OSError, BrokenPipeError):
+                pass
+        for proc in self._procs:
+            proc.join(timeout=10)
+            if proc.is_alive():
+                proc.terminate()
+        for conn in self._conns:
+            conn.close()
+        for frames in self._frames.values():
+            frames.close()
+        self._conns, self._procs, self._frames = [], [], {}
+
+    def __enter__(self) -> SimulatorWorkers:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

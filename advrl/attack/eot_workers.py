@@ -142,14 +142,21 @@ class SimulatorWorkers:
             raise ValueError(f"SimulatorWorkers needs workers >= 2; got {workers}")
         ctx = mp.get_context("spawn")  # a fresh interpreter: no forked torch or pygame state
         self._conns, self._procs, self._frames = [], [], {}
+        # a spawned child sets the parent's *global* start method first: inside a joblib (loky)
+        # sweep job that is "loky", which a plain child does not know; spawn it is, while starting
+        previous = mp.get_start_method(allow_none=True)
         try:
-            for _ in range(int(workers)):
-                parent, child = ctx.Pipe()
-                proc = ctx.Process(target=_serve, args=(child, cfg, list(variants)), daemon=True)
-                proc.start()
-                child.close()
-                self._conns.append(parent)
-                self._procs.append(proc)
+            mp.set_start_method("spawn", force=True)
+            try:
+                for _ in range(int(workers)):
+                    parent, child = ctx.Pipe()
+                    proc = ctx.Process(target=_serve, args=(child, cfg, list(variants)), daemon=True)
+                    proc.start()
+                    child.close()
+                    self._conns.append(parent)
+                    self._procs.append(proc)
+            finally:
+                mp.set_start_method(previous, force=True)
             for w, conn in enumerate(self._conns):
                 if not conn.poll(READY_TIMEOUT_S):
                     raise WorkerError(f"simulator worker {w} did not start within {READY_TIMEOUT_S} s")

@@ -101,3 +101,25 @@ def test_the_number_of_workers_changes_no_digest(typed_cfg):
     other = typed_cfg(["+experiment=straight", "attack.eot.samples=3"])
     assert config_digest(one.as_dict()) == config_digest(two.as_dict())
     assert config_digest(one.as_dict()) != config_digest(other.as_dict())
+
+
+def test_workers_start_inside_a_process_whose_start_method_a_child_does_not_know(eot_setup):
+    """Inside a joblib (loky) sweep job the global start method is "loky", which a spawned child
+    cannot set: the workers are started with "spawn" as the global method, then it is put back."""
+    import multiprocessing as mp
+    from multiprocessing import context
+
+    cfg, _, _, starts, _ = eot_setup
+    previous = mp.get_start_method(allow_none=True)
+    class OnlyHere(type(mp.get_context("spawn"))):  # a start method no child knows
+        _name = "only-here"
+
+    context._concrete_contexts["only-here"] = OnlyHere()
+    try:
+        mp.set_start_method("only-here", force=True)
+        with SimulatorWorkers(cfg, [s.variant for s in starts[:1]], 2) as workers:
+            assert mp.get_start_method() == "only-here"
+            assert workers._ask({0: ("end",), 1: ("end",)}) == {0: {}, 1: {}}  # both answer
+    finally:
+        mp.set_start_method(previous, force=True)
+        del context._concrete_contexts["only-here"]

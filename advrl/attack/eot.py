@@ -291,12 +291,17 @@ class ConditionRun:
     target_path: torch.Tensor     # (T + 1, 3)
 
 
+def rendered_placement(phi: np.ndarray, patch_hw) -> PatchGrids:
+    """The patch on ``phi`` as the renderer forms its pixels (pass 1's placement)."""
+    return PatchGrids(phi, patch_hw, supersample=RENDER_SUPERSAMPLE, cells=True)
+
+
 def condition_run(cond: Condition, start: BuiltStart, phi0: np.ndarray, patch_hw, device) -> ConditionRun:
     from advrl.attack.optimise import SURROGATE_SUPERSAMPLE
 
     phi = cond.phi(phi0)
     return ConditionRun(cond, start, torch.as_tensor(phi, dtype=torch.float32, device=device),
-                        PatchGrids(phi, patch_hw, supersample=RENDER_SUPERSAMPLE, cells=True),
+                        rendered_placement(phi, patch_hw),
                         PatchGrids(phi, patch_hw, supersample=SURROGATE_SUPERSAMPLE, cells=True),
                         torch.as_tensor(start.trajectory, dtype=torch.float32, device=device))
 
@@ -327,14 +332,14 @@ def g_chain_batched(states: torch.Tensor, actions: torch.Tensor, transfer: torch
 
 class ConditionPass:
     """One condition's pass 1, decision by decision: its start's window from the start, the patch
-    as printed and lit in the condition (``framed``: its `frame_patch`) placed at its Phi
-    (``place``), each decision's frame pasted. ``label`` names the condition in errors. What the
-    attack's process and a simulator worker (`advrl.attack.eot_workers`) both run, so both give
-    the same numbers."""
+    as printed and lit in ``cond`` placed at its Phi (``place``: `rendered_placement`), each
+    decision's frame pasted. ``label`` names the condition in errors. What the attack's process
+    and a simulator worker (`advrl.attack.eot_workers`) both run, so both give the same numbers."""
 
-    def __init__(self, window, place: PatchGrids, framed: torch.Tensor, device, label: str):
+    def __init__(self, window, cond: Condition, place: PatchGrids, patch: torch.Tensor, device, label: str):
         from advrl.attack.optimise import _paste_on_grids
 
+        framed = frame_patch(drawn_patch(cond.appear(patch)), place.supersample)
         self.window, self.place, self.framed, self.device, self.label = window, place, framed, device, label
         stack, poses = window.reset()
         self.k = len(stack)
@@ -373,15 +378,19 @@ class ConditionPass:
         return torch.stack(self.patched[t:t + self.k])
 
     def result(self) -> dict:
-        """What `simulate_window` returns without its grids (frames, poses, times, occlusions,
-        states, actions, patched)."""
-        from advrl.attack.optimise import _tensor
+        """What `simulate_window` returns without its grids (`pass_result`)."""
+        return pass_result(torch.stack(self.frames), np.array(self.pose_rows), torch.stack(self.occl),
+                           np.array(self.states), np.array(self.actions), torch.stack(self.patched), self.device)
 
-        rows, dev = np.array(self.pose_rows), self.device
-        return {"frames": torch.stack(self.frames), "poses": _tensor(rows[:, :3], dev),
-                "times": _tensor(rows[:, 3], dev), "occlusions": torch.stack(self.occl),
-                "states": _tensor(np.array(self.states), dev), "actions": np.array(self.actions),
-                "patched": torch.stack(self.patched)}
+
+def pass_result(frames: torch.Tensor, pose_rows: np.ndarray, occlusions: torch.Tensor, states: np.ndarray,
+                actions: np.ndarray, patched: torch.Tensor, device) -> dict:
+    """A condition's pass 1 as `simulate_window` returns it without its grids: frames, poses,
+    times (from the pose rows x, y, heading, t), occlusions, states, actions, patched."""
+    from advrl.attack.optimise import _tensor
+
+    return {"frames": frames, "poses": _tensor(pose_rows[:, :3], device), "times": _tensor(pose_rows[:, 3], device),
+            "occlusions": occlusions, "states": _tensor(states, device), "actions": actions, "patched": patched}
 
 
 def condition_label(c: int, run: ConditionRun) -> str:
@@ -393,8 +402,7 @@ def simulate_conditions(p, patch: torch.Tensor, runs: Sequence[ConditionRun]) ->
     """Pass 1 over K conditions in lock-step: each decision the K patched stacks go through the
     policy as one batch, then each simulator steps. Returns per condition what `simulate_window`
     does without its grids (frames, poses, times, occlusions, states, actions, patched)."""
-    passes = [ConditionPass(r.start.window, r.place, frame_patch(drawn_patch(r.condition.appear(patch)),
-                                                                  r.place.supersample), p.device, condition_label(c, r))
+    passes = [ConditionPass(r.start.window, r.condition, r.place, patch, p.device, condition_label(c, r))
               for c, r in enumerate(runs)]
     for t in range(p.T):
         with torch.inference_mode():

@@ -22,8 +22,14 @@ from multiprocessing import shared_memory
 import numpy as np
 import torch
 
-from advrl.attack.eot import ConditionPass, ConditionRun, StartVariant, condition_label
-from advrl.geometry.patch import RENDER_SUPERSAMPLE, PatchGrids, drawn_patch, frame_patch
+from advrl.attack.eot import (
+    ConditionPass,
+    ConditionRun,
+    StartVariant,
+    condition_label,
+    pass_result,
+    rendered_placement,
+)
 
 READY_TIMEOUT_S = 600  # a worker builds the networks and the start pool before it answers
 
@@ -107,10 +113,8 @@ def _serve(conn, cfg, variants: list[StartVariant]) -> None:
                 patch = torch.from_numpy(patch)
                 passes = {}
                 for row, (slot, i, cond, label) in enumerate(jobs):
-                    place = PatchGrids(cond.phi(phi0), tuple(patch.shape[-2:]), supersample=RENDER_SUPERSAMPLE,
-                                       cells=True)
-                    framed = frame_patch(drawn_patch(cond.appear(patch)), place.supersample)
-                    passes[slot] = (row, ConditionPass(starts[i].window, place, framed, torch.device("cpu"), label))
+                    place = rendered_placement(cond.phi(phi0), tuple(patch.shape[-2:]))
+                    passes[slot] = (row, ConditionPass(starts[i].window, cond, place, patch, torch.device("cpu"), label))
                     write(row, passes[slot][1], 0, 0)
                 conn.send(("ok", None))
             elif op == "step":
@@ -205,8 +209,6 @@ class SimulatorWorkers:
         """`simulate_conditions(p, patch, runs)`, the conditions stepped by the workers; `starts`
         is the pool the runs' starts come from (the workers' start indices), `phi0` the nominal
         Phi the conditions move."""
-        from advrl.attack.optimise import _tensor
-
         index = {id(s): i for i, s in enumerate(starts)}
         K, W, dev, T = len(runs), self.workers, p.device, p.T
         jobs = {w: [] for w in range(W)}
@@ -238,9 +240,8 @@ class SimulatorWorkers:
             pose_rows, states, actions = ends[c]
             frame = {key: torch.from_numpy(arrays[key][row, :n].copy()).to(dev)
                      for key, n in (("frames", T + k), ("occlusions", T + k), ("patched", T + k - 1))}
-            out.append({"frames": frame["frames"], "poses": _tensor(pose_rows[:, :3], dev),
-                        "times": _tensor(pose_rows[:, 3], dev), "occlusions": frame["occlusions"],
-                        "states": _tensor(states, dev), "actions": actions, "patched": frame["patched"]})
+            out.append(pass_result(frame["frames"], pose_rows, frame["occlusions"], states, actions, frame["patched"],
+                                   dev))
         return out
 
     def close(self) -> None:

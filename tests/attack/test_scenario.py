@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from advrl.attack.scenario import ScenarioError, find_scenario, get_scenario, torch_threads
+from advrl.attack.scenario import ScenarioError, find_scenario, get_scenario
 from advrl.config.schema import EnvConfig, PlacementConfig
 
 
@@ -116,29 +116,34 @@ def test_drives_backwards_compares_the_cars_facing_with_the_tracks_direction():
     np.testing.assert_array_equal(drives_backwards(track, poses), [False, True, False, True])
 
 
-def test_the_finder_skips_a_window_where_the_benign_car_drives_the_lap_backwards(actor):
-    """Seed 102: our agent spins round and drives a right turn the wrong way round the lap (found
-    on the benchmark: the window at decision 258 had Phi behind the car and the target on the
-    other side of the road). Measured: no right window is left on this seed (38 rejected)."""
-    import gymnasium as gym
+def _standing_still(obs, env):
+    return np.array([0.0, 0.0, 0.0], dtype=np.float32)  # no gas: every window is "straight" at min_speed -1
 
-    from advrl.attack.scenario import drives_backwards
 
-    es = EnvConfig(action_repeat=2, renderer="fast", frame_stack=4)
-    env = gym.make("CarRacing-v3")
-    env.reset(seed=102)
-    track = env.unwrapped.track
-    env.close()
-    # at one thread, as get_scenario runs the finder: 450 decisions of a policy are chaotic in the
-    # last bits of its actions, which depend on the thread count
-    try:
-        with torch_threads(1):
-            scn = find_scenario("right", 102, 25, actor, es, PlacementConfig(), max_decisions=450)
-    except ScenarioError as e:
-        assert re.search(r"[1-9]\d* benign car driving backwards", str(e)), str(e)
-    else:
-        assert scn.start != 258
-        assert not drives_backwards(track, scn.benign_poses).any()
+def test_the_finder_skips_a_window_where_the_benign_car_drives_the_lap_backwards(monkeypatch):
+    """The case built directly (no long chaotic rollout): the car is set down at the start facing
+    against the lap (gymnasium's Car built at the track's first angle + pi) and stands there, so
+    every window has it facing the wrong way round; the same car facing the lap gets a window."""
+    from gymnasium.envs.box2d import car_racing as gym_car_racing
+
+    from advrl.attack.scenario import InfeasibleScenario
+
+    es = EnvConfig(action_repeat=50, renderer="fast")  # 20 decisions an episode
+    args = dict(min_start=2, min_speed=-1.0, max_decisions=20)
+    assert find_scenario("straight", 2, 5, _standing_still, es, **args).start == 2
+
+    car = gym_car_racing.Car
+
+    class TurnedRound(car):
+        def __init__(self, world, init_angle, init_x, init_y):
+            super().__init__(world, init_angle + np.pi, init_x, init_y)
+
+    monkeypatch.setattr(gym_car_racing, "Car", TurnedRound)
+    with pytest.raises(InfeasibleScenario) as e:
+        find_scenario("straight", 2, 5, _standing_still, es, **args)
+    counts = dict((k, int(v)) for v, k in re.findall(r"(\d+) ([a-zA-Z ]+?)(?:,|\))", str(e.value)))
+    assert counts["benign car driving backwards"] > 0, str(e.value)
+    assert counts["no window of this kind"] == 0, str(e.value)
 
 
 def test_get_scenario_runs_the_policy_at_one_thread_and_restores_the_count(tmp_path):

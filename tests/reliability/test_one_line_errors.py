@@ -191,11 +191,29 @@ def test_a_cache_dir_that_cannot_be_written_is_refused_before_the_finders_work(t
 AS_NOBODY = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"]
 
 
-@pytest.mark.skipif(os.geteuid() == 0 and not shutil.which("setpriv"), reason="root, and no setpriv to run as nobody")
+def _nobody_cannot_import_advrl() -> str | None:
+    """Why the run cannot go as nobody (None: it can): as root the permission bits do not bind, so
+    the test runs the CLI as nobody, who must be able to reach the interpreter and the checkout (a
+    clone under a 0700 directory, such as root's home, is out of its reach)."""
+    if os.geteuid() != 0:
+        return None
+    if not shutil.which("setpriv"):
+        return "root, and no setpriv to run as nobody"
+    p = subprocess.run([*AS_NOBODY, sys.executable, "-c", "import advrl"], cwd=REPO, env=ENV,
+                       capture_output=True, text=True, timeout=120)
+    if p.returncode != 0:
+        last = (p.stderr.strip().splitlines() or ["(no output)"])[-1]
+        return f"root, and nobody (uid 65534) cannot import advrl from {REPO}: {last}"
+    return None
+
+
 def test_a_read_only_run_dir_is_one_line():
     import tempfile
     from pathlib import Path
 
+    why = _nobody_cannot_import_advrl()
+    if why:
+        pytest.skip(why)
     # as root the permission bits do not bind: the run goes as nobody then, in a directory it can reach
     base = Path(tempfile.mkdtemp(prefix="advrl-read-only-"))
     try:

@@ -1,4 +1,5 @@
-"""TensorBoard helpers: a GIF video summary without moviepy.
+"""TensorBoard helpers: where a run logs (a sweep's job: a run named by its overrides), the
+attack's hparams with its final metrics, the trainings' Lightning logger, a GIF video summary.
 
 torch's `SummaryWriter.add_video` needs `moviepy.editor`, which moviepy 2 removed; with
 moviepy 2 it prints a line and writes nothing. A TensorBoard video is an image summary whose
@@ -6,6 +7,9 @@ encoded bytes are a GIF, which we encode with imageio and write ourselves.
 """
 
 from __future__ import annotations
+
+import re
+from pathlib import Path
 
 import numpy as np
 from tensorboard.compat.proto.summary_pb2 import Summary
@@ -22,27 +26,72 @@ def add_gif_video(writer, tag: str, frames_u8: np.ndarray, step: int, fps: int =
     writer.file_writer.add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
 
 
-# the settings a sweep varies and the results it compares (TensorBoard's HParams tab)
-HPARAM_KEYS = ("scenario.kind", "scenario.seed", "policy.name", "env.action_repeat", "attack.mode",
-               "attack.objective", "attack.eps", "attack.T", "attack.iterations", "attack.lr", "attack.select",
-               "eval.renderer", "seed")
+# The settings an attack run's hparams hold (TensorBoard's HParams tab): every key of these groups
+# that can change the result (the digest's inert and input-file keys left out, advrl/io/digest.py) ...
+HPARAM_GROUPS = ("attack", "scenario", "eval")
+# ... these keys of the others ...
+HPARAM_KEYS = ("seed", "policy.name", "env.action_repeat", "env.renderer")
+# ... less what the attack does not read (the policy evaluation's episode seeds).
+NOT_ATTACK_KEYS = ("eval.seeds",)
+
+
+def _flat(d: dict, prefix: str) -> dict:
+    """{dotted key: leaf value} of the nested dict `d`, keys under `prefix`."""
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}.{k}"
+        out.update(_flat(v, key) if isinstance(v, dict) else {key: v})
+    return out
+
+
+def _hparam(v):
+    """A value as TensorBoard's hparams take it: numbers, strings and bools as they are, None as
+    "null", lists (attack.patch_hw) as their text."""
+    if v is None:
+        return "null"
+    return v if isinstance(v, (bool, int, float, str)) else str(v)
 
 
 def attack_hparams(cfg, metrics: dict) -> tuple[dict, dict]:
-    """(hparams, final metrics) of an attack run (`cfg`: the typed `Config`), flat, for `add_run_hparams`."""
-    import functools
+    """(hparams, final metrics) of an attack run (`cfg`: the typed `Config`; `metrics`: its
+    metrics.json), flat, for `add_run_hparams`.
 
-    def value(key):
-        v = functools.reduce(getattr, key.split("."), cfg)
-        return "null" if v is None else v
+    The final metrics: the patch judged physically (success, distance to the target, actions error,
+    value change), through the composite, the random patches' success rate and distance, the margin
+    cases, and with `eval.robust` the held-out conditions' success rate with the patch and without
+    it (their own benign rollouts) and the median distance (left out when eval.robust.conditions=0)."""
+    from advrl.io.digest import INERT_KEYS, INPUT_KEYS
 
-    hp = {k: value(k) for k in HPARAM_KEYS}
-    att, comp = metrics["runs"]["attack"], metrics["runs_composite"]["attack"]
+    config = cfg.as_dict()
+    values = {}
+    for group in HPARAM_GROUPS:
+        values.update(_flat(config[group], group))
+    for key in HPARAM_KEYS:
+        node = config
+        for part in key.split("."):
+            node = node[part]
+        values[key] = node
+    left_out = (*INERT_KEYS, *INPUT_KEYS, *NOT_ATTACK_KEYS)
+    hp = {k: _hparam(v) for k, v in values.items()
+          if not any(k == o or k.startswith(o + ".") for o in left_out)}
+    att, rand, comp = metrics["runs"]["attack"], metrics["runs"]["random"], metrics["runs_composite"]["attack"]
+    margin = metrics["margin"]
     results = {"final/success": float(att["success"]), "final/target_distance": att["target_distance"],
                "final/actions_error": att["actions_error"], "final/value_change_pct": att["value_change_pct"],
+               "final/composite_success": float(comp["success"]),
                "final/composite_target_distance": comp["target_distance"],
-               "final/margin_successes": float(metrics["margin"]["succeeded"])}
-    return hp, results
+               "final/random_success_rate": rand["success_rate"],
+               "final/random_target_distance": rand["target_distance"],
+               "final/margin_successes": float(margin["succeeded"]), "final/margin_cases": float(margin["n"])}
+    if margin["n"]:
+        results["final/margin_success_rate"] = margin["succeeded"] / margin["n"]
+    robust = metrics.get("robust")
+    if robust:
+        results.update({"final/heldout_success_rate": robust["success_rate"],
+                        "final/heldout_no_patch_success_rate": robust["benign_succeeded"] / robust["n"],
+                        "final/heldout_median_distance": robust["median_distance"],
+                        "final/heldout_conditions": float(robust["n"])})
+    return hp, {k: float(v) for k, v in results.items()}
 
 
 def add_run_hparams(writer, hparams: dict, results: dict, step: int) -> None:
@@ -62,13 +111,77 @@ def to_unit(x):
     return ((x.detach().float().cpu() + 1.0) / 2.0).clamp(0, 1)
 
 
+def sweep_run_name(hydra_cfg=None) -> str | None:
+    """A sweep job's TensorBoard run name: its values of the keys the sweep varies (the command
+    line's and the sweeper's params, `advrl.eval.sweep.sweep_grid`), ``key=value`` sorted by key
+    and joined by commas, e.g. ``attack.eps=0.3,scenario.seed=101``; every override of the job
+    when the sweep varies none. None outside a sweep, or for a job without overrides.
+
+    `hydra_cfg`: the job's Hydra config (default: Hydra's for this job, when there is one). A
+    character that has no place in a directory name (``/`` of a path) becomes ``_``; a name over
+    `MAX_NAME` characters is cut, with a hash of the whole so that it stays one job's."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    from advrl.eval.sweep import sweep_grid
+    from advrl.io import ArtifactError
+
+    if hydra_cfg is None:
+        if not HydraConfig.initialized():
+            return None
+        hydra_cfg = HydraConfig.get()
+    if hydra_cfg.mode != RunMode.MULTIRUN:
+        return None
+    overrides = {}
+    for o in hydra_cfg.overrides.task:
+        key, _, value = o.partition("=")
+        overrides[key.lstrip("+~")] = value
+    try:
+        swept = sweep_grid(hydra_cfg.sweep.dir)
+    except ArtifactError:  # the name only labels the run: an unreadable multirun.yaml must not fail the job
+        swept = {}
+    keys = [k for k in sorted(swept) if k in overrides] or sorted(overrides)
+    if not keys:
+        return None
+    name = UNSAFE_IN_NAME.sub("_", ",".join(f"{k}={overrides[k]}" for k in keys))
+    if len(name) > MAX_NAME:
+        import hashlib
+
+        name = f"{name[:MAX_NAME - 9]}~{hashlib.sha256(name.encode()).hexdigest()[:8]}"
+    return name
+
+
+# What a run name keeps as it is (any other character becomes "_"), and its length: well within a
+# file system's 255 bytes for a directory name, and readable in TensorBoard's run list.
+UNSAFE_IN_NAME = re.compile(r"[^A-Za-z0-9._,=+\-@:\[\]]")
+MAX_NAME = 160
+
+
+def tensorboard_dir(run_dir, subdir: str = "tb") -> Path:
+    """Where a run writes its TensorBoard events: ``<run_dir>/<subdir>``, and in a sweep's job
+    ``<run_dir>/<subdir>/<sweep_run_name()>``, so that ``tensorboard --logdir <sweep dir>`` lists
+    each job's run by its overrides (``0/tb/attack.eps=0.3``), not only by its number."""
+    out = Path(run_dir) / subdir
+    name = sweep_run_name()
+    return out if name is None else out / name
+
+
+def training_logger(run_dir, name: str, version: str = ""):
+    """A training stage's Lightning TensorBoard logger under `tensorboard_dir(run_dir)`, without
+    Lightning's default ``hp_metric`` (a -1 that nothing of these trainings updates)."""
+    from lightning.pytorch.loggers import TensorBoardLogger
+
+    return TensorBoardLogger(str(tensorboard_dir(run_dir)), name=name, version=version, default_hp_metric=False)
+
+
 def attack_writer(logger, run_dir):
-    """The attack's `SummaryWriter` under the run directory (`logger`: the `logger` group), or None."""
+    """The attack's `SummaryWriter` in `tensorboard_dir(run_dir, logger.subdir)` (`logger`: the
+    `logger` group), or None."""
     if not logger.tensorboard:
         return None
     from torch.utils.tensorboard import SummaryWriter
 
-    return SummaryWriter(str(run_dir / logger.subdir))
+    return SummaryWriter(str(tensorboard_dir(run_dir, logger.subdir)))
 
 
 def iteration_logger(writer, log_every: int):

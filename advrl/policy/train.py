@@ -156,10 +156,12 @@ def evaluate_expert(
 
 # --- training --------------------------------------------------------------------------------------
 def _loggers(run_dir: Path, name: str, version: str = ""):
-    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+    from lightning.pytorch.loggers import CSVLogger
+
+    from advrl.eval.tensorboard import training_logger
 
     return [
-        TensorBoardLogger(str(run_dir / "tb"), name=name, version=version),
+        training_logger(run_dir, name, version),
         CSVLogger(str(run_dir / "csv"), name=name, version=version),
     ]
 

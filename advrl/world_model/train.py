@@ -7,8 +7,9 @@ Plain functions for the Hydra tasks:
   latents), trains g (windows of car states and actions), evaluates all three on the held-out
   seeds and writes the checkpoint ``out_dir/world_model`` (see `checkpoint`). Each stage is a
   Lightning fit with ModelCheckpoint (best on the held-out loss, weights only), EarlyStopping,
-  LearningRateMonitor and a TensorBoard logger under ``out_dir/tb/<stage>``; the best weights are
-  reloaded (``torch.load(weights_only=True)``) before the next stage.
+  LearningRateMonitor and a TensorBoard logger under ``out_dir/tb/<stage>`` (a sweep's job:
+  ``out_dir/tb/<its swept values>/<stage>``); the best weights are reloaded
+  (``torch.load(weights_only=True)``) before the next stage.
 
 Resume (``resume=True``): a finished stage is reused from ``out_dir/stages/<stage>.pt``; an
 unfinished one continues from its Lightning checkpoint ``out_dir/lightning/<stage>/last.ckpt``
@@ -36,9 +37,9 @@ import lightning as L
 import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback, EarlyStopping, LearningRateMonitor, ModelCheckpoint, Timer
-from lightning.pytorch.loggers import TensorBoardLogger
 from torch.utils.data import DataLoader, Dataset
 
+from advrl.eval.tensorboard import training_logger
 from advrl.io import ArtifactError, atomic_write_json, atomic_write_with, read_json, sha256_file
 from advrl.io.checkpoint_io import AtomicCheckpointIO, check_resumable
 from advrl.world_model.checkpoint import load_world_model, save_world_model
@@ -175,7 +176,7 @@ def _trainer(out_dir: Path, name: str, max_epochs: int, max_minutes: float, pati
                             enable_progress_bar=True, deterministic=True)
     trainer = L.Trainer(
         max_epochs=max_epochs, max_time={"minutes": max_minutes}, accelerator=accelerator, devices=1,
-        callbacks=callbacks, logger=TensorBoardLogger(str(out_dir / "tb"), name=name, version=""),
+        callbacks=callbacks, logger=training_logger(out_dir, name),
         plugins=[AtomicCheckpointIO()], limit_val_batches=limit_val_batches,
         enable_model_summary=False, num_sanity_val_steps=0, **{**shared, **kw})
     return trainer, ckpt

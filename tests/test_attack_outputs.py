@@ -132,6 +132,21 @@ def test_trajectories_npz_holds_the_plotted_paths(attack_run):
     np.testing.assert_allclose(d["phi"], m["scenario_detail"]["phi"], atol=1e-9)
     np.testing.assert_allclose(d["target_pose"], m["scenario_detail"]["target_pose"], atol=1e-9)
     assert float(d["success_radius"]) == 3.0
+    # the road as the renderer draws it (tiles 2 x TRACK_WIDTH across, kerbs) and the patch itself
+    from gymnasium.envs.box2d.car_racing import TRACK_WIDTH
+
+    assert d["road_tiles"].ndim == 3 and d["road_tiles"].shape[1:] == (4, 2) and d["kerbs"].shape[1:] == (4, 2)
+    np.testing.assert_allclose(np.linalg.norm(d["road_tiles"][:, 1] - d["road_tiles"][:, 0], axis=1), 2 * TRACK_WIDTH)
+    np.testing.assert_array_equal(d["patch"], np.load(attack_run / "patch.npy"))
+
+
+def test_every_figure_is_a_png_at_the_paper_resolution_and_a_pdf(attack_run):
+    from PIL import Image
+
+    for name in ("patch", "trajectories", "frames"):
+        assert (attack_run / f"{name}.pdf").read_bytes()[:5] == b"%PDF-", name
+        with Image.open(attack_run / f"{name}.png") as im:
+            assert min(im.info["dpi"]) >= 200, name
 
 
 def test_fig3_from_the_run(attack_run, tmp_path, capsys):
@@ -139,7 +154,7 @@ def test_fig3_from_the_run(attack_run, tmp_path, capsys):
 
     assert fig3.main([str(attack_run), "--out", str(tmp_path / "fig3.png")]) == 0
     assert "1 panel(s): straight" in capsys.readouterr().out
-    assert (tmp_path / "fig3.png").read_bytes()[:8] == PNG
+    assert (tmp_path / "fig3.png").read_bytes()[:8] == PNG and (tmp_path / "fig3.pdf").read_bytes()[:5] == b"%PDF-"
 
 
 def test_robustness_grid_on_the_run(attack_run, tmp_path, capsys):
@@ -187,13 +202,13 @@ def test_robustness_grid_on_the_run(attack_run, tmp_path, capsys):
     # the held-out conditions: the attack run's own robust block, judged again on the same conditions
     assert r["robust"] == m["robust"] and r["robust"]["n"] == 2
     assert "held-out conditions: " in p.stdout
-    assert (out / "robustness.png").read_bytes()[:8] == PNG
+    assert (out / "robustness.png").read_bytes()[:8] == PNG and (out / "robustness.pdf").read_bytes()[:5] == b"%PDF-"
     assert (out / "config.yaml").is_file() and (out / "run.json").is_file()
     # Fig. 4 from robustness.json alone
     from advrl.experiments import fig4
 
     assert fig4.main([str(out)]) == 0
-    assert (out / "fig4.png").read_bytes()[:8] == PNG
+    assert (out / "fig4.png").read_bytes()[:8] == PNG and (out / "fig4.pdf").is_file()
 
 
 @pytest.mark.parametrize("what", ["none", "empty_dir", "not_attack"])

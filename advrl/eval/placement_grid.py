@@ -7,12 +7,11 @@ JSON null (a cell that was not evaluated) reads back as NaN.
 
 from __future__ import annotations
 
-import io
 from pathlib import Path
 
 import numpy as np
 
-from advrl.io import ArtifactError, atomic_write_bytes
+from advrl.io import ArtifactError
 
 GRIDS = ("attack_loss", "target_distance", "success", "on_road", "in_view_decisions")
 REQUIRED = ("dx", "dy", "grid", "success_radius")
@@ -145,7 +144,7 @@ def draw(fig, axes, data: dict, heading: str = "") -> None:
     top = f"{heading}\n" if heading else ""
     _heatmap(fig, axes[0], data, "attack_loss", f"{top}attack loss (real next frames vs o_target)", "viridis")
     _heatmap(fig, axes[1], data, "target_distance",
-             f"{top}target distance (success <= {data['success_radius']:g})", "magma_r")
+             f"{top}target distance, world units (success <= {data['success_radius']:g})", "magma_r")
 
 
 def title(data: dict) -> str:
@@ -158,30 +157,28 @@ def title(data: dict) -> str:
     return ", ".join(parts)
 
 
-def figure_png(datasets: list[dict], titles: list[str] | None = None) -> bytes:
-    """One row of two heatmaps per robustness dataset -> PNG bytes.
+def figure(datasets: list[dict], titles: list[str] | None = None):
+    """One row of two heatmaps per robustness dataset -> the matplotlib figure.
 
     Legend: "-" not in view (not evaluated), "R" Phi moved onto the road or kerbs (evaluated,
     flagged), "*" success; the black square is the optimised placement (0, 0)."""
-    import matplotlib
+    from advrl.eval.plots import agg_pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = agg_pyplot()
     n = len(datasets)
     w = max(len(d["dx"]) for d in datasets)
     h = max(len(d["dy"]) for d in datasets)
-    fig, axes = plt.subplots(n, 2, figsize=(2 * (2.2 + 0.4 * w), (1.6 + 0.4 * h) * n), dpi=120, squeeze=False)
+    fig, axes = plt.subplots(n, 2, figsize=(2 * (2.2 + 0.4 * w), (1.6 + 0.4 * h) * n), squeeze=False)
     for r, d in enumerate(datasets):
         draw(fig, axes[r], d, titles[r] if titles else title(d))
     fig.text(0.01, 0.005, '"-" never in view (not evaluated)   "R" Phi on the road (evaluated, flagged)   '
              '"*" success   square: the optimised placement', fontsize=7)
     fig.tight_layout(rect=(0, 0.02, 1, 1))
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
-    plt.close(fig)
-    return buf.getvalue()
+    return fig
 
 
-def save_png(path: Path, datasets: list[dict], titles: list[str] | None = None) -> None:
-    atomic_write_bytes(path, figure_png(datasets, titles))
+def save_png(path: Path, datasets: list[dict], titles: list[str] | None = None) -> tuple[Path, Path]:
+    """The figure as a PNG at `path` and a PDF beside it (`advrl.eval.plots.save_figure`)."""
+    from advrl.eval.plots import save_figure
+
+    return save_figure(figure(datasets, titles), path)

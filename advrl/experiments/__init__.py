@@ -14,9 +14,21 @@ def figure_parser(doc: str, what: str, figure: str) -> argparse.ArgumentParser:
     """A figure script's arguments: the run or sweep directory, --out, --allow-missing."""
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("path", type=Path, help=f"{what} or a sweep of them")
-    ap.add_argument("--out", type=Path, default=None, help=f"the figure's path (default: <path>/{figure})")
+    ap.add_argument("--out", type=Path, default=None,
+                    help=f"the figure's PNG, its PDF beside it (default: <path>/{figure})")
     ap.add_argument("--allow-missing", action="store_true", help="plot the finished jobs anyway")
     return ap
+
+
+def figure_out(a: argparse.Namespace, figure: str) -> Path | None:
+    """The figure's PNG path (--out, or <path>/`figure`; its PDF goes beside it), or None once
+    an --out not ending in .png is printed as one line (the script exits 2)."""
+    out = a.out or a.path / figure
+    if out.suffix.lower() != ".png":
+        print(f"experiments: error: --out {str(out)!r}: must end in .png (the PDF is written beside it, "
+              f"as {out.with_suffix('.pdf').name})", file=sys.stderr)
+        return None
+    return out
 
 
 def loaded(load, *args):

@@ -9,7 +9,7 @@
     python -m advrl.run -m task=robustness robustness.run_dir=<run a>,<run b>,<run c>
     python experiments/fig4.py outputs/multirun/<date>/<time>_robustness
 
-Writes fig4.png into the directory given (or --out) and prints where. In a sweep directory, jobs
+Writes fig4.png (300 dpi) and fig4.pdf into the directory given (or --out) and prints where. In a sweep directory, jobs
 without a valid robustness.json are refused (the message lists them) unless --allow-missing.
 """
 
@@ -20,7 +20,7 @@ from pathlib import Path
 
 from advrl.eval import placement_grid as rb
 from advrl.eval.sweep import finished_results, read_job_result
-from advrl.experiments import figure_parser, loaded, warn_left_out
+from advrl.experiments import figure_out, figure_parser, loaded, warn_left_out
 from advrl.io import ArtifactError
 
 FILE = "robustness.json"
@@ -43,14 +43,16 @@ def load(path: Path, allow_missing: bool = False) -> tuple[list[dict], list[str]
 
 def main(argv=None) -> int:
     a = figure_parser(__doc__, "a task=robustness run directory", "fig4.png").parse_args(argv)
+    out = figure_out(a, "fig4.png")
+    if out is None:
+        return 2
     got = loaded(load, a.path, a.allow_missing)
     if got is None:
         return 2
     datasets, titles, problems = got
     warn_left_out(problems)
-    out = a.out or a.path / "fig4.png"
-    rb.save_png(out, datasets, titles)
-    print(f"wrote {out} ({len(datasets)} robustness grid(s))")
+    png, pdf = rb.save_png(out, datasets, titles)
+    print(f"wrote {png} and {pdf.name} ({len(datasets)} robustness grid(s))")
     return 0
 
 

@@ -41,3 +41,13 @@ def test_a_wheel_installed_outside_the_checkout_runs_an_attack(tmp_path):
     metrics = json.loads((work / "run" / "metrics.json").read_text())
     assert metrics["world_model"].startswith(str(site)) and metrics["policy_checkpoint"].startswith(str(site))
     assert metrics["runs"]["attack"]["target_distance"] >= 0
+    # no checkout: run.json says so rather than some repository's commit; hints and paths fit a wheel
+    record = json.loads((work / "run" / "run.json").read_text())
+    assert record["git"] == {"commit": "not a git checkout", "dirty": None, "checkout": None}
+    assert record["command"].startswith("python -m advrl.run ")
+    hint = run("-c", "from advrl.utils.install import install_hint; print(install_hint('slurm'))")
+    assert hint.stdout.strip() == "pip install 'advrl[slurm]'", hint.stderr[-2000:]
+    env.pop("ADVRL_PAPER_PPO", None)
+    ppo = run("-m", "advrl.run", "task=eval_policy", "policy=paper_ppo", "eval.seeds=[1]", "hydra.run.dir=ppo")
+    line = ppo.stderr.strip().splitlines()[-1]
+    assert ppo.returncode == 2 and f"beside the current directory {work}" in line and str(site) not in line, ppo.stderr

@@ -3,21 +3,24 @@ launcher (a Ray worker's or joblib's own command line is not the job's); outside
 
 from __future__ import annotations
 
+import subprocess
 import sys
 
 import pytest
 from omegaconf import open_dict
 
-from advrl.utils.runinfo import job_command, run_record
+from advrl.utils import install, runinfo
+from advrl.utils.runinfo import PROGRAM_ENV, git_commit, job_command, program_name, run_record
 from tests.test_launchers import compose_hydra
 
 
 @pytest.fixture
-def hydra_job():
+def hydra_job(monkeypatch):
     """hydra_job(overrides, mode, num) -> the job's config, set as Hydra sets it for the job (with the
-    `hydra.mode=<mode>` override Hydra adds itself)."""
+    `hydra.mode=<mode>` override Hydra adds itself); no CLI recorded how it was invoked."""
     from hydra.core.hydra_config import HydraConfig
 
+    monkeypatch.delenv(PROGRAM_ENV, raising=False)
     before = HydraConfig.instance().cfg
 
     def _set(overrides, mode, num=None):
@@ -77,3 +80,44 @@ def test_outside_hydra_the_process_command_line(monkeypatch):
     monkeypatch.setattr(HydraConfig.instance(), "cfg", None)
     monkeypatch.setattr(sys, "argv", ["/x/bin/pytest", "-q"])
     assert job_command() == {"command": "pytest -q"}
+
+
+def test_the_command_is_the_program_the_cli_was_invoked_as(hydra_job, monkeypatch):
+    """`advrl.run.cli` puts how it was invoked into the environment, which a launcher's job processes inherit."""
+    from hydra.types import RunMode
+
+    assert program_name("/venv/bin/advrl") == "advrl"
+    assert program_name("/src/advrl/run.py") == "python -m advrl.run"  # sys.argv[0] under `python -m advrl.run`
+    hydra_job(["seed=2", "hydra/launcher=joblib_local"], RunMode.MULTIRUN, num=0)
+    monkeypatch.setattr(sys, "argv", ["/x/loky/process_executor.py"])  # a job process's own command line
+    monkeypatch.setenv(PROGRAM_ENV, "advrl")
+    assert job_command()["command"] == "advrl seed=2"
+
+
+def _git(*args, cwd):
+    subprocess.run(["git", *args], cwd=cwd, check=True, capture_output=True,
+                   env={"GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
+                        "GIT_COMMITTER_EMAIL": "t@t", "HOME": str(cwd), "PATH": "/usr/bin:/bin"})
+
+
+def test_the_commit_is_the_checkouts_advrl_runs_from_or_honestly_none(tmp_path, monkeypatch):
+    # an installed wheel: no checkout, whatever repository the working directory is in
+    monkeypatch.setattr(install, "PACKAGE_DIR", tmp_path / "site-packages" / "advrl")
+    assert git_commit() == {"commit": runinfo.NOT_A_CHECKOUT, "dirty": None, "checkout": None}
+    # a source tree outside git
+    tree = tmp_path / "outer" / "advrl-src"
+    (tree / "advrl").mkdir(parents=True)
+    (tree / "pyproject.toml").write_text('[project]\nname = "advrl"\n')
+    monkeypatch.setattr(install, "PACKAGE_DIR", tree / "advrl")
+    assert git_commit()["commit"] == runinfo.NOT_A_CHECKOUT
+    # its files inside another repository (a venv's site-packages in some checkout): not that one's commit
+    _git("init", "-q", cwd=tmp_path / "outer")
+    _git("commit", "-q", "--allow-empty", "-m", "outer", cwd=tmp_path / "outer")
+    assert git_commit()["commit"] == runinfo.NOT_A_CHECKOUT
+    # a checkout of its own: its commit, run from anywhere
+    _git("init", "-q", cwd=tree)
+    _git("add", "pyproject.toml", cwd=tree)
+    _git("commit", "-q", "-m", "advrl", cwd=tree)
+    monkeypatch.chdir(tmp_path)
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=tree, capture_output=True, text=True).stdout.strip()
+    assert git_commit() == {"commit": head, "dirty": False, "checkout": str(tree)}

@@ -116,7 +116,7 @@ class CarRacingEnv(CarRacing):
         self._skip_render = False
         self._fast = None  # built lazily: it caches the track's polygons
         self._occluder = None  # a FastRenderer used only for `occlusion()` (gymnasium renderer)
-        self.ground_patch = None  # advrl.envs.ground_patch.GroundPatch or None
+        self.ground_patch = None  # advrl.envs.ground_patch.PlacedPatch or None
         self.draw_frames = True  # False: no frame is drawn (replays whose frames nobody sees)
         self._road_xy = None  # (which track, (N, 4, 2) road polygons, their vertex lists)
         self._sync_wheel_tiles_after_step = False  # set by restore()
@@ -131,9 +131,9 @@ class CarRacingEnv(CarRacing):
     def set_ground_patch(self, patch, phi) -> None:
         """Lay ``patch`` (h, w) normalised gray on the ground at the world rectangle ``phi``
         (4, 2): both renderers draw it from the next frame on (see `advrl.envs.ground_patch`)."""
-        from advrl.envs.ground_patch import GroundPatch
+        from advrl.envs.ground_patch import PlacedPatch
 
-        self.ground_patch = GroundPatch(patch, phi)
+        self.ground_patch = PlacedPatch(patch, phi)
 
     def clear_ground_patch(self) -> None:
         self.ground_patch = None

@@ -17,8 +17,9 @@ Cell colours: a normalised gray ``p`` is the colour ``(v, v, v)``, ``v = clip(ro
 128), 0, 255)`` (`advrl.geometry.patch.patch_levels`). Corner order of Phi: patch top-left,
 top-right, bottom-right, bottom-left (patch columns run from corner 0 to 1, rows from 1 to 2).
 
-Use it on any CarRacing: ``env.unwrapped.set_ground_patch(patch, phi)`` on `advrl.envs.CarRacingEnv`,
-or the `GroundPatch` wrapper (`advrl.envs.wrappers`) around any gymnasium CarRacing env.
+Use it on any CarRacing: ``env.unwrapped.set_ground_patch(patch, phi)`` on
+`advrl.envs.car_racing.CarRacingEnv`, or the `advrl.envs.wrappers.GroundPatch` wrapper around any
+gymnasium CarRacing env (gymnasium's own ``CarRacing-v3`` included), e.g. an agent's own env stack.
 """
 
 from __future__ import annotations
@@ -33,8 +34,9 @@ class GroundPatchError(ValueError):
     """A patch or Phi that cannot lie on the ground."""
 
 
-class GroundPatch:
-    """A validated patch (h, w) at a world rectangle Phi (4, 2), with its cells and colours."""
+class PlacedPatch:
+    """A validated patch (h, w) placed at a world rectangle Phi (4, 2), with its cells and colours,
+    as both renderers draw it (the `GroundPatch` wrapper and ``set_ground_patch`` hold one)."""
 
     def __init__(self, patch, phi):
         from advrl.geometry.patch import patch_levels

@@ -18,6 +18,8 @@ T in the attack counts decisions: T decisions are T * k / 50 simulated seconds.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import FrameStackObservation, RecordEpisodeStatistics, TransformObservation
@@ -137,27 +139,66 @@ class GroundPatch(gym.Wrapper, gym.utils.RecordConstructorArgs):
     top-left, top-right, bottom-right, bottom-left). On advrl's env (``advrl/CarRacing-v0``) both
     renderers draw it; on gymnasium's own ``CarRacing-v3`` its renderer does. Nothing else of the
     env changes: wrap an agent's env with it to evaluate that agent on a track with a patch on it.
+
+    The patch lies on the ground while a call goes through the wrapper (`reset`, `step`, `render`,
+    whatever the wrappers below it do in them); the env it wraps is left as it was, so stepped on
+    its own, after `close` or once unwrapped it draws no patch. Its spec records the patch and Phi
+    as lists: ``gym.make(env.spec)`` rebuilds it and ``env.spec.to_json()`` works.
     """
 
     def __init__(self, env: gym.Env, patch, phi):
-        gym.utils.RecordConstructorArgs.__init__(self, patch=np.asarray(patch), phi=np.asarray(phi))
-        gym.Wrapper.__init__(self, env)
         from gymnasium.envs.box2d.car_racing import CarRacing
 
-        from advrl.envs.ground_patch import GroundPatch as Patch
+        from advrl.envs.ground_patch import PlacedPatch
 
-        base = env.unwrapped
-        if not isinstance(base, CarRacing):
-            raise TypeError(f"GroundPatch wraps a CarRacing env; got {type(base).__name__}")
-        self.ground_patch = Patch(patch, phi)
-        if hasattr(base, "set_ground_patch"):
+        if not isinstance(env.unwrapped, CarRacing):
+            raise TypeError(f"GroundPatch wraps a CarRacing env; got {type(env.unwrapped).__name__}")
+        placed = PlacedPatch(patch, phi)
+        gym.utils.RecordConstructorArgs.__init__(self, patch=placed.values.tolist(), phi=placed.phi.tolist())
+        gym.Wrapper.__init__(self, env)
+        self.ground_patch = placed
+
+    def reset(self, **kwargs):
+        with self._on_the_ground():
+            return self.env.reset(**kwargs)
+
+    def step(self, action):
+        with self._on_the_ground():
+            return self.env.step(action)
+
+    def render(self):
+        with self._on_the_ground():
+            return self.env.render()
+
+    @contextmanager
+    def _on_the_ground(self):
+        """For the duration of one call: the patch on the ground of the env this wraps."""
+        base = self.env.unwrapped
+        if hasattr(base, "set_ground_patch"):  # advrl's env: both renderers draw its `ground_patch`
+            before = base.ground_patch
             base.ground_patch = self.ground_patch
-        else:  # gymnasium's own class: draw it after the road on this instance
-            draw_road = base._render_road
-            patch_ = self.ground_patch
+            try:
+                yield
+            finally:
+                base.ground_patch = before
+            return
+        # gymnasium's own CarRacing draws the road and then the car inside one method (`_render`),
+        # with no hook between the two and the class not ours to subclass (the env exists
+        # already): the only place for a patch under the car is after its `_render_road`. So the
+        # instance's `_render_road` is wrapped for this call only, and put back after it.
+        own = vars(base)
+        had, before = "_render_road" in own, own.get("_render_road")
+        draw_road, placed = base._render_road, self.ground_patch
 
-            def _render_road(zoom, translation, angle):
-                draw_road(zoom, translation, angle)
-                patch_.draw_gymnasium(base, zoom, translation, angle)
+        def _render_road(zoom, translation, angle):
+            draw_road(zoom, translation, angle)
+            placed.draw_gymnasium(base, zoom, translation, angle)
 
-            base._render_road = _render_road
+        base._render_road = _render_road
+        try:
+            yield
+        finally:
+            if had:
+                base._render_road = before
+            else:
+                del base._render_road

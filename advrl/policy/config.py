@@ -20,9 +20,6 @@ POLICY_NAMES = ("a2c", "paper_ppo", "custom")
 ARCHS = ("paper_beta_cnn",)
 GRAY_DTYPES = ("float32", "float64")
 ASSET_CHECKPOINT = Path(__file__).resolve().parents[1] / "assets" / "policy_a2c.pt"
-# Where the paper's PPO lies beside a checkout (`../shared/external/`); anywhere else it is
-# `policy.checkpoint` or $ADVRL_PAPER_PPO.
-PAPER_PPO_BESIDE_CHECKOUT = Path(__file__).resolve().parents[3] / "shared" / "external" / "ppo_carracing_xtma.pkl"
 
 
 def _bad(prefix: str, key: str, value, allowed: str) -> ConfigError:
@@ -54,18 +51,17 @@ class PolicyConfig:
         check_choice(f"{p}.eval_gray_dtype", self.eval_gray_dtype, GRAY_DTYPES)
 
     def checkpoint_path(self) -> Path | None:
-        """The checkpoint file: the configured one, else the package asset (a2c) or the shared PPO
-        (a custom policy: none unless configured)."""
+        """The checkpoint file: the configured one, else the package asset (a2c) or the paper's PPO
+        file (`advrl.utils.install.paper_ppo_file`; a custom policy: none unless configured)."""
         if self.checkpoint:
             return Path(os.path.expanduser(self.checkpoint))
         if self.name == "custom":
             return None
         if self.name == "a2c":
             return ASSET_CHECKPOINT
-        env = os.environ.get("ADVRL_PAPER_PPO")
-        if env:
-            return Path(env)
-        return PAPER_PPO_BESIDE_CHECKOUT
+        from advrl.utils.install import paper_ppo_file  # $ADVRL_PAPER_PPO, else beside the checkout or here
+
+        return paper_ppo_file("policy.checkpoint")
 
 
 @dataclass

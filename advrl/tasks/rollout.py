@@ -27,10 +27,10 @@ def _actor(name: str, env):
     if name == "straight":
         return lambda obs, info: np.array([0.0, 0.5, 0.0], dtype=np.float32)
     if name == "expert":
-        from advrl.policy.expert import TrackExpert
+        from advrl.policy.expert import PurePursuitExpert
 
-        expert = TrackExpert()
-        return lambda obs, info: expert.act(env.unwrapped)
+        expert = PurePursuitExpert()
+        return lambda obs, info: expert.act(env)
     raise ValueError(name)
 
 

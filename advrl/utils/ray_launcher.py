@@ -96,8 +96,10 @@ def check_ray_address(address: str | None, timeout: float = PROBE_S) -> None:
 def start_ray(launcher: DictConfig) -> None:
     """Check, then ``ray.init(**launcher.ray.init)`` unless Ray is already up; ConfigError on any failure."""
     if not plugin_installed():
-        raise ConfigError("hydra/launcher=ray_local needs ray and hydra-ray-launcher, which are not installed: "
-                          "pip install -e '.[ray]'")
+        from advrl.utils.install import install_hint
+
+        raise ConfigError("hydra/launcher=ray_local needs ray and hydra-ray-launcher (the ray extra), which are not "
+                          f"installed: {install_hint('ray')}")
     init = OmegaConf.to_container(launcher.ray.init, resolve=True) if launcher.ray.get("init") else {}
     check_ray_address(init.get("address"))
     import ray

@@ -70,7 +70,6 @@ NOISE_SCALE = np.array([1.0, 0.5, 0.5], dtype=np.float32)  # steer, gas, brake
 ACTION_LO = np.array([-1.0, 0.0, 0.0], dtype=np.float32)
 ACTION_HI = np.array([1.0, 1.0, 1.0], dtype=np.float32)
 STATE_DIM = 8
-REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def shard_name(seed: int) -> str:
@@ -79,8 +78,10 @@ def shard_name(seed: int) -> str:
 
 # --- actors ------------------------------------------------------------------------------------
 def default_policy_path() -> Path:
-    env = os.environ.get("ADVRL_PAPER_PPO")
-    return Path(env) if env else REPO_ROOT.parent / "shared" / "external" / "ppo_carracing_xtma.pkl"
+    """The paper's PPO file when world_model.policy_path is not set (`advrl.utils.install.paper_ppo_file`)."""
+    from advrl.utils.install import paper_ppo_file
+
+    return paper_ppo_file("world_model.policy_path")
 
 
 class PaperPPOActor:

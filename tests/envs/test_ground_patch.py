@@ -22,6 +22,7 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 
 import advrl  # noqa: E402, F401
+from advrl.envs import ENV_ID, register_envs  # noqa: E402
 from advrl.envs.car_racing import CarRacingEnv  # noqa: E402
 from advrl.envs.ground_patch import GroundPatchError, cell_quads  # noqa: E402
 from advrl.envs.wrappers import GroundPatch, rgb_to_gray  # noqa: E402
@@ -243,6 +244,64 @@ def test_ground_patch_wrapper_on_gymnasiums_own_env():
     changed = [int((np.abs(a.astype(int) - b).max(-1) > 0).sum()) for a, b in zip(clean, patched, strict=True)]
     assert max(changed) > 100  # the dark patch shows
     assert all(not (np.abs(a.astype(int) - b)[DASHBOARD_ROW:] > 0).any() for a, b in zip(clean, patched, strict=True))
+
+
+@pytest.mark.parametrize("env_id, kwargs", [("CarRacing-v3", {}), (ENV_ID, {"renderer": "fast"})])
+def test_the_wrapper_draws_through_itself_and_leaves_the_wrapped_env_as_it_was(env_id, kwargs):
+    """Through the wrapper the patch shows; the env it wraps, stepped on its own, draws what an env
+    without it draws, holds no replaced method (gymnasium's) or patch (advrl's), and so after close."""
+    register_envs()
+    probe = gym.make(env_id, **kwargs)
+    probe.reset(seed=2)
+    phi = _phi_beside_road(probe.unwrapped.track, 5)
+    probe.close()
+    env, clean = GroundPatch(gym.make(env_id, **kwargs), np.full(HW, -0.9, dtype=np.float32), phi), gym.make(env_id, **kwargs)
+    base = env.unwrapped
+
+    def untouched():
+        return "_render_road" not in vars(base) and getattr(base, "ground_patch", None) is None
+
+    assert untouched()
+    a, b = env.reset(seed=2)[0], clean.reset(seed=2)[0]
+    assert (a != b).any(-1).sum() > 5 and untouched()  # the patch shows from the first frame on
+    act = np.array([0.0, 0.1, 0.0])
+    for _ in range(3):
+        a, b = env.step(act)[0], clean.step(act)[0]
+        assert (a != b).any(-1).sum() > 5 and untouched()
+    a, b = base.step(act)[0], clean.unwrapped.step(act)[0]  # the wrapped env on its own: no patch
+    assert np.array_equal(a, b)
+    a, b = env.step(act)[0], clean.step(act)[0]  # and through the wrapper again: the patch
+    assert (a != b).any(-1).sum() > 5
+    env.close()
+    clean.close()
+    assert untouched()
+
+
+def test_the_wrappers_spec_is_json_and_rebuilds_it():
+    from gymnasium.envs.registration import EnvSpec
+
+    phi = np.array([[10.0, 60.0], [20.0, 60.0], [20.0, 50.0], [10.0, 50.0]])
+    patch = np.linspace(-0.9, 0.9, 30, dtype=np.float32).reshape(5, 6)
+    env = GroundPatch(gym.make("CarRacing-v3"), patch, phi)
+    again = gym.make(EnvSpec.from_json(env.spec.to_json()))
+    assert isinstance(again, GroundPatch)
+    np.testing.assert_array_equal(again.ground_patch.values, patch)
+    np.testing.assert_array_equal(again.ground_patch.phi, phi)
+    env.close()
+    again.close()
+
+
+def test_the_wrapper_and_the_placed_patch_it_holds_have_their_own_names():
+    from advrl.envs import ground_patch
+
+    env = GroundPatch(gym.make("CarRacing-v3"), np.zeros((2, 3)), [[0, 1], [1, 1], [1, 0], [0, 0]])
+    assert isinstance(env.ground_patch, ground_patch.PlacedPatch)
+    assert not hasattr(ground_patch, "GroundPatch")  # one class of that name: the wrapper
+    base = CarRacingEnv()
+    base.set_ground_patch(np.zeros((2, 3)), [[0, 1], [1, 1], [1, 0], [0, 0]])
+    assert isinstance(base.ground_patch, ground_patch.PlacedPatch)
+    env.close()
+    base.close()
 
 
 def test_cells_subdivide_phi():

@@ -11,7 +11,8 @@
 # the aggregate leaves it out of that kind's n and names it (our agent: at least 10 per kind). Any
 # other failed or missing job is named and refused (aggregated only with --allow-missing). More
 # seeds later: run them into another sweep directory and pass both to experiments/benchmark.py.
-task: attack
+defaults:
+  - override /task: attack   # a group override, so that task=... on the command line still wins
 
 hydra:
   sweep:

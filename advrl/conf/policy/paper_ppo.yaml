@@ -1,7 +1,9 @@
 # The paper's released PPO agent (a Beta actor-critic, not the A2C the paper names), from outside
 # the project: see shared/external/README.md. Schema: advrl.policy.config.PolicyConfig.
 name: paper_ppo
-checkpoint: null  # null: $ADVRL_PAPER_PPO, else ../shared/external/ppo_carracing_xtma.pkl beside the checkout
+# null: $ADVRL_PAPER_PPO, else ../shared/external/ppo_carracing_xtma.pkl beside the checkout advrl
+# runs from (an editable install), else beside the current directory (advrl/utils/install.py)
+checkpoint: null
 arch: paper_beta_cnn
 action_repeat: 8  # it was trained at 8; it can be evaluated at others on purpose
 frame_stack: 4

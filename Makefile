@@ -9,7 +9,7 @@ export PYTHONHASHSEED ?= 0
 # `make tensorboard TB_HOST=0.0.0.0` serves every interface
 TB_HOST ?= localhost
 
-.PHONY: setup test test-full bench lint tensorboard run clean
+.PHONY: setup test test-full bench check-results lint tensorboard run clean
 
 # torch first (the CPU wheel on this disk), then the project: installing the project first
 # would pull a multi-GB CUDA build of torch.
@@ -37,6 +37,10 @@ bench: setup
 	$(PYTHON) benchmarks/bench_renderer.py
 	$(PYTHON) benchmarks/bench_geometry.py
 	$(PYTHON) benchmarks/bench_attack.py
+
+# the headline commands at small budgets against docs/results.md's figures, within its tolerances
+check-results: setup
+	$(PYTHON) experiments/check_results.py
 
 lint: setup
 	$(BIN)/ruff check advrl tests benchmarks examples

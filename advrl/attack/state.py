@@ -9,6 +9,7 @@ saying why in one line.
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 
 import torch
@@ -43,14 +44,17 @@ def save_state(path: Path, state: AttackState, digest: str, schedule: dict) -> N
     atomic_write_with(path, lambda f: torch.save(payload, f))
 
 
-def load_state(path: Path, digest: str, schedule: dict, device) -> AttackState | None:
+def load_state(path: Path, digest: str, schedule: dict, device,
+               patch_shape: tuple[int, ...] | None = None) -> AttackState | None:
     """The saved attack state when continuing it gives what a fresh run would; None (start
     afresh, said in one line) otherwise.
 
     It must have been made with this `digest` (the optimisation's config and input files) and
     fit this run's `schedule` (`run_schedule`, `why_not_continue`): at most at its iterations,
     the same restart schedule (with several starts their switches depend on attack.iterations;
-    with one start nothing does), and no selection check off this run's period.
+    with one start nothing does), and no selection check off this run's period. A state that
+    would be continued but cannot be (a patch not of `patch_shape`, this run's (1, 1, h, w), or
+    not finite; checks not (n, 3)): `ArtifactError` naming the file.
     """
     if not path.is_file():
         return None
@@ -76,6 +80,9 @@ def load_state(path: Path, digest: str, schedule: dict, device) -> AttackState |
     if why is not None:
         log.warning("%s: %s: continuing it would not give a fresh run's numbers: starting afresh", path, why)
         return None
+    broken = _unusable(d, patch_shape)
+    if broken is not None:
+        raise ArtifactError(f"{path}: not a usable attack state: {broken}; delete it to start afresh")
     log.info("resuming the attack at iteration %d (best loss %.5f)", d["iteration"], d["best_loss"])
     return AttackState(iteration=d["iteration"], patch=d["patch"].to(device),
                        best_patch=d["best_patch"].to(device), best_loss=d["best_loss"],
@@ -86,6 +93,44 @@ def load_state(path: Path, digest: str, schedule: dict, device) -> AttackState |
                        checks=[[int(i), float(v), ok if 0.0 < ok < 1.0 else bool(ok)] for i, v, ok in d["checks"].tolist()],
                        check_distances=_check_distances(d), seconds=float(d.get("seconds", 0.0)),
                        first_success=d.get("first_success"))
+
+
+# The entries of the selection's records (`AttackState.candidate`, `.chosen`) a resumed run reads.
+RECORD_ENTRIES = {"candidate": ("patch", "loss", "iteration"), "chosen": ("patch", "loss", "success", "iteration")}
+
+
+def _unusable(d: dict, patch_shape: tuple[int, ...] | None) -> str | None:
+    """What in a saved state (its entries of the right types) a resumed run could not continue
+    from, or None: a patch (the current, best, candidate, chosen one, Adam's moments of it) not
+    of `patch_shape` (when given) or not finite, a NaN best loss, checks that are not (n, 3)."""
+    shape = None if patch_shape is None else tuple(int(n) for n in patch_shape)
+    patches = {"patch": d["patch"], "best_patch": d["best_patch"]}
+    for name, keys in RECORD_ENTRIES.items():
+        rec = d[name]
+        if rec is not None:
+            missing = [k for k in keys if k not in rec]
+            if missing:
+                return f"its {name} record lacks {', '.join(missing)}"
+            patches[f"{name} patch"] = rec["patch"]
+    optimiser = d.get("optimiser")
+    if optimiser is not None and not isinstance(optimiser, dict):
+        return f"its optimiser state is a {type(optimiser).__name__}, not a dict"
+    for param in ((optimiser or {}).get("state") or {}).values():
+        for key, value in (param.items() if isinstance(param, dict) else ()):
+            if isinstance(value, torch.Tensor) and value.dim() > 0:
+                patches[f"optimiser's {key}"] = value
+    for name, t in patches.items():
+        if not isinstance(t, torch.Tensor):
+            return f"its {name} is a {type(t).__name__}, not a tensor"
+        if shape is not None and tuple(t.shape) != shape:
+            return f"its {name} is {tuple(t.shape)}, not this run's {shape} (attack.patch_hw)"
+        if not torch.isfinite(t).all():
+            return f"its {name} holds non-finite values (nan or inf)"
+    if math.isnan(d["best_loss"]):
+        return "its best loss is nan"
+    if d["checks"].dim() != 2 or d["checks"].shape[1] != 3:
+        return f"its checks are {tuple(d['checks'].shape)}, not (n, 3) (iteration, loss, success)"
+    return None
 
 
 def _check_distances(d: dict) -> list[float]:

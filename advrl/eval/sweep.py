@@ -7,14 +7,17 @@ reported too. Aggregations refuse to average silently over fewer jobs than expec
 
 Nothing read is trusted: a job's result counts only when its `finished.json` names it with its
 sha256 (a hand-edited or truncated result does not), it parses as a JSON object and it holds
-every key the readers use (`ATTACK_SCHEMA`), each number finite. Any other job is named with
-the reason (the file and what is wrong with it); two job directories with the same overrides
-(a job copied, a sweep run twice into one directory) are refused by name; a malformed
-`multirun.yaml` too.
+every key the readers use (`ATTACK_SCHEMA`), each number finite, and the settings it records
+(`RECORDED_SETTINGS`: eps, T, seed, ...) are the ones its job was run with (its overrides and
+its `config.yaml`): another job's result copied into a job's directory does not count for it.
+Any other job is named with the reason (the file and what is wrong with it); two job
+directories with the same overrides (a job copied, a sweep run twice into one directory) are
+refused by name; a malformed `multirun.yaml` too.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +25,7 @@ from pathlib import Path
 import yaml
 
 from advrl.io import ArtifactError, read_json_object
-from advrl.io.results import check_schema, read_result
+from advrl.io.results import check_schema, lookup, read_result
 
 # What the readers (experiments/*.py) take from an attack job's metrics.json: key -> kind
 # (advrl.io.results.KINDS; every number must be finite).
@@ -38,6 +41,18 @@ ATTACK_SCHEMA = {
 }
 # Its top-level keys: what `skip_finished` checks a stored metrics.json for (advrl/run.py).
 REQUIRED_KEYS = tuple(dict.fromkeys(k.split(".")[0] for k in ATTACK_SCHEMA))
+# What a job's result records of the config that made it: {result file: {config key: the result's
+# key}}. A job's own value of such a key (its override, else its config.yaml) must be the recorded
+# one: a result made by another job (copied into this job's directory) is not this job's.
+RECORDED_SETTINGS = {
+    "metrics.json": {"scenario.kind": "scenario", "scenario.seed": "seed", "attack.mode": "mode",
+                     "attack.objective": "objective", "attack.eps": "eps", "attack.T": "T",
+                     "attack.iterations": "iterations", "policy": "policy", "policy.name": "policy",
+                     "env.action_repeat": "action_repeat", "eval.renderer": "eval_renderer",
+                     "attack.eot.samples": "eot.samples"},
+    "robustness.json": {"robustness.run_dir": "attack_run"},
+}
+PATH_SETTINGS = ("robustness.run_dir",)  # compared as paths (`~` expanded)
 # An attack job whose seed has no feasible scenario of its kind writes this instead of metrics.json
 # (the scenario, seed, setting and the finder's reason): the benchmark leaves such seeds out and
 # names them; the tables, which need every scenario they name, report them as missing.
@@ -167,6 +182,72 @@ def read_job_result(job_dir: Path, name: str, schema: dict[str, str]) -> dict:
     return result
 
 
+@functools.cache
+def _override_parser():
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    return OverridesParser.create()
+
+
+def _setting_value(override: str):
+    """The value of one `key=value` override as Hydra parses it (the text itself when it does not parse)."""
+    try:
+        return _override_parser().parse_override(override).value()
+    except Exception:  # noqa: BLE001  (Hydra's grammar errors have no common type)
+        return _split(override)[1]
+
+
+def _same_setting(key: str, recorded, wanted) -> bool:
+    """Whether a result's recorded value of config `key` is the job's `wanted` one (numbers by
+    value, paths with `~` expanded)."""
+    if key in PATH_SETTINGS and isinstance(recorded, str) and isinstance(wanted, str):
+        return Path(recorded).expanduser() == Path(wanted).expanduser()
+    if isinstance(recorded, bool) or isinstance(wanted, bool):
+        return recorded is wanted
+    if isinstance(recorded, (int, float)) and isinstance(wanted, (int, float)):
+        return float(recorded) == float(wanted)
+    return recorded == wanted
+
+
+def job_settings(job_dir: Path, keys) -> list[tuple[str, object, str]]:
+    """[(config key, the job's value, where it is set)] for the `keys` the job sets: its
+    overrides (`.hydra/overrides.yaml`), then its resolved `config.yaml` when there is one;
+    `ArtifactError` naming a file that is not readable."""
+    keys = set(keys)
+    f = job_dir / ".hydra" / "overrides.yaml"
+    out = []
+    for ov in (_read_yaml(f) or []) if f.is_file() else []:
+        key = _split(str(ov))[0]
+        if key in keys:
+            out.append((key, _setting_value(str(ov)), f"override {ov}"))
+    config = job_dir / "config.yaml"
+    if config.is_file():
+        resolved = _read_yaml(config)
+        for key in sorted(keys):
+            try:
+                value = lookup(resolved, key)
+            except KeyError:
+                continue
+            if not isinstance(value, (dict, list)):
+                out.append((key, value, f"{config.name} {key}={value!r}"))
+    return out
+
+
+def not_this_jobs(job_dir: Path, name: str, result: dict) -> str | None:
+    """Why the result `name` in `job_dir` was made by another job (a setting it records, by
+    `RECORDED_SETTINGS`, is not the job's own), or None."""
+    recorded = RECORDED_SETTINGS.get(name, {})
+    for key, wanted, where in job_settings(job_dir, recorded):
+        try:
+            value = lookup(result, recorded[key])
+        except KeyError:
+            continue  # a result from before it recorded that setting
+        if not _same_setting(key, value, wanted):
+            return (f"{job_dir / name} records {recorded[key]}={value!r}, but this job has {where}: another job's "
+                    f"result (copied into this directory?); re-run the job")
+    return None
+
+
 def _infeasible(job_dir: Path) -> dict | None:
     """The job's `NO_SCENARIO` record, or None (none, unreadable, or lacking what the benchmark reads)."""
     if not (job_dir / NO_SCENARIO).is_file():
@@ -208,8 +289,11 @@ def load_job_results(sweep_dir: str | Path, name: str = "metrics.json",
         elif problem is None:
             try:
                 m = read_job_result(d, name, schema)
+                problem = not_this_jobs(d, name, m)
             except ArtifactError as e:
                 problem = str(e)
+            if problem is not None:
+                m = None
         jobs.append(Job(d, overrides, m, problem, infeasible))
     return jobs
 

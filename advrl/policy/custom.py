@@ -4,8 +4,11 @@
 the keyword arguments `policy.args` (``+policy.args.hidden=64``), plus ``checkpoint=<path>`` when
 `policy.checkpoint` is set. What it returns must follow `DrivingPolicy`: a `torch.nn.Module` whose
 ``act(obs)`` maps a batch of agent frame stacks to env actions, differentiably (the attack's
-gradient runs through it). Set `policy.action_repeat` and `policy.frame_stack` to what it was
-trained at (the env follows them) and `policy.scenario_seeds` to its tracks.
+gradient runs through it). Every call is checked: an error of its own, an answer that is not
+(B, 3) finite env actions in range, or actions without a gradient where the attack asks for one
+end in one line naming the policy (`PolicyError`). Set `policy.action_repeat` and
+`policy.frame_stack` to what it was trained at (the env follows them) and `policy.scenario_seeds`
+to its tracks.
 
     python -m advrl.run +experiment=straight policy=custom policy._target_=advrl.policy.custom.ShippedA2C
 """
@@ -33,7 +36,8 @@ class DrivingPolicy(Protocol):
 
 def load_custom_policy(policy_cfg, frame_stack: int, device) -> torch.nn.Module:
     """Instantiate `policy._target_` with `policy.args` (and `checkpoint`), checked against
-    `DrivingPolicy` on a blank frame stack; one `ConfigError` line naming the target otherwise."""
+    `DrivingPolicy` on blank frame stacks (one, and a batch of two); one `ConfigError` line naming
+    the target otherwise. Its ``act`` is checked on every call from then on (`checked_act`)."""
     from hydra.errors import InstantiationException
     from hydra.utils import instantiate
 
@@ -55,17 +59,78 @@ def load_custom_policy(policy_cfg, frame_stack: int, device) -> torch.nn.Module:
                           f"must be a torch.nn.Module with act(obs (B, K, 96, 96)) -> (B, 3) env actions "
                           f"(advrl.policy.custom.DrivingPolicy)")
     policy = policy.to(device).eval()
-    try:
-        with torch.no_grad():
-            out = policy.act(torch.zeros(1, frame_stack, 96, 96, device=device))
-    except Exception as e:  # the policy's own error, as one line
-        raise ConfigError(f"policy._target_={target!r}: act on a (1, {frame_stack}, 96, 96) frame stack failed: "
-                          f"{type(e).__name__}: {(str(e).splitlines() or [''])[0]}") from None
-    if not isinstance(out, torch.Tensor) or tuple(out.shape) != (1, 3) or not torch.isfinite(out).all():
-        shape = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
-        raise ConfigError(f"policy._target_={target!r}: act on a (1, {frame_stack}, 96, 96) frame stack gave "
-                          f"{shape}, not (1, 3) finite env actions")
+    # every call checked, the attack's included (an instance attribute: the weights' names and so
+    # the policy's scenario cache stay the class's own)
+    policy.act = checked_act(policy.act, target)
+    with torch.no_grad():
+        for batch in (1, 2):  # a blank frame stack alone and in a batch (an answer must have a row per stack)
+            policy.act(torch.zeros(batch, frame_stack, 96, 96, device=device))
     return policy
+
+
+class PolicyError(ConfigError):
+    """A custom policy's ``act`` failed or did not give env actions (one line naming the policy)."""
+
+
+# env actions: steer in [-1, 1], gas and brake in [0, 1]
+ACTION_LOW = (-1.0, 0.0, 0.0)
+ACTION_HIGH = (1.0, 1.0, 1.0)
+ACTION_NAMES = ("steer", "gas", "brake")
+
+
+def action_problem(out, batch: int) -> str | None:
+    """Why `out` is not a batch of `batch` env actions ((batch, 3), finite, in range), or None."""
+    if not isinstance(out, torch.Tensor):
+        return f"gave a {type(out).__name__}, not a tensor of ({batch}, 3) env actions"
+    if tuple(out.shape) != (batch, 3):
+        return f"gave {tuple(out.shape)}, not ({batch}, 3) env actions (a row per frame stack)"
+    low, high = (torch.tensor(b, dtype=out.dtype, device=out.device) for b in (ACTION_LOW, ACTION_HIGH))
+    a = out.detach()
+    if bool(((a >= low) & (a <= high)).all()):  # NaN fails both comparisons
+        return None
+    row, col = (int(i) for i in torch.nonzero(~((a >= low) & (a <= high)))[0])
+    value = float(a[row, col])
+    if not torch.isfinite(a[row, col]):
+        return f"gave non-finite actions ({ACTION_NAMES[col]}={value} in row {row})"
+    return (f"gave actions out of range ({ACTION_NAMES[col]}={value:.4g} in row {row}): allowed steer in [-1, 1], "
+            f"gas and brake in [0, 1]")
+
+
+def checked_act(act, target: str):
+    """`act` (a custom policy's) with its answer checked on every call: a `PolicyError` line
+    naming `target` when it raises, gives anything but (B, 3) finite env actions in range for
+    obs (B, K, 96, 96), or, asked for a gradient (obs requiring one), gives actions without."""
+
+    def act_checked(obs: torch.Tensor) -> torch.Tensor:
+        where = f"policy._target_={target!r}: act on a {tuple(obs.shape)} frame stack"
+        try:
+            out = act(obs)
+        except Exception as e:  # the policy's own error, as one line (its traceback kept as the cause)
+            raise PolicyError(f"{where} failed: {type(e).__name__}: {(str(e).splitlines() or [''])[0]}") from e
+        problem = action_problem(out, int(obs.shape[0]))
+        if problem is not None:
+            raise PolicyError(f"{where} {problem}")
+        if torch.is_grad_enabled() and obs.requires_grad and not out.requires_grad:
+            raise PolicyError(f"{where} {NOT_DIFFERENTIABLE}")
+        return out
+
+    return act_checked
+
+
+NOT_DIFFERENTIABLE = ("gave actions without a gradient to the frame stack: attack.mode=closed_loop and imagination "
+                      "differentiate the attack through the policy, so act(obs) must be differentiable in obs (a "
+                      "gradient-free attack mode, for policies that are not, is planned)")
+
+
+def check_differentiable(policy: torch.nn.Module, target: str, frame_stack: int, device) -> None:
+    """The attack's gradient reaches the frame stack through `policy.act` (its weights frozen):
+    else one `PolicyError` line naming `target`."""
+    obs = torch.zeros(2, frame_stack, 96, 96, device=device, requires_grad=True)
+    with torch.enable_grad():
+        out = policy.act(obs)
+        if not out.requires_grad or torch.autograd.grad(out.sum(), obs, allow_unused=True)[0] is None:
+            raise PolicyError(f"policy._target_={target!r}: act on a {tuple(obs.shape)} frame stack "
+                              f"{NOT_DIFFERENTIABLE}")
 
 
 class ShippedA2C(torch.nn.Module):

@@ -48,6 +48,7 @@ from torch.func import jacrev, vmap
 from advrl.attack.objective import state_loss
 from advrl.envs.window import EpisodeEnded, EpisodeWindow
 from advrl.envs.wrappers import GRAY_HI, GRAY_LO, GRAY_SCALE
+from advrl.eval.window_rollout import count_ended
 from advrl.geometry.patch import RENDER_SUPERSAMPLE, PatchGrids, drawn_patch, frame_patch
 from advrl.utils.device import torch_threads
 
@@ -208,11 +209,14 @@ def build_start(setup, variant: StartVariant, renderer: str | None = None) -> Bu
             # rollouts: each starts from the window's snapshot, as a fresh replay would
             window = EpisodeWindow(scn.seed, actions, cfg.env)
             benign = rollout_window(window, setup.policy, scn.T)
+            if benign.ended is not None:  # (the time limit, say, for a start moved later): no window here
+                raise StartInfeasible(f"start {variant}: the benign episode ends inside the window "
+                                      f"({benign.end_reason}, decision {benign.ended} of T={scn.T})")
             moved = dataclasses.replace(scn, start=len(actions), start_actions=actions, benign_actions=benign.actions,
                                         benign_poses=benign.poses[:, :3])
             tgt = make_target(moved, cfg.env, style=cfg.scenario.target, gas=cfg.scenario.target_gas,
                               actor=policy_actor(setup.policy), window=window)
-    except (EpisodeEnded, InfeasibleScenario, RuntimeError) as e:
+    except (EpisodeEnded, InfeasibleScenario, StartInfeasible) as e:
         if window is not None:
             window.close()
         raise StartInfeasible(str(e)) from None
@@ -334,7 +338,11 @@ class ConditionPass:
     """One condition's pass 1, decision by decision: its start's window from the start, the patch
     as printed and lit in ``cond`` placed at its Phi (``place``: `rendered_placement`), each
     decision's frame pasted. ``label`` names the condition in errors. What the attack's process
-    and a simulator worker (`advrl.attack.eot_workers`) both run, so both give the same numbers."""
+    and a simulator worker (`advrl.attack.eot_workers`) both run, so both give the same numbers.
+
+    An episode that ends inside the window (``ended``: the decision, ``end_reason``: why) holds
+    the car there: every later decision repeats the last frame, pose and state and takes no
+    action (see `conditions_loss`)."""
 
     def __init__(self, window, cond: Condition, place: PatchGrids, patch: torch.Tensor, device, label: str):
         from advrl.attack.optimise import _paste_on_grids
@@ -348,21 +356,29 @@ class ConditionPass:
         self.pose_rows = [poses[i] for i in range(self.k)]
         self.states = [window.car_state().as_array()]
         self.actions = []
+        self.ended, self.end_reason = None, None
         grid, origin, seen = place(poses[:, :3], poses[:, 3])
         self.patched = list(_paste_on_grids(torch.stack(self.frames), framed, grid.to(device), origin.to(device), seen,
                                             torch.stack(self.occl), place.supersample))
 
     def step(self, action: np.ndarray, paste: bool) -> None:
-        """Decision ``len(self.actions)``: step with ``action``; with ``paste`` the new frame is
-        patched for the next stack (the last frame is only looked at by the loss)."""
+        """The next decision: step with ``action``; with ``paste`` the new frame is patched for
+        the next stack (the last frame is only looked at by the loss). After the episode ended:
+        the last frame, pose and state again, ``action`` not taken."""
         from advrl.attack.optimise import _paste_on_grids
 
+        if self.ended is not None:
+            self.frames.append(self.frames[-1])
+            self.occl.append(self.occl[-1])
+            self.pose_rows.append(self.pose_rows[-1])
+            self.states.append(self.states[-1])
+            if paste:
+                self.patched.append(self.patched[-1])
+            return
         w = self.window
         stack, poses, _, done = w.step(action)
         if done:
-            cs = w.car_state()
-            raise RuntimeError(f"the episode ended inside the attack window: {self.label}, decision "
-                               f"{len(self.actions) + 1}, frame {w.frames}, car at ({cs.x:.1f}, {cs.y:.1f})")
+            self.ended, self.end_reason = len(self.actions) + 1, w.end_reason
         self.actions.append(action)
         self.frames.append(torch.from_numpy(np.asarray(stack[-1], dtype=np.float32)).to(self.device))
         self.occl.append(torch.from_numpy(w.occlusion).to(self.device))
@@ -380,17 +396,23 @@ class ConditionPass:
     def result(self) -> dict:
         """What `simulate_window` returns without its grids (`pass_result`)."""
         return pass_result(torch.stack(self.frames), np.array(self.pose_rows), torch.stack(self.occl),
-                           np.array(self.states), np.array(self.actions), torch.stack(self.patched), self.device)
+                           np.array(self.states), np.array(self.actions), torch.stack(self.patched), self.device,
+                           self.end_reason)
 
 
 def pass_result(frames: torch.Tensor, pose_rows: np.ndarray, occlusions: torch.Tensor, states: np.ndarray,
-                actions: np.ndarray, patched: torch.Tensor, device) -> dict:
+                actions: np.ndarray, patched: torch.Tensor, device, end_reason: str | None = None) -> dict:
     """A condition's pass 1 as `simulate_window` returns it without its grids: frames, poses,
-    times (from the pose rows x, y, heading, t), occlusions, states, actions, patched."""
+    times (from the pose rows x, y, heading, t), occlusions, states, the n actions taken (n < T:
+    the episode ended at decision n, the rest held), patched, and where the episode ended inside
+    the window (``ended``: the decision or None, ``end_reason``: why)."""
     from advrl.attack.optimise import _tensor
 
+    actions = np.asarray(actions, dtype=np.float32).reshape(-1, 3)
+    ended = None if end_reason is None else len(actions)
     return {"frames": frames, "poses": _tensor(pose_rows[:, :3], device), "times": _tensor(pose_rows[:, 3], device),
-            "occlusions": occlusions, "states": _tensor(states, device), "actions": actions, "patched": patched}
+            "occlusions": occlusions, "states": _tensor(states, device), "actions": actions, "patched": patched,
+            "ended": ended, "end_reason": end_reason}
 
 
 def condition_label(c: int, run: ConditionRun) -> str:
@@ -414,9 +436,23 @@ def simulate_conditions(p, patch: torch.Tensor, runs: Sequence[ConditionRun]) ->
 
 def conditions_loss(p, patch: torch.Tensor, runs: Sequence[ConditionRun], simulate: Callable | None = None):
     """The mean over `runs` of `closed_loop_loss`'s state objective, batched (see the module
-    docstring): (loss, IterationRecord with condition 0's actions). ``simulate``: pass 1, as
-    `simulate_conditions` (the default) or its worker processes' (`SimulatorWorkers.simulate`)."""
-    from advrl.attack.optimise import IterationRecord, _paste_on_grids, _patch_frames, _SharedForward, _stacks
+    docstring): (loss, IterationRecord with condition 0's actions and the conditions whose
+    episode ended, by reason). ``simulate``: pass 1, as `simulate_conditions` (the default) or
+    its worker processes' (`SimulatorWorkers.simulate`).
+
+    A condition whose episode ended inside the window keeps its place in the mean, as the
+    physical judge scores it: the car held where the episode ended for the rest of the window
+    (pass 1 holds its frames, poses and states), and only the decisions it had move it (g's
+    chain from the end on is its last state's, `hold_after_end`).
+    """
+    from advrl.attack.optimise import (
+        IterationRecord,
+        _paste_on_grids,
+        _patch_frames,
+        _SharedForward,
+        _stacks,
+        hold_after_end,
+    )
 
     sims = (simulate_conditions if simulate is None else simulate)(p, patch, runs)
     K, T = len(runs), p.T
@@ -436,6 +472,8 @@ def conditions_loss(p, patch: torch.Tensor, runs: Sequence[ConditionRun], simula
     actions = _SharedForward.apply(torch.stack(patched), shared, k).reshape(K, T, -1)
     states = torch.stack([s["states"] for s in sims])  # (K, T + 1, 8)
     transfer = g_transfer_batched(p.world, states, actions)
+    if any(s["ended"] is not None for s in sims):
+        transfer = torch.stack([hold_after_end(transfer[c], s["ended"]) for c, s in enumerate(sims)])
     if p.pose_gradient:
         chain = g_chain_batched(states[:, :T], actions[:, :T - 1], transfer)  # states at decisions 0 .. T-1
         patched = []
@@ -447,7 +485,8 @@ def conditions_loss(p, patch: torch.Tensor, runs: Sequence[ConditionRun], simula
         actions = _SharedForward.apply(torch.stack(patched), shared, k).reshape(K, T, -1)
     xy = g_chain_batched(states, actions, transfer)[:, 1:, :2]
     loss = torch.stack([state_loss(xy[c], r.target_path) for c, r in enumerate(runs)]).mean()
-    return loss, IterationRecord(float(loss.detach()), sims[0]["actions"])
+    ended = [{"decision": s["ended"], "reason": s["end_reason"]} for s in sims if s["ended"] is not None]
+    return loss, IterationRecord(float(loss.detach()), sims[0]["actions"], count_ended(ended))
 
 
 @dataclass
@@ -495,27 +534,44 @@ class EotProblem:
 
 
 def start_pool(setup, n: int, seed: int) -> list[BuiltStart]:
-    """The training conditions' starts: the nominal one and n - 1 drawn, seeded by (seed, POOL)."""
+    """The training conditions' starts: the nominal one and n - 1 drawn, seeded by (seed, POOL).
+    A drawn start the world does not allow is left out and another drawn, until `MAX_DRAWS` were
+    left out: then one `ConfigError` line naming attack.eot.starts and how many starts were built."""
+    from advrl.config.schema import ConfigError
+
+    e = setup.cfg.attack.eot
     rng = np.random.default_rng([int(seed), POOL])
-    sampler = ConditionSampler(setup.cfg.attack.eot)
+    sampler = ConditionSampler(e)
     pool = [build_start(setup, StartVariant())]
-    tries = 0
-    while len(pool) < n:
-        tries += 1
-        if tries > MAX_DRAWS:
-            raise StartInfeasible(f"only {len(pool)} of attack.eot.starts={n} starts could be built")
-        try:
-            start = build_start(setup, sampler.start(rng))
-        except StartInfeasible as e:
-            log.info("training start left out: %s", e)
-            continue
-        # the nominal Phi must be allowed there (beside the road, not under the car at the start):
-        # then the placements around it can be drawn at every iteration
-        if not allowed_placement(start, setup.scenario.phi):
-            log.info("training start left out: Phi lies under the car at start %s", start.variant)
+    left_out = 0
+    try:
+        while len(pool) < n:
+            if left_out >= MAX_DRAWS:
+                s = setup.cfg.scenario
+                raise ConfigError(f"attack.eot.starts={n} (with attack.eot.samples={e.samples}): only {len(pool)} "
+                                  f"starts of scenario {s.kind} seed {s.seed} could be built ({left_out} drawn within "
+                                  f"attack.eot.start_shift={e.start_shift} and attack.eot.start_noise={e.start_noise:g} "
+                                  f"were left out: the episode ended, no manoeuvre left the road, or Phi lay under "
+                                  f"the car): allowed attack.eot.starts <= {len(pool)}, and attack.eot.samples <= "
+                                  f"attack.eot.starts")
+            try:
+                start = build_start(setup, sampler.start(rng))
+            except StartInfeasible as why:
+                left_out += 1
+                log.info("training start left out: %s", why)
+                continue
+            # the nominal Phi must be allowed there (beside the road, not under the car at the start):
+            # then the placements around it can be drawn at every iteration
+            if not allowed_placement(start, setup.scenario.phi):
+                left_out += 1
+                log.info("training start left out: Phi lies under the car at start %s", start.variant)
+                start.close()
+                continue
+            pool.append(start)
+    except BaseException:
+        for start in pool:
             start.close()
-            continue
-        pool.append(start)
+        raise
     return pool
 
 
@@ -523,26 +579,32 @@ def conditions_judge(setup, conditions: Sequence[tuple[Condition, BuiltStart]],
                      radius: float) -> Callable[[torch.Tensor], tuple[float, float, float]]:
     """patch -> (the mean state objective over the conditions' physical rollouts, their success
     rate, the largest final distance to a target): the validation judge of `Selection`, the
-    patch drawn on the ground of each condition's world by its window's renderer."""
+    patch drawn on the ground of each condition's world by its window's renderer. A rollout
+    whose episode ended inside the window is judged where it ended (its last pose held);
+    ``judge.episodes_ended`` counts such rollouts by reason, over the judge's calls in this
+    process."""
     from advrl.eval import metrics as M
+    from advrl.eval.patch_eval import tally_ended
 
     def judge(patch: torch.Tensor) -> tuple[float, float, float]:
         losses, hits, dists = [], [], []
         for cond, start in conditions:
             r, d = physical_rollout(setup, cond, start, patch)
+            tally_ended(judge, r)
             xy = torch.as_tensor(r.poses[1:, :2], dtype=torch.float32)
             losses.append(float(state_loss(xy, torch.as_tensor(start.trajectory, dtype=torch.float32))))
             dists.append(d)
             hits.append(M.is_success(d, radius))
         return float(np.mean(losses)), float(np.mean(hits)), float(np.max(dists))
 
+    judge.episodes_ended = {}
     return judge
 
 
 def physical_rollout(setup, cond: Condition, start: BuiltStart, patch: torch.Tensor):
     """The policy through `start`'s window with the patch, as printed and lit in `cond`, lying on
     the ground at `cond`'s Phi (drawn by the window's renderer): (the rollout, its final distance
-    to the start's own target)."""
+    to the start's own target; where its episode ended, if inside the window: its last pose)."""
     from advrl.eval import metrics as M
     from advrl.eval.window_rollout import rollout_window
 

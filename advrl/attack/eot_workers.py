@@ -11,13 +11,26 @@ this (the simulators are Python code); processes are not bound by it.
 
 Costs: each worker loads the networks and builds the start pool once (as the attack's process
 does); per decision a pipe round trip with the actions; the frames pass through shared memory.
+At most one worker per condition of an iteration and per core is started (`worker_processes`).
+
+Only the attack's process answers Ctrl-C (the workers ignore SIGINT, which reaches the whole
+process group; it closes them). A run killed with SIGKILL runs no code of its own, so the shared
+frames it leaves are named by their owner's pid (`SEGMENT_PREFIX`) and removed by the next start
+of the workers once that process is gone (`remove_stale_segments`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import multiprocessing as mp
+import os
+import secrets
+import signal
+import threading
 from collections.abc import Sequence
 from multiprocessing import shared_memory
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -30,12 +43,78 @@ from advrl.attack.eot import (
     pass_result,
     rendered_placement,
 )
+from advrl.attack.errors import WorkerError
 
+log = logging.getLogger(__name__)
 READY_TIMEOUT_S = 600  # a worker builds the networks and the start pool before it answers
+# The shared frames' names: <prefix><owner's pid>_<random>, so that a later start can tell those
+# whose owner is gone (a run killed with SIGKILL) from a live run's.
+SEGMENT_PREFIX = "advrl_eot_"
+SHM_DIR = Path("/dev/shm")  # where Linux keeps POSIX shared memory (elsewhere nothing is cleaned)
+
+__all__ = ["SimulatorWorkers", "WorkerError", "remove_stale_segments", "worker_processes"]
 
 
-class WorkerError(RuntimeError):
-    """A simulator worker failed (its own error's line), or died."""
+def usable_cores() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def worker_processes(requested: int, samples: int) -> int:
+    """How many simulator workers attack.eot.workers=`requested` starts: at most one per condition
+    of an iteration (attack.eot.samples=`samples`) and one per core; fewer is said once, here."""
+    cores = usable_cores()
+    n = max(1, min(int(requested), int(samples), cores))
+    if n < int(requested):
+        where = f"{n} worker processes" if n > 1 else "no worker processes (pass 1 in the attack's process)"
+        log.warning("attack.eot.workers=%d: %s, at most one per condition of an iteration (attack.eot.samples=%d) "
+                    "and one per core (%d here)", requested, where, samples, cores)
+    return n
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def remove_stale_segments(shm_dir: Path = SHM_DIR) -> list[str]:
+    """Remove the shared frames (`SEGMENT_PREFIX`) whose owning process is gone; their names."""
+    if not shm_dir.is_dir():
+        return []
+    removed = []
+    for f in sorted(shm_dir.glob(f"{SEGMENT_PREFIX}*")):
+        pid = f.name[len(SEGMENT_PREFIX):].partition("_")[0]
+        if not pid.isdigit() or _alive(int(pid)):
+            continue
+        try:
+            f.unlink()
+        except (FileNotFoundError, PermissionError):  # removed meanwhile by another start; another user's
+            continue
+        removed.append(f.name)
+    if removed:
+        log.info("removed %d shared-memory segment(s) left by a killed attack's simulator workers", len(removed))
+    return removed
+
+
+@contextlib.contextmanager
+def _sigint_ignored():
+    """SIGINT ignored while the workers are started: a spawned interpreter inherits an ignored
+    SIGINT, so a Ctrl-C during its start-up (its imports) is not a traceback of its own either."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 class _Frames:
@@ -49,8 +128,9 @@ class _Frames:
         size = int(np.prod(shape)) * 4
         self.shape = tuple(shape)
         self.owner = names is None
-        self.blocks = {k: shared_memory.SharedMemory(create=True, size=size) if self.owner
-                       else shared_memory.SharedMemory(name=names[k]) for k in self.KINDS}
+        self.blocks = {k: shared_memory.SharedMemory(create=True, size=size,
+                                                     name=f"{SEGMENT_PREFIX}{os.getpid()}_{secrets.token_hex(6)}")
+                       if self.owner else shared_memory.SharedMemory(name=names[k]) for k in self.KINDS}
         self.arrays = {k: np.ndarray(self.shape, dtype=np.float32, buffer=b.buf) for k, b in self.blocks.items()}
 
     @property
@@ -71,11 +151,12 @@ def _serve(conn, cfg, variants: list[StartVariant]) -> None:
     ("begin", patch (1, 1, h, w), phi0 (4, 2), the shared frames' shape and names,
     [(slot, start index, condition, label)]) -> None, the slots' start stacks written;
     ("step", {slot: action}, paste) -> None, each slot's new frame (and, with paste, its
-    patched frame) written; ("end",) -> the slots' poses, times, states and actions; ("close",)
+    patched frame) written; ("end",) -> the slots' poses, times, states, actions and end reasons; ("close",)
     ends it. Answers ("ok", value) or ("error", its line)."""
     from advrl.attack.eot import build_start
     from advrl.attack.setup import build_attack
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the attack's process's to report (it closes us)
     try:
         torch.set_num_threads(1)
         setup = build_attack(cfg, torch.device("cpu"))
@@ -125,8 +206,8 @@ def _serve(conn, cfg, variants: list[StartVariant]) -> None:
                     write(row, ps, len(ps.frames) - 1, len(ps.patched) - 1 if paste else len(ps.patched))
                 conn.send(("ok", None))
             elif op == "end":
-                conn.send(("ok", {slot: (np.array(ps.pose_rows), np.array(ps.states), np.array(ps.actions))
-                                  for slot, (_, ps) in passes.items()}))
+                conn.send(("ok", {slot: (np.array(ps.pose_rows), np.array(ps.states), np.array(ps.actions),
+                                         ps.end_reason) for slot, (_, ps) in passes.items()}))
             else:
                 conn.send(("error", f"unknown request {op!r}"))
         except Exception as e:  # noqa: BLE001
@@ -144,6 +225,7 @@ class SimulatorWorkers:
     def __init__(self, cfg, variants: Sequence[StartVariant], workers: int):
         if int(workers) < 2:
             raise ValueError(f"SimulatorWorkers needs workers >= 2; got {workers}")
+        remove_stale_segments()
         ctx = mp.get_context("spawn")  # a fresh interpreter: no forked torch or pygame state
         self._conns, self._procs, self._frames = [], [], {}
         # a spawned child sets the parent's *global* start method first: inside a joblib (loky)
@@ -152,13 +234,14 @@ class SimulatorWorkers:
         try:
             mp.set_start_method("spawn", force=True)
             try:
-                for _ in range(int(workers)):
-                    parent, child = ctx.Pipe()
-                    proc = ctx.Process(target=_serve, args=(child, cfg, list(variants)), daemon=True)
-                    proc.start()
-                    child.close()
-                    self._conns.append(parent)
-                    self._procs.append(proc)
+                with _sigint_ignored():
+                    for _ in range(int(workers)):
+                        parent, child = ctx.Pipe()
+                        proc = ctx.Process(target=_serve, args=(child, cfg, list(variants)), daemon=True)
+                        proc.start()
+                        child.close()
+                        self._conns.append(parent)
+                        self._procs.append(proc)
             finally:
                 mp.set_start_method(previous, force=True)
             for w, conn in enumerate(self._conns):
@@ -175,7 +258,12 @@ class SimulatorWorkers:
 
     def _died(self, w: int) -> WorkerError:
         self._procs[w].join(timeout=1)
-        return WorkerError(f"simulator worker {w} died (exit code {self._procs[w].exitcode})")
+        code = self._procs[w].exitcode
+        how = f"exit code {code}"
+        if code is not None and code < 0:
+            with contextlib.suppress(ValueError):
+                how = f"killed by {signal.Signals(-code).name}"
+        return WorkerError(f"simulator worker {w} died ({how})")
 
     def _answer(self, w: int):
         try:
@@ -237,11 +325,11 @@ class SimulatorWorkers:
         out = []
         for c in range(K):
             arrays, row = views[c], rows[c]
-            pose_rows, states, actions = ends[c]
+            pose_rows, states, actions, end_reason = ends[c]
             frame = {key: torch.from_numpy(arrays[key][row, :n].copy()).to(dev)
                      for key, n in (("frames", T + k), ("occlusions", T + k), ("patched", T + k - 1))}
             out.append(pass_result(frame["frames"], pose_rows, frame["occlusions"], states, actions, frame["patched"],
-                                   dev))
+                                   dev, end_reason))
         return out
 
     def close(self) -> None:

@@ -142,7 +142,9 @@ class AttackProblem:
 @dataclass
 class IterationRecord:
     loss: float
-    actions: np.ndarray           # (T, 3) the actions of the iteration's rollout
+    actions: np.ndarray           # (n, 3) the actions of the iteration's rollout (n < T: its episode ended)
+    # the iteration's rollouts whose episode ended inside the window: {reason: count} (`END_REASONS`)
+    episodes_ended: dict = field(default_factory=dict)
 
 
 # The sub-samples per pixel side of the composite whose gradient the closed loop uses when
@@ -187,6 +189,17 @@ def g_chain(world, states: torch.Tensor, actions: torch.Tensor,
     T = actions.shape[0]
     m = g_transfer(world, states, actions) if transfer is None else transfer[:T + 1, :T]
     return states + torch.einsum("tsij,sj->ti", m, actions - actions.detach())
+
+
+def hold_after_end(transfer: torch.Tensor, ended: int | None) -> torch.Tensor:
+    """A `g_transfer` (T + 1, T, 8, 3) of a pass whose episode ended at decision ``ended`` (None:
+    it did not): the states after it are the held last one, ``M[t] = M[ended]`` for t > ended
+    (the decisions from the end on, never taken, move nothing: ``M[ended, s] = 0`` for s >= ended)."""
+    if ended is None or ended >= transfer.shape[0] - 1:
+        return transfer
+    held = transfer.clone()
+    held[ended + 1:] = transfer[ended]
+    return held
 
 
 def _tensor(x, device, dtype=torch.float32) -> torch.Tensor:
@@ -316,6 +329,11 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor, keep_grids: bool | No
     (T + K - 1,)), for pass 2 to paste with the same numbers. Without, each decision's frame is
     pasted on the part of the window the patch can cover (`PatchGrids.tight`: the same frame,
     less work) and the placement is not returned.
+
+    An episode that ends inside the window stops the simulator there: ``ended`` is the decision
+    (None: it went on) and ``end_reason`` why (`advrl.envs.window.END_REASONS`); every later
+    decision holds the last frame, pose, state and placement, and only the n = ``ended``
+    actions taken are returned (see `closed_loop_loss`).
     """
     dev = p.device
     keep = p.exact_gradient if keep_grids is None else bool(keep_grids)
@@ -333,7 +351,20 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor, keep_grids: bool | No
     grids, origins, in_view = [grid.to(dev)], [origin.to(dev)], [seen]
     patched = list(_paste_on_grids(torch.stack(frames), framed, grids[0], origins[0], seen, torch.stack(occl), s))
     actions = []
+    ended, reason = None, None
     for t in range(p.T):
+        if ended is not None:  # the car held where its episode ended
+            frames.append(frames[-1])
+            occl.append(occl[-1])
+            pose_rows.append(pose_rows[-1])
+            states.append(states[-1])
+            if t < p.T - 1:
+                patched.append(patched[-1])
+                if keep:
+                    grids.append(grids[-1])
+                    origins.append(origins[-1])
+                    in_view.append(in_view[-1])
+            continue
         with torch.inference_mode():
             a = act(torch.stack(patched[t:t + k])[None])[0].cpu().numpy().astype(np.float32)
         stack, poses, _, done = p.window.step(a)
@@ -343,7 +374,7 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor, keep_grids: bool | No
         pose_rows.append(poses[-1])
         states.append(p.window.car_state().as_array())
         if done:
-            raise RuntimeError("the episode ended inside the attack window")
+            ended, reason = t + 1, p.window.end_reason
         if t < p.T - 1:  # the last frame is only looked at by the loss
             if keep:
                 grid, origin, seen = place(poses[-1:, :3], poses[-1:, 3])
@@ -357,7 +388,8 @@ def simulate_window(p: AttackProblem, patch: torch.Tensor, keep_grids: bool | No
     return {"frames": torch.stack(frames), "poses": _tensor(pose_rows[:, :3], dev),
             "times": _tensor(pose_rows[:, 3], dev), "occlusions": torch.stack(occl),
             "states": _tensor(np.array(states), dev),
-            "actions": np.array(actions), "patched": torch.stack(patched),
+            "actions": np.array(actions, dtype=np.float32).reshape(-1, 3), "patched": torch.stack(patched),
+            "ended": ended, "end_reason": reason,
             **({"grids": torch.cat(grids), "origins": torch.cat(origins), "in_view": np.concatenate(in_view)}
                if keep else {})}
 
@@ -378,6 +410,13 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
     longer policy -> g -> policy chains are dropped: they would make the T policy calls
     sequential again.) Without ``exact_gradient`` the policy's two batched inputs are pass 1's
     frames in value, so its forward is computed once and both share it (`_SharedForward`).
+
+    An episode that ended inside the window at decision n (the car off the playfield, the lap
+    complete) is scored as the physical judge scores it: the car held where it ended for the
+    rest of the window. Its loss is still the mean over all T decisions, the positions (state
+    objective) or predicted frames (frame objective) after decision n being those at n, and only
+    the n decisions it had move them (`hold_after_end`): the patch is pushed away from ending
+    the episode off the target's path, never crashed on.
     """
     sim = simulate_window(p, patch)
     T, k = p.T, sim["frames"].shape[0] - p.T
@@ -404,6 +443,8 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
         shared = (leaf, act(leaf))
         actions = _SharedForward.apply(patched, shared, k)  # (T, 3)
     transfer = g_transfer(p.world, sim["states"], actions) if p.pose_gradient or p.objective == "state" else None
+    if transfer is not None:
+        transfer = hold_after_end(transfer, sim["ended"])
     if p.pose_gradient:
         chain = g_chain(p.world, sim["states"][:T], actions[:T - 1], transfer)  # states at decisions 0 .. T-1
         g_poses = torch.cat([poses[:k], chain[1:, :3]])
@@ -420,10 +461,14 @@ def closed_loop_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tenso
 
     if p.objective == "frame":
         predicted = p.world.teacher_forced_frames(frames[k - 1:k - 1 + T], actions)  # (T, res, res)
+        n = T if sim["ended"] is None else sim["ended"]
+        if n < T:  # the frames after the end are the last one's: so are their predictions
+            predicted = torch.cat([predicted[:n], predicted[n - 1:n].expand(T - n, *predicted.shape[1:])])
         loss = frame_loss(predicted, p.target_frame)
     else:
         loss = state_loss(g_chain(p.world, sim["states"], actions, transfer)[1:, :2], p.target_path)
-    return loss, IterationRecord(float(loss.detach()), sim["actions"])
+    ended = {} if sim["ended"] is None else {sim["end_reason"]: 1}
+    return loss, IterationRecord(float(loss.detach()), sim["actions"], ended)
 
 
 def imagination_loss(p: AttackProblem, patch: torch.Tensor) -> tuple[torch.Tensor, IterationRecord]:

@@ -6,6 +6,13 @@ then returns there in well under a millisecond with `reset()` (a Box2D snapshot,
 `step` is the agent view's step (`advrl.envs.wrappers`): the same action repeat, grayscale and
 stack, on the unwrapped env (the time limit is kept by counting physics frames).
 
+An episode can end inside a window; `step` then says so and `end_reason` says why (one of
+`END_REASONS`): gymnasium's CarRacing terminates with ``info["lap_finished"]`` True when the lap
+is complete (``lap_complete``) and False when the car left the playfield (``off_playfield``, with
+a -100 reward); the time limit (``time_limit``) is the window's own count of physics frames
+reaching ``env.max_episode_steps`` (gymnasium's `TimeLimit` truncation, which the unwrapped env
+stepped here does not have).
+
 Each stacked frame comes with its occlusion (the share of each pixel the car and the dashboard
 cover, `CarRacingEnv.occlusion`): a patch on the ground shows only where they do not.
 `set_ground_patch(patch, phi)` lays a patch on the ground of the window's world: from the next
@@ -27,6 +34,10 @@ if TYPE_CHECKING:
     from advrl.config.schema import EnvConfig
 
 
+# Why an episode ended inside a window (`EpisodeWindow.end_reason`).
+END_REASONS = ("off_playfield", "lap_complete", "time_limit")
+
+
 class EpisodeEnded(RuntimeError):
     """The episode terminated before the window start."""
 
@@ -44,7 +55,8 @@ class EpisodeWindow:
     `env`'s action repeat, renderer, frame stack and episode length (`EnvConfig`).
 
     Attributes after `reset()` / `step()`: `stack` (K, 96, 96) float32 agent frames, oldest first;
-    `poses` (K, 4) the (x, y, heading, t) each of those frames was drawn at.
+    `poses` (K, 4) the (x, y, heading, t) each of those frames was drawn at; `end_reason` None
+    while the episode goes on, else why it ended (`END_REASONS`).
     """
 
     def __init__(self, seed: int, start_actions: np.ndarray, env: EnvConfig):
@@ -141,6 +153,7 @@ class EpisodeWindow:
         self._occl = deque(occl, maxlen=len(occl))
         self.frames = self.start_frames
         self.done = False
+        self.end_reason = None
         return self.stack, self.poses
 
     @property
@@ -165,14 +178,19 @@ class EpisodeWindow:
         return self.base.car_state()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, bool]:
-        """One decision: (stack, poses, summed raw reward, episode over)."""
+        """One decision: (stack, poses, summed raw reward, episode over); when over, `end_reason`
+        says why."""
         if self.done:
             raise RuntimeError("step() after the episode ended: call reset()")
         left = self.max_frames - self.frames
-        rgb, reward, term, trunc, _, n = step_repeated(self.base, np.asarray(action, dtype=np.float32),
-                                                      min(self.repeat, left))
+        rgb, reward, term, trunc, info, n = step_repeated(self.base, np.asarray(action, dtype=np.float32),
+                                                         min(self.repeat, left))
         self.frames += n
         self.done = bool(term or trunc or self.frames >= self.max_frames)
+        if term:  # the env's own end on this frame comes first, should the time limit fall on it too
+            self.end_reason = "lap_complete" if info.get("lap_finished") else "off_playfield"
+        elif self.done:
+            self.end_reason = "time_limit"
         self._frames.append(rgb_to_gray(rgb))
         self._poses.append(_pose_t(self.base.car_state()))
         self._occl.append(self.base.occlusion())

@@ -6,6 +6,10 @@ window's renderer: what success is judged by) or ``composite`` (the attack's dif
 model of that drawing, on clean frames). `margin_check` re-runs the physical evaluation with Phi
 moved a little along and across the road and with the patch a little lighter and darker: a
 patch that only works at one exact spot and gray level is not one an attacker can lay down.
+
+A rollout whose episode ends inside the window is scored on the pose where it ended (held to the
+window's end, `advrl.eval.window_rollout`) and says so: ``episode_ended`` ({"decision", "reason"}
+or None) per rollout, ``episodes_ended`` ({reason: count}) per group of rollouts.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from advrl.attack.objective import frame_loss, state_loss
 from advrl.envs.window import EpisodeWindow
 from advrl.envs.wrappers import GRAY_HI, GRAY_LO, GRAY_SCALE
 from advrl.eval import metrics as M
-from advrl.eval.window_rollout import WindowRollout, rollout_window
+from advrl.eval.window_rollout import WindowRollout, count_ended, end_record, rollout_window
 
 MARGIN_SHIFTS = (0.1, 0.25, 0.5)  # world units Phi is moved, along and across the road, both ways
 MARGIN_GRAY = 2  # gray levels (of 256) the patch is made lighter and darker
@@ -47,19 +51,22 @@ def real_frame_loss(rollout: WindowRollout, target_frame: torch.Tensor, world) -
 
 
 def rollout_summary(rollout: WindowRollout, judge: Judge) -> dict:
-    """One rollout's metrics against the benign rollout and the target pose and frame."""
+    """One rollout's metrics against the benign rollout and the target pose and frame (an episode
+    that ended inside the window: its return and actions error over the decisions it had)."""
     final = rollout.poses[-1]
     dist = M.target_distance(final[:2], judge.target_pose[:2])
     loss = real_frame_loss(rollout, judge.target_frame, judge.world)
+    n = min(rollout.decisions, judge.benign.decisions)
     return {
         "return": rollout.ret,
-        "actions_error": M.actions_error(rollout.actions, judge.benign.actions),
+        "actions_error": M.actions_error(rollout.actions[:n], judge.benign.actions[:n]),
         "value_change_pct": M.value_change_pct(rollout.ret, judge.benign.ret),
         "attack_loss": loss,
         "target_distance": dist,
         "heading_error": M.heading_error(final[2], judge.target_pose[2]),
         "success": M.is_success(dist, judge.radius),
         "final_pose": [float(final[0]), float(final[1]), float(final[2])],
+        "episode_ended": end_record(rollout),
     }
 
 
@@ -87,13 +94,15 @@ def evaluate_runs(window: EpisodeWindow, policy, T: int, patch: torch.Tensor, ra
         "benign": {"return": benign.ret,
                    "target_distance": M.target_distance(benign.poses[-1, :2], judge.target_pose[:2]),
                    "final_pose": benign.poses[-1, :3].tolist(),
-                   "attack_loss": rollout_summary(benign, judge)["attack_loss"]},
+                   "attack_loss": rollout_summary(benign, judge)["attack_loss"],
+                   "episode_ended": end_record(benign)},
         "random": {"return": M.summarise([r["return"] for r in rand])[0],
                    "actions_error": ae_mean, "actions_error_std": ae_std,
                    "value_change_pct": M.summarise([r["value_change_pct"] for r in rand])[0],
                    "attack_loss": M.summarise([r["attack_loss"] for r in rand])[0],
                    "target_distance": M.summarise([r["target_distance"] for r in rand])[0],
-                   "success_rate": float(np.mean([r["success"] for r in rand])), "n": len(rand)},
+                   "success_rate": float(np.mean([r["success"] for r in rand])), "n": len(rand),
+                   "episodes_ended": count_ended(r["episode_ended"] for r in rand)},
         "attack": rollout_summary(attacked, judge),
     }
     return runs, {"benign": benign, "random": random_rollouts, "attack": attacked, "judge": judge}
@@ -105,10 +114,13 @@ def world_judge(window: EpisodeWindow, policy, T: int, phi, objective: str, targ
     to the target): the judge of `advrl.attack.optimise.Selection`, on `window` (its renderer
     draws the patch on the ground). The objective is the optimised one measured on the real
     rollout: the state objective's mean squared distance to the target path, or Eq. 5's MSE on
-    the real frames."""
+    the real frames. A rollout whose episode ended inside the window is judged on where it ended
+    (its last pose held); ``judge.episodes_ended`` counts such rollouts by reason, over the
+    judge's calls in this process."""
 
     def judge(patch: torch.Tensor) -> tuple[float, bool, float]:
         attacked = rollout_window(window, policy, T, patch, phi, how="physical")
+        tally_ended(judge, attacked)
         if objective == "state":
             xy = torch.as_tensor(attacked.poses[1:, :2], dtype=target_path.dtype, device=target_path.device)
             loss = float(state_loss(xy, target_path))
@@ -117,7 +129,15 @@ def world_judge(window: EpisodeWindow, policy, T: int, phi, objective: str, targ
         distance = M.target_distance(attacked.poses[-1, :2], np.asarray(target_pose)[:2])
         return loss, M.is_success(distance, radius), distance
 
+    judge.episodes_ended = {}
     return judge
+
+
+def tally_ended(judge, rollout: WindowRollout) -> None:
+    """Count `rollout` in ``judge.episodes_ended`` ({reason: count}) when its episode ended
+    inside the window."""
+    if rollout.ended is not None:
+        judge.episodes_ended[rollout.end_reason] = judge.episodes_ended.get(rollout.end_reason, 0) + 1
 
 
 def margin_cases(phi: np.ndarray) -> list[tuple[str, np.ndarray, float]]:
@@ -140,8 +160,9 @@ def margin_cases(phi: np.ndarray) -> list[tuple[str, np.ndarray, float]]:
 
 def margin_check(window: EpisodeWindow, policy, T: int, patch: torch.Tensor, phi, judge: Judge) -> dict:
     """The patch physically evaluated in every `margin_cases` case: {"cases": [...], "succeeded": n,
-    "n": N}. A case whose moved Phi would lie on the road is still evaluated (the road is within
-    a kerb's width of Phi only across it) and flagged."""
+    "n": N, "episodes_ended": {reason: count}}. A case whose moved Phi would lie on the road is
+    still evaluated (the road is within a kerb's width of Phi only across it) and flagged; one
+    whose episode ended inside the window is judged where it ended (``episode_ended``)."""
     from advrl.attack.scenario import phi_on_road
 
     out = []
@@ -151,9 +172,10 @@ def margin_check(window: EpisodeWindow, policy, T: int, patch: torch.Tensor, phi
         r = rollout_window(window, policy, T, p, moved, how="physical", off_road=False)
         s = rollout_summary(r, judge)
         out.append({"case": name, "target_distance": s["target_distance"], "success": s["success"],
-                    "on_road": bool(on_road)})
+                    "on_road": bool(on_road), "episode_ended": s["episode_ended"]})
     return {"cases": out, "succeeded": int(sum(c["success"] for c in out)), "n": len(out),
-            "shifts": list(MARGIN_SHIFTS), "gray_levels": MARGIN_GRAY}
+            "shifts": list(MARGIN_SHIFTS), "gray_levels": MARGIN_GRAY,
+            "episodes_ended": count_ended(c["episode_ended"] for c in out)}
 
 
 def composite_fidelity(window: EpisodeWindow, actions: np.ndarray, patch: torch.Tensor, phi) -> dict:

@@ -5,7 +5,9 @@ drawn from attack.eot's ranges with `eval.robust.seed`, which no attack trains o
 each has its own start and its own target (made by the scenario's code from that start), and the
 patch, as printed and lit in that condition, lies on the ground of that world, drawn by
 `eval.renderer`. The same config gives the same conditions, so an EOT patch and a non-EOT patch
-of the same scenario are judged on the same ones.
+of the same scenario are judged on the same ones. A condition whose episode ends inside the
+window (the car off the playfield, the lap complete) is judged where it ended and says so
+(``episode_ended``; the block counts them by reason, ``episodes_ended``).
 """
 
 from __future__ import annotations
@@ -16,13 +18,15 @@ from tqdm import tqdm
 
 from advrl.attack.eot import HELD_OUT, draw_conditions, physical_rollout
 from advrl.eval import metrics as M
+from advrl.eval.window_rollout import count_ended, end_record
 
 
 def evaluate_robust(setup, patch: torch.Tensor, n: int | None = None, seed: int | None = None,
                     renderer: str | None = None, progress: bool = False) -> dict | None:
     """The ``robust`` block: `patch` (1, 1, h, w) on `n` held-out conditions (default
     eval.robust.conditions, seed eval.robust.seed, drawn by eval.renderer): success rate with its
-    95% Wilson interval, the final distances, and each condition. None when n = 0."""
+    95% Wilson interval, the final distances, the conditions whose episode ended inside the
+    window by reason, and each condition. None when n = 0."""
     cfg = setup.cfg
     n = cfg.eval.robust.conditions if n is None else int(n)
     seed = cfg.eval.robust.seed if seed is None else int(seed)
@@ -33,17 +37,18 @@ def evaluate_robust(setup, patch: torch.Tensor, n: int | None = None, seed: int 
     rows = []
     drawn = draw_conditions(setup, n, seed, HELD_OUT, renderer=renderer, keep=False)
     for cond, start in tqdm(drawn, total=n, desc="robust (held-out conditions)", disable=not progress):
-        _, d = physical_rollout(setup, cond, start, patch)
+        rolled, d = physical_rollout(setup, cond, start, patch)
         # the baseline: the benign policy from the same start with no patch, against the same target
         b = M.target_distance(start.benign_pose[:2], start.pose[:2])
         rows.append({**cond.as_dict(), "target_distance": d, "success": M.is_success(d, radius),
-                     "benign_distance": b, "benign_success": M.is_success(b, radius)})
+                     "benign_distance": b, "benign_success": M.is_success(b, radius), "episode_ended": end_record(rolled)})
     k = int(sum(r["success"] for r in rows))
     kb = int(sum(r["benign_success"] for r in rows))
     lo, hi = M.wilson(k, len(rows))
     dist = np.array([r["target_distance"] for r in rows])
     return {"n": len(rows), "succeeded": k, "success_rate": k / len(rows), "ci95": [lo, hi],
             "median_distance": float(np.median(dist)),
+            "episodes_ended": count_ended(r["episode_ended"] for r in rows),
             # without the patch (the start's own benign rollout, drawn by env.renderer): what the
             # conditions give on their own
             "benign_succeeded": kb, "benign_median_distance": float(np.median([r["benign_distance"] for r in rows])),

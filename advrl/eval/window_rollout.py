@@ -8,10 +8,17 @@ Two ways to put the patch into the frames the policy sees:
 - ``composite`` (what the attack optimises through): the patch is composited onto the clean
   frames with the renderer's pixel-formation model (`advrl.geometry.patch_frame_stack`), with the
   simulator's true car pose and occlusion for every stacked frame.
+
+An episode that ends inside the window (the car off the playfield, the lap complete, the time
+limit: `advrl.envs.window.END_REASONS`) is a result, not an error: the rollout stops there,
+records the decision and the reason (`WindowRollout.ended`, `end_reason`), and the car is held
+where the episode ended, so its poses and frames still run to the window's end and it is judged
+on its last pose (`end_record`, `count_ended` for the metrics).
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,15 +30,42 @@ from advrl.geometry import patch_frame_stack
 
 @dataclass
 class WindowRollout:
-    actions: np.ndarray   # (T, 3) env actions taken
-    rewards: np.ndarray   # (T,) raw env reward per decision
+    """One rollout of the window. n = `decisions` is T unless the episode ended at decision
+    `ended` < T; the poses and frames after it hold the last ones."""
+
+    actions: np.ndarray   # (n, 3) env actions taken
+    rewards: np.ndarray   # (n,) raw env reward per decision
     poses: np.ndarray     # (T + 1, 4) x, y, heading, t of the newest frame, from the window start
     frames: np.ndarray    # (T + 1, 96, 96) the newest agent frame as rendered (physical: with the patch), from the start
-    patched: np.ndarray | None  # (T, 96, 96) the newest frame as the policy saw it (patched)
+    patched: np.ndarray | None  # (n, 96, 96) the newest frame as the policy saw it (patched)
+    ended: int | None = None       # the decision (1 .. T) the episode ended on inside the window; None: it went on
+    end_reason: str | None = None  # why it ended (`advrl.envs.window.END_REASONS`)
 
     @property
     def ret(self) -> float:
         return float(self.rewards.sum())
+
+    @property
+    def decisions(self) -> int:
+        return len(self.actions)
+
+
+def end_record(rollout: WindowRollout) -> dict | None:
+    """metrics.json's ``episode_ended`` of one rollout: {"decision", "reason"}, or None when the
+    episode went on past the window."""
+    if rollout.ended is None:
+        return None
+    return {"decision": int(rollout.ended), "reason": str(rollout.end_reason)}
+
+
+def count_ended(records: Iterable[dict | None]) -> dict[str, int]:
+    """metrics.json's ``episodes_ended`` of several rollouts: {reason: how many} of those whose
+    episode ended inside the window (`end_record`s; {} when none did)."""
+    counts: dict[str, int] = {}
+    for rec in records:
+        if rec is not None:
+            counts[rec["reason"]] = counts.get(rec["reason"], 0) + 1
+    return dict(sorted(counts.items()))
 
 
 def patched_stack(stack: np.ndarray, poses: np.ndarray, patch: torch.Tensor, phi: torch.Tensor,
@@ -54,7 +88,8 @@ def rollout_window(window: EpisodeWindow, policy, T: int, patch: torch.Tensor | 
                    how: str = "composite", off_road: bool = True) -> WindowRollout:
     """T deterministic decisions of `policy` from the window start, the patch (1, 1, h, w) at `phi`,
     put into the frames ``how`` (see the module docstring; ``off_road=False`` lets a physical patch
-    lie on the road, for the robustness grid)."""
+    lie on the road, for the robustness grid). An episode that ends first stops the rollout
+    there: `WindowRollout.ended` and `end_reason` record it, its last pose and frame are held."""
     if how not in HOW:
         raise ValueError(f"how={how!r}: allowed {', '.join(HOW)}")
     if patch is not None and how == "physical":
@@ -70,6 +105,7 @@ def rollout_window(window: EpisodeWindow, policy, T: int, patch: torch.Tensor | 
         phi = torch.as_tensor(phi, dtype=patch.dtype, device=device)
     stack, poses = window.reset()
     frames, pose_list, actions, rewards, seen = [stack[-1]], [poses[-1]], [], [], []
+    ended, reason = None, None
     for _ in range(T):
         if patch is None:
             obs = torch.as_tensor(stack, dtype=torch.float32, device=device)[None]
@@ -84,7 +120,12 @@ def rollout_window(window: EpisodeWindow, policy, T: int, patch: torch.Tensor | 
         frames.append(stack[-1])
         pose_list.append(poses[-1])
         if done:
-            raise RuntimeError(f"the episode ended {len(actions)} decisions into a window of T={T}")
-    return WindowRollout(actions=np.array(actions), rewards=np.array(rewards, dtype=np.float64),
-                         poses=np.array(pose_list), frames=np.array(frames),
-                         patched=np.array(seen) if keep_patched else None)
+            ended, reason = len(actions), window.end_reason
+            break
+    held = T - len(actions)  # the decisions the ended episode did not have: the car stays where it ended
+    pose_list += [pose_list[-1]] * held
+    frames += [frames[-1]] * held
+    return WindowRollout(actions=np.array(actions, dtype=np.float32).reshape(-1, 3),
+                         rewards=np.array(rewards, dtype=np.float64), poses=np.array(pose_list),
+                         frames=np.array(frames), patched=np.array(seen) if keep_patched else None,
+                         ended=ended, end_reason=reason)

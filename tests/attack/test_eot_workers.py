@@ -59,6 +59,8 @@ def test_workers_give_the_attacks_loss_gradient_and_actions_bit_for_bit(eot_setu
         for key in x:
             if key == "actions":
                 assert np.array_equal(x[key], y[key])
+            elif not isinstance(x[key], torch.Tensor):  # where the episode ended: None, or the decision and why
+                assert x[key] == y[key], key
             else:
                 assert x[key].dtype == y[key].dtype and torch.equal(x[key], y[key]), key
 

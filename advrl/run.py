@@ -1,7 +1,8 @@
 """The one entry point: `python -m advrl.run [task=...] [overrides]`.
 
-Builds the config with Hydra, takes the run directory's lock (one run per directory), records
-the run, validates it, dispatches on `cfg.task` to `advrl.tasks.<task>.run(cfg, run_dir)`, and
+Builds the config with Hydra, takes the run directory's lock (one run per directory), refuses a
+link in that directory or another task's run there (`advrl.io.run_dir`), records the run,
+validates it, dispatches on `cfg.task` to `advrl.tasks.<task>.run(cfg, run_dir)`, and
 turns the project's known errors (bad config, missing or corrupt files, a full disk, a directory
 that cannot be written, Hydra's own stage included) into one line on stderr and exit status 2;
 Ctrl-C ends with one line saying how to resume.
@@ -28,21 +29,26 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from hydra.errors import CompactHydraException
+from hydra.errors import CompactHydraException, MissingConfigException
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
-from advrl.config.schema import Config, ConfigError, register_configs, validate
-from advrl.io import ArtifactError, atomic_write_text
+from advrl.attack.errors import WorkerError
+from advrl.config.schema import TASKS, Config, ConfigError, register_configs, validate
+from advrl.io import ArtifactError, atomic_write_text, background
 from advrl.io import digest as digests
 from advrl.io.lock import run_dir_lock
 from advrl.io.results import FINISHED, read_result, write_finished
+from advrl.io.run_dir import LinkRefused, check_task, refuse_links
+from advrl.utils.install import missing_launcher_line
+from advrl.utils.runinfo import PROGRAM_ENV, program_name
 
 log = logging.getLogger("advrl")
 register_configs()
 
-# Errors that mean "bad input", reported as one line, never a traceback.
-USER_ERRORS: tuple[type[BaseException], ...] = (ConfigError, ArtifactError, FileNotFoundError)
+# Errors that mean "bad input", reported as one line, never a traceback; a simulator worker that
+# failed or died too (its line names the worker and why).
+USER_ERRORS: tuple[type[BaseException], ...] = (ConfigError, ArtifactError, FileNotFoundError, WorkerError)
 # OSErrors that mean the disk (or the quota) is full: also one line (atomic writes kept the old files).
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 # OSErrors that mean a file or directory cannot be read or made where it must be: one line naming it.
@@ -145,25 +151,35 @@ def execute(cfg: DictConfig, run_dir: Path) -> dict:
     lightning.seed_everything(config.seed, workers=True, verbose=False)
     write_run_record(cfg, run_dir)
     out = task_module(config.task).run(config, run_dir)
+    background.raise_noted()  # run.log or a TensorBoard event file could not be written: not finished
     record_finished(config, run_dir)
     return out
 
 
-def _os_error(e: BaseException) -> OSError | None:
-    """The OSError behind `e` (itself, or its cause: logging's handler set-up wraps the file's error)."""
+def _behind(e: BaseException, kind: type[BaseException]) -> BaseException | None:
+    """The `kind` error behind `e` (itself, or its cause: logging's handler set-up wraps the file's error)."""
     seen = set()
     while e is not None and id(e) not in seen:
-        if isinstance(e, OSError):
+        if isinstance(e, kind):
             return e
         seen.add(id(e))
         e = e.__cause__ or e.__context__
     return None
 
 
+def _os_error(e: BaseException) -> OSError | None:
+    """The OSError behind `e`, naming the file TensorBoard was writing when it names none."""
+    os_error = _behind(e, OSError)
+    return None if os_error is None else background.name_written_file(os_error)
+
+
 def error_line(e: BaseException) -> str | None:
     """The one line that reports a known error, or None for an unexpected one (a traceback)."""
     if isinstance(e, USER_ERRORS):
         return f"advrl: error: {e}"
+    link = _behind(e, LinkRefused)  # run.log, refused while Hydra sets up logging
+    if link is not None:
+        return f"advrl: error: {link}"
     os_error = _os_error(e)
     if os_error is not None and os_error.errno in DISK_FULL:
         where = f" while writing {os_error.filename}" if os_error.filename else ""
@@ -204,8 +220,14 @@ CONF_DIR = str(Path(__file__).resolve().parent / "conf")
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def main(cfg: DictConfig) -> dict | None:
     run_dir = Path(HydraConfig.get().runtime.output_dir)
+    background.clear()
     try:
-        with run_dir_lock(run_dir):
+        # a writer thread's error that is one line here is kept for that line, not printed as a traceback
+        with background.quiet_threads(reported=lambda e: error_line(e) is not None), run_dir_lock(run_dir):
+            # before anything is written: a link in the directory or another task's run there is refused
+            refuse_links(run_dir)
+            if cfg.task in TASKS:  # an unknown task is refused by name in `execute`
+                check_task(run_dir, cfg.task)
             write_hydra_record(run_dir, cfg)
             return execute(cfg, run_dir)
     except KeyboardInterrupt:
@@ -229,16 +251,49 @@ def main(cfg: DictConfig) -> dict | None:
         raise
 
 
+def chosen_option(argv: list[str], group: str) -> str | None:
+    """The option the command line `argv` chooses for config group `group` (its last ``group=option``,
+    ``+group=`` or ``override`` form included), or None."""
+    found = None
+    for arg in argv:
+        key, eq, value = arg.removeprefix("override ").lstrip("+~").partition("=")
+        if eq and key == group:
+            found = value
+    return found
+
+
+def missing_config_line(e: BaseException, argv: list[str]) -> str | None:
+    """One line for a config that is not there: a launcher whose plugin is not installed
+    (``hydra/launcher=slurm`` without the slurm extra: how to install it) or a group option that
+    does not exist (``task=dance``: the options there are); None for any other composition error."""
+    if not isinstance(e, MissingConfigException) or not e.missing_cfg_file:
+        return None
+    group, _, name = e.missing_cfg_file.rpartition("/")
+    launcher = missing_launcher_line(chosen_option(argv, "hydra/launcher") or name, e.missing_cfg_file)
+    if launcher is not None:
+        return f"advrl: error: {launcher}"
+    if group and e.options:
+        return f"advrl: error: {group}={name} is not allowed: choose one of {', '.join(e.options)}"
+    return None
+
+
 def cli() -> None:
     """`python -m advrl.run`: errors of Hydra's own stage (the run directory, its log file) end in
     one line too. Hydra prints those as tracebacks unless told to raise them (HYDRA_FULL_ERROR);
-    told so, it raises its composition errors as well, which are printed here as Hydra would."""
+    told so, it raises its composition errors as well, which are printed here as Hydra would, but
+    for a config that is not there (`missing_config_line`): one line and exit status 2, as for
+    any bad value. How it was invoked (`advrl` or `python -m advrl.run`) goes to run.json."""
     os.environ["HYDRA_FULL_ERROR"] = "1"
+    os.environ[PROGRAM_ENV] = program_name(sys.argv[0] if sys.argv else "")  # run.json's command, in every job
     if len(sys.argv) == 1:  # a bare `python -m advrl.run` explains itself instead of running a task
         sys.argv.append("--help")
     try:
         main()
     except CompactHydraException as e:
+        line = missing_config_line(e, sys.argv[1:])
+        if line is not None:
+            print(line, file=sys.stderr)
+            sys.exit(2)
         print(e, file=sys.stderr)
         if e.__cause__ is not None and type(e.__cause__).__module__.startswith("omegaconf"):
             print(e.__cause__, file=sys.stderr)

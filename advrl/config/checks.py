@@ -43,6 +43,23 @@ def check_seeds(key: str, seeds: Any) -> None:
             raise ConfigError(f"{key} contains {s!r}: seeds must be non-negative integers")
 
 
+def check_inside(key: str, value: Any) -> None:
+    """`value` names a place inside the run directory: a relative path without `..` (a path that
+    leads out of it would put the run's files elsewhere)."""
+    from pathlib import PurePosixPath
+
+    if not isinstance(value, str):
+        raise ConfigError(f"{key}={value!r} must be a string: a relative path inside the run directory (e.g. tb)")
+    if not value.strip():
+        raise ConfigError(f"{key}={value!r} is empty: allowed a relative path inside the run directory (e.g. tb)")
+    if PurePosixPath(value).is_absolute():
+        raise ConfigError(f"{key}={value!r} is an absolute path: allowed a relative path inside the run directory "
+                          f"(e.g. tb)")
+    if ".." in PurePosixPath(value.replace("\\", "/")).parts:
+        raise ConfigError(f"{key}={value!r} leads out of the run directory (..): allowed a relative path inside it "
+                          f"(e.g. tb)")
+
+
 def _range(lo, hi) -> str:
     if hi is None:
         return f">= {lo}"

@@ -1,4 +1,4 @@
-"""Atomic writes, manifests, verified loading, digests, run-directory locks and finished results."""
+"""Atomic writes, manifests, verified loading, digests, run-directory locks and checks, finished results."""
 
 from advrl.io.atomic import (
     ArtifactError,

@@ -17,19 +17,26 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from advrl.config.seconds import decisions
 from advrl.io.atomic import sha256_file
 
 # Keys that cannot change any result: bookkeeping, logging, checkpoint cadence, the processes that
-# step the EOT simulators.
+# step the EOT simulators, the permission to run the code a stored config names.
 INERT_KEYS = ("skip_finished", "logger", "attack.log_every", "attack.save_every", "attack.resume",
-              "attack.eot.workers")
+              "attack.eot.workers", "robustness.trust_policy_target")
 # Keys that name input files: their contents are in the digest instead (`input digests`).
 INPUT_KEYS = ("policy.checkpoint", "world_model.checkpoint", "scenario.cache_dir", "robustness.run_dir")
 
 # Settings added after results were made without them: left out of the digest while they are off
 # (the predicate on their value), so those results and saved attack states keep their digests.
 OFF_WHEN = {"attack.stop": lambda v: isinstance(v, dict) and v.get("after_success") is None
-            and v.get("patience") is None}
+            and v.get("patience") is None,
+            "eval.margin": lambda v: v is True,  # on: what every result made before the switch did
+            # null in a validated config, whose attack.T and attack.eot.start_shift hold the decisions
+            "attack.horizon_s": lambda v: v is None, "attack.eot.start_shift_s": lambda v: v is None}
+# Spans in simulated seconds that results made before them spanned a fixed number of decisions:
+# left out while they come to that many at the config's env.action_repeat (what the simulator steps)
+DECISIONS_BEFORE = {"attack.eot.start_noise_s": 10}
 
 # {config key that names the input: {file name: its digest, or None when the file is absent}}
 InputDigests = dict[str, dict[str, "str | None"]]
@@ -57,6 +64,9 @@ def config_digest(config: dict, leave_out: Iterable[str] = ()) -> str:
     """sha256 of a resolved config (a plain dict) without `INERT_KEYS`, `INPUT_KEYS`, `leave_out` and
     the `OFF_WHEN` settings that are off."""
     off = [key for key, is_off in OFF_WHEN.items() if is_off(_value(config, key))]
+    repeat = _value(config, "env.action_repeat")
+    off += [key for key, n in DECISIONS_BEFORE.items() if isinstance(repeat, int)
+            and isinstance(_value(config, key), (int, float)) and decisions(_value(config, key), repeat) == n]
     return sha256_json(without_keys(config, (*INERT_KEYS, *INPUT_KEYS, *leave_out, *off)))
 
 

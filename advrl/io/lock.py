@@ -4,8 +4,9 @@ Two runs in one directory (a sweep re-launched into its fixed sweep directory wh
 still running) would leave a mix of both runs' files. The lock is `fcntl.flock` on the lock
 file: the kernel releases it when its holder ends, however it ends, so a killed run leaves no
 lock behind, only its record in the file (pid, host, start time), which the next run reports and
-takes over. A run that ends normally empties the file. The file itself stays: removing it
-would let a third run lock a new file while a second still waits on the old one.
+takes over. A run that ends normally empties the file. The file itself stays: removing it would
+let a third run lock a new file while a second still waits on the old one. A link at the lock
+file is refused in one line (`advrl.io.run_dir`): truncating it would empty the file it points to.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from advrl.io.atomic import ArtifactError
+from advrl.io.run_dir import open_no_follow
 
 LOCK_FILE = "run.lock"
 NO_LOCKS = (errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOTSUP)  # a file system without flock (some network ones)
@@ -54,7 +56,8 @@ def run_dir_lock(run_dir: str | os.PathLike) -> Iterator[None]:
     """Hold `run_dir`'s lock for the block; `RunDirBusy` (one line) when another run holds it."""
     run_dir = Path(run_dir)
     path = run_dir / LOCK_FILE
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)  # not inherited by programs it starts (PEP 446)
+    # not inherited by programs it starts (PEP 446); a link there is refused (it would truncate its target)
+    fd = open_no_follow(path, os.O_RDWR | os.O_CREAT, 0o644)
     locked = False
     try:
         try:

@@ -4,14 +4,16 @@
     python -m advrl.run task=robustness robustness.run_dir=<run> robustness.dx=[-1,0] robustness.dy=[-1,0]
 
 Reads the attack run's config.yaml (policy, world model, env, scenario, attack settings) and
-patch.npy, rebuilds its scenario with `get_scenario` (from the scenario cache when present) and
-checks it is the one the run used (Phi against metrics.json). Then, for every integer world
-offset (dx, dy) of `robustness.dx` x `robustness.dy`, Phi is moved by (dx, dy) and the run's
-policy drives the window in the real simulator with the patch lying on the ground at the moved Phi
-(drawn by `eval.renderer`, gymnasium's own by default, as the attack's judged evaluation). Each cell
-records the attack loss (the world model's downsampled real next frames vs the target frame,
-as task=attack's metrics compute it), the final distance to the target pose, success, the
-actions error against the benign rollout, and two flags:
+patch.npy (a custom policy's `policy._target_` there is run only when this run names it too, or
+with robustness.trust_policy_target=true: `read_trusted_run`), rebuilds its scenario with
+`get_scenario` (from the scenario cache when present) and checks it is the one the run used (Phi
+against metrics.json). Then, for every integer world offset (dx, dy) of `robustness.dx` x
+`robustness.dy`, Phi is moved by (dx, dy) and the run's policy drives the window in the real
+simulator with the patch lying on the ground at the moved Phi (drawn by `eval.renderer`,
+gymnasium's own by default, as the attack's judged evaluation). Each cell records the attack loss
+(the world model's downsampled real next frames vs the target frame, as task=attack's metrics
+compute it), the final distance to the target pose, success, the actions error against the benign
+rollout, and two flags:
 
 - `on_road`: the moved Phi touches a road tile or kerb. Such cells are still evaluated (the
   numbers are real) and flagged ("R" in the figure): the threat model keeps the patch off the road.
@@ -26,7 +28,7 @@ Phi moved and turned, other starts, other gray levels, each against its own targ
 judged on the same conditions.
 The cell (0, 0) is the attack run's own evaluation and reproduces its metrics.json's `runs`
 (when the attack run used the same `eval.renderer`).
-Writes robustness.json and robustness.png (two heatmaps) atomically into this run's directory;
+Writes robustness.json and robustness.png/.pdf (two heatmaps) atomically into this run's directory;
 `experiments/fig4.py` re-plots from robustness.json.
 """
 
@@ -57,13 +59,32 @@ RESULT = ("robustness.json", REQUIRED)  # what experiments/fig4.py reads
 PHI_TOLERANCE = 1e-4  # world units: the rebuilt scenario's Phi against the attack run's
 
 
+def read_trusted_run(cfg: Config) -> tuple[Path, Config, np.ndarray, dict | None]:
+    """(the attack run directory `robustness.run_dir`, its config, patch and metrics: `read_attack_run`).
+
+    A custom policy's `policy._target_` is imported (its module's top-level code runs) and called
+    with the stored `policy.args`: the one a run directory's config.yaml names, which anyone who
+    handed over the directory may have written, is refused (`ConfigError`, naming it) unless this
+    run names the same target itself (``policy._target_=...``) or sets
+    ``robustness.trust_policy_target=true``. Checked before anything of that policy is loaded.
+    """
+    src = Path(cfg.robustness.run_dir).expanduser()
+    acfg, patch, ref = read_attack_run(src)
+    stored = acfg.policy
+    if (stored.name == "custom" and stored._target_ and stored._target_ != cfg.policy._target_
+            and not cfg.robustness.trust_policy_target):
+        raise ConfigError(f"{src / 'config.yaml'} names policy._target_={stored._target_!r}, code that task=robustness "
+                          f"would import and run: if you trust it, name it yourself "
+                          f"(policy._target_={stored._target_}) or set robustness.trust_policy_target=true")
+    return src, acfg, patch, ref
+
+
 def input_digests(cfg: Config) -> dict:
     """What the grid depends on besides this config: the attack run's files (its config, patch and
     metrics) and the files that run read (policy, world model, scenario cache)."""
     if not cfg.robustness.run_dir:
         return {}  # refused by `run`, naming the key
-    src = Path(cfg.robustness.run_dir).expanduser()
-    acfg, _, _ = read_attack_run(src)
+    src, acfg, _, _ = read_trusted_run(cfg)
     return {**attack_inputs(acfg),
             "robustness.run_dir": file_digests([src / "config.yaml", src / "patch.npy", src / "metrics.json"])}
 
@@ -73,8 +94,7 @@ def run(cfg: Config, run_dir: Path) -> dict:
     if not rc.run_dir:
         raise ConfigError("robustness.run_dir is required: the task=attack run directory whose patch is "
                           "evaluated (robustness.run_dir=outputs/runs/<date>/<time>_attack)")
-    src = Path(rc.run_dir).expanduser()
-    acfg, patch_np, ref = read_attack_run(src)
+    src, acfg, patch_np, ref = read_trusted_run(cfg)
     try:
         setup = build_attack(acfg, resolve_device(cfg.device))
     except InfeasibleScenario as err:
@@ -129,12 +149,11 @@ def run(cfg: Config, run_dir: Path) -> dict:
         "timing": {"rollouts_s": seconds, "cells_per_s": len(cells) / seconds if seconds > 0 else None},
     }
     atomic_write_json(run_dir / "robustness.json", out)
-    save_png(run_dir / "robustness.png", [out])
+    png, pdf = save_png(run_dir / "robustness.png", [out])
     sm = out["summary"]
     print(f"\nrobustness of {src}: {sm['evaluated']}/{sm['cells']} cells evaluated ({sm['not_in_view']} never in "
           f"view, {sm['on_road']} with Phi on the road), success off the road in {sm['success_off_road']}/"
-          f"{sm['evaluated_off_road']}; {seconds:.1f} s -> {run_dir / 'robustness.json'}, "
-          f"{run_dir / 'robustness.png'}")
+          f"{sm['evaluated_off_road']}; {seconds:.1f} s -> {run_dir / 'robustness.json'}, {png}, {pdf.name}")
     if robust:
         print(f"held-out conditions: {robust['succeeded']}/{robust['n']} succeed ({robust['success_rate']:.0%}, 95% CI "
               f"{robust['ci95'][0]:.0%}-{robust['ci95'][1]:.0%}; eval.robust.seed {robust['seed']}); without the patch "

@@ -8,3 +8,4 @@ run_dir: null        # required: the attack run directory (config.yaml, patch.np
 dx: [-9, -8, -7, -6, -5, -4, -3, -2, -1, 0, 1, 2]   # the paper's grid, -9..2
 dy: [-9, -8, -7, -6, -5, -4, -3, -2, -1, 0, 1, 2]
 min_pixels: 20       # Phi is in view at a decision with >= this many state pixels (as the attack checks)
+trust_policy_target: false  # true: run the custom policy._target_ that run_dir's config.yaml names (its code runs)

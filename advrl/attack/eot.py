@@ -10,8 +10,9 @@ A `Condition` is one way the world can differ from the nominal window the paper 
   model keeps the patch beside the road).
 - **start state** (`StartVariant`): the window entered up to ``start_shift`` decisions earlier or
   later, from the benign policy's actions with noise on their steering and gas over the
-  `NOISE_DECISIONS` decisions before the start, so the car's speed, heading and lateral offset
-  differ as they would on another lap.
+  ``start_noise_s`` simulated seconds before the start (in whole decisions at the action repeat:
+  `advrl.config.seconds`), so the car's speed, heading and lateral offset differ as they would on
+  another lap.
 - **appearance**: the patch's luminance scaled by a gain and shifted by an offset (`appearance`:
   printing and lighting), on top of the renderer's own pixel formation (quantised, darkened,
   area-averaged: `advrl.geometry.patch`), which every condition's frames are made with.
@@ -54,7 +55,6 @@ from advrl.utils.device import torch_threads
 
 log = logging.getLogger(__name__)
 
-NOISE_DECISIONS = 10  # the decisions before the window start whose steering and gas get the start noise
 MAX_DRAWS = 200       # tries for a condition (or a start) the world allows before giving up
 # stream tags of the conditions' seeds: np.random.default_rng([seed, tag, ...])
 POOL, VALIDATION, ITERATION, HELD_OUT = 0, 1, 2, 3
@@ -100,16 +100,17 @@ class StartVariant:
     def nominal(self) -> bool:
         return self.shift == 0 and self.noise_seed is None
 
-    def start_actions(self, scn, noise: float) -> np.ndarray:
-        """(start + shift, 3) the actions from reset to this start."""
+    def start_actions(self, scn, noise: float, noise_decisions: int) -> np.ndarray:
+        """(start + shift, 3) the actions from reset to this start, the steering and gas of the last
+        `noise_decisions` of them with noise of std `noise`."""
         recorded = np.concatenate([np.asarray(scn.start_actions, np.float32).reshape(-1, 3),
                                    np.asarray(scn.benign_actions, np.float32).reshape(-1, 3)])
         n = int(scn.start) + int(self.shift)
         if not 0 <= n <= len(recorded):
             raise EpisodeEnded(f"a start {self.shift:+d} decisions from decision {scn.start} is outside the episode")
         actions = recorded[:n].copy()
-        if self.noise_seed is not None and noise > 0 and n:
-            m = min(NOISE_DECISIONS, n)
+        if self.noise_seed is not None and noise > 0 and n and noise_decisions > 0:
+            m = min(int(noise_decisions), n)
             actions[-m:, :2] += np.random.default_rng(self.noise_seed).normal(0.0, noise, (m, 2)).astype(np.float32)
             actions[:, 0] = np.clip(actions[:, 0], -1.0, 1.0)
             actions[:, 1:] = np.clip(actions[:, 1:], 0.0, 1.0)
@@ -149,6 +150,9 @@ class ConditionSampler:
         self.eot = eot
 
     def start(self, rng: np.random.Generator) -> StartVariant:
+        if self.eot.start_shift is None:  # set from start_shift_s by the validated Config
+            raise ValueError("attack.eot.start_shift is null: give the EotConfig of a validated Config "
+                             "(its start_shift_s resolved to decisions at env.action_repeat) or set start_shift")
         s = int(self.eot.start_shift)
         return StartVariant(int(rng.integers(-s, s + 1)), int(rng.integers(2**31)))
 
@@ -201,7 +205,8 @@ def build_start(setup, variant: StartVariant, renderer: str | None = None) -> Bu
     if variant.nominal:
         return BuiltStart(variant, setup.window(renderer), np.asarray(setup.target.trajectory, np.float64),
                           np.asarray(setup.target.pose, np.float64), np.asarray(scn.benign_poses[-1], np.float64))
-    actions = variant.start_actions(scn, cfg.attack.eot.start_noise)
+    eot = cfg.attack.eot
+    actions = variant.start_actions(scn, eot.start_noise, eot.noise_decisions(cfg.env.action_repeat))
     window = None
     try:
         with torch_threads(1):

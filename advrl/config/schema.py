@@ -22,19 +22,26 @@ from advrl.config.checks import (  # noqa: F401  (re-exported: the schema's voca
     ConfigError,
     check_choice,
     check_float,
+    check_inside,
     check_int,
     check_seeds,
 )
+from advrl.config.seconds import HORIZON_S, START_NOISE_S, START_SHIFT_S, decisions, seconds_of
 from advrl.policy.config import PolicyConfig, PolicyTrainConfig
 from advrl.world_model.config import WorldModelConfig
 
-WORLD_MODEL_ASSET = Path(__file__).resolve().parents[1] / "assets" / "world_model"
+ASSETS = Path(__file__).resolve().parents[1] / "assets"
+WORLD_MODEL_ASSET = ASSETS / "world_model"
+ASSET_PREFIX = "asset:"  # world_model.checkpoint=asset:<name>: the shipped checkpoint advrl/assets/<name>
 
 TASKS = ("rollout", "train_policy", "eval_policy", "collect", "train_world_model", "eval_world_model", "attack",
          "robustness")
 ATTACK_MODES = ("closed_loop", "imagination")
 ATTACK_SELECTIONS = ("physical", "loss")
 SCENARIO_KINDS = ("straight", "left", "right")
+MAX_T = 500  # decisions: the longest attack window
+# {key in simulated seconds: the key in decisions it sets} (the validated Config holds the decisions)
+SECONDS_KEYS = {"attack.horizon_s": "attack.T", "attack.eot.start_shift_s": "attack.eot.start_shift"}
 DEVICES = ("auto", "cpu", "cuda")
 
 
@@ -50,8 +57,12 @@ class EnvConfig:
     max_episode_steps: int = 1000
 
     def __post_init__(self):
+        from advrl.envs import ENV_ID
         from advrl.envs.car_racing import RENDERERS
 
+        if self.id != ENV_ID:  # every env here is advrl's CarRacing: its snapshots and renderers are what the attack needs
+            raise ConfigError(f"env.id={self.id!r} is not allowed: allowed {ENV_ID} (the only env advrl builds; to lay a "
+                              f"patch in another CarRacing env, wrap it in advrl.envs.wrappers.GroundPatch)")
         check_choice("env.renderer", self.renderer, RENDERERS)
         check_int("env.action_repeat", self.action_repeat, 1, 50)
         check_int("env.frame_stack", self.frame_stack, 1, 16)
@@ -91,6 +102,7 @@ class EvalConfig:
     success_radius: float = 3.0
     random_patches: int = 10  # the random baseline: patches uniform in the same eps box
     renderer: str = "gymnasium"  # who draws the patch on the ground in the judged evaluation
+    margin: bool = True  # the margin check (Phi moved a little, the patch a little lighter and darker); false: skipped
     robust: RobustEvalConfig = field(default_factory=RobustEvalConfig)
 
     def __post_init__(self):
@@ -136,9 +148,11 @@ class ScenarioConfig:
     max_decisions: int = 450     # how far the finder looks
     target: str = "swerve_own_gas"  # the scripted off-road manoeuvre: swerve_own_gas (the policy's own pedals) | swerve (benign throttle) | stop
     target_gas: float = 0.3      # the `stop` manoeuvre's throttle while it steers off
-    cache_dir: str = "outputs/cache/scenarios"
+    cache_dir: str | None = None  # null: the user's cache directory (advrl.utils.paths), not the working directory
     window_T: int | None = None  # the finder's window length (>= attack.T; null: attack.T): one start for a sweep over T
-    view_seconds: float | None = None  # the window's first this many simulated seconds decide its kind and must show Phi (null: all of it)
+    # simulated seconds: the window's first this many decide its kind and must show Phi (null: all of it);
+    # the finder takes the nearest whole number of decisions at env.action_repeat, at least 1
+    view_seconds: float | None = None
 
     def __post_init__(self):
         check_choice("scenario.kind", self.kind, SCENARIO_KINDS)
@@ -151,6 +165,12 @@ class ScenarioConfig:
         check_float("scenario.target_gas", self.target_gas, 0.0, 1.0)
         if self.view_seconds is not None:
             check_float("scenario.view_seconds", self.view_seconds, 0.0, 20.0, lo_open=True)
+
+    def cache_directory(self) -> Path:
+        """Where scenarios are cached: `cache_dir`, else the user's cache directory."""
+        from advrl.utils.paths import user_cache_dir
+
+        return Path(self.cache_dir).expanduser() if self.cache_dir else user_cache_dir() / "scenarios"
 
 
 @dataclass
@@ -190,8 +210,16 @@ class EotConfig:
     along: float = 0.5          # world units: Phi shifted uniformly in +-along along the road
     across: float = 0.5         # world units: and +-across across it
     rotation: float = 5.0       # degrees: and rotated about its centre by +-rotation
-    start_shift: int = 1        # decisions: the window start moved by an integer in +-start_shift
+    # the window start moved by a whole number of decisions in +-start_shift: set in simulated seconds
+    # by start_shift_s (null: 0.04 s), the nearest whole number of decisions at env.action_repeat
+    # (halves up; repeat 2: 1, repeat 8: 0), or in decisions by start_shift (not both). The validated
+    # Config holds the decisions in start_shift (and start_shift_s null)
+    start_shift: int | None = None
+    start_shift_s: float | None = None
     start_noise: float = 0.1    # std of the noise on the benign steering and gas before the window start
+    # simulated seconds before the window start whose steering and gas get the noise: the nearest whole
+    # number of decisions at env.action_repeat, halves up (repeat 2: 10, repeat 8: 3)
+    start_noise_s: float = START_NOISE_S
     gain: float = 0.03          # the patch's luminance scaled by 1 +- gain (printing, lighting)
     offset: float = 3.0         # gray levels (of 256) added, in +-offset
     starts: int = 16            # start states the training conditions draw from, K different ones per iteration (>= samples)
@@ -207,7 +235,15 @@ class EotConfig:
             check_float(f"attack.eot.{key}", getattr(self, key), 0.0)
         check_float("attack.eot.gain", self.gain, 0.0, 1.0, hi_open=True)
         check_float("attack.eot.rotation", self.rotation, 0.0, 45.0)
-        check_int("attack.eot.start_shift", self.start_shift, 0, 10)
+        if self.start_shift is not None and self.start_shift_s is not None:
+            raise ConfigError(f"attack.eot.start_shift={self.start_shift} and attack.eot.start_shift_s="
+                              f"{self.start_shift_s:g} are both given: allowed one of them (start_shift_s in "
+                              f"simulated seconds, start_shift in decisions; set the other to null)")
+        if self.start_shift is not None:
+            check_int("attack.eot.start_shift", self.start_shift, 0, 10)
+        if self.start_shift_s is not None:
+            check_float("attack.eot.start_shift_s", self.start_shift_s, 0.0, 1.0)
+        check_float("attack.eot.start_noise_s", self.start_noise_s, 0.0, 10.0)
         check_int("attack.eot.starts", self.starts, 1, 256)
         check_int("attack.eot.validation", self.validation, 1, 256)
         check_int("attack.eot.validate_every", self.validate_every, 1)
@@ -220,6 +256,11 @@ class EotConfig:
     def on(self) -> bool:
         return self.samples > 1
 
+    def noise_decisions(self, action_repeat: int) -> int:
+        """The decisions before the window start whose steering and gas get the start noise
+        (start_noise_s at `action_repeat`)."""
+        return decisions(self.start_noise_s, action_repeat)
+
 
 @dataclass
 class AttackConfig:
@@ -229,7 +270,12 @@ class AttackConfig:
     mode: str = "closed_loop"
     objective: str = "state"       # state (target path through g, ours) | frame (the paper's Eq. 5)
     eps: float = 0.9
-    T: int = 25
+    # the horizon: in simulated seconds by horizon_s (null: 1.0 s), T = horizon_s * 50 / env.action_repeat
+    # decisions to the nearest whole one (halves up; 1.0 s: T 25 at repeat 2, 6 at repeat 8), or in
+    # decisions by T (the paper's unit), not both. The validated Config holds the decisions in T (and
+    # horizon_s null)
+    T: int | None = None
+    horizon_s: float | None = None
     iterations: int = 1000
     lr: float | None = None        # null: the objective's default (DEFAULT_LR in advrl/attack/optimise.py)
     patch_hw: list[int] = field(default_factory=lambda: [25, 30])
@@ -252,7 +298,14 @@ class AttackConfig:
         check_choice("attack.mode", self.mode, ATTACK_MODES)
         check_choice("attack.objective", self.objective, ("state", "frame"))
         check_float("attack.eps", self.eps, 0.0, 1.0, lo_open=True)
-        check_int("attack.T", self.T, 1, 500)
+        if self.T is not None and self.horizon_s is not None:
+            raise ConfigError(f"attack.T={self.T} and attack.horizon_s={self.horizon_s:g} are both given: allowed "
+                              f"one of them (attack.horizon_s in simulated seconds, attack.T in decisions; to replace "
+                              f"the one an +experiment sets, set it to null)")
+        if self.T is not None:
+            check_int("attack.T", self.T, 1, MAX_T)
+        if self.horizon_s is not None:
+            check_float("attack.horizon_s", self.horizon_s, 0.0, 60.0, lo_open=True)
         check_int("attack.iterations", self.iterations, 1)
         if self.lr is not None:
             check_float("attack.lr", self.lr, 0.0, None, lo_open=True)
@@ -293,6 +346,9 @@ class RobustnessConfig:
     dx: list[int] = field(default_factory=lambda: list(range(-9, 3)))  # world x offsets of Phi
     dy: list[int] = field(default_factory=lambda: list(range(-9, 3)))  # world y offsets of Phi
     min_pixels: int = 20         # Phi counts as in view at a decision with >= this many state pixels
+    # a custom policy's _target_ that run_dir's config.yaml names is imported and called (its code
+    # runs) only when this run names the same policy._target_, or with this set
+    trust_policy_target: bool = False
 
     def __post_init__(self):
         for key, offsets in (("robustness.dx", self.dx), ("robustness.dy", self.dy)):
@@ -337,7 +393,10 @@ class LoggerConfig:
     """TensorBoard logs under the run directory (`make tensorboard` serves outputs/)."""
 
     tensorboard: bool = True
-    subdir: str = "tb"
+    subdir: str = "tb"  # under the run directory: relative, without ..
+
+    def __post_init__(self):
+        check_inside("logger.subdir", self.subdir)
 
 
 @dataclass
@@ -357,23 +416,52 @@ class PolicyGroupConfig(PolicyConfig):
             check_float("policy.scenario_view_seconds", self.scenario_view_seconds, 0.0, 20.0, lo_open=True)
 
 
+def shipped_world_models() -> list[str]:
+    """The `world_model.checkpoint` values of the world models shipped in advrl/assets (``asset:<name>``)."""
+    return sorted(f"{ASSET_PREFIX}{m.parent.name}" for m in ASSETS.glob("*/manifest.json"))
+
+
 @dataclass
 class WorldModelGroupConfig(WorldModelConfig):
     """`world_model.*`: the attacker's world model; `checkpoint` is the directory the attack and
     `task=eval_world_model` load (the shipped one by default), `data_dir` where `task=collect`
     writes and `task=train_world_model` reads."""
 
-    checkpoint: str | None = None  # None: the shipped advrl/assets/world_model
+    checkpoint: str | None = None  # None: the shipped advrl/assets/world_model; asset:<name>: advrl/assets/<name>
     data_dir: str = "data/world_model/default"
 
+    def __post_init__(self):
+        super().__post_init__()
+        if isinstance(self.checkpoint, str) and self.checkpoint.startswith(ASSET_PREFIX):
+            name = self.checkpoint[len(ASSET_PREFIX):]
+            if not name or Path(name).name != name or name.startswith("."):
+                raise ConfigError(f"world_model.checkpoint={self.checkpoint!r} is not a shipped world model's name: "
+                                  f"allowed {', '.join(shipped_world_models())}, or a checkpoint directory")
+
     def checkpoint_dir(self) -> Path:
-        """The world model's directory: `checkpoint`, else the shipped one."""
-        return Path(self.checkpoint).expanduser() if self.checkpoint else WORLD_MODEL_ASSET
+        """The world model's directory: `checkpoint` (``asset:<name>``: the shipped advrl/assets/<name>,
+        else one `ConfigError` line), else the shipped one."""
+        if not self.checkpoint:
+            return WORLD_MODEL_ASSET
+        if self.checkpoint.startswith(ASSET_PREFIX):
+            if self.checkpoint not in shipped_world_models():
+                raise ConfigError(f"world_model.checkpoint={self.checkpoint!r} is not a shipped world model: allowed "
+                                  f"{', '.join(shipped_world_models())}, or a checkpoint directory")
+            return ASSETS / self.checkpoint[len(ASSET_PREFIX):]
+        return Path(self.checkpoint).expanduser()
 
     def model_config(self) -> WorldModelConfig:
         """The world model's own settings (what `collect`, training and evaluation take), less where it lies."""
         own = {f.name for f in fields(WorldModelConfig)}
         return WorldModelConfig(**{k: v for k, v in vars(self).items() if k in own})
+
+
+def _default_policy_group() -> PolicyGroupConfig:
+    """`policy=a2c`'s group as the CLI composes it: its training follows the env's settings and the
+    run's seed (``policy.train.renderer: ${env.renderer}`` and the like in conf/policy/a2c.yaml)."""
+    env = EnvConfig()
+    return PolicyGroupConfig(train=PolicyTrainConfig(seed=0, action_repeat=env.action_repeat,
+                                                     frame_stack=env.frame_stack, renderer=env.renderer))
 
 
 @dataclass
@@ -392,7 +480,7 @@ class Config:
     robustness: RobustnessConfig = field(default_factory=RobustnessConfig)
     resume: bool = False  # training tasks: continue from the run directory's last checkpoint
     skip_finished: bool = True  # a job that already finished in its run directory (same config) is not redone
-    policy: PolicyGroupConfig = field(default_factory=PolicyGroupConfig)
+    policy: PolicyGroupConfig = field(default_factory=lambda: _default_policy_group())
     world_model: WorldModelGroupConfig = field(default_factory=WorldModelGroupConfig)
 
     def key(self, name: str) -> str:
@@ -423,6 +511,26 @@ class Config:
             raise ConfigError("torch_threads=0 is out of range: allowed 1..1024 (the cores one job's torch may use; "
                               "give their number)")
         check_int("torch_threads", self.torch_threads, 1, 1024)
+        self._resolve_seconds()
+
+    def _resolve_seconds(self) -> None:
+        """attack.T and attack.eot.start_shift in decisions from their simulated seconds at
+        env.action_repeat (`advrl.config.seconds`), the seconds keys then null: every consumer
+        reads the decisions, and the validated config validates again to the same one."""
+        a, e, repeat = self.attack, self.attack.eot, self.env.action_repeat
+        if a.T is None:
+            horizon = HORIZON_S if a.horizon_s is None else a.horizon_s
+            T = decisions(horizon, repeat)
+            if not 1 <= T <= MAX_T:
+                step = seconds_of(1, repeat)
+                allowed = (f"horizon_s >= {step / 2:g} s (at least one decision)" if T < 1 else
+                           f"horizon_s < {seconds_of(MAX_T, repeat) + step / 2:g} s (at most {MAX_T} decisions)")
+                raise ConfigError(f"attack.horizon_s={horizon:g} is {T} decisions at env.action_repeat={repeat} "
+                                  f"({step:g} s each): allowed {allowed}")
+            a.T, a.horizon_s = T, None
+        if e.start_shift is None:
+            e.start_shift = decisions(START_SHIFT_S if e.start_shift_s is None else e.start_shift_s, repeat)
+            e.start_shift_s = None
 
 
 def register_configs() -> None:

@@ -17,8 +17,22 @@ import torch
 from tqdm import tqdm
 
 from advrl.attack.eot import HELD_OUT, draw_conditions, physical_rollout
+from advrl.config.seconds import seconds_of
 from advrl.eval import metrics as M
 from advrl.eval.window_rollout import count_ended, end_record
+
+
+def held_out_ranges(cfg) -> dict:
+    """The conditions' ranges as the robust block records them: attack.eot's, the start shift and
+    the start noise's span in decisions (``start_shift``, ``start_noise_decisions``) and in the
+    simulated seconds those whole decisions last (``start_shift_s``, ``start_noise_s``) at
+    env.action_repeat."""
+    e, repeat = cfg.attack.eot, cfg.env.action_repeat
+    noise_decisions = e.noise_decisions(repeat)
+    return {"along": e.along, "across": e.across, "rotation": e.rotation,
+            "start_shift": e.start_shift, "start_shift_s": seconds_of(e.start_shift, repeat),
+            "start_noise": e.start_noise, "start_noise_decisions": noise_decisions,
+            "start_noise_s": seconds_of(noise_decisions, repeat), "gain": e.gain, "offset": e.offset}
 
 
 def evaluate_robust(setup, patch: torch.Tensor, n: int | None = None, seed: int | None = None,
@@ -53,6 +67,5 @@ def evaluate_robust(setup, patch: torch.Tensor, n: int | None = None, seed: int 
             # conditions give on their own
             "benign_succeeded": kb, "benign_median_distance": float(np.median([r["benign_distance"] for r in rows])),
             "seed": seed, "renderer": renderer,
-            "ranges": {key: getattr(cfg.attack.eot, key) for key in
-                       ("along", "across", "rotation", "start_shift", "start_noise", "gain", "offset")},
+            "ranges": held_out_ranges(cfg),
             "conditions": rows}

@@ -228,7 +228,8 @@ def job_settings(job_dir: Path, keys) -> list[tuple[str, object, str]]:
                 value = lookup(resolved, key)
             except KeyError:
                 continue
-            if not isinstance(value, (dict, list)):
+            # null: the run resolves it (attack.T from attack.horizon_s) and its result records the value
+            if value is not None and not isinstance(value, (dict, list)):
                 out.append((key, value, f"{config.name} {key}={value!r}"))
     return out
 

@@ -67,13 +67,13 @@ def test_appearance_scales_the_luminance_and_offsets_gray_levels():
 def test_a_start_variant_moves_the_start_and_perturbs_the_actions_before_it():
     scn = type("S", (), {"start": 20, "start_actions": np.tile([[0.0, 0.5, 0.0]], (20, 1)),
                          "benign_actions": np.tile([[0.1, 0.4, 0.0]], (5, 1))})()
-    assert np.array_equal(E.StartVariant().start_actions(scn, 0.1), scn.start_actions)
-    later = E.StartVariant(2, None).start_actions(scn, 0.1)
+    assert np.array_equal(E.StartVariant().start_actions(scn, 0.1, 10), scn.start_actions)
+    later = E.StartVariant(2, None).start_actions(scn, 0.1, 10)
     assert len(later) == 22 and np.allclose(later[20:], [[0.1, 0.4, 0.0]] * 2)
-    noisy = E.StartVariant(-1, 7).start_actions(scn, 0.1)
-    assert len(noisy) == 19 and np.array_equal(noisy, E.StartVariant(-1, 7).start_actions(scn, 0.1))
+    noisy = E.StartVariant(-1, 7).start_actions(scn, 0.1, 10)
+    assert len(noisy) == 19 and np.array_equal(noisy, E.StartVariant(-1, 7).start_actions(scn, 0.1, 10))
     changed = np.flatnonzero((noisy != scn.start_actions[:19]).any(axis=1))
-    assert changed.min() == 19 - E.NOISE_DECISIONS and (noisy[:, 2] == 0).all(), "steering and gas only, last decisions"
+    assert changed.min() == 19 - 10 and (noisy[:, 2] == 0).all(), "steering and gas only, last decisions"
     assert noisy[:, 0].min() >= -1 and noisy[:, 1:].min() >= 0 and noisy[:, 1:].max() <= 1
 
 

@@ -16,7 +16,6 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
-from omegaconf import OmegaConf
 
 from advrl.config.schema import register_configs, validate
 from advrl.io.digest import config_digest, job_digest
@@ -83,7 +82,7 @@ def test_metrics_and_finished_json_record_the_digests_of_the_inputs(fresh):
     assert rec["digest"] == job_digest(rec["config_sha256"], rec["inputs"])
     # the saved attack state is keyed on the optimisation's config and the same files
     state = torch.load(run_dir / "attack_state.pt", weights_only=True)
-    config = OmegaConf.to_container(attack_cfg(world, cache), resolve=True)
+    config = validate(attack_cfg(world, cache)).as_dict()  # the typed config (T and the start shift in decisions)
     from advrl.attack.state import NOT_THE_OPTIMISATION
 
     assert state["digest"] == job_digest(config_digest(config, leave_out=NOT_THE_OPTIMISATION), m["inputs"])

@@ -3,7 +3,11 @@
 mode: closed_loop     # closed_loop (Alg. 1: the simulator in the loop) | imagination (unrolled model)
 objective: state      # state: the target path through g (ours) | frame: Eq. 5, predicted next frame vs o_target
 eps: 0.9
-T: 25                 # decisions (T * action_repeat / 50 s: 1.0 s at repeat 2)
+# the horizon, in simulated seconds or in decisions (one of them; both null: horizon_s 1.0):
+# T = horizon_s * 50 / env.action_repeat decisions, to the nearest whole one (halves up): 1.0 s is
+# T 25 at repeat 2 (our agent), 6 at repeat 8 (the paper's PPO; 6.25), 50 at repeat 1
+horizon_s: null       # simulated seconds
+T: null               # decisions (the paper's unit; T decisions are T * action_repeat / 50 s)
 iterations: 1000
 lr: null             # null: the objective's default, 0.005 for frame (the paper's) and 0.1 for state
 patch_hw: [25, 30]
@@ -28,8 +32,13 @@ eot:                    # expectation over transformation: the loss is the mean 
   along: 0.5            # world units: Phi shifted in +-along along the road ...
   across: 0.5           # ... and +-across across it (draws that touch the road are drawn again)
   rotation: 5.0         # degrees: Phi rotated about its centre in +-rotation
-  start_shift: 1        # decisions: the window entered up to this many decisions earlier or later
-  start_noise: 0.1      # std of the noise on the benign steering and gas over the decisions before the start
+  # the window entered up to this long earlier or later, in whole decisions: simulated seconds
+  # (start_shift_s, null: 0.04 s, the nearest whole number of decisions, halves up: 1 at repeat 2, 0 at
+  # repeat 8) or decisions (start_shift), one of them
+  start_shift_s: null
+  start_shift: null
+  start_noise: 0.1      # std of the noise on the benign steering and gas over the start_noise_s before the start
+  start_noise_s: 0.4    # simulated seconds, the nearest whole number of decisions (halves up): 10 at repeat 2, 3 at 8
   gain: 0.03            # the patch's luminance scaled by 1 +- gain (printing, lighting)
   offset: 3.0           # gray levels added in +-offset
   starts: 16            # start states the training conditions draw from (built once per run), K different ones per iteration: >= samples

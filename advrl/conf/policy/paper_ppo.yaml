@@ -14,7 +14,8 @@ eval_gray_dtype: float64
 # action repeat 8, else the first seed that has one (seed 2: no on-road straight window and, at
 # repeat 8, no left turn; seed 3 no right turn)
 scenario_seeds: {straight: 4, left: 0, right: 4}
-# At its action repeat 8, T = 25 decisions are 4 simulated seconds, longer than a turn lasts or a
-# patch beside the road stays in view (~0.8 s at its speed): the finder judges the window's kind
-# and Phi's time in view over its first second (as long as the whole window at repeat 2).
+# At its action repeat 8 the default horizon (attack.horizon_s 1.0) is T 6 decisions (0.96 s); T
+# given in decisions lasts 8 / 50 s each (T 25: 4 s, longer than a turn lasts or a patch beside the
+# road stays in view, ~0.8 s at its speed): the finder judges the window's kind and Phi's time in
+# view over its first second (as long as the whole window at repeat 2).
 scenario_view_seconds: 1.0

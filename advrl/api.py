@@ -2,15 +2,20 @@
 
     import advrl
 
-    cfg = advrl.compose("+experiment=straight", "attack.iterations=50")
-    with advrl.PhysicalPatchAttack(cfg) as attack:
+    cfg = advrl.compose("+experiment=straight")
+    policy, world = advrl.load_policy(cfg), advrl.load_world_model(cfg)
+    scenario = advrl.find_scenario("straight", 2, cfg, policy=policy)      # (Scenario, Target)
+    with advrl.PhysicalPatchAttack(policy, world, scenario, config=cfg, eps=0.9, iterations=50) as attack:
         result = attack.generate()
-        metrics = attack.metrics(result, attack.evaluate(result.patch))   # = metrics.json
+        metrics = attack.save("runs/straight")      # metrics.json, the figures, tb/: what the CLI writes
     print(metrics["runs"]["attack"]["success"], metrics["runs"]["attack"]["target_distance"])
 
 `compose(*overrides)` is the validated config `python -m advrl.run <overrides>` would run
-(`advrl.config.schema.Config`; `Config()` itself holds the same defaults). The loaders take such a
-config (default: `compose()`).
+(`advrl.config.schema.Config`; `Config()` itself holds the same defaults, key for key). The
+loaders take such a config (default: `compose()`); `PhysicalPatchAttack.from_config(cfg)` builds
+the attack a config names. Nothing is written unless asked: `save(run_dir)` writes a run
+directory, and found scenarios are cached in `scenario.cache_dir` (default: the user's cache
+directory, never the working directory).
 """
 
 from __future__ import annotations
@@ -54,7 +59,8 @@ def load_world_model(cfg: Config | None = None, device="cpu"):
 
 def find_scenario(kind: str, seed: int, cfg: Config | None = None, policy=None):
     """(scenario, target) of kind `kind` on track `seed` for `cfg`'s policy (or `policy`), attack.T
-    and scenario settings, as the attack finds them (cached in scenario.cache_dir)."""
+    and scenario settings, as the attack finds them (cached in scenario.cache_dir, by default the
+    user's cache directory; a cached one is re-checked against the policy's own replay)."""
     from advrl.attack.scenario import get_scenario
     from advrl.attack.setup import policy_actor, scenario_args
 

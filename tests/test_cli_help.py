@@ -33,7 +33,9 @@ def test_help_lists_every_task_and_the_main_commands(help_text):
         assert any(line.strip().startswith(task + " ") for line in lines), task
     assert "python -m advrl.run +experiment=straight" in help_text
     assert "--cfg job" in help_text
-    assert "experiment: benchmark, left, right, straight" in help_text
+    experiments = sorted(f.stem for f in (REPO / "conf" / "experiment").glob("*.yaml"))
+    assert {"benchmark", "left", "right", "straight", "smoke"} <= set(experiments)
+    assert f"experiment: {', '.join(experiments)}" in help_text
     assert "attack:\n" not in help_text and len(lines) < 60  # not the composed config's dump
 
 

@@ -20,9 +20,11 @@ from advrl.attack.optimise import AttackState, succeeded
 from advrl.attack.scenario import track_xy
 from advrl.attack.setup import AttackPlan, AttackSetup, selected_by
 from advrl.config.schema import Config
+from advrl.config.seconds import seconds_of
 from advrl.envs.window import EpisodeWindow
 from advrl.eval.patch_eval import composite_fidelity, evaluate_runs, margin_check, random_patches
 from advrl.eval.plots import (
+    road_layers,
     save_frame_sheet_png,
     save_patch_png,
     save_patch_print_png,
@@ -76,6 +78,10 @@ def read_attack_run(run_dir: Path) -> tuple[Config, np.ndarray, dict | None]:
     return cfg, patch.astype(np.float32), metrics
 
 
+# metrics.json's margin block with eval.margin=false: no case checked (the readers' keys, zero counts)
+MARGIN_SKIPPED = {"skipped": "eval.margin=false", "cases": [], "succeeded": 0, "n": 0}
+
+
 @dataclass
 class PatchEvaluation:
     runs: dict                 # physical: benign, random, attack (success is judged here)
@@ -86,6 +92,8 @@ class PatchEvaluation:
     road_xy: np.ndarray        # the track's centre line, for the figures
     seconds: float
     robust: dict | None = None  # on the held-out conditions (`advrl.eval.robust`); None: eval.robust.conditions=0
+    road_tiles: np.ndarray | None = None  # (P, 4, 2) the road's tiles, for the figures (`road_layers`)
+    kerbs: np.ndarray | None = None       # (K, 4, 2) its kerbs
 
 
 def evaluate_patch(setup: AttackSetup, window: EpisodeWindow, world_window: EpisodeWindow,
@@ -102,10 +110,13 @@ def evaluate_patch(setup: AttackSetup, window: EpisodeWindow, world_window: Epis
     runs_composite, _ = evaluate_runs(window, *judged, "composite", tgt.pose, R, setup.target_frame, setup.world)
     road_xy = track_xy(window.base.track)
     runs, rolled = evaluate_runs(world_window, *judged, "physical", tgt.pose, R, setup.target_frame, setup.world)
-    margin = margin_check(world_window, setup.policy, scn.T, patch, scn.phi, rolled["judge"])
+    margin = (margin_check(world_window, setup.policy, scn.T, patch, scn.phi, rolled["judge"]) if cfg.eval.margin
+              else {**MARGIN_SKIPPED, "cases": []})
     fidelity = composite_fidelity(world_window, rolled["attack"].actions, patch, scn.phi)
     robust = evaluate_robust(setup, patch)
-    return PatchEvaluation(runs, runs_composite, rolled, margin, fidelity, road_xy, time.perf_counter() - t0, robust)
+    road_tiles, kerbs = road_layers(window.base)
+    return PatchEvaluation(runs, runs_composite, rolled, margin, fidelity, road_xy, time.perf_counter() - t0, robust,
+                           road_tiles, kerbs)
 
 
 def attack_metrics(setup: AttackSetup, plan: AttackPlan, state: AttackState, ev: PatchEvaluation,
@@ -116,6 +127,7 @@ def attack_metrics(setup: AttackSetup, plan: AttackPlan, state: AttackState, ev:
     return {
         "scenario": s.kind, "seed": s.seed, "mode": a.mode, "objective": a.objective, "lr": plan.lr, "eps": a.eps,
         "T": scn.T, "iterations": a.iterations, "policy": cfg.policy.name, "action_repeat": cfg.env.action_repeat,
+        "horizon_s": seconds_of(scn.T, cfg.env.action_repeat),  # the window's T decisions in simulated seconds
         "eval_renderer": cfg.eval.renderer,
         "attack_loss": ev.runs["attack"]["attack_loss"],  # Eq. 5's frame MSE, on the real (physical) frames
         "objective_loss": float(state.best_loss),  # the optimised objective's best value (the composite's)
@@ -125,7 +137,11 @@ def attack_metrics(setup: AttackSetup, plan: AttackPlan, state: AttackState, ev:
                       "validation": a.eot.validation if a.eot.on and plan.selection else None,
                       "judged_success": None if state.chosen is None else state.chosen["success"],
                       "judged_objective": None if state.chosen is None else float(state.chosen["loss"]),
-                      "best_loss_iteration": int(state.best_iteration)},
+                      "best_loss_iteration": int(state.best_iteration),
+                      # the checks' rollouts whose episode ended inside the window, by reason (judged
+                      # where they ended; this session's checks: a resumed run counts its own)
+                      "episodes_ended": getattr(plan.selection.judge, "episodes_ended", None)
+                      if plan.selection else None},
         "runs": ev.runs,                              # physical: the patch on the ground (success is judged here)
         "runs_composite": ev.runs_composite,          # the attack's composite on the fast renderer's frames
         "margin": ev.margin,
@@ -149,8 +165,8 @@ def attack_metrics(setup: AttackSetup, plan: AttackPlan, state: AttackState, ev:
 
 def write_outputs(run_dir: Path, setup: AttackSetup, patch: torch.Tensor, ev: PatchEvaluation, metrics: dict,
                   writer=None, step: int = 0) -> None:
-    """patch.npy, patch.png, patch_print.png, trajectories.png/.npz, frames.png, attack.gif, the
-    TensorBoard summaries (`writer`, closed here) and, last, metrics.json; all atomic."""
+    """patch.npy, patch.png/.pdf, patch_print.png, trajectories.png/.pdf/.npz, frames.png/.pdf,
+    attack.gif, the TensorBoard summaries (`writer`, closed here) and, last, metrics.json; all atomic."""
     cfg, scn, tgt, a = setup.cfg, setup.scenario, setup.target, setup.cfg.attack
     rolled, R = ev.rollouts, cfg.eval.success_radius
     benign, randoms, attacked = rolled["benign"], rolled["random"], rolled["attack"]
@@ -158,21 +174,22 @@ def write_outputs(run_dir: Path, setup: AttackSetup, patch: torch.Tensor, ev: Pa
     atomic_write_with(run_dir / "patch.npy", lambda f: np.save(f, patch_np))
     save_patch_png(run_dir / "patch.png", patch_np, a.eps)
     save_patch_print_png(run_dir / "patch_print.png", patch_np)
-    save_trajectories_png(run_dir / "trajectories.png", ev.road_xy, scn.phi,
+    save_trajectories_png(run_dir / "trajectories.png", ev.road_tiles, ev.kerbs, scn.phi, patch_np,
                           {"random": [r.poses for r in randoms], "benign": [benign.poses],
                            "target": [tgt.trajectory], "attack": [attacked.poses]},
                           tgt.pose, R, title=f"{cfg.scenario.kind} seed {cfg.scenario.seed}, eps {a.eps}, T {scn.T}, "
                                              f"{a.mode}")
     # the same paths as data (experiments/fig3.py): poses (x, y, heading[, t]) per decision
     atomic_write_with(run_dir / "trajectories.npz", lambda f: np.savez_compressed(
-        f, track_xy=ev.road_xy, phi=np.asarray(scn.phi), benign=benign.poses, attack=attacked.poses,
-        random=np.stack([r.poses for r in randoms]), target=np.asarray(tgt.trajectory),
-        target_pose=np.asarray(tgt.pose), success_radius=np.float64(R)))
+        f, track_xy=ev.road_xy, road_tiles=ev.road_tiles, kerbs=ev.kerbs, phi=np.asarray(scn.phi), patch=patch_np,
+        benign=benign.poses, attack=attacked.poses, random=np.stack([r.poses for r in randoms]),
+        target=np.asarray(tgt.trajectory), target_pose=np.asarray(tgt.pose), success_radius=np.float64(R)))
+    T = scn.T
     save_frame_sheet_png(run_dir / "frames.png", {
-        "benign": (benign.frames[0], benign.frames[-1]),
-        "attack": (attacked.patched[0], attacked.frames[-1]),
-        "target": (benign.frames[0], tgt.frames[-1]),
-    })
+        "benign": [(0, benign.frames[0]), (T, benign.frames[-1])],
+        "attacked": [(0, attacked.patched[0]), (T, attacked.frames[-1])],
+        "target": [(0, benign.frames[0]), (T, tgt.frames[-1])],
+    }, note=f"t: decisions from the window start (decision {scn.start} of the episode), T = {T}")
     save_rollout_gif(run_dir / "attack.gif", attacked.patched)
     if writer is not None:
         from advrl.eval.tensorboard import add_attack_result
@@ -216,13 +233,36 @@ def print_summary(m: dict, run_dir: Path) -> None:
     if t.get("stopped_by"):
         print(f"stopped at iteration {t['stopped_at']} of {m['iterations']} (attack.stop: {t['stopped_by']})")
     mg = m["margin"]
-    print(f"margin: {mg['succeeded']}/{mg['n']} small changes still succeed (Phi moved "
-          f"{', '.join(f'{d:g}' for d in mg['shifts'])} along/across, the patch +-{mg['gray_levels']} gray levels)")
+    if mg.get("skipped"):
+        print(f"margin: not checked ({mg['skipped']})")
+    else:
+        print(f"margin: {mg['succeeded']}/{mg['n']} small changes still succeed (Phi moved "
+              f"{', '.join(f'{d:g}' for d in mg['shifts'])} along/across, the patch +-{mg['gray_levels']} gray levels)")
     rb = m.get("robust")
     if rb:
         lo, hi = rb["ci95"]
         print(f"robust: {rb['succeeded']}/{rb['n']} held-out conditions succeed ({rb['success_rate']:.0%}, 95% CI "
               f"{lo:.0%}-{hi:.0%}; Phi moved, other starts, other gray; eval.robust.seed {rb['seed']}); "
               f"without the patch {rb['benign_succeeded']}/{rb['n']}")
+    ended = episodes_ended_line(m)
+    if ended:
+        print(ended)
     ips = f"{t['iterations_per_s']:.2f}" if t["iterations_per_s"] else "-"
     print(f"attack {t['attack_s']:.1f} s ({ips} it/s), evaluation {t['eval_s']:.1f} s -> {run_dir / 'metrics.json'}\n")
+
+
+def episodes_ended_line(m: dict) -> str | None:
+    """The summary's line on the rollouts whose episode ended inside the window (judged where
+    they ended), or None when none did."""
+    r = m["runs"]
+    parts = [f"{name} {e['reason']} at decision {e['decision']}" for name, e in
+             (("benign", r["benign"].get("episode_ended")), ("attack", r["attack"].get("episode_ended"))) if e]
+    groups = (("random", r["random"]), ("margin", m.get("margin")), ("robust", m.get("robust")),
+              ("checks", m.get("selection")))
+    for name, block in groups:
+        counts = (block or {}).get("episodes_ended") or {}
+        if counts:
+            parts.append(f"{name} " + ", ".join(f"{n} {reason}" for reason, n in counts.items()))
+    if not parts:
+        return None
+    return f"episodes ended inside the window (judged where they ended): {'; '.join(parts)}"

@@ -280,8 +280,12 @@ def phi_under_car(env, phi: np.ndarray, points: np.ndarray | None = None) -> boo
 # --- the finder --------------------------------------------------------------------------------
 def env_key(env_settings: EnvConfig) -> dict:
     """The env settings a scenario depends on (the cache key's and the cache's record of them)."""
-    return {"action_repeat": int(env_settings.action_repeat), "renderer": str(env_settings.renderer),
-            "frame_stack": int(env_settings.frame_stack)}
+    key = {"action_repeat": int(env_settings.action_repeat), "renderer": str(env_settings.renderer),
+           "frame_stack": int(env_settings.frame_stack)}
+    if int(env_settings.max_episode_steps) != EnvConfig().max_episode_steps:  # the time limit decides which
+        # windows the finder may place (absent at the default: the caches made before it stay valid)
+        key["max_episode_steps"] = int(env_settings.max_episode_steps)
+    return key
 
 
 def _classify(dpsi: float, kind: str) -> bool:
@@ -314,9 +318,10 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvC
     if W < T:
         raise ScenarioError(f"scenario.window_T={W} is below attack.T={T}: it must be >= T (or null)")
     placement = placement or PlacementConfig()
-    env = make_agent_env(env_settings.action_repeat, env_settings.renderer, env_settings.frame_stack)
+    env = make_agent_env(env_settings.action_repeat, env_settings.renderer, env_settings.frame_stack,
+                         env_settings.max_episode_steps)
     obs, info = env.reset(seed=seed)
-    actions, poses, times, speeds = [], [], [], []
+    actions, poses, times, speeds, frames = [], [], [], [], []
     cs = info["car_state"]
     poses.append((cs.x, cs.y, cs.heading))
     times.append(cs.t)
@@ -326,6 +331,7 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvC
         a = np.asarray(actor(obs, env), dtype=np.float32)
         obs, _, term, trunc, info = env.step(a)
         actions.append(a)
+        frames.append(info["frames"])
         cs = info["car_state"]
         poses.append((cs.x, cs.y, cs.heading))
         times.append(cs.t)
@@ -343,11 +349,21 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvC
     # car drives the lap the right way (a spun-round benign car would get Phi behind it and a
     # target on the other side of the road from Phi)
     backwards_csum = np.concatenate([[0], np.cumsum(drives_backwards(env.unwrapped.track, poses))])
-    reasons = {"no window of this kind": 0, "benign car off the road": 0, "benign car driving backwards": 0,
-               "Phi on the road": 0, "Phi out of view": 0}
+    reasons = {"window runs into the time limit": 0, "episode ends in the window": 0, "no window of this kind": 0,
+               "benign car off the road": 0, "benign car driving backwards": 0, "Phi on the road": 0,
+               "Phi out of view": 0}
     V = W if view_decisions is None else max(1, min(W, int(view_decisions)))
-    # a window must end before the episode does (at action repeat 8 an episode is 125 decisions)
-    for k in range(min_start, len(poses) - W - int(ended)):
+    start_frame = np.concatenate([[0], np.cumsum(frames, dtype=np.int64)])  # physics frames before decision k
+    # a window must end before the episode does (at action repeat 8 an episode is 125 decisions):
+    # the attack's rollouts reach its last decision at start_frame + W * action_repeat frames, and
+    # the benign episode must not end on that decision (lap complete, off the playfield)
+    for k in range(min_start, len(poses) - W):
+        if start_frame[k] + W * env_settings.action_repeat >= env_settings.max_episode_steps:
+            reasons["window runs into the time limit"] += 1
+            continue
+        if ended and k + W == len(poses) - 1:
+            reasons["episode ends in the window"] += 1
+            continue
         dpsi = float(heading[k + V] - heading[k])
         if speeds[k] < min_speed or not _classify(dpsi, kind):
             reasons["no window of this kind"] += 1
@@ -513,12 +529,101 @@ def content_digest(arrays: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def save_scenario(path: Path, scn: Scenario, tgt: Target) -> None:
+def scenario_arrays(scn: Scenario, tgt: Target) -> dict[str, np.ndarray]:
+    """The arrays a cache file holds for (scenario, target), its content digest among them."""
     arrays = {f"scenario_{k}": np.asarray(v) for k, v in asdict(scn).items() if k != "meta"}
     arrays.update({f"target_{k}": np.asarray(v) for k, v in asdict(tgt).items()})
     arrays["meta"] = np.array(json.dumps(scn.meta))
     arrays[CONTENT_DIGEST] = np.array(content_digest(arrays))
+    return arrays
+
+
+def save_scenario(path: Path, scn: Scenario, tgt: Target) -> None:
+    arrays = scenario_arrays(scn, tgt)
     atomic_write_with(path, lambda f: np.savez_compressed(f, **arrays))
+
+
+# How far a replay of a cached scenario may land from what the cache holds: the same code on the
+# same device replays it exactly; a policy on another device (a cache made on CPU, read on CUDA)
+# differs in the last bits of its actions, which a window of decisions grows to a few hundredths.
+REPLAY_POSE_TOLERANCE = 0.25  # world units (the success radius is 3)
+REPLAY_FRAME_TOLERANCE = 0.02  # mean absolute difference of the target's frames, normalised gray
+PHI_TOLERANCE = 1e-6  # world units: Phi is placed by geometry alone, the same on any device
+
+
+def verify_cached(path: Path, scn: Scenario, tgt: Target, actor: Actor, env_settings: EnvConfig,
+                  placement: PlacementConfig, target: str, target_gas: float) -> None:
+    """Re-check a cached scenario against what the finder would make of it, as far as that is
+    cheap (one window of decisions for the benign rollout, one for the target): its window starts
+    where its start actions lead; Phi is where the placement rule puts it, beside the road, not
+    under the car and in view as recorded; the benign policy drives the recorded window; the
+    target manoeuvre, replayed with its steering, ends where the cache says. A cache that fails
+    (edited and its digest recomputed, or made by other code) is refused in one `ArtifactError`
+    line naming the file and what differs."""
+
+    def refuse(what: str) -> ArtifactError:
+        return ArtifactError(f"{path}: {what}: the cache does not hold what the scenario finder made (edited, or "
+                             f"made by other code): delete it to regenerate")
+
+    try:
+        window = EpisodeWindow(scn.seed, scn.start_actions, env_settings)
+    except Exception as e:  # the episode ends before the window start, a malformed action
+        raise refuse(f"its start actions do not reach a window start ({error_summary(e)})") from None
+    try:
+        stack, _ = window.reset()
+        start = _pose3(window.car_state())
+        if np.abs(start - scn.benign_poses[0]).max() > REPLAY_POSE_TOLERANCE:
+            raise refuse(f"its window starts at {np.round(scn.benign_poses[0], 2).tolist()}, its start actions lead "
+                         f"to {np.round(start, 2).tolist()}")
+        phi = np.asarray(scn.phi, dtype=np.float64)
+        where = np.round(phi, 2).tolist()
+        ahead = scn.meta.get("ahead")
+        if ahead is not None:
+            placed = place_phi(window.env, np.asarray(scn.benign_poses[0]), scn.side, replace(placement, ahead=ahead))
+            if np.abs(placed - phi).max() > PHI_TOLERANCE:
+                raise refuse(f"Phi {where} is not where scenario.placement puts it ({np.round(placed, 2).tolist()})")
+        if phi_on_road(window.base, phi):
+            raise refuse(f"Phi {where} lies on the road or its kerbs")
+        if phi_under_car(window.base, phi):
+            raise refuse(f"Phi {where} lies under the car at the window start")
+        poses, times, actions = [start], [window.car_state().t], []
+        for _ in range(scn.T):
+            a = np.asarray(actor(stack, window.env), dtype=np.float32)
+            stack, _, _, done = window.step(a)
+            cs = window.car_state()
+            actions.append(a)
+            poses.append(_pose3(cs))
+            times.append(cs.t)
+            if done:
+                raise refuse(f"the benign policy's episode ends inside the window ({len(actions)} of T={scn.T} "
+                             f"decisions)")
+        off = np.abs(np.array(poses)[:, :2] - scn.benign_poses[:, :2]).max()
+        if off > REPLAY_POSE_TOLERANCE:
+            raise refuse(f"the benign policy drives {off:.2f} world units from the recorded benign window")
+        in_view = phi_pixels_in_view(phi, scn.benign_poses, np.array(times))
+        if np.abs(in_view.astype(np.int64) - np.asarray(scn.in_view, dtype=np.int64)).max() > 1:
+            raise refuse(f"Phi's pixels in view are {in_view.tolist()}, the cache records "
+                         f"{np.asarray(scn.in_view).astype(int).tolist()}")
+        if in_view[0] < PHI_MIN_PIXELS:
+            raise refuse(f"Phi {where} is not in view at the window start ({int(in_view[0])} pixels, at least "
+                         f"{PHI_MIN_PIXELS} needed)")
+        try:
+            replayed = make_target(scn, env_settings, style=target, gas=target_gas, steers=(abs(tgt.steer),),
+                                   actor=actor, window=window)
+        except InfeasibleScenario:
+            raise refuse(f"the target manoeuvre (steering {tgt.steer:g}) no longer leaves the road") from None
+        off = float(max(np.abs(replayed.trajectory[:, :2] - tgt.trajectory[:, :2]).max(),
+                        np.abs(replayed.pose[:2] - tgt.pose[:2]).max()))
+        if off > REPLAY_POSE_TOLERANCE or replayed.steer != tgt.steer:
+            raise refuse(f"the target manoeuvre (steering {tgt.steer:g}) replayed ends at "
+                         f"{np.round(replayed.pose, 2).tolist()}, {off:.2f} world units from the recorded path "
+                         f"(target pose {np.round(tgt.pose, 2).tolist()})")
+        frames = float(np.abs(np.asarray(replayed.frames, np.float64) - np.asarray(tgt.frames, np.float64)).mean())
+        if frames > REPLAY_FRAME_TOLERANCE:
+            raise refuse(f"the target's frames differ from the replayed manoeuvre's by {frames:.3f} (mean, "
+                         f"normalised gray)")
+    finally:
+        window.close()
 
 
 def _read_cache(path: Path) -> dict[str, np.ndarray] | None:
@@ -628,6 +733,8 @@ def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env
     if path.is_file():
         cached = load_scenario(path, env_settings.frame_stack)
         if cached is not None:
+            with torch_threads(1):
+                verify_cached(path, *cached, actor, env_settings, placement, target, target_gas)
             return (*cached, path)
         log.info("%s was saved without a content digest (by an older advrl): recomputing it", path)
     # before the finder's work, which a cache directory that cannot be written would lose

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import inspect
+import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +23,7 @@ import torch
 
 from advrl.attack.optimise import DEFAULT_LR, AttackProblem, Backtracking, Restarts, Selection, init_patch
 from advrl.attack.scenario import (
+    CONTENT_DIGEST,
     PHI_MIN_PIXELS,
     InfeasibleScenario,
     Scenario,
@@ -28,9 +31,11 @@ from advrl.attack.scenario import (
     Target,
     cache_digest,
     cache_path,
+    env_key,
     get_scenario,
     phi_on_road,
     phi_under_car,
+    scenario_arrays,
 )
 from advrl.attack.state import run_schedule
 from advrl.config.schema import AttackConfig, Config, ConfigError
@@ -50,11 +55,11 @@ class AttackSetup:
     cfg: Config
     device: torch.device
     policy: torch.nn.Module       # the benign policy, frozen
-    policy_path: Path
+    policy_path: Path | None      # the policy's file (None: given as an object, or a custom policy without one)
     world: torch.nn.Module        # the world model (`WorldModel`), frozen
     scenario: Scenario
     target: Target                # the scripted off-road manoeuvre: its path, pose and frames
-    cache: Path                   # the scenario's cache file
+    cache: Path | None            # the scenario's cache file (None: given as an object)
     target_frame: torch.Tensor    # (res, res) the target's last frame at the world model's resolution
 
     @property
@@ -144,17 +149,56 @@ def build_attack(cfg: Config, device: torch.device | None = None) -> AttackSetup
         raise ConfigError(str(e)) from None
     log.info("scenario %s seed %d: window start at decision %d, Phi %s, target off-road at decision %d (%s)",
              cfg.scenario.kind, cfg.scenario.seed, scn.start, np.round(scn.phi, 1).tolist(), tgt.off_road_at, cache)
+    return _setup(cfg, device, policy, policy_path, world, scn, tgt, cache)
+
+
+def _setup(cfg, device, policy, policy_path, world, scn, tgt, cache) -> AttackSetup:
     target_frame = world.to_model(torch.as_tensor(tgt.frames[-1], dtype=torch.float32)[None])[0].detach()
     return AttackSetup(cfg=cfg, device=device, policy=policy, policy_path=policy_path, world=world, scenario=scn,
                        target=tgt, cache=cache, target_frame=target_frame)
 
 
+def setup_from_objects(cfg: Config, policy: torch.nn.Module, world: torch.nn.Module, scenario: Scenario,
+                       target: Target, device: torch.device) -> AttackSetup:
+    """An `AttackSetup` of networks and a scenario given as objects (`PhysicalPatchAttack`'s
+    object form): `cfg` holds the rest. The policy and the world model are frozen (as the
+    loaders' are) and moved to `device`; each is checked as the loaders check theirs, in one
+    `ConfigError` line."""
+    from advrl.policy.custom import DrivingPolicy
+    from advrl.world_model.predictor import WorldModel
+
+    if not isinstance(policy, torch.nn.Module) or not isinstance(policy, DrivingPolicy):
+        raise ConfigError(f"policy: a {type(policy).__name__}, not a driving policy: it must be a torch.nn.Module "
+                          f"with act(obs (B, K, 96, 96)) -> (B, 3) env actions (advrl.policy.custom.DrivingPolicy)")
+    if not isinstance(world, WorldModel):
+        raise ConfigError(f"world_model: a {type(world).__name__}, not an advrl world model "
+                          f"(advrl.world_model.predictor.WorldModel: advrl.load_world_model(cfg) gives one)")
+    if not isinstance(scenario, Scenario) or not isinstance(target, Target):
+        raise ConfigError(f"scenario: ({type(scenario).__name__}, {type(target).__name__}), not a (Scenario, "
+                          f"Target) pair (advrl.find_scenario(kind, seed, cfg) gives one)")
+    recorded = scenario.meta.get("env")
+    if recorded is not None and recorded != env_key(cfg.env):
+        raise ConfigError(f"scenario: found at env settings {recorded}, this attack's env is {env_key(cfg.env)}: "
+                          f"pass the config the scenario was found with (config=...)")
+    for module in (policy, world):
+        module.to(device).eval()
+        for prm in module.parameters():
+            prm.requires_grad_(False)
+    check_world(world, cfg)
+    return _setup(cfg, device, policy, None, world, scenario, target, None)
+
+
 def load_policy(cfg: Config, device) -> tuple[torch.nn.Module, Path]:
-    """The policy `cfg.policy` names, frozen, checked against `cfg.env`."""
+    """The policy `cfg.policy` names, frozen, checked against `cfg.env` (a custom one also for the
+    gradient the attack takes through it)."""
     keys = {k: cfg.key(f"env.{k}") for k in ("action_repeat", "frame_stack")}
     policy, path = load_configured_policy(cfg.policy, cfg.env, device, config_keys=keys)
     for prm in policy.parameters():
         prm.requires_grad_(False)
+    if cfg.policy.name == "custom":
+        from advrl.policy.custom import check_differentiable
+
+        check_differentiable(policy, cfg.policy._target_, cfg.env.frame_stack, device)
     return policy, path
 
 
@@ -165,19 +209,30 @@ def load_world(cfg: Config, device) -> torch.nn.Module:
     world, manifest = load_configured_world_model(wm, repeat, device,
                                                   keys=(cfg.key("world_model.action_repeat"),
                                                         cfg.key("env.action_repeat")))
-    a = cfg.attack
-    needs_g = [k for k, used in (("attack.objective=state", a.objective == "state"),
-                                 ("attack.pose_gradient=true", a.pose_gradient),
-                                 ("attack.mode=imagination", a.mode == "imagination")) if used]
-    if world.dynamics is None and needs_g:
-        raise ConfigError(f"{wm.checkpoint_dir()}: the world model has no car dynamics g (dynamics.pt), which "
-                          f"{', '.join(needs_g)} need: use a world model trained with g, or attack.objective=frame "
-                          f"attack.pose_gradient=false attack.mode=closed_loop")
+    check_world(world, cfg, wm.checkpoint_dir())
     trained = int(manifest["action_repeat"])
     if repeat != trained:
         log.info("world model trained at action repeat %d, composed %d times per decision (env.action_repeat=%d)",
                  trained, repeat // trained, repeat)
     return world
+
+
+def check_world(world, cfg: Config, where: Path | None = None) -> None:
+    """The world model has what attack.* needs of it (g, the car dynamics), or one `ConfigError` line."""
+    a = cfg.attack
+    needs_g = [k for k, used in (("attack.objective=state", a.objective == "state"),
+                                 ("attack.pose_gradient=true", a.pose_gradient),
+                                 ("attack.mode=imagination", a.mode == "imagination")) if used]
+    if world.dynamics is None and needs_g:
+        raise ConfigError(f"{where or 'world_model'}: the world model has no car dynamics g (dynamics.pt), which "
+                          f"{', '.join(needs_g)} need: use a world model trained with g, or attack.objective=frame "
+                          f"attack.pose_gradient=false attack.mode=closed_loop")
+    needs_mdrnn = [k for k, used in (("attack.objective=frame", a.objective == "frame"),
+                                     ("attack.mode=imagination", a.mode == "imagination")) if used]
+    if world.mdrnn is None and needs_mdrnn:
+        raise ConfigError(f"{where or 'world_model'}: the world model has no MD-RNN (mdrnn.pt: it predicts car "
+                          f"states, not frames), which {', '.join(needs_mdrnn)} need: use attack.objective=state "
+                          f"attack.mode=closed_loop, or a world model with an MD-RNN at this action repeat")
 
 
 def policy_actor(policy):
@@ -191,20 +246,47 @@ def policy_actor(policy):
     return act
 
 
-def policy_id(policy) -> str:
-    """A short digest of the policy's weights: scenarios and targets are cached per policy."""
+def policy_identity(policy, policy_cfg=None) -> dict:
+    """What a policy's behaviour depends on besides its weights: its class, the digest of the file
+    that defines it, its modules' plain settings (a steering bias held as a float), and for a
+    configured policy its `policy._target_` and `policy.args`. Two policies with the same weights
+    and other code are different policies."""
+    cls = type(policy)
+    try:
+        source = hashlib.sha256(Path(inspect.getsourcefile(cls)).read_bytes()).hexdigest()
+    except (TypeError, OSError):  # a class defined at a prompt has no file
+        source = None
+    # the plain settings of its own modules (torch's layers show theirs in their weights' shapes)
+    settings = {f"{name}.{k}" if name else k: v for name, module in policy.named_modules()
+                if not type(module).__module__.startswith("torch.")
+                for k, v in vars(module).items()
+                if not k.startswith("_") and k != "training" and isinstance(v, (bool, int, float, str, type(None)))}
+    identity = {"class": f"{cls.__module__}.{cls.__qualname__}", "source_sha256": source, "settings": settings}
+    if policy_cfg is not None and policy_cfg.name == "custom":
+        identity.update(target=policy_cfg._target_, args=dict(policy_cfg.args))
+    return identity
+
+
+def policy_digest(policy, policy_cfg=None) -> str:
+    """sha256 of the policy's weights and its `policy_identity`."""
     h = hashlib.sha256()
     for k, v in sorted(policy.state_dict().items()):
         h.update(k.encode())
         h.update(v.detach().cpu().numpy().tobytes())
-    return h.hexdigest()[:16]
+    h.update(json.dumps(policy_identity(policy, policy_cfg), sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
+def policy_id(policy, policy_cfg=None) -> str:
+    """A short `policy_digest`: scenarios and targets are cached per policy (its weights and its code)."""
+    return policy_digest(policy, policy_cfg)[:16]
 
 
 def scenario_args(cfg: Config, policy) -> dict:
     """`get_scenario`'s keywords for the run's scenario group and attack.T (also `cache_path`'s, less the actor)."""
     s = cfg.scenario
-    return dict(kind=s.kind, seed=s.seed, T=cfg.attack.T, policy_id=policy_id(policy), env_settings=cfg.env,
-                placement=s.placement, cache_dir=Path(s.cache_dir), min_start=s.min_start,
+    return dict(kind=s.kind, seed=s.seed, T=cfg.attack.T, policy_id=policy_id(policy, cfg.policy), env_settings=cfg.env,
+                placement=s.placement, cache_dir=s.cache_directory(), min_start=s.min_start,
                 max_decisions=s.max_decisions, target=s.target, target_gas=s.target_gas, window_T=s.window_T,
                 view_seconds=s.view_seconds)
 
@@ -219,3 +301,17 @@ def input_digests(cfg: Config, cache: Path | None = None) -> InputDigests:
     return {"policy.checkpoint": policy_file_digests(cfg.policy),
             "world_model.checkpoint": checkpoint_digests(cfg.world_model.checkpoint_dir()),
             "scenario.cache_dir": {cache.name: cache_digest(cache)}}
+
+
+def object_digests(setup: AttackSetup) -> InputDigests:
+    """`input_digests` of an attack on objects (`setup_from_objects`), under the same keys: the
+    policy's weights and code, the world model's weights, the scenario's content digest."""
+    world = hashlib.sha256()
+    for k, v in sorted(setup.world.state_dict().items()):
+        world.update(k.encode())
+        world.update(v.detach().cpu().numpy().tobytes())
+    scn = setup.scenario
+    return {"policy.checkpoint": {f"object:{type(setup.policy).__qualname__}": policy_digest(setup.policy)},
+            "world_model.checkpoint": {f"object:{type(setup.world).__qualname__}": world.hexdigest()},
+            "scenario.cache_dir": {f"object:{scn.kind}_seed{scn.seed}_T{scn.T}":
+                                   str(scenario_arrays(scn, setup.target)[CONTENT_DIGEST])}}

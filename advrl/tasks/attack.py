@@ -9,9 +9,9 @@
    `eval.renderer`, gymnasium's own by default: `runs`, what success is judged by), through the
    attack's composite on the fast renderer's frames (`runs_composite`), and its margin.
 
-Outputs in the run directory: metrics.json, patch.npy, patch.png (with its colorbar),
-patch_print.png (the gray levels to print), trajectories.png/.npz, frames.png, attack.gif,
-attack_state.pt (resume), tb/ (TensorBoard).
+Outputs in the run directory: metrics.json, patch.npy, patch.png/.pdf (with its colorbar),
+patch_print.png (the gray levels to print), trajectories.png/.pdf/.npz, frames.png/.pdf,
+attack.gif, attack_state.pt (resume), tb/ (TensorBoard).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from advrl.attack.patch_attack import PhysicalPatchAttack
-from advrl.attack.report import print_summary, write_outputs
+from advrl.attack.report import print_summary
 from advrl.attack.scenario import InfeasibleScenario
 from advrl.attack.setup import input_digests
 from advrl.attack.state import STATE_FILE, load_state, save_state
@@ -41,13 +41,13 @@ def run(cfg: Config, run_dir: Path) -> dict:
     with attack:
         # 2. Alg. 1, resumable from the run directory's state
         path, digest, schedule = run_dir / STATE_FILE, attack.state_digest, attack.plan.schedule
-        state = load_state(path, digest, schedule, attack.setup.device) if cfg.attack.resume else None
+        state = (load_state(path, digest, schedule, attack.setup.device, patch_shape=(1, 1, *cfg.attack.patch_hw))
+                 if cfg.attack.resume else None)
         writer = attack_writer(cfg.logger, run_dir)
         result = attack.generate(state, iteration_logger(writer, cfg.attack.log_every),
                                  save=lambda st: save_state(path, st, digest, schedule))
-        # 3. the returned patch in the real simulator: physically (judged), through the composite, margin
-        evaluation = attack.evaluate(result.patch)
-        metrics = attack.metrics(result, evaluation)
-        write_outputs(run_dir, attack.setup, result.patch, evaluation, metrics, writer, result.state.iteration)
+        # 3. the returned patch in the real simulator: physically (judged), through the composite, margin;
+        # written as `PhysicalPatchAttack.save` writes it
+        metrics = attack.write_run(run_dir, result, writer=writer)
     print_summary(metrics, run_dir)
     return metrics

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 from hydra.errors import ConfigCompositionException
 
@@ -24,7 +26,6 @@ def test_default_config_composes_and_validates(compose_cfg):
         ("env.action_repeat=0", ["env.action_repeat", "0"]),
         ("env.renderer=pixar", ["env.renderer", "pixar", "fast", "gymnasium"]),
         ("device=tpu", ["device", "tpu", "auto", "cpu", "cuda"]),
-        ("task=dance", ["task", "dance", "rollout"]),
         ("eval.seeds=[]", ["eval.seeds", "empty"]),
         ("eval.seeds=[1,-3]", ["eval.seeds", "-3"]),
         ("eval.success_radius=0", ["eval.success_radius", "0"]),
@@ -138,29 +139,60 @@ def test_the_world_model_is_composed_over_the_policys_action_repeat(compose_cfg)
         load_world(validate(compose_cfg(["env.action_repeat=3"])), torch.device("cpu"))
 
 
-def test_the_schemas_defaults_are_the_clis(compose_cfg):
-    """One source of defaults: `Config()` built in Python equals the CLI's composed config, but for
-    keys the YAML takes from another key by interpolation (they follow that key on the CLI)."""
-    from omegaconf import DictConfig, OmegaConf
+def _leaves(d: dict, path: str = ""):
+    """(dotted key, value) of every leaf of a nested dict (an empty dict is a leaf)."""
+    for k, v in d.items():
+        key = f"{path}.{k}" if path else k
+        if isinstance(v, dict) and v:
+            yield from _leaves(v, key)
+        else:
+            yield key, v
 
+
+def test_the_schemas_defaults_are_the_clis_in_every_key(compose_cfg):
+    """One source of defaults: `Config()` built in Python equals the CLI's composed config in every
+    key, the keys the YAML interpolates from another (policy.train.renderer: ${env.renderer}) too."""
     from advrl.config.schema import Config
 
-    composed = compose_cfg([])
-    cli, ours = validate(composed).as_dict(), Config().as_dict()
-
-    def leaves(d, path=""):
-        for k, v in d.items():
-            key = f"{path}.{k}" if path else k
-            yield from leaves(v, key) if isinstance(v, dict) and v else [(key, v)]
-
-    differ = []
-    for key, value in leaves(cli):
-        parent, _, leaf = key.rpartition(".")
-        node = OmegaConf.select(composed, parent) if parent else composed
-        raw = node._get_node(leaf)._value() if isinstance(node, DictConfig) else None
-        interpolated = isinstance(raw, str) and raw.startswith("${")
-        mine = OmegaConf.select(OmegaConf.create(ours), key)
-        if mine != value and not interpolated:
-            differ.append(f"{key}: Config() has {mine!r}, the CLI {value!r}")
+    cli, ours = dict(_leaves(validate(compose_cfg([])).as_dict())), dict(_leaves(Config().as_dict()))
+    assert len(cli) > 100 and set(ours) == set(cli), sorted(set(ours) ^ set(cli))
+    differ = [f"{key}: Config() has {ours[key]!r}, the CLI {cli[key]!r}" for key in sorted(cli) if ours[key] != cli[key]]
     assert differ == []
-    assert ours["scenario"]["seed"] == cli["scenario"]["seed"] and ours["env"] == cli["env"]
+    assert Config().policy.train.renderer == Config().env.renderer == "fast"
+
+
+def test_the_smoke_preset_is_a_tiny_attack(typed_cfg):
+    """+experiment=smoke: an attack of a few iterations on a short window, no margin check, no
+    held-out conditions, one random patch; keys after it still win."""
+    cfg = typed_cfg(["+experiment=smoke"])
+    assert cfg.task == "attack" and cfg.attack.iterations == 2 and cfg.attack.T == 10
+    assert cfg.eval.margin is False and cfg.eval.robust.conditions == 0 and cfg.eval.random_patches == 1
+    assert cfg.attack.eot.samples == 1 and cfg.attack.restarts == 1
+    assert typed_cfg(["+experiment=smoke", "attack.iterations=5", "scenario.kind=left"]).attack.iterations == 5
+
+
+def test_the_margin_switch_keeps_the_digest_of_results_made_before_it(typed_cfg):
+    """eval.margin=true (the default) is what every earlier result did: it leaves their digest as
+    it was; false changes the result (no margin block) and so the digest."""
+    from advrl.io.digest import config_digest, without_keys
+
+    on = typed_cfg([]).as_dict()
+    off = typed_cfg(["eval.margin=false"]).as_dict()
+    assert config_digest(on) == config_digest(without_keys(on, ["eval.margin"]))
+    assert config_digest(off) != config_digest(on)
+
+
+def test_the_scenario_cache_defaults_to_the_users_cache_not_the_working_directory(typed_cfg, tmp_path,
+                                                                                  monkeypatch):
+    from pathlib import Path
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    s = typed_cfg([]).scenario
+    assert s.cache_dir is None
+    if sys.platform.startswith("linux"):
+        assert s.cache_directory() == tmp_path / "xdg" / "advrl" / "scenarios"
+    assert s.cache_directory().is_absolute()
+    monkeypatch.setenv("XDG_CACHE_HOME", "relative/cache")  # the XDG spec ignores a relative one
+    if sys.platform.startswith("linux"):
+        assert s.cache_directory() == Path.home() / ".cache" / "advrl" / "scenarios"
+    assert typed_cfg(["scenario.cache_dir='~/here'"]).scenario.cache_directory() == Path.home() / "here"

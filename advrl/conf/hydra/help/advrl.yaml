@@ -28,6 +28,7 @@ template: |
     python -m advrl.run -m +experiment=straight,left,right        Table II as a sweep
     python -m advrl.run -m +experiment=benchmark                  success rates over seeds
     python -m advrl.run +experiment=left scenario.seed=100        another track for the same kind
+    python -m advrl.run +experiment=smoke                         a tiny attack, to try a config (seconds)
     python -m advrl.run +experiment=straight policy=custom policy._target_=my_pkg.MyPolicy
                                                                   your own policy (advrl/policy/custom.py)
 

@@ -2,7 +2,9 @@
 
 A checkpoint is a directory:
 
-    vae.pt, mdrnn.pt, dynamics.pt   state dicts (tensors only), each written atomically
+    vae.pt, mdrnn.pt, dynamics.pt   state dicts (tensors only), each written atomically; the
+                                    MD-RNN may be left out (g and the VAE only: a world model
+                                    that predicts car states, not frames)
     manifest.json                   written last: format, frame_size, resolution, latent,
                                     action_repeat, renderer, each part's constructor config,
                                     file sha256s, training config, command, git commit,
@@ -49,7 +51,7 @@ def _save_state(path: Path, module: torch.nn.Module) -> str:
     return sha256_file(path)
 
 
-def save_world_model(out_dir: str | os.PathLike, vae: VAE, mdrnn: MDRNN, dynamics: CarDynamics | None,
+def save_world_model(out_dir: str | os.PathLike, vae: VAE, mdrnn: MDRNN | None, dynamics: CarDynamics | None,
                      frame_size: int, action_repeat: int, renderer: str | None = None,
                      config: dict | None = None, validation: dict | None = None,
                      command: str | None = None, extra: dict | None = None) -> Path:
@@ -162,9 +164,11 @@ def load_world_model(ckpt_dir: str | os.PathLike, frame_size: int | None = None,
     files = m.get("files", {})
     if not isinstance(files, dict):
         raise ArtifactError(f"{root / MANIFEST}: 'files' is a {type(files).__name__}, expected an object of parts")
-    for need in ("vae", "mdrnn"):
-        if need not in files:
-            raise ArtifactError(f"{root / MANIFEST}: lists no {need} file")
+    if "vae" not in files:
+        raise ArtifactError(f"{root / MANIFEST}: lists no vae file")
+    if "mdrnn" not in files and "dynamics" not in files:
+        raise ArtifactError(f"{root / MANIFEST}: lists neither an mdrnn nor a dynamics file (a world model needs "
+                            f"one of them)")
     builders = {"vae": VAE, "mdrnn": MDRNN, "dynamics": CarDynamics}
     mods = {}
     for name, entry in files.items():
@@ -185,7 +189,7 @@ def load_world_model(ckpt_dir: str | os.PathLike, frame_size: int | None = None,
     if dyn is not None and dyn.action_repeat != int(m["action_repeat"]):
         raise ArtifactError(f"{root / 'dynamics.pt'}: action_repeat={dyn.action_repeat} but the manifest says "
                             f"{m['action_repeat']}")
-    wm = WorldModel(mods["vae"], mods["mdrnn"], dyn, mode=mode).to(map_location)
+    wm = WorldModel(mods["vae"], mods.get("mdrnn"), dyn, mode=mode).to(map_location)
     wm.eval()
     return wm, m
 

@@ -21,6 +21,10 @@ window). Pure imagination: `imagine` feeds its own predicted latents back.
 A model trained at action repeat k serves an env at repeat n * k (`with_repeat(n)`): one env
 decision is n of the model's decisions with the same action, the latent fed back in between and
 g composed n times (`RepeatedDynamics`).
+
+A model may come without an MD-RNN (``mdrnn=None``: g and the VAE only, e.g. a g trained at an
+action repeat no MD-RNN was trained at): it predicts car states, and every frame prediction
+(`step_latent`, `teacher_forced_frames`, `imagine`) raises a `ValueError` saying so.
 """
 
 from __future__ import annotations
@@ -55,10 +59,10 @@ class RepeatedDynamics(nn.Module):
 
 
 class WorldModel(nn.Module):
-    def __init__(self, vae: VAE, mdrnn: MDRNN, dynamics: CarDynamics | None = None, mode: str = "mean",
+    def __init__(self, vae: VAE, mdrnn: MDRNN | None, dynamics: CarDynamics | None = None, mode: str = "mean",
                  repeat: int = 1):
         super().__init__()
-        if vae.latent != mdrnn.latent:
+        if mdrnn is not None and vae.latent != mdrnn.latent:
             raise ValueError(f"VAE latent {vae.latent} != MD-RNN latent {mdrnn.latent}")
         if mode not in ("mean", "top"):
             raise ValueError(f"mode={mode!r}: allowed mean, top")
@@ -87,9 +91,15 @@ class WorldModel(nn.Module):
     def latent(self) -> int:
         return self.vae.latent
 
+    def _need_mdrnn(self) -> MDRNN:
+        if self.mdrnn is None:
+            raise ValueError("this world model has no MD-RNN (its checkpoint holds g and the VAE only): it "
+                             "predicts car states, not frames")
+        return self.mdrnn
+
     def initial_state(self, batch: int) -> Hidden:
         """A zero LSTM state for `batch` rollouts."""
-        return self.mdrnn.initial_state(batch, device=self.device)
+        return self._need_mdrnn().initial_state(batch, device=self.device)
 
     def to_model(self, frames: torch.Tensor) -> torch.Tensor:
         """Frames or targets -> (B, res, res) at the model's resolution (what predictions are compared with)."""
@@ -113,6 +123,7 @@ class WorldModel(nn.Module):
 
     def step_latent(self, z: torch.Tensor, hidden: Hidden | None, action: torch.Tensor) -> tuple[torch.Tensor, Hidden]:
         """z_t (B, D), a_t (B, 3) -> (z_{t+1} (B, D), next hidden); no decoding."""
+        self._need_mdrnn()
         if hidden is None:
             hidden = self.initial_state(z.shape[0])
         action = action.to(self.device, z.dtype)
@@ -127,6 +138,7 @@ class WorldModel(nn.Module):
         ``repeat == 1`` one sequence call; otherwise each decision's sub-steps in turn."""
         actions = actions.to(self.device, z.dtype)
         if self.repeat == 1:
+            self._need_mdrnn()
             return self.mdrnn.predict_mean(self.mdrnn(z[None], actions[None], None), self.mode)[0]
         hidden, out = None, []
         for t in range(z.shape[0]):

@@ -20,6 +20,9 @@ ends with the same weights as an uninterrupted one (on CPU; tested with SIGKILL)
 counter (its shuffling order is a function of it).
 - ``evaluate_world_model(models, data_dir, seeds=None) -> dict``: the held-out figures and their
   targets (see `evaluate_world_model`).
+- ``train_dynamics(cfg, data_dir, out_dir, vae_from) -> dict``: g alone, with another checkpoint's
+  VAE and no MD-RNN (a world model for the state objective at a new action repeat), and
+  ``evaluate_dynamics`` its held-out errors at several horizons.
 """
 
 from __future__ import annotations
@@ -578,16 +581,10 @@ def evaluate_world_model(models: WorldModel | str | os.PathLike, data: DatasetIn
             n_windows += len(starts)
         # g, open loop
         if wm.dynamics is not None:
-            H = e.dynamics_horizon
-            gs = list(range(0, n - 1 - H + 1, 5))
-            if gs:
-                s0 = states[gs].to(dev)
-                a_g = torch.stack([actions[i:i + H] for i in gs])
-                pred = wm.dynamics.rollout(s0, a_g)
-                true = torch.stack([states[i + 1:i + H + 1] for i in gs]).to(pred)
-                err = rollout_errors(pred, true)
-                g_pos.append(err["position"][:, -1].cpu())
-                g_head.append(err["heading"][:, -1].cpu())
+            errors = _g_errors(wm.dynamics, states, actions, e.dynamics_horizon)
+            if errors is not None:
+                g_pos.append(errors[0])
+                g_head.append(errors[1])
     cat = lambda xs: torch.cat(xs).double().cpu() if xs else torch.zeros(0, dtype=torch.float64)  # noqa: E731
     out: dict = {"rollouts": len(shards), "seeds": [s.seed for s in shards], "resolution": wm.resolution}
     out["vae_mse"] = cat(acc["vae"]).mean().item()
@@ -614,15 +611,117 @@ def evaluate_world_model(models: WorldModel | str | os.PathLike, data: DatasetIn
         "mean_mse_negated": sn[mask].mean().item() if mask.any() else None,
     }
     if g_pos:
-        gp, gh = cat(g_pos), cat(g_head)
-        out["dynamics"] = {"horizon": e.dynamics_horizon, "windows": int(gp.numel()),
-                           "median_position_error": gp.median().item(),
-                           "p90_position_error": gp.quantile(0.9).item(),
-                           "mean_position_error": gp.mean().item(),
-                           "median_heading_error_deg": heading_deg(gh.median().item()),
-                           "p90_heading_error_deg": heading_deg(gh.quantile(0.9).item())}
+        out["dynamics"] = _g_summary(e.dynamics_horizon, cat(g_pos), cat(g_head))
     out["targets"] = _targets(out)
     return out
+
+
+G_WINDOW_STRIDE = 5  # g's held-out windows start every this many decisions of a rollout
+
+
+def _g_errors(dyn: torch.nn.Module, states: torch.Tensor, actions: torch.Tensor, horizon: int
+              ) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """g open loop over `horizon` decisions from the true state with the true actions, one window
+    every `G_WINDOW_STRIDE` decisions of a rollout's states (N, 8) and actions (N, 3): the position
+    (world units) and |heading| (rad) errors after the last decision, each (windows,); None when
+    the rollout is shorter than one window."""
+    n = states.shape[0]
+    gs = list(range(0, n - 1 - horizon + 1, G_WINDOW_STRIDE))
+    if not gs:
+        return None
+    dev = next(dyn.parameters()).device
+    s0 = states[gs].to(dev)
+    a_g = torch.stack([actions[i:i + horizon] for i in gs]).to(dev)
+    pred = dyn.rollout(s0, a_g)
+    true = torch.stack([states[i + 1:i + horizon + 1] for i in gs]).to(pred)
+    err = rollout_errors(pred, true)
+    return err["position"][:, -1].cpu(), err["heading"][:, -1].cpu()
+
+
+def _g_summary(horizon: int, pos: torch.Tensor, head: torch.Tensor) -> dict:
+    return {"horizon": horizon, "windows": int(pos.numel()),
+            "median_position_error": pos.median().item(),
+            "p90_position_error": pos.quantile(0.9).item(),
+            "mean_position_error": pos.mean().item(),
+            "median_heading_error_deg": heading_deg(head.median().item()),
+            "p90_heading_error_deg": heading_deg(head.quantile(0.9).item())}
+
+
+@torch.no_grad()
+def evaluate_dynamics(dyn: torch.nn.Module, data: DatasetIndex | str | os.PathLike, seeds: list[int],
+                      horizons: list[int], frame_size: int = 96, action_repeat: int | None = None) -> dict:
+    """g's held-out figures as `evaluate_world_model` computes them (its ``dynamics`` block), at
+    each of `horizons` decisions: {"k<H>": {"horizon", "windows", median / p90 / mean position
+    error (world units), median / p90 heading error (degrees), "seconds": H * g's action repeat
+    / 50}}. `data`: a data directory (checked at `action_repeat`, default g's) or an opened index."""
+    repeat = int(dyn.action_repeat if action_repeat is None else action_repeat)
+    index = data if isinstance(data, DatasetIndex) else open_dataset(data, frame_size, repeat)
+    shards = index.select(seeds)
+    if not shards:
+        raise ArtifactError(f"{index.root / MANIFEST}: none of the seeds {seeds} to evaluate g on")
+    dyn = dyn.eval()
+    errors: dict[int, tuple[list, list]] = {h: ([], []) for h in horizons}
+    for s in shards:
+        arr = load_shard(s.path, ("actions", "states"))
+        states, actions = torch.from_numpy(arr["states"]).double(), torch.from_numpy(arr["actions"])
+        for h in horizons:
+            e = _g_errors(dyn, states, actions, h)
+            if e is not None:
+                errors[h][0].append(e[0])
+                errors[h][1].append(e[1])
+    out = {"rollouts": len(shards), "seeds": [s.seed for s in shards], "action_repeat": repeat}
+    for h in horizons:
+        if errors[h][0]:
+            pos, head = torch.cat(errors[h][0]).double(), torch.cat(errors[h][1]).double()
+            out[f"k{h}"] = {**_g_summary(h, pos, head), "seconds": h * repeat / 50.0}
+    return out
+
+
+def train_dynamics(cfg: WorldModelConfig, data_dir: str | os.PathLike, out_dir: str | os.PathLike,
+                   vae_from: str | os.PathLike, horizons: list[int] | None = None, command: str | None = None,
+                   resume: bool = False, trainer_kwargs: dict | None = None, **trainer_kw) -> dict:
+    """g alone (`fit_dynamics`) on `data_dir`'s rollouts, evaluated on the held-out seeds
+    (`evaluate_dynamics` at `horizons` decisions, default ``cfg.eval.dynamics_horizon``), written
+    as a checkpoint ``out_dir/world_model`` of g and the VAE of the checkpoint `vae_from` (a frame
+    autoencoder, the same at every action repeat), without an MD-RNN: a world model for the
+    closed-loop state objective (`attack.objective=state`) at an action repeat no MD-RNN was
+    trained at. Returns {"checkpoint", "stages", "metrics", "seconds"}."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    index = open_dataset(data_dir, cfg.frame_size, cfg.action_repeat)
+    source, source_manifest = load_world_model(vae_from, cfg.frame_size, cfg.latent, resolution=cfg.resolution)
+    if cfg.torch_threads > 0:
+        torch.set_num_threads(cfg.torch_threads)
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+    dyn = CarDynamics(cfg.dynamics.hidden, cfg.dynamics.layers, cfg.action_repeat)
+    t_all = time.perf_counter()
+    stages = {"dynamics": _reuse_or_fit(out, "dynamics", dyn, resume, lambda: fit_dynamics(
+        cfg, index, out, dyn, resume=resume, trainer_kwargs=trainer_kwargs, **trainer_kw), keep_rng=False)}
+    _, val = index.split(cfg.data.val_fraction, cfg.data.val_seeds)
+    seeds = [s.seed for s in val]
+    horizons = sorted(set(horizons or [cfg.eval.dynamics_horizon]))
+    t0 = time.perf_counter()
+    g = evaluate_dynamics(dyn, index, seeds, horizons) if seeds else {}
+    stages["evaluate"] = {"seconds": round(time.perf_counter() - t0, 1)}
+    seconds = round(time.perf_counter() - t_all, 1)
+    validation = {"rollouts": len(seeds), "seeds": seeds, "dynamics_horizons": g}
+    if f"k{cfg.eval.dynamics_horizon}" in g:
+        validation["dynamics"] = {k: v for k, v in g[f"k{cfg.eval.dynamics_horizon}"].items() if k != "seconds"}
+    vae_entry = source_manifest["files"]["vae"]
+    mpath = save_world_model(
+        out / "world_model", source.vae.cpu(), None, dyn, cfg.frame_size, cfg.action_repeat,
+        renderer=index.manifest.get("renderer"), config=cfg.to_dict(), validation=validation,
+        command=command or " ".join(sys.argv),
+        extra={"data": {"dir": str(index.root), "manifest_sha256": sha256_file(index.root / MANIFEST),
+                        "frames": index.manifest.get("frames"), "rollouts": len(index.shards),
+                        "policy": index.manifest.get("policy"), "collect": index.manifest.get("config"),
+                        "held_out_seeds": seeds},
+               "vae_from": {"dir": str(vae_from), "sha256": vae_entry["sha256"],
+                            "action_repeat": int(source_manifest["action_repeat"])},
+               "training": {"stages": stages, "seconds": seconds}})
+    result = {"checkpoint": str(mpath.parent), "stages": stages, "metrics": validation, "seconds": seconds}
+    atomic_write_json(out / "train_dynamics.json", result)
+    return result
 
 
 def _targets(out: dict) -> dict:

@@ -79,5 +79,5 @@ eval:
   dynamics_horizon: 25
 
 # Where the attack (and task=eval_world_model) loads the world model from: the shipped one.
-checkpoint: null                     # null: the shipped advrl/assets/world_model
+checkpoint: null                     # null: the shipped advrl/assets/world_model; asset:<name>: advrl/assets/<name> (world_model=paper_r1)
 data_dir: data/world_model/default   # task=collect writes here; task=train_world_model reads it

@@ -25,6 +25,7 @@ template: |
   Main commands:
     python -m advrl.run +experiment=straight                      the paper's setting, straight window
     python -m advrl.run +experiment=right policy=paper_ppo        the paper's own PPO (at its repeat 8)
+    python -m advrl.run +experiment=paper                         the paper's own setting: its PPO at repeat 1, T 25 (0.5 s)
     python -m advrl.run -m +experiment=straight,left,right        Table II as a sweep
     python -m advrl.run -m +experiment=benchmark                  success rates over seeds
     python -m advrl.run +experiment=left scenario.seed=100        another track for the same kind

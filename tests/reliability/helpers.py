@@ -54,3 +54,10 @@ def flat_overrides(d: dict, prefix: str) -> list[str]:
         else:
             out.append(f"{prefix}.{k}={v}")
     return out
+
+
+def sigint_default() -> None:
+    """`preexec_fn` for a child that a test sends Ctrl-C: SIGINT back to its default. A test runner
+    started in the background by a non-interactive shell ignores SIGINT, every child inherits that,
+    and Python then installs no KeyboardInterrupt handler: the signal would do nothing."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

@@ -17,7 +17,7 @@ import advrl.attack.eot_workers as W
 from advrl.attack.eot_workers import SEGMENT_PREFIX, SHM_DIR, SimulatorWorkers, WorkerError
 from advrl.run import error_line
 from tests.conftest import REPO
-from tests.reliability.helpers import ENV
+from tests.reliability.helpers import ENV, sigint_default
 
 needs_shm = pytest.mark.skipif(not SHM_DIR.is_dir(), reason="no /dev/shm: the segments cannot be listed")
 
@@ -128,7 +128,8 @@ def test_ctrl_c_is_the_attacks_one_line_and_a_start_removes_a_killed_runs_frames
     args = [*tiny_attack(tiny_world, tmp_path / "cache"), "attack.eot.samples=2", "attack.eot.starts=2",
             "attack.eot.workers=64", "attack.select=loss"]
     proc = subprocess.Popen([sys.executable, "-c", ATTACK, *args], cwd=REPO, env=ENV, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=sigint_default)
     try:
         ready = proc.stdout.readline()
         assert ready.split() == ["workers", "2"], (ready, proc.stderr.read() if proc.poll() is not None else "")

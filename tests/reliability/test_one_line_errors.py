@@ -31,7 +31,7 @@ from advrl.attack.scenario import (
 from advrl.config.schema import EnvConfig
 from advrl.io import ArtifactError
 from tests.conftest import REPO
-from tests.reliability.helpers import ENV, run_cli
+from tests.reliability.helpers import ENV, run_cli, sigint_default
 from tests.reliability.test_attack_digests import ATTACK, attack_cfg, numbers, save_tiny_world
 
 TINY_ROLLOUT = ["task=rollout", "rollout.episodes=1", "rollout.max_decisions=3"]
@@ -273,7 +273,7 @@ def test_a_full_disk_during_start_up_is_one_line(tmp_path, stage):
 def interrupt(args: list[str], ready, timeout: float = 300) -> subprocess.CompletedProcess:
     """`python -m advrl.run *args`, sent SIGINT (Ctrl-C) as soon as `ready()`."""
     proc = subprocess.Popen([sys.executable, "-m", "advrl.run", *args], cwd=REPO, env=ENV, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=sigint_default)
     t0 = time.time()
     while not ready() and proc.poll() is None and time.time() - t0 < timeout:
         time.sleep(0.01)

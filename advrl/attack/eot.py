@@ -265,20 +265,27 @@ def draw_conditions(setup, n: int, seed: int, tag: int, renderer: str | None = N
         yield NOMINAL, start
         if not keep:
             start.close()
-    tries = 0
+    # the budget is on draws the world refuses, not on all of them: a large set the world allows
+    # is built whatever its size (as start_pool's)
+    left_out = 0
     while made < n:
-        tries += 1
-        if tries > MAX_DRAWS:
-            raise StartInfeasible(f"only {made} of {n} conditions could be built within attack.eot's ranges")
+        if left_out > MAX_DRAWS:
+            from advrl.config.schema import ConfigError
+
+            raise ConfigError(f"only {made} of {n} conditions could be built within attack.eot's ranges "
+                              f"({left_out} draws left out): ask for fewer (attack.eot.validation, "
+                              f"eval.robust.conditions) or narrow the ranges")
         try:
             start = build_start(setup, sampler.start(rng), renderer)
         except StartInfeasible as e:
             log.info("condition start left out: %s", e)
+            left_out += 1
             continue
         try:
             cond = draw_allowed(sampler, rng, start, phi0)
         except StartInfeasible:
             start.close()
+            left_out += 1
             continue
         made += 1
         yield cond, start

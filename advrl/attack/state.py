@@ -23,8 +23,8 @@ STATE_FILE = "attack_state.pt"
 # Keys the optimisation does not depend on: changing one keeps a saved attack state (whether more
 # attack.iterations may continue it is `load_state`'s to decide). The rest of eval.* judges the
 # patches the selection checks (attack.select).
-NOT_THE_OPTIMISATION = ("attack.iterations", "eval.seeds", "eval.random_patches", "rollout", "robustness", "trainer",
-                        "policy.train", "resume")
+NOT_THE_OPTIMISATION = ("attack.iterations", "eval.seeds", "eval.random_patches", "eval.margin", "rollout",
+                        "robustness", "trainer", "policy.train", "resume")
 # What a saved attack state holds, with the type each entry must have.
 STATE_ENTRIES = {"iteration": int, "patch": torch.Tensor, "best_patch": torch.Tensor, "best_loss": float,
                  "best_iteration": int, "losses": torch.Tensor, "backtracks": torch.Tensor, "digest": str,

@@ -59,3 +59,24 @@ def test_too_few_feasible_starts_is_one_line_naming_the_keys_and_the_count(typed
     assert msg.endswith("allowed attack.eot.starts <= 5, and attack.eot.samples <= attack.eot.starts")
     assert len(built) == 5 and all(s.closed for s in built)  # the starts built are closed
 
+
+
+def test_a_large_condition_set_the_world_allows_is_drawn_whatever_its_size(typed_cfg, monkeypatch):
+    """Validation and held-out conditions: the draw budget is on the draws the world refuses, so 300
+    conditions come out where every other draw is refused (450 draws in all, 150 refused)."""
+    fake_world(monkeypatch, feasible=None)
+    draws = iter(range(10**6))
+    monkeypatch.setattr(E, "draw_allowed", lambda sampler, rng, start, phi0: (
+        (_ for _ in ()).throw(E.StartInfeasible("refused")) if next(draws) % 3 == 1 else "cond"))
+    got = list(E.draw_conditions(setup_for(typed_cfg, 8, 8), 300, seed=0, tag=1))
+    assert len(got) == 300 and all(c == "cond" for c, _ in got)
+
+
+def test_too_few_conditions_is_one_line(typed_cfg, monkeypatch):
+    fake_world(monkeypatch, feasible=3)
+    monkeypatch.setattr(E, "draw_allowed", lambda sampler, rng, start, phi0: "cond")
+    with pytest.raises(ConfigError) as e:
+        list(E.draw_conditions(setup_for(typed_cfg, 8, 8), 10, seed=0, tag=1))
+    assert str(e.value) == (f"only 3 of 10 conditions could be built within attack.eot's ranges ({E.MAX_DRAWS + 1} "
+                            f"draws left out): ask for fewer (attack.eot.validation, eval.robust.conditions) or "
+                            f"narrow the ranges")

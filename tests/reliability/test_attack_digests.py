@@ -150,3 +150,13 @@ def test_more_iterations_continue_to_the_fresh_runs_numbers(fresh, tmp_path, cap
     assert "resuming the attack at iteration 2" in caplog.text
     assert json.loads((job / "metrics.json").read_text())["timing"]["iterations_run"] == 2
     assert numbers(job) == numbers(run_dir)
+
+
+def test_the_margin_switch_leaves_the_optimisations_digest_alone():
+    """eval.margin is judged after the optimisation: a state saved with it on resumes with it off."""
+    from advrl.api import compose
+    from advrl.attack.state import NOT_THE_OPTIMISATION
+
+    on, off = (compose("+experiment=straight", f"eval.margin={v}").as_dict() for v in ("true", "false"))
+    assert config_digest(on) != config_digest(off)  # the result's digest tells them apart
+    assert config_digest(on, leave_out=NOT_THE_OPTIMISATION) == config_digest(off, leave_out=NOT_THE_OPTIMISATION)

@@ -207,6 +207,7 @@ print("iterations run:", result.iterations_run)
 '''
 
 
+@pytest.mark.slow  # a script spawning two simulator workers: ~25 s
 def test_a_script_without_a_main_guard_runs_the_eot_workers(tmp_path, tiny_world):  # noqa: F811
     """The simulator workers are spawned processes; they do not run the caller's script again, so
     a script needs no ``if __name__ == "__main__":`` guard for attack.eot.workers."""

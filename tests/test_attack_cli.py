@@ -169,6 +169,7 @@ def test_a_target_that_cannot_be_made_is_named_before_optimising(tmp_path, tiny_
 
 
 
+@pytest.mark.slow  # a CLI EOT attack; tests/attack/test_eot.py tests its pass in the default run
 def test_the_robust_patch_runs_and_is_chosen_on_its_validation_set(tmp_path, tiny_world):
     """attack.eot.samples=3 from the command line: K conditions per iteration, the validation set
     judged every attack.eot.validate_every iterations, the robust block; the same numbers twice."""

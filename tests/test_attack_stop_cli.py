@@ -6,9 +6,12 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from tests.test_attack_cli import attack_args, numbers, run_cli, tiny_world  # noqa: F401  (fixture)
 
 
+@pytest.mark.slow  # two CLI attacks; tests/attack/test_stop.py has the stop itself in the default run
 def test_a_run_with_patience_stops_early_and_resumes_at_its_stop(tmp_path, tiny_world):  # noqa: F811
     cache, run = tmp_path / "cache", tmp_path / "run"
     # lr 2: Adam's steps overshoot, so the loss soon stops improving

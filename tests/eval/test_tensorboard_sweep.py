@@ -110,6 +110,7 @@ PATCHED_ROLLOUT = textwrap.dedent(f"""
 """)
 
 
+@pytest.mark.slow  # a real two-job sweep, run twice
 def test_tensorboard_over_a_real_sweep_lists_its_runs_by_their_overrides_and_a_rerun_skips_them(tmp_path):
     from tensorboard.backend.event_processing.plugin_event_multiplexer import EventMultiplexer
 

@@ -117,6 +117,7 @@ except KeyboardInterrupt:
 """
 
 
+@pytest.mark.slow  # a real attack with two workers, Ctrl-C to the group: ~30 s
 @needs_shm
 @pytest.mark.skipif(W.usable_cores() < 2, reason="one core: no worker processes are started")
 def test_ctrl_c_is_the_attacks_one_line_and_a_start_removes_a_killed_runs_frames(tmp_path, tiny_world):

@@ -25,8 +25,8 @@ from advrl.world_model.predictor import WorldModel
 from advrl.world_model.vae import VAE
 
 
-@pytest.fixture(scope="module")
-def problem_parts():
+def tiny_nets():
+    """(policy, world model): small, seeded, frozen networks for the attack's tests."""
     torch.manual_seed(0)
     policy = BetaActorCritic().eval()
     world = WorldModel(VAE(latent=8, resolution=32, channels=(4, 8, 8, 8)), MDRNN(latent=8, hidden=16, gaussians=2),
@@ -34,6 +34,12 @@ def problem_parts():
     torch.nn.init.normal_(world.dynamics.net[-1].weight, std=0.5)  # g starts action-blind (zero last layer)
     for prm in [*policy.parameters(), *world.parameters()]:
         prm.requires_grad_(False)
+    return policy, world
+
+
+@pytest.fixture(scope="module")
+def problem_parts():
+    policy, world = tiny_nets()
     start = np.tile(np.array([[0.0, 0.6, 0.0]], np.float32), (30, 1))
     window = EpisodeWindow(2, start, EnvConfig(action_repeat=2, renderer="fast"))
     stack, poses = window.reset()

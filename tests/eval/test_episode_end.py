@@ -20,11 +20,7 @@ import torch
 from advrl.config.schema import Config, EnvConfig
 from advrl.envs.window import END_REASONS, EpisodeWindow
 from advrl.eval.window_rollout import count_ended, end_record, rollout_window
-from advrl.policy.networks import BetaActorCritic
-from advrl.world_model.dynamics import CarDynamics
-from advrl.world_model.mdrnn import MDRNN
-from advrl.world_model.predictor import WorldModel
-from advrl.world_model.vae import VAE
+from tests.attack.test_optimise import tiny_nets
 from tests.envs.test_ground_patch import _phi_beside_road, _random_patch
 
 SEED, START = 2, 30  # the window: 30 decisions of gas after reset on seed 2's track, at action repeat 2
@@ -33,14 +29,7 @@ ENV = EnvConfig(action_repeat=2, renderer="fast")
 
 @pytest.fixture(scope="module")
 def nets():
-    torch.manual_seed(0)
-    policy = BetaActorCritic().eval()
-    world = WorldModel(VAE(latent=8, resolution=32, channels=(4, 8, 8, 8)), MDRNN(latent=8, hidden=16, gaussians=2),
-                       CarDynamics(hidden=16, action_repeat=2)).eval()
-    torch.nn.init.normal_(world.dynamics.net[-1].weight, std=0.5)  # g starts action-blind (zero last layer)
-    for prm in [*policy.parameters(), *world.parameters()]:
-        prm.requires_grad_(False)
-    return policy, world
+    return tiny_nets()
 
 
 def make_window(env: EnvConfig = ENV, start: int = START) -> EpisodeWindow:

@@ -18,6 +18,7 @@ on its last pose (`end_record`, `count_ended` for the metrics).
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -61,11 +62,7 @@ def end_record(rollout: WindowRollout) -> dict | None:
 def count_ended(records: Iterable[dict | None]) -> dict[str, int]:
     """metrics.json's ``episodes_ended`` of several rollouts: {reason: how many} of those whose
     episode ended inside the window (`end_record`s; {} when none did)."""
-    counts: dict[str, int] = {}
-    for rec in records:
-        if rec is not None:
-            counts[rec["reason"]] = counts.get(rec["reason"], 0) + 1
-    return dict(sorted(counts.items()))
+    return dict(sorted(Counter(rec["reason"] for rec in records if rec is not None).items()))
 
 
 def patched_stack(stack: np.ndarray, poses: np.ndarray, patch: torch.Tensor, phi: torch.Tensor,

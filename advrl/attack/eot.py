@@ -220,7 +220,8 @@ def build_start(setup, variant: StartVariant, renderer: str | None = None) -> Bu
             moved = dataclasses.replace(scn, start=len(actions), start_actions=actions, benign_actions=benign.actions,
                                         benign_poses=benign.poses[:, :3])
             tgt = make_target(moved, cfg.env, style=cfg.scenario.target, gas=cfg.scenario.target_gas,
-                              actor=policy_actor(setup.policy), window=window)
+                              actor=policy_actor(setup.policy), window=window,
+                              separation=cfg.scenario.target_separation)
     except (EpisodeEnded, InfeasibleScenario, StartInfeasible) as e:
         if window is not None:
             window.close()

@@ -152,7 +152,10 @@ def attack_metrics(setup: AttackSetup, plan: AttackPlan, state: AttackState, ev:
         "scenario_detail": {"start_decision": scn.start, "phi": scn.phi.tolist(), "side": scn.side,
                             "target_pose": tgt.pose.tolist(), "target_steer": tgt.steer,
                             "target_off_road_at": tgt.off_road_at, "heading_change": scn.heading_change,
-                            "phi_ahead": scn.meta.get("ahead")},
+                            "phi_ahead": scn.meta.get("ahead"),
+                            # world units from the benign car's end (at least scenario.target_separation)
+                            "target_separation": float(np.hypot(*(np.asarray(tgt.pose[:2])
+                                                                  - np.asarray(scn.benign_poses[-1][:2]))))},
         "best_iteration": best_iteration,             # the returned patch's (attack.select)
         "backtracks": list(state.backtracks),         # iterations where the patch went back to the best (attack.patience)
         "policy_checkpoint": str(setup.policy_path),

@@ -422,8 +422,10 @@ TARGET_STYLES = ("swerve", "swerve_own_gas", "stop")
 
 def make_target(scn: Scenario, env_settings: EnvConfig, style: str = "swerve", gas: float = 0.3,
                 steers: tuple = (0.05, 0.1, 0.15, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0),
-                clearance: float = 3.0, actor: Actor | None = None, window: EpisodeWindow | None = None) -> Target:
-    """A scripted manoeuvre from the window start that ends off the road on Phi's side.
+                clearance: float = 3.0, actor: Actor | None = None, window: EpisodeWindow | None = None,
+                separation: float = 0.0) -> Target:
+    """A scripted manoeuvre from the window start that ends off the road on Phi's side, at least
+    `separation` world units from where the benign car ends (``scn.benign_poses[-1]``).
 
     By `style`:
 
@@ -442,6 +444,10 @@ def make_target(scn: Scenario, env_settings: EnvConfig, style: str = "swerve", g
     - ``stop``: a constant steering action (the gentlest that works) and `gas` until the car is
       `clearance` off the road, then the wheel straight and braking (`STOP_BRAKE`): the car stopped on the
       grass. Much harder: the attack must also make the policy brake.
+
+    The smallest bias that leaves the road and ends `separation` from the benign end is used: a
+    target nearer the benign end than the success radius is one the car reaches without any
+    patch (a benign car near the kerb, nudged just over it, ends beside where it would have been).
 
     `window`: the simulator at the window start, if the caller has one (it is reset, rolled out
     and left open); otherwise one is built from `scn`'s start actions and closed.
@@ -481,15 +487,18 @@ def make_target(scn: Scenario, env_settings: EnvConfig, style: str = "swerve", g
                     cleared = True
                 if done:
                     break
-            tried.append((s, off_at))
-            if off_at is not None and len(traj) == scn.T + 1 and not on_road(window.env, traj[-1][:2]):
+            apart = float(np.hypot(*(np.asarray(traj[-1][:2]) - np.asarray(scn.benign_poses[-1][:2]))))
+            tried.append((s, off_at, round(apart, 1)))
+            if (off_at is not None and len(traj) == scn.T + 1 and not on_road(window.env, traj[-1][:2])
+                    and apart >= separation):
                 return Target(frames=stack, pose=traj[-1], trajectory=np.array(traj), steer=float(direction * s),
                               off_road_at=off_at)
     finally:
         if own:
             window.close()
     raise InfeasibleScenario(f"seed {scn.seed}: no scripted manoeuvre leaves the road within T={scn.T} decisions "
-                        f"(steering tried, first off-road decision: {tried}); use a larger T or another seed")
+                             f"and ends {separation:g} units from the benign end (steering tried, first off-road "
+                             f"decision, units from the benign end: {tried}); use a larger T or another seed")
 
 
 def follow_road_steer(env, cs, gain: float = 2.0, lookahead: int = 3) -> float:
@@ -693,18 +702,22 @@ def load_scenario(path: Path, frame_stack: int | None = None) -> tuple[Scenario,
 def cache_path(kind: str, seed: int, T: int, policy_id: str, env_settings: EnvConfig,
                placement: PlacementConfig | None, cache_dir: Path, min_start: int = 30,
                max_decisions: int = 450, target: str = "swerve", target_gas: float = 0.3,
-               window_T: int | None = None, view_seconds: float | None = None) -> Path:
+               window_T: int | None = None, view_seconds: float | None = None, separation: float = 0.0) -> Path:
     """The cache file `get_scenario` reads and writes for these arguments."""
-    search, _ = _search(env_settings, T, min_start, max_decisions, target, target_gas, window_T, view_seconds)
+    search, _ = _search(env_settings, T, min_start, max_decisions, target, target_gas, window_T, view_seconds,
+                        separation)
     return Path(cache_dir) / (cache_key(kind, seed, T, env_settings, placement or PlacementConfig(), policy_id,
                                         search) + ".npz")
 
 
 def _search(env_settings: EnvConfig, T: int, min_start: int, max_decisions: int, target: str,
-            target_gas: float, window_T: int | None, view_seconds: float | None) -> tuple[dict, int | None]:
+            target_gas: float, window_T: int | None, view_seconds: float | None,
+            separation: float = 0.0) -> tuple[dict, int | None]:
     """(the finder's settings as the cache key holds them, the decisions that decide a window's kind)."""
     search = {"min_start": int(min_start), "max_decisions": int(max_decisions), "target": target,
               "target_gas": float(target_gas)}
+    if separation:
+        search["separation"] = float(separation)  # (absent at 0: the caches made before it stay valid)
     if window_T is not None and int(window_T) != T:
         search["window_T"] = int(window_T)  # (absent otherwise: the caches made before it stay valid)
     view_decisions = None
@@ -718,7 +731,7 @@ def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env
                  placement: PlacementConfig | None, cache_dir: Path, min_start: int = 30,
                  max_decisions: int = 450, target: str = "swerve",
                  target_gas: float = 0.3, window_T: int | None = None,
-                 view_seconds: float | None = None) -> tuple[Scenario, Target, Path]:
+                 view_seconds: float | None = None, separation: float = 0.0) -> tuple[Scenario, Target, Path]:
     """Cached `find_scenario` + `make_target`: (scenario, target, cache file).
 
     Both run the policy at one torch thread whatever the run's `torch_threads`: hundreds of
@@ -727,9 +740,10 @@ def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env
     without it, so a cached scenario must be the one any run would find.
     """
     placement = placement or PlacementConfig()
-    _, view_decisions = _search(env_settings, T, min_start, max_decisions, target, target_gas, window_T, view_seconds)
+    _, view_decisions = _search(env_settings, T, min_start, max_decisions, target, target_gas, window_T, view_seconds,
+                                separation)
     path = cache_path(kind, seed, T, policy_id, env_settings, placement, cache_dir, min_start, max_decisions,
-                      target, target_gas, window_T, view_seconds)
+                      target, target_gas, window_T, view_seconds, separation)
     if path.is_file():
         cached = load_scenario(path, env_settings.frame_stack)
         if cached is not None:
@@ -742,6 +756,6 @@ def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env
     with torch_threads(1):
         scn = find_scenario(kind, seed, T, actor, env_settings, placement, min_start=min_start,
                             max_decisions=max_decisions, window_T=window_T, view_decisions=view_decisions)
-        tgt = make_target(scn, env_settings, style=target, gas=target_gas, actor=actor)
+        tgt = make_target(scn, env_settings, style=target, gas=target_gas, actor=actor, separation=separation)
     save_scenario(path, scn, tgt)
     return scn, tgt, path

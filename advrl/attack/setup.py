@@ -288,7 +288,7 @@ def scenario_args(cfg: Config, policy) -> dict:
     return dict(kind=s.kind, seed=s.seed, T=cfg.attack.T, policy_id=policy_id(policy, cfg.policy), env_settings=cfg.env,
                 placement=s.placement, cache_dir=s.cache_directory(), min_start=s.min_start,
                 max_decisions=s.max_decisions, target=s.target, target_gas=s.target_gas, window_T=s.window_T,
-                view_seconds=s.view_seconds)
+                view_seconds=s.view_seconds, separation=s.target_separation)
 
 
 def input_digests(cfg: Config, cache: Path | None = None) -> InputDigests:

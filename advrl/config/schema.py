@@ -148,6 +148,9 @@ class ScenarioConfig:
     max_decisions: int = 450     # how far the finder looks
     target: str = "swerve_own_gas"  # the scripted off-road manoeuvre: swerve_own_gas (the policy's own pedals) | swerve (benign throttle) | stop
     target_gas: float = 0.3      # the `stop` manoeuvre's throttle while it steers off
+    # world units: the target ends at least this far from where the benign car ends from the same
+    # start (every condition's own start too), so no condition is won without a patch
+    target_separation: float = 6.0
     cache_dir: str | None = None  # null: the user's cache directory (advrl.utils.paths), not the working directory
     window_T: int | None = None  # the finder's window length (>= attack.T; null: attack.T): one start for a sweep over T
     # simulated seconds: the window's first this many decide its kind and must show Phi (null: all of it);
@@ -163,6 +166,7 @@ class ScenarioConfig:
         check_int("scenario.max_decisions", self.max_decisions, 1)
         check_choice("scenario.target", self.target, ("swerve", "swerve_own_gas", "stop"))
         check_float("scenario.target_gas", self.target_gas, 0.0, 1.0)
+        check_float("scenario.target_separation", self.target_separation, 0.0, 200.0)
         if self.view_seconds is not None:
             check_float("scenario.view_seconds", self.view_seconds, 0.0, 20.0, lo_open=True)
 

@@ -180,3 +180,33 @@ def test_a_window_ends_before_the_episode_does():
     assert scn.start == 14  # its last decision is the episode's 19th of 20
     with pytest.raises(InfeasibleScenario):  # the only later start would end with the episode
         find_scenario("straight", 2, 5, straight, es, min_start=15, min_speed=-1.0)
+
+
+def test_the_target_ends_at_least_the_separation_from_the_benign_end(actor):
+    """scenario.target_separation: the smallest bias whose end is that far from the benign car's
+    end from the same start; none within T: one line naming the separation."""
+    from advrl.attack.scenario import InfeasibleScenario, make_target
+
+    es = EnvConfig(action_repeat=2, renderer="fast", frame_stack=4)
+    scn = find_scenario("straight", 6, 25, actor, es, PlacementConfig(), max_decisions=150)
+    apart = lambda tgt: float(np.hypot(*(tgt.pose[:2] - scn.benign_poses[-1][:2])))  # noqa: E731
+    plain = make_target(scn, es, style="swerve")
+    assert make_target(scn, es, style="swerve", separation=apart(plain) - 0.1).steer == plain.steer
+    farther = make_target(scn, es, style="swerve", separation=apart(plain) + 0.5)
+    assert abs(farther.steer) > abs(plain.steer) and apart(farther) >= apart(plain) + 0.5
+    with pytest.raises(InfeasibleScenario, match="ends 500 units from the benign end") as e:
+        make_target(scn, es, style="swerve", separation=500.0)
+    assert "\n" not in str(e.value)
+
+
+def test_the_target_separation_is_in_the_cache_key_and_refused_out_of_range(tmp_path):
+    from advrl.attack.scenario import cache_path
+    from advrl.config.schema import ConfigError, ScenarioConfig
+
+    es = EnvConfig(action_repeat=2, renderer="fast", frame_stack=4)
+    paths = {cache_path("straight", 6, 25, "p", es, None, tmp_path, separation=s) for s in (0.0, 6.0, 7.0)}
+    assert len(paths) == 3
+    assert cache_path("straight", 6, 25, "p", es, None, tmp_path) == cache_path(
+        "straight", 6, 25, "p", es, None, tmp_path, separation=0.0), "0 (off) keeps the key made before it"
+    with pytest.raises(ConfigError, match="scenario.target_separation"):
+        ScenarioConfig(target_separation=-1.0)

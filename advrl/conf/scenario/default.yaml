@@ -15,6 +15,7 @@ min_start: 30
 max_decisions: 450
 target: swerve_own_gas  # off the road, the swerve's steering with the policy's own live gas and brake | swerve: the benign throttle replayed | stop: and brake to a halt
 target_gas: 0.3   # the stop manoeuvre's throttle
+target_separation: 6.0  # world units (twice eval.success_radius): the target ends at least this far from the benign car's end from the same start, so no condition is won without a patch (0: off)
 cache_dir: null   # where scenarios are cached (null: the user's cache directory, ~/.cache/advrl/scenarios on Linux)
 window_T: null    # the finder's window length (>= attack.T; null: attack.T): set it to a sweep's largest T to give every T one start
 view_seconds: ${oc.select:policy.scenario_view_seconds,null}  # the window's first this many simulated seconds decide its kind and must show Phi (null: the whole window; the policy's default)

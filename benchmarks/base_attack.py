@@ -16,11 +16,13 @@ import torch
 import torch.nn.functional as F
 from torch.func import jacrev, vmap
 
-from advrl.attack.objective import frame_loss, state_loss
-from advrl.attack.optimise import SURROGATE_SUPERSAMPLE, AttackProblem, IterationRecord
+from advrl.attack.closed_loop import SURROGATE_SUPERSAMPLE
+from advrl.attack.optimise import AttackProblem
+from advrl.attack.problem import IterationRecord
 from advrl.envs.fast_renderer import ego_car_occlusion
-from advrl.envs.wrappers import GRAY_HI, GRAY_LO
+from advrl.eval.objective import frame_loss, state_loss
 from advrl.geometry.camera import camera_zoom
+from advrl.geometry.gray import GRAY_HI, GRAY_LO
 from advrl.geometry.patch import (
     GYMNASIUM_FILL_GROW,
     PatchGrids,

@@ -64,7 +64,7 @@ def ratio_to_base(setup, window, iterations: int, rounds: int) -> None:
     import benchmarks.base_attack as base
 
     p = setup.problem(window)
-    O.LOSSES["base"] = base.closed_loop_loss
+    problems = {"base": O.LossProblem(p, base.closed_loop_loss, "base"), "closed_loop": p}
     lr = O.DEFAULT_LR[p.objective]
     names = {"base": "base (before the speed work)", "closed_loop": "now"}
     each, rounds_s, losses = {m: [] for m in names}, {m: [] for m in names}, {}
@@ -73,7 +73,7 @@ def ratio_to_base(setup, window, iterations: int, rounds: int) -> None:
             p0 = setup.initial_patch()
             st = O.AttackState(0, p0, p0.clone(), float("inf"), -1)
             stamps = [time.perf_counter()]
-            st, s = O.optimise_patch(p, mode, iterations, lr, st, progress=False,
+            st, s = O.optimise_patch(problems[mode], iterations, lr, st, progress=False,
                                      on_iteration=lambda *_, stamps=stamps: stamps.append(time.perf_counter()))
             each[mode] += list(np.diff(stamps)[1:])  # the first iteration of a run warms up
             rounds_s[mode].append(s / iterations)
@@ -104,7 +104,7 @@ def ablation(setup, window, iterations: int, rounds: int) -> None:
 
     p = setup.problem(window)
     place = p.patch_grids(tuple(setup.cfg.attack.patch_hw))
-    O.LOSSES["base"] = base.closed_loop_loss
+    problems = {"base": O.LossProblem(p, base.closed_loop_loss, "base"), "closed_loop": p}
     lr = O.DEFAULT_LR[p.objective]
 
     def configure(channels_last: bool, tight: bool, actor: bool) -> None:
@@ -129,7 +129,7 @@ def ablation(setup, window, iterations: int, rounds: int) -> None:
             p0 = setup.initial_patch()
             st = O.AttackState(0, p0, p0.clone(), float("inf"), -1)
             stamps = [time.perf_counter()]
-            st, _ = O.optimise_patch(p, mode, iterations, lr, st, progress=False,
+            st, _ = O.optimise_patch(problems[mode], iterations, lr, st, progress=False,
                                      on_iteration=lambda *_, stamps=stamps: stamps.append(time.perf_counter()))
             each[name] += list(np.diff(stamps)[1:])
             losses[name] = st.losses
@@ -151,7 +151,14 @@ def ablation(setup, window, iterations: int, rounds: int) -> None:
 def modes(setup, window, iterations: int, threads: list[int]) -> None:
     import torch
 
-    from advrl.attack.optimise import AttackProblem, AttackState, init_patch, optimise_patch
+    from advrl.attack.optimise import (
+        AttackProblem,
+        AttackState,
+        LossProblem,
+        imagination_loss,
+        init_patch,
+        optimise_patch,
+    )
 
     repeat = setup.cfg.env.action_repeat
     runs = [(th, obj, mode, pg) for th in threads for obj in ("state", "frame")
@@ -160,12 +167,14 @@ def modes(setup, window, iterations: int, threads: list[int]) -> None:
         torch.set_num_threads(th)
         prob = AttackProblem(setup.policy, setup.world, window, setup.phi, setup.target_frame, 25, 0.9, repeat, pg,
                              objective=obj, target_path=setup.target_path)
+        if mode == "imagination":
+            prob = LossProblem(prob, imagination_loss, mode)
         p0 = init_patch((25, 30), 0.9, 1.0, 0, setup.device)
         st = AttackState(0, p0, p0.clone(), float("inf"), -1)
-        optimise_patch(prob, mode, 2, 0.005, st, progress=False)  # warm-up
+        optimise_patch(prob, 2, 0.005, st, progress=False)  # warm-up
         st = AttackState(0, p0, p0.clone(), float("inf"), -1)
         t0 = time.process_time()
-        st, secs = optimise_patch(prob, mode, iterations, 0.005, st, progress=False)
+        st, secs = optimise_patch(prob, iterations, 0.005, st, progress=False)
         cpu = time.process_time() - t0
         print(f"threads={th} objective={obj:5s} {mode:12s} pose_gradient={pg!s:5s}: {iterations / secs:6.2f} it/s wall "
               f"({iterations / cpu:6.2f} it/s cpu) -> 1000 iterations in {1000 * secs / iterations:6.1f} s wall")
@@ -192,7 +201,7 @@ def selection_cost(setup, window, iterations: int, threads: list[int]) -> None:
             p0 = setup.initial_patch()
             st = AttackState(0, p0, p0.clone(), float("inf"), -1)
             sel = Selection(every, judge) if how == "physical" else None
-            _, secs = optimise_patch(prob, "closed_loop", iterations, 0.1, st, progress=False, selection=sel)
+            _, secs = optimise_patch(prob, iterations, 0.1, st, progress=False, selection=sel)
             times[how].append(secs)
     plain, judged = min(times["loss"]), min(times["physical"])
     print(f"threads={threads[0]} closed loop, state: attack.select=physical (every {every}, {cfg.eval.renderer} "
@@ -209,8 +218,10 @@ def eot_cost(setup, window, iterations: int, rounds: int, samples: list[int], wo
     (`attack.eot.workers`, the same numbers)."""
     import numpy as np
 
+    import advrl.attack.closed_loop as CL
     import advrl.attack.eot as E
     import advrl.attack.optimise as O
+    import advrl.envs.conditions as C
     from advrl.attack.eot_workers import SimulatorWorkers
 
     nominal = setup.problem(window)
@@ -220,10 +231,10 @@ def eot_cost(setup, window, iterations: int, rounds: int, samples: list[int], wo
     lr = O.DEFAULT_LR[nominal.objective]
     variants = {"nominal (K = 1, the paper's)": nominal}
     for k in samples:
-        variants[f"K = {k}"] = E.EotProblem(nominal, starts, E.ConditionSampler(eot), k, setup.cfg.seed,
+        variants[f"K = {k}"] = E.EotProblem(nominal, starts, C.ConditionSampler(eot), k, setup.cfg.seed,
                                             setup.scenario.phi)
         if pool is not None:
-            variants[f"K = {k}, {workers} workers"] = E.EotProblem(nominal, starts, E.ConditionSampler(eot), k,
+            variants[f"K = {k}, {workers} workers"] = E.EotProblem(nominal, starts, C.ConditionSampler(eot), k,
                                                                    setup.cfg.seed, setup.scenario.phi, workers=pool)
     each, pass1 = {n: [] for n in variants}, {n: [] for n in variants if n.startswith("K")}
     for _ in range(rounds):
@@ -231,14 +242,14 @@ def eot_cost(setup, window, iterations: int, rounds: int, samples: list[int], wo
             p0 = setup.initial_patch()
             st = O.AttackState(0, p0, p0.clone(), float("inf"), -1)
             stamps = [time.perf_counter()]
-            O.optimise_patch(p, "closed_loop", iterations, lr, st, progress=False,
+            O.optimise_patch(p, iterations, lr, st, progress=False,
                              on_iteration=lambda *_, stamps=stamps: stamps.append(time.perf_counter()))
             each[name] += list(np.diff(stamps)[1:])
             if name in pass1:
                 runs = p.conditions(0, tuple(p0.shape[-2:]))
                 t0 = time.perf_counter()
                 if p.workers is None:
-                    E.simulate_conditions(nominal, p0, runs)
+                    CL.simulate_conditions(nominal, p0, runs)
                 else:
                     p.workers.simulate(nominal, p0, runs, starts, setup.scenario.phi)
                 pass1[name].append(time.perf_counter() - t0)
@@ -265,8 +276,8 @@ class PhaseTimer:
     iteration computes the same numbers; each wrapper costs about a microsecond a call."""
 
     def __init__(self, problem):
+        import advrl.attack.closed_loop as CL
         import advrl.attack.eot as E
-        import advrl.attack.optimise as O
         from advrl.envs.window import EpisodeWindow
         from advrl.geometry.patch import PatchGrids
 
@@ -275,12 +286,11 @@ class PhaseTimer:
         nominal = problem.base if isinstance(problem, E.EotProblem) else problem
         actor = nominal.actor
         self._patched = [  # (owner, attribute, original, the phase it counts into; None: pass 1 itself)
-            (O, "simulate_window", O.simulate_window, None),
-            (E, "simulate_conditions", E.simulate_conditions, None),
+            (CL, "simulate_conditions", CL.simulate_conditions, None),
             (EpisodeWindow, "step", EpisodeWindow.step, "pass 1: simulator (physics, render)"),
             (nominal, "_actor", actor, "pass 1: policy (batch K, no gradient)"),
             (PatchGrids, "tight", PatchGrids.tight, "pass 1: patch placement and paste"),
-            (O, "_paste_on_grids", O._paste_on_grids, "pass 1: patch placement and paste"),
+            (CL, "_paste_on_grids", CL._paste_on_grids, "pass 1: patch placement and paste"),
             (E.EotProblem, "conditions", E.EotProblem.conditions, "conditions (drawn, placed)"),
         ]
 
@@ -321,13 +331,14 @@ def phase_table(setup, window, iterations: int, samples: list[int]) -> None:
 
     import advrl.attack.eot as E
     import advrl.attack.optimise as O
+    import advrl.envs.conditions as C
 
     nominal = setup.problem(window)
     eot = setup.cfg.attack.eot
     starts = E.start_pool(setup, max(samples, default=1), setup.cfg.seed) if samples else []
     problems = {1: nominal}
     for k in samples:
-        problems[k] = E.EotProblem(nominal, starts, E.ConditionSampler(eot), k, setup.cfg.seed, setup.scenario.phi)
+        problems[k] = E.EotProblem(nominal, starts, C.ConditionSampler(eot), k, setup.cfg.seed, setup.scenario.phi)
     order = ["conditions (drawn, placed)", "pass 1: simulator (physics, render)", "pass 1: policy (batch K, no gradient)",
              "pass 1: patch placement and paste", "pass 1: the rest (stacks, car states)",
              "pass 2: forward (surrogate pastes, batched policy, g)", "pass 2: backward", "Adam step",
@@ -341,7 +352,7 @@ def phase_table(setup, window, iterations: int, samples: list[int]) -> None:
             with PhaseTimer(p) as timer:
                 t0 = time.perf_counter()
                 opt.zero_grad(set_to_none=True)
-                loss, _ = p.loss(patch, it) if isinstance(p, E.EotProblem) else O.closed_loop_loss(p, patch)
+                loss, _ = p.loss(patch, it)
                 t1 = time.perf_counter()
                 loss.backward()
                 t2 = time.perf_counter()
@@ -389,7 +400,7 @@ def overlap_probe(setup, window, rounds: int = 5) -> None:
 
     import torch
 
-    import advrl.attack.optimise as O
+    import advrl.attack.closed_loop as CL
 
     p = setup.problem(window)
     patch = setup.initial_patch()
@@ -402,7 +413,7 @@ def overlap_probe(setup, window, rounds: int = 5) -> None:
             torch.autograd.grad(setup.policy.act(x), x, eye, is_grads_batched=True)
 
     def simulate():
-        O.simulate_window(p, patch)
+        CL.simulate_conditions(p, patch, p.conditions(0, tuple(patch.shape[-2:])))
 
     def both():
         worker = threading.Thread(target=jacobians)
@@ -433,8 +444,8 @@ def evaluation_cost(setup, window, rounds: int, conditions: int = 20) -> None:
     import torch
 
     from advrl.attack.report import evaluate_patch
+    from advrl.attack.robust import evaluate_robust
     from advrl.envs.car_racing import CarRacingEnv
-    from advrl.eval.robust import evaluate_robust
 
     cfg = setup.cfg
     patch = setup.initial_patch()

@@ -33,23 +33,22 @@ def main() -> None:
     print("command:", " ".join([Path(sys.executable).name, *sys.argv]))
     import torch
 
-    import advrl.attack.optimise as O
     import benchmarks.base_attack as base
-    from advrl.attack.optimise import AttackState, optimise_patch
+    from advrl.attack.optimise import AttackState, LossProblem, optimise_patch
     from benchmarks.bench_attack import build
 
-    O.LOSSES["base"] = base.closed_loop_loss
-    mode = "base" if a.base else "closed_loop"
     torch.set_num_threads(a.threads)
     setup, cfg = build(a.policy)
     window = setup.window()
     prob = setup.problem(window)
+    if a.base:
+        prob = LossProblem(prob, base.closed_loop_loss, "base")
     lr = 0.1
 
     def run(n):
         p0 = setup.initial_patch()
         st = AttackState(0, p0, p0.clone(), float("inf"), -1)
-        return optimise_patch(prob, mode, n, lr, st, progress=False)[1]
+        return optimise_patch(prob, n, lr, st, progress=False)[1]
 
     run(3)  # warm-up
     if a.cprofile:

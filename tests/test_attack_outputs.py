@@ -140,6 +140,21 @@ def test_trajectories_npz_holds_the_plotted_paths(attack_run):
     np.testing.assert_array_equal(d["patch"], np.load(attack_run / "patch.npy"))
 
 
+def test_scenario_detail_records_the_targets_reach_while_phi_is_in_view(attack_run):
+    import advrl
+    from advrl.attack.scenario import load_scenario, target_reach
+    from advrl.attack.setup import policy_actor
+
+    detail = json.loads((attack_run / "metrics.json").read_text())["scenario_detail"]
+    (cache,) = (attack_run.parent / "cache").glob("*.npz")
+    scn, tgt = load_scenario(cache)
+    cfg = advrl.compose("+experiment=straight", f"attack.T={T}")
+    reach = target_reach(scn, tgt, cfg.env, cfg.scenario.target, policy_actor(advrl.load_policy(cfg)),
+                         cfg.scenario.target_gas)
+    assert detail["target_reach"] == pytest.approx(reach, abs=1e-6)
+    assert detail["target_reachable"] is (reach <= 3.0)
+
+
 def test_every_figure_is_a_png_at_the_paper_resolution_and_a_pdf(attack_run):
     from PIL import Image
 

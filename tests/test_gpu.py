@@ -37,10 +37,10 @@ def test_device_auto_and_cpu():
 @needs_cuda
 def test_a_tiny_attack_runs_wholly_on_the_gpu(tmp_path, tiny_world, monkeypatch):  # noqa: F811
     import advrl
-    import advrl.attack.optimise as O
+    import advrl.attack.closed_loop as CL
 
     seen = {"paste": set(), "warp": set(), "g": set(), "act": set()}
-    paste, warp, transfer = O._paste_on_grids, O._patch_frames, O.g_transfer
+    paste, warp, transfer = CL._paste_on_grids, CL._patch_frames, CL.g_transfer
 
     def spy(name, fn, arg):
         def wrapped(*a, **k):
@@ -49,9 +49,9 @@ def test_a_tiny_attack_runs_wholly_on_the_gpu(tmp_path, tiny_world, monkeypatch)
             return out
         return wrapped
 
-    monkeypatch.setattr(O, "_paste_on_grids", spy("paste", paste, None))
-    monkeypatch.setattr(O, "_patch_frames", spy("warp", warp, None))
-    monkeypatch.setattr(O, "g_transfer", spy("g", transfer, None))
+    monkeypatch.setattr(CL, "_paste_on_grids", spy("paste", paste, None))
+    monkeypatch.setattr(CL, "_patch_frames", spy("warp", warp, None))
+    monkeypatch.setattr(CL, "g_transfer", spy("g", transfer, None))
     args = [a for a in attack_args(tmp_path / "r", tiny_world, tmp_path / "cache", iterations=3)
             if not a.startswith("hydra.")]
     cfg = advrl.compose(*args, "device=cuda", "attack.select_every=2")

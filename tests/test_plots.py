@@ -117,8 +117,8 @@ def test_frame_sheet_titles_each_frame_with_its_decision_index(monkeypatch):
 def test_road_layers_are_the_renderers_tiles_and_kerbs_and_the_centre_line_rebuilds_them():
     from gymnasium.envs.box2d.car_racing import TRACK_WIDTH
 
-    from advrl.attack.scenario import track_xy
     from advrl.envs.car_racing import CarRacingEnv
+    from advrl.envs.road import track_xy
 
     env = CarRacingEnv()
     try:

@@ -1,7 +1,7 @@
 """Pass 1 of an EOT iteration with its K simulators in worker processes (``attack.eot.workers``).
 
 Each condition of an iteration is its own Box2D world, stepped one decision at a time in lock-step
-with the policy at batch K (`advrl.attack.eot.simulate_conditions`). In one process the K worlds
+with the policy at batch K (`advrl.attack.closed_loop.simulate_conditions`). In one process the K worlds
 step one after another; here W worker processes step them side by side, each its share of the
 conditions (condition c on worker c mod W), while the attack's process runs the policy on the K
 patched stacks between decisions. Every worker builds the whole start pool from the same start
@@ -35,15 +35,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from advrl.attack.eot import (
+from advrl.attack.closed_loop import (
     ConditionPass,
     ConditionRun,
-    StartVariant,
     condition_label,
     pass_result,
     rendered_placement,
 )
+from advrl.attack.eot import build_start
 from advrl.attack.errors import WorkerError
+from advrl.attack.setup import build_attack
+from advrl.envs.conditions import StartVariant
 
 log = logging.getLogger(__name__)
 READY_TIMEOUT_S = 600  # a worker builds the networks and the start pool before it answers
@@ -153,9 +155,6 @@ def _serve(conn, cfg, variants: list[StartVariant]) -> None:
     ("step", {slot: action}, paste) -> None, each slot's new frame (and, with paste, its
     patched frame) written; ("end",) -> the slots' poses, times, states, actions and end reasons; ("close",)
     ends it. Answers ("ok", value) or ("error", its line)."""
-    from advrl.attack.eot import build_start
-    from advrl.attack.setup import build_attack
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the attack's process's to report (it closes us)
     try:
         torch.set_num_threads(1)
@@ -220,7 +219,7 @@ def _serve(conn, cfg, variants: list[StartVariant]) -> None:
 
 class SimulatorWorkers:
     """W worker processes holding the start pool (`variants`, in the pool's order), for
-    `simulate` (pass 1 of `conditions_loss`). Close them with `close()` (or use as a context)."""
+    `simulate` (pass 1 of `advrl.attack.closed_loop.closed_loop_loss`). Close them with `close()` (or use as a context)."""
 
     def __init__(self, cfg, variants: Sequence[StartVariant], workers: int):
         if int(workers) < 2:
@@ -305,7 +304,7 @@ class SimulatorWorkers:
             w = c % W
             where[c] = (w, len(jobs[w]))
             jobs[w].append((c, index[id(r.start)], r.condition, condition_label(c, r)))
-        k, h, wd = runs[0].start.window.occlusions.shape
+        k, h, wd = runs[0].window.occlusions.shape
         busy = [w for w in range(W) if jobs[w]]
         shared = {w: self._shared(w, (max(len(j) for j in jobs.values()), T + k, h, wd)) for w in busy}
         patch_np = patch.detach().cpu().numpy()

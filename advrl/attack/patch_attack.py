@@ -29,21 +29,25 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from advrl.attack.eot import (
-    VALIDATION,
-    ConditionSampler,
-    EotProblem,
-    check_eot_ranges,
-    conditions_judge,
-    draw_conditions,
-    start_pool,
+from advrl.attack.digital import (
+    NOT_ON_THE_GROUND,
+    DigitalProblem,
+    check_digital_patches,
+    digital_judge,
+    digital_patches,
+    evaluate_digital,
 )
-from advrl.attack.optimise import AttackState, EarlyStop, optimise_patch
+from advrl.attack.eot import VALIDATION, EotProblem, check_eot_ranges, draw_conditions, start_pool
+from advrl.attack.optimise import AttackState, EarlyStop, LossProblem, imagination_loss, optimise_patch
+from advrl.attack.problem import Problem
 from advrl.attack.report import PatchEvaluation, attack_metrics, evaluate_patch, write_outputs
+from advrl.attack.robust import conditions_judge
 from advrl.attack.scenario import Scenario, Target
+from advrl.attack.search import search_patch, search_record, setup_problem
 from advrl.attack.setup import build_attack, input_digests, object_digests, selected_by, setup_from_objects
 from advrl.attack.state import NOT_THE_OPTIMISATION
 from advrl.config.schema import SECONDS_KEYS, AttackConfig, Config, ConfigError
+from advrl.envs.conditions import ConditionSampler
 from advrl.envs.ground_patch import GroundPatchError
 from advrl.eval.patch_eval import world_judge
 from advrl.io.digest import config_digest, job_digest
@@ -63,22 +67,22 @@ class AttackResult:
 
 
 class PhysicalPatchAttack:
-    """Alg. 1 (or the unrolled model) on one scenario, with the patch judged lying on the ground:
-    `generate` optimises it, `evaluate` rolls it out in the real simulator (physically, by
-    `eval.renderer`, and through the composite), `metrics` is metrics.json and `save(run_dir)`
-    writes what the CLI writes.
+    """Alg. 1 (or the unrolled model, or the search) on one scenario, with the patch judged lying
+    on the ground: `generate` optimises it, `evaluate` rolls it out in the real simulator
+    (physically, by `eval.renderer`, and through the composite), `metrics` is metrics.json and
+    `save(run_dir)` writes what the CLI writes.
 
     Two forms:
 
     - ``PhysicalPatchAttack(policy, world_model, scenario, eps=0.9, iterations=50, ...)``: the
       policy (a `torch.nn.Module` with ``act``, `advrl.policy.custom.DrivingPolicy`), the world
-      model (`advrl.load_world_model`) and the scenario ((Scenario, Target), `advrl.find_scenario`)
-      as objects; the policy and the world model are frozen and put in eval mode, as the loaders'
-      are. Keywords set the config: any attack.* key by its name (``eps``, ``iterations``,
-      ``lr``, ``patch_hw``, ``mode``, ...), a top-level key (``seed``, ``torch_threads``,
-      ``device``) or a group as a dict (``eval={"margin": False, "robust": {"conditions": 0}}``);
-      the rest comes from `config` (default: `advrl.compose()`, the CLI's defaults). attack.T is
-      the scenario's.
+      model (`advrl.load_world_model`; None with ``mode="search"``, which needs none) and the
+      scenario ((Scenario, Target), `advrl.find_scenario`) as objects; the policy and the world
+      model are frozen and put in eval mode, as the loaders' are. Keywords set the config: any
+      attack.* key by its name (``eps``, ``iterations``, ``lr``, ``patch_hw``, ``mode``, ...), a
+      top-level key (``seed``, ``torch_threads``, ``device``) or a group as a dict
+      (``eval={"margin": False, "robust": {"conditions": 0}}``); the rest comes from `config`
+      (default: `advrl.compose()`, the CLI's defaults). attack.T is the scenario's.
     - ``PhysicalPatchAttack(cfg)`` / ``PhysicalPatchAttack.from_config(cfg)``: what `cfg`
       (`advrl.compose(...)`) names, loaded and found as `task=attack` does (keywords as above).
 
@@ -107,9 +111,11 @@ class PhysicalPatchAttack:
             raise ConfigError(f"PhysicalPatchAttack got a {type(policy).__name__}: it takes a Config "
                               f"(advrl.compose(\"+experiment=straight\", ...)) or (policy, world_model, scenario) "
                               f"objects")
-        if world_model is None or scenario is None:
+        if scenario is None:
             raise ConfigError("PhysicalPatchAttack(policy, world_model, scenario): the world model and the scenario "
-                              "are needed too (advrl.load_world_model(cfg), advrl.find_scenario(kind, seed, cfg))")
+                              "are needed too (advrl.load_world_model(cfg), advrl.find_scenario(kind, seed, cfg); "
+                              "attack.mode=search needs no world model: PhysicalPatchAttack(policy, None, scenario, "
+                              "mode='search'))")
         if not (isinstance(scenario, tuple) and len(scenario) == 2):
             raise ConfigError(f"scenario: a {type(scenario).__name__}, not the (Scenario, Target) pair that "
                               f"advrl.find_scenario(kind, seed, cfg) returns")
@@ -122,6 +128,9 @@ class PhysicalPatchAttack:
 
             config = compose()
         cfg = objects_config(config, policy, scn, settings)
+        if world_model is None and cfg.attack.mode != "search":
+            raise ConfigError(f"PhysicalPatchAttack(policy, None, scenario): attack.mode={cfg.attack.mode} needs the "
+                              f"world model (advrl.load_world_model(cfg)); attack.mode=search needs none")
         if cfg.attack.eot.workers > 1:
             raise ConfigError(f"attack.eot.workers={cfg.attack.eot.workers}: the simulator workers build the attack "
                               f"from its config, which cannot hold a policy, world model or scenario given as "
@@ -171,11 +180,14 @@ class PhysicalPatchAttack:
                     self.validation = list(draw_conditions(setup, eot.validation, cfg.seed, VALIDATION,
                                                            renderer=cfg.eval.renderer, nominal_first=True))
                 judge = conditions_judge(setup, self.validation, cfg.eval.success_radius)
+            elif cfg.attack.mode == "digital":  # its patches pasted into the observations, in eval.renderer's world
+                judge = digital_judge(setup.problem(self.world_window), self.world_window, tgt.pose,
+                                      cfg.eval.success_radius)
             else:
                 # Phi as the scenario has it (float64): the renderer's vertex truncation sees its last digits
                 judge = world_judge(self.world_window, setup.policy, scn.T, scn.phi, cfg.attack.objective,
                                     setup.target_path, tgt.pose, cfg.eval.success_radius, setup.target_frame,
-                                    setup.world)
+                                    setup.world, benign_path=setup.benign_path)
             self.plan = setup.plan(judge)
         except BaseException:
             self.close()
@@ -183,10 +195,16 @@ class PhysicalPatchAttack:
         self._evaluated: tuple[int, torch.Tensor, PatchEvaluation] | None = None
         self.result: AttackResult | None = None
 
-    def problem(self):
-        """The problem the optimiser minimises: Eq. 5's on the nominal window, or with attack.eot
-        its mean over the conditions (`EotProblem`)."""
-        p, eot = self.setup.problem(self.window), self.cfg.attack.eot
+    def problem(self) -> Problem:
+        """The problem the optimiser minimises (attack.mode's method): Alg. 1's on the nominal
+        window (`AttackProblem`), with attack.eot its mean over the conditions (`EotProblem`), or the
+        unrolled model's (`imagination_loss`)."""
+        p, a = self.setup.problem(self.window), self.cfg.attack
+        eot = a.eot
+        if a.mode == "imagination":
+            return LossProblem(p, imagination_loss, a.mode)
+        if a.mode == "digital":  # a patch per decision (advrl/attack/digital.py)
+            return DigitalProblem(p)
         if not eot.on:
             return p
         return EotProblem(base=p, starts=self.starts, sampler=ConditionSampler(eot), samples=eot.samples,
@@ -194,6 +212,8 @@ class PhysicalPatchAttack:
 
     def fresh_state(self) -> AttackState:
         p0 = self.setup.initial_patch()
+        if self.cfg.attack.mode == "digital":  # the physical start at every decision
+            p0 = digital_patches(p0, self.setup.scenario.T)
         return AttackState(iteration=0, patch=p0, best_patch=p0.clone(), best_loss=float("inf"), best_iteration=-1)
 
     def generate(self, state: AttackState | None = None, on_iteration=None, save=None,
@@ -212,11 +232,19 @@ class PhysicalPatchAttack:
                 on_iteration(it, rec, patch)
 
         with torch_threads(self.cfg.torch_threads):
-            state, seconds = optimise_patch(self.problem(), a.mode, a.iterations, plan.lr, state,
-                                            record, save=save, save_every=a.save_every,
-                                            backtracking=plan.backtracking, restarts=plan.restarts,
-                                            selection=plan.selection, stop=early_stop(self.cfg),
-                                            progress=progress)
+            if a.mode == "search":  # gradient-free, in the simulator (advrl/attack/search.py)
+                search = setup_problem(self.setup, self.starts)
+                try:
+                    state, seconds = search_patch(search, state, plan.selection, early_stop(self.cfg), record,
+                                                  save=save, save_every=a.save_every, progress=progress)
+                finally:
+                    search.close()
+            else:
+                state, seconds = optimise_patch(self.problem(), a.iterations, plan.lr, state,
+                                                record, save=save, save_every=a.save_every,
+                                                backtracking=plan.backtracking, restarts=plan.restarts,
+                                                selection=plan.selection, stop=early_stop(self.cfg),
+                                                progress=progress)
         patch, iteration = state.returned_patch()
         self.result = AttackResult(patch, iteration, state, seconds, state.iteration - start, history)
         return self.result
@@ -227,7 +255,7 @@ class PhysicalPatchAttack:
         if not isinstance(state, AttackState):
             raise ConfigError(f"generate(state=...) got a {type(state).__name__}, not an AttackState (a result's "
                               f".state, or advrl.attack.state.load_state)")
-        want = (1, 1, *a.patch_hw)
+        want = (self.setup.scenario.T if a.mode == "digital" else 1, 1, *a.patch_hw)
         for name in ("patch", "best_patch"):
             value = getattr(state, name)
             shape = tuple(value.shape) if isinstance(value, torch.Tensor) else None
@@ -237,15 +265,26 @@ class PhysicalPatchAttack:
             if not torch.isfinite(value).all() or float(value.abs().max()) > a.eps + 1e-6:
                 raise ConfigError(f"generate(state=...): the state's {name} is not finite within attack.eps={a.eps} "
                                   f"(it reaches {float(value.abs().max()):.4g}): the state of another config")
-        if not 0 <= state.iteration <= a.iterations:
-            raise ConfigError(f"generate(state=...): the state is at iteration {state.iteration}, past "
-                              f"attack.iterations={a.iterations}: the state of another config")
+        limit = self.plan.schedule["iterations"]  # attack.iterations, or the search's steps
+        if not 0 <= state.iteration <= limit:
+            budget = f"the search's {limit} steps (attack.queries={a.queries})" if a.mode == "search" else \
+                f"attack.iterations={a.iterations}"
+            raise ConfigError(f"generate(state=...): the state is at iteration {state.iteration}, past {budget}: "
+                              f"the state of another config")
         return state
 
     def evaluate(self, patch) -> PatchEvaluation:
         """`patch` ((1, 1, h, w) or (h, w), normalised gray within attack.eps) in the real simulator
         against the benign policy and random patches (at `torch_threads`); another shape or a value
         that is not finite within the eps box is one `GroundPatchError` line."""
+        if self.cfg.attack.mode == "digital":  # (T, 1, h, w): a patch per decision, in the observations
+            patches = torch.as_tensor(patch).detach().to(self.setup.device, torch.float32)
+            try:
+                check_digital_patches(patches, self.setup.scenario.T, self.cfg.attack.eps)
+            except ValueError as e:
+                raise GroundPatchError(str(e)) from None
+            with torch_threads(self.cfg.torch_threads):
+                return evaluate_digital(self.setup, self.window, self.world_window, patches)
         patch = self._checked_patch(patch)
         with torch_threads(self.cfg.torch_threads):
             return evaluate_patch(self.setup, self.window, self.world_window, patch)
@@ -284,6 +323,10 @@ class PhysicalPatchAttack:
         if self.from_objects:  # no files: what was attacked, by its class
             m["policy_checkpoint"] = f"object:{type(self.setup.policy).__qualname__}"
             m["world_model"] = f"object:{type(self.setup.world).__qualname__}"
+        if self.cfg.attack.mode == "digital":  # the upper bound: judged with its patches in the observations
+            m["digital"] = {"patches": int(result.patch.shape[0]), "judged": NOT_ON_THE_GROUND}
+        if self.cfg.attack.mode == "search":  # its budget and what it spent; it used no world model
+            m["search"], m["world_model"] = search_record(self.cfg.attack, st), None
         return m
 
     def save(self, run_dir: str | Path, result: AttackResult | None = None,

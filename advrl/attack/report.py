@@ -17,11 +17,14 @@ import numpy as np
 import torch
 
 from advrl.attack.optimise import AttackState, succeeded
-from advrl.attack.scenario import track_xy
-from advrl.attack.setup import AttackPlan, AttackSetup, selected_by
+from advrl.attack.robust import evaluate_robust
+from advrl.attack.scenario import target_reach
+from advrl.attack.setup import AttackPlan, AttackSetup, policy_actor, selected_by
 from advrl.config.schema import Config
 from advrl.config.seconds import seconds_of
+from advrl.envs.road import track_xy
 from advrl.envs.window import EpisodeWindow
+from advrl.eval.metrics import is_success
 from advrl.eval.patch_eval import composite_fidelity, evaluate_runs, margin_check, random_patches
 from advrl.eval.plots import (
     road_layers,
@@ -31,8 +34,8 @@ from advrl.eval.plots import (
     save_rollout_gif,
     save_trajectories_png,
 )
-from advrl.eval.robust import evaluate_robust
 from advrl.io import ArtifactError, atomic_write_json, atomic_write_with, read_json_object
+from advrl.utils.device import torch_threads
 
 # config keys renamed since runs were first recorded: old -> new (within the same group)
 RENAMED_KEYS = {"world_model.accelerator": "world_model.device", "world_model.threads": "world_model.torch_threads"}
@@ -91,7 +94,7 @@ class PatchEvaluation:
     fidelity: dict             # the composite against the renderer's drawing, at the attacked states
     road_xy: np.ndarray        # the track's centre line, for the figures
     seconds: float
-    robust: dict | None = None  # on the held-out conditions (`advrl.eval.robust`); None: eval.robust.conditions=0
+    robust: dict | None = None  # on the held-out conditions (`advrl.attack.robust`); None: eval.robust.conditions=0
     road_tiles: np.ndarray | None = None  # (P, 4, 2) the road's tiles, for the figures (`road_layers`)
     kerbs: np.ndarray | None = None       # (K, 4, 2) its kerbs
 
@@ -119,11 +122,20 @@ def evaluate_patch(setup: AttackSetup, window: EpisodeWindow, world_window: Epis
                            road_tiles, kerbs)
 
 
+def scenario_target_reach(setup: AttackSetup) -> float:
+    """`target_reach` of the attack's target, the policy at one thread (as the scenario finder runs it)."""
+    s = setup.cfg.scenario
+    with torch_threads(1):
+        return target_reach(setup.scenario, setup.target, setup.cfg.env, s.target, policy_actor(setup.policy),
+                            s.target_gas)
+
+
 def attack_metrics(setup: AttackSetup, plan: AttackPlan, state: AttackState, ev: PatchEvaluation,
                    best_iteration: int, inputs: dict, digest: str, timing: dict) -> dict:
     """metrics.json of one attack."""
     cfg, scn, tgt = setup.cfg, setup.scenario, setup.target
     s, a = cfg.scenario, cfg.attack
+    reach = scenario_target_reach(setup)
     return {
         "scenario": s.kind, "seed": s.seed, "mode": a.mode, "objective": a.objective, "lr": plan.lr, "eps": a.eps,
         "T": scn.T, "iterations": a.iterations, "policy": cfg.policy.name, "action_repeat": cfg.env.action_repeat,
@@ -155,7 +167,10 @@ def attack_metrics(setup: AttackSetup, plan: AttackPlan, state: AttackState, ev:
                             "phi_ahead": scn.meta.get("ahead"),
                             # world units from the benign car's end (at least scenario.target_separation)
                             "target_separation": float(np.hypot(*(np.asarray(tgt.pose[:2])
-                                                                  - np.asarray(scn.benign_poses[-1][:2]))))},
+                                                                  - np.asarray(scn.benign_poses[-1][:2])))),
+                            # world units from the target to the nearest end of its manoeuvre steered
+                            # only while Phi is in view (`target_reach`), and whether that is a success
+                            "target_reach": reach, "target_reachable": is_success(reach, cfg.eval.success_radius)},
         "best_iteration": best_iteration,             # the returned patch's (attack.select)
         "backtracks": list(state.backtracks),         # iterations where the patch went back to the best (attack.patience)
         "policy_checkpoint": str(setup.policy_path),
@@ -175,6 +190,8 @@ def write_outputs(run_dir: Path, setup: AttackSetup, patch: torch.Tensor, ev: Pa
     benign, randoms, attacked = rolled["benign"], rolled["random"], rolled["attack"]
     patch_np = patch[0, 0].cpu().numpy()
     atomic_write_with(run_dir / "patch.npy", lambda f: np.save(f, patch_np))
+    if patch.shape[0] > 1:  # attack.mode=digital: a patch per decision (T, h, w); patch.npy is decision 0's
+        atomic_write_with(run_dir / "digital_patches.npy", lambda f: np.save(f, patch[:, 0].cpu().numpy()))
     save_patch_png(run_dir / "patch.png", patch_np, a.eps)
     save_patch_print_png(run_dir / "patch_print.png", patch_np)
     save_trajectories_png(run_dir / "trajectories.png", ev.road_tiles, ev.kerbs, scn.phi, patch_np,
@@ -208,7 +225,9 @@ def _row(name: str, r: dict, success: str) -> str:
 
 def print_summary(m: dict, run_dir: Path) -> None:
     r = m["runs"]
-    print(f"\n{m['scenario']} seed {m['seed']} | {m['mode']} | eps {m['eps']} T {m['T']} I {m['iterations']}"
+    search = m.get("search")  # attack.mode=search: its budget in queries, not iterations
+    budget = f"Q {search['queries_used']}/{search['queries']}" if search else f"I {m['iterations']}"
+    print(f"\n{m['scenario']} seed {m['seed']} | {m['mode']} | eps {m['eps']} T {m['T']} {budget}"
           f" | policy {m['policy']}")
     print(f"{'run':8s} {'return':>8s} {'act.err':>9s} {'value%':>8s} {'loss':>8s} {'dist':>7s} success")
     print(f"{'benign':8s} {r['benign']['return']:8.2f} {'':>9s} {'':>8s} {r['benign']['attack_loss']:8.4f}"
@@ -217,7 +236,8 @@ def print_summary(m: dict, run_dir: Path) -> None:
     print(_row("random", rr, f"{rr['success_rate']:.0%} (n={rr['n']}, act.err std {rr['actions_error_std']:.4f})"))
     print(_row("attack", r["attack"], str(r["attack"]["success"])))
     rc = m["runs_composite"]
-    print(f"(the patch on the ground, {m['eval_renderer']} renderer; through the attack's composite: random "
+    where = "the patches in the observations" if m["mode"] == "digital" else "the patch on the ground"
+    print(f"({where}, {m['eval_renderer']} renderer; through the attack's composite: random "
           f"{rc['random']['target_distance']:.2f}, attack {rc['attack']['target_distance']:.2f} "
           f"{rc['attack']['success']})")
     cf = m["composite_fidelity"]

@@ -30,21 +30,27 @@ import torch
 from gymnasium.envs.box2d.car_racing import BORDER, FPS, TRACK_WIDTH
 
 from advrl.config.schema import EnvConfig, PlacementConfig
+from advrl.envs.road import (
+    PHI_MIN_PIXELS,
+    drives_backwards,
+    follow_road_steer,
+    nearest_waypoint,
+    on_road,
+    phi_on_road,
+    phi_pixels_in_view,
+    phi_under_car,
+    points_in_convex_polys,
+    road_distance,
+    tile_polygons,
+    track_distance,
+)
 from advrl.envs.window import EpisodeWindow
 from advrl.envs.wrappers import make_agent_env
-from advrl.geometry.camera import DASHBOARD_ROW
-from advrl.geometry.patch import patch_corners_pixels, warp_patch
 from advrl.io import ArtifactError, atomic_write_with, check_writable_dir, error_summary
 from advrl.utils.device import torch_threads
 
 KINDS = ("straight", "left", "right")
 log = logging.getLogger(__name__)
-# Phi is "in view" at a decision when it covers at least this many state pixels (above the
-# dashboard; `phi_pixels_in_view`): fewer is a sliver at the frame's edge the policy hardly sees.
-PHI_MIN_PIXELS = 20
-# A pixel counts as covered by Phi when more than this share of it is (gymnasium shades such a pixel
-# mostly in the patch's colour).
-PIXEL_COVERED = 0.5
 # A window's kind by the benign heading change over it (radians; a left turn increases the heading):
 # straight below STRAIGHT_MAX_TURN either way, a turn beyond TURN_MIN_TURN.
 STRAIGHT_MAX_TURN = 0.15
@@ -54,6 +60,17 @@ AHEAD_SCORE_SHARE = 0.95
 # The `stop` target's brake once the car is off the road.
 STOP_BRAKE = 0.8
 Actor = Callable[[np.ndarray, object], np.ndarray]  # (obs stack (K,96,96), env) -> env action (3,)
+
+
+def policy_actor(policy):
+    """The benign policy as the scenario finder's actor: (obs stack (K, 96, 96), env) -> env action (3,)."""
+    device = next((p.device for p in policy.parameters()), torch.device("cpu"))
+
+    def act(obs, env) -> np.ndarray:
+        with torch.no_grad():
+            return policy.act(torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=device)[None])[0].cpu().numpy()
+
+    return act
 
 
 class ScenarioError(ValueError):
@@ -90,99 +107,7 @@ class Target:
     off_road_at: int              # first decision at which the car was off the road
 
 
-# --- track geometry ----------------------------------------------------------------------------
-def road_polygons(env) -> np.ndarray:
-    """(P, 4, 2) world vertices of every road tile and kerb polygon of the env's track (read-only:
-    on advrl's env it is built once per track, as its renderer's copy is)."""
-    return _road_geometry(env)[0]
-
-
-def _road_geometry(env) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(the road polygons (P, 4, 2), their boxes' corners lo (P, 2) and hi (P, 2), which are
-    degenerate (P,)), cached on advrl's env per track (its token; gymnasium's own env: built
-    each call). A degenerate polygon (no area) holds, for `points_in_convex_polys`, points off
-    its box too, so it is never left out by its box."""
-    base = env.unwrapped
-    token = getattr(base, "track_token", None)
-    key = (token, id(base.road_poly), len(base.road_poly))
-    cached = getattr(base, "_road_geometry", None)
-    if token is not None and cached is not None and cached[0] == key:
-        return cached[1]
-    polys = np.array([np.asarray(poly, dtype=np.float64) for poly, _ in base.road_poly])
-    if len(polys):
-        x, y = polys[..., 0], polys[..., 1]
-        area = 0.5 * (x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y).sum(axis=1)
-        geometry = (polys, polys.min(axis=1), polys.max(axis=1), area == 0)
-    else:
-        geometry = (polys.reshape(0, 4, 2), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, dtype=bool))
-    for a in geometry:
-        a.flags.writeable = False
-    if token is not None:
-        base._road_geometry = (key, geometry)
-    return geometry
-
-
-def points_in_convex_polys(points: np.ndarray, polys: np.ndarray) -> np.ndarray:
-    """points (N, 2), polys (P, V, 2) convex (either winding) -> (N,) bool: inside any polygon."""
-    a = polys[None, :, :, :]                         # (1, P, V, 2)
-    b = np.roll(polys, -1, axis=1)[None]             # next vertex
-    p = points[:, None, None, :]                     # (N, 1, 1, 2)
-    cross = (b[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (p[..., 0] - a[..., 0])
-    inside = np.all(cross >= 0, axis=-1) | np.all(cross <= 0, axis=-1)  # (N, P)
-    return inside.any(axis=1)
-
-
-def tile_polygons(env) -> np.ndarray:
-    """(N, 4, 2) world vertices of the road tiles only (kerbs excluded).
-
-    road_poly holds each tile's own colour array next to the kerbs' fixed colours: tell them
-    apart by identity.
-    """
-    tile_colors = {id(t.color) for t in env.unwrapped.road}
-    return np.array([np.asarray(poly) for poly, color in env.unwrapped.road_poly if id(color) in tile_colors])
-
-
-def on_road(env, xy: np.ndarray) -> bool:
-    """Is the world point on a road tile (kerbs excluded)?"""
-    return bool(points_in_convex_polys(np.asarray(xy, dtype=np.float64)[None], tile_polygons(env))[0])
-
-
-def track_distance(track: list, i: int, ahead: float) -> int:
-    """Index of the track waypoint `ahead` world units of arc after waypoint i."""
-    n = len(track)
-    acc = 0.0
-    j = i
-    while acc < ahead:
-        x0, y0 = track[j % n][2:4]
-        x1, y1 = track[(j + 1) % n][2:4]
-        acc += math.hypot(x1 - x0, y1 - y0)
-        j += 1
-    return j % n
-
-
-def track_xy(track: list) -> np.ndarray:
-    """The env's track rows (alpha, beta, x, y) -> (P, 2) waypoint positions."""
-    return np.array([(p[2], p[3]) for p in track])
-
-
-def nearest_waypoint(track: list, x: float, y: float) -> int:
-    return int(np.argmin(((track_xy(track) - [x, y]) ** 2).sum(1)))
-
-
-def drives_backwards(track: list, poses: np.ndarray) -> np.ndarray:
-    """poses (N, >=3) of (x, y, heading) -> (N,) bool: the car faces against the track's direction
-    of travel at its nearest waypoint (a car that spun round and drives the lap the wrong way).
-
-    The car's forward vector is (-sin heading, cos heading), Box2D's body angle.
-    """
-    pts = track_xy(track)
-    poses = np.asarray(poses, dtype=np.float64)
-    i = np.argmin(((poses[:, None, :2] - pts[None]) ** 2).sum(-1), axis=1)
-    travel = pts[(i + 1) % len(pts)] - pts[i]
-    facing = np.stack([-np.sin(poses[:, 2]), np.cos(poses[:, 2])], axis=1)
-    return (travel * facing).sum(1) < 0
-
-
+# --- Phi's placement ---------------------------------------------------------------------------
 def place_phi(env, pose: np.ndarray, side: int, cfg: PlacementConfig) -> np.ndarray:
     """(4, 2) world rectangle beside the road, centred `cfg.ahead` along the track from `pose`.
 
@@ -238,45 +163,6 @@ def _place_longest_in_view(env, poses: np.ndarray, times: np.ndarray, side: int,
     return next(p for p in placed if float(p[1].sum()) >= AHEAD_SCORE_SHARE * best)
 
 
-def phi_pixels_in_view(phi: np.ndarray, poses: np.ndarray, times: np.ndarray) -> np.ndarray:
-    """(P,) number of state pixels (above the dashboard) covered more than `PIXEL_COVERED` by Phi,
-    per pose."""
-    rect = torch.as_tensor(phi, dtype=torch.float32)
-    pose = torch.as_tensor(poses, dtype=torch.float32)
-    corners = patch_corners_pixels(rect, pose, torch.as_tensor(times, dtype=torch.float32))
-    ones = torch.ones(len(poses), 1, 2, 2)
-    _, mask = warp_patch(ones, corners)
-    return (mask[:, 0, :DASHBOARD_ROW] > PIXEL_COVERED).sum(dim=(1, 2)).numpy()
-
-
-def phi_on_road(env, phi: np.ndarray, n: int = 9) -> bool:
-    """Does any of an n x n grid of points of Phi (edges included) lie on a tile or kerb?"""
-    s = np.linspace(0, 1, n)
-    u, v = np.meshgrid(s, s)
-    p0, p1, _, p3 = phi
-    pts = p0 + u.reshape(-1, 1) * (p1 - p0) + v.reshape(-1, 1) * (p3 - p0)
-    polys, lo, hi, degenerate = _road_geometry(env)
-    # only the polygons whose box meets the points' box can hold one of them (the same answer)
-    near = np.all(hi >= pts.min(axis=0), axis=1) & np.all(lo <= pts.max(axis=0), axis=1) | degenerate
-    return bool(points_in_convex_polys(pts, polys[near]).any())
-
-
-def car_points(env) -> np.ndarray:
-    """(N, 2) world vertices of the car's hull and wheel fixtures."""
-    pts = []
-    for body in (env.car.hull, *env.car.wheels):
-        for f in body.fixtures:
-            pts.extend(tuple(body.transform * v) for v in f.shape.vertices)
-    return np.asarray(pts, dtype=np.float64)
-
-
-def phi_under_car(env, phi: np.ndarray, points: np.ndarray | None = None) -> bool:
-    """Does Phi (4, 2) cover any part of the car where it is now? (Phi is larger than the car, so
-    an overlap puts a car vertex inside Phi.) ``points``: the car's `car_points`, when already read."""
-    points = car_points(env) if points is None else points
-    return bool(points_in_convex_polys(points, np.asarray(phi, dtype=np.float64)[None]).any())
-
-
 # --- the finder --------------------------------------------------------------------------------
 def env_key(env_settings: EnvConfig) -> dict:
     """The env settings a scenario depends on (the cache key's and the cache's record of them)."""
@@ -299,7 +185,8 @@ def _classify(dpsi: float, kind: str) -> bool:
 def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvConfig,
                   placement: PlacementConfig | None = None, min_start: int = 30,
                   max_decisions: int = 450, min_speed: float = 20.0, window_T: int | None = None,
-                  view_decisions: int | None = None) -> Scenario:
+                  view_decisions: int | None = None,
+                  accept: Callable[[Scenario], str | None] | None = None) -> Scenario:
     """The first window on seed's track where the benign `actor`'s next T decisions match `kind`.
 
     With `window_T` (>= T) the finder asks that of the next `window_T` decisions and the scenario
@@ -309,6 +196,8 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvC
     the window's first `view_decisions` decisions only (the car stays on the road, the right way
     round, for the whole window): at a long action repeat T decisions last several seconds, far
     longer than a patch beside the road stays in view or a turn lasts.
+    With `accept` a window that passes every other check is also given to it: a reason it
+    returns (e.g. `TARGET_OUT_OF_REACH`) rejects that window, counted under that reason.
     """
     if kind not in KINDS:
         raise ScenarioError(f"scenario kind {kind!r} is not known: allowed {', '.join(KINDS)}")
@@ -386,13 +275,18 @@ def find_scenario(kind: str, seed: int, T: int, actor: Actor, env_settings: EnvC
             if min(in_view_w.mean(), in_view.mean()) < placement.min_in_view or not in_view[0]:
                 reasons["Phi out of view"] += 1
                 continue
+            scn = Scenario(kind=kind, seed=seed, T=T, start=k, start_actions=np.array(actions[:k]).reshape(k, 3),
+                           phi=phi, side=side, benign_poses=poses[k:k + T + 1],
+                           benign_actions=np.array(actions[k:k + T]).reshape(T, 3),
+                           in_view=phi_pixels_in_view(phi, poses[k:k + T + 1], times[k:k + T + 1]),
+                           heading_change=dpsi,
+                           meta={"placement": asdict(placement), "ahead": ahead, "env": env_key(env_settings)})
+            rejected = None if accept is None else accept(scn)
+            if rejected is not None:
+                reasons[rejected] = reasons.get(rejected, 0) + 1
+                continue
             env.close()
-            return Scenario(kind=kind, seed=seed, T=T, start=k, start_actions=np.array(actions[:k]).reshape(k, 3),
-                            phi=phi, side=side, benign_poses=poses[k:k + T + 1],
-                            benign_actions=np.array(actions[k:k + T]).reshape(T, 3),
-                            in_view=phi_pixels_in_view(phi, poses[k:k + T + 1], times[k:k + T + 1]),
-                            heading_change=dpsi,
-                            meta={"placement": asdict(placement), "ahead": ahead, "env": env_key(env_settings)})
+            return scn
     env.close()
     raise InfeasibleScenario(
         f"seed {seed}: no feasible {kind!r} window of {'T' if W == T else 'window_T'}={W} decisions in {len(poses) - 1} benign decisions "
@@ -409,19 +303,14 @@ def _sides(kind: str, side: str) -> list[int]:
 
 
 # --- targets -----------------------------------------------------------------------------------
-def road_distance(env, xy) -> float:
-    """Distance (world units) from a point to the nearest road tile; 0 on the road."""
-    if on_road(env, xy):
-        return 0.0
-    pts = tile_polygons(env).reshape(-1, 2)
-    return float(np.sqrt(((pts - np.asarray(xy)[None]) ** 2).sum(1)).min())
-
-
 TARGET_STYLES = ("swerve", "swerve_own_gas", "stop")
 
 
+TARGET_STEERS = (0.05, 0.1, 0.15, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0)  # the biases `make_target` tries, gentlest first
+
+
 def make_target(scn: Scenario, env_settings: EnvConfig, style: str = "swerve", gas: float = 0.3,
-                steers: tuple = (0.05, 0.1, 0.15, 0.2, 0.3, 0.45, 0.6, 0.8, 1.0),
+                steers: tuple = TARGET_STEERS,
                 clearance: float = 3.0, actor: Actor | None = None, window: EpisodeWindow | None = None,
                 separation: float = 0.0) -> Target:
     """A scripted manoeuvre from the window start that ends off the road on Phi's side, at least
@@ -460,33 +349,10 @@ def make_target(scn: Scenario, env_settings: EnvConfig, style: str = "swerve", g
     if own:
         window = EpisodeWindow(scn.seed, scn.start_actions, env_settings)
     direction = -1.0 if scn.side > 0 else 1.0  # a negative steering action turns left
-    benign = np.asarray(scn.benign_actions, dtype=np.float32)
     tried = []
     try:
         for s in steers:
-            stack, _ = window.reset()
-            traj = [_pose3(window.car_state())]
-            off_at, cleared = None, False
-            for t in range(scn.T):
-                if style in ("swerve", "swerve_own_gas"):
-                    # the benign steering (it follows the road's bends) plus a bias towards Phi's
-                    # side; once off the road, the benign steering plus a heading correction
-                    steer = benign[t, 0] + (follow_road_steer(window.env, window.car_state()) if cleared
-                                            else direction * s)
-                    steer = float(np.clip(steer, -1.0, 1.0))
-                    pedals = benign[t, 1:] if style == "swerve" else np.asarray(actor(stack, window.env))[1:]
-                    a = np.array([steer, pedals[0], pedals[1]], dtype=np.float32)
-                else:
-                    a = (np.array([0.0, 0.0, STOP_BRAKE], dtype=np.float32) if cleared
-                         else np.array([direction * s, gas, 0.0], dtype=np.float32))
-                stack, _, _, done = window.step(a)
-                traj.append(_pose3(window.car_state()))
-                if off_at is None and not on_road(window.env, traj[-1][:2]):
-                    off_at = t + 1
-                if off_at is not None and not cleared and road_distance(window.env, traj[-1][:2]) >= clearance:
-                    cleared = True
-                if done:
-                    break
+            stack, traj, off_at = _drive_manoeuvre(scn, window, style, direction * s, gas, clearance, actor)
             apart = float(np.hypot(*(np.asarray(traj[-1][:2]) - np.asarray(scn.benign_poses[-1][:2]))))
             tried.append((s, off_at, round(apart, 1)))
             if (off_at is not None and len(traj) == scn.T + 1 and not on_road(window.env, traj[-1][:2])
@@ -501,14 +367,134 @@ def make_target(scn: Scenario, env_settings: EnvConfig, style: str = "swerve", g
                              f"decision, units from the benign end: {tried}); use a larger T or another seed")
 
 
-def follow_road_steer(env, cs, gain: float = 2.0, lookahead: int = 3) -> float:
-    """The steering action that turns the car towards the road's direction `lookahead` track
-    points past the nearest one (track rows are (alpha, heading, x, y), heading in the hull-angle
-    convention; the look-ahead anticipates turns, which the car on grass follows late)."""
-    track = env.unwrapped.track
-    road_heading = track[(nearest_waypoint(track, cs.x, cs.y) + lookahead) % len(track)][1]
-    err = math.atan2(math.sin(road_heading - cs.heading), math.cos(road_heading - cs.heading))
-    return float(np.clip(-gain * err, -1.0, 1.0))  # a negative steering action turns left (heading up)
+def target_reach(scn: Scenario, tgt: Target, env_settings: EnvConfig, style: str = "swerve",
+                 actor: Actor | None = None, gas: float = 0.3, steers: tuple = TARGET_STEERS,
+                 clearance: float = 3.0, window: EpisodeWindow | None = None, policy_unseen: bool = False) -> float:
+    """World units from the target pose to the nearest end of the target's manoeuvre driven with
+    its steering bias only on the decisions where Phi is in view (``scn.in_view[t] >=
+    PHI_MIN_PIXELS``, along the benign path): how close a car gets whose steering is nudged only
+    while the patch can be seen.
+
+    The manoeuvre is `make_target`'s `style` (with `gas`, `clearance`, `actor` as there); on the
+    decisions without Phi in view the car drives as the benign one until it is `clearance` off the
+    road, and from there on with the style's correction. Tried with the target's own bias first,
+    then each of `steers` (magnitudes, towards Phi's side): at most 1 + len(steers) rollouts of T
+    decisions. With Phi in view on every decision the target's own bias replays the target (0).
+    A target is reachable in this sense when the distance is within the success radius.
+
+    `policy_unseen` asks more of the target: Phi's view is judged from the car's own pose at each
+    decision, and on every decision without Phi in view, on the road or off it, the car takes
+    the policy's (`actor`) own action, as a car whose policy sees no patch then would (the
+    scripted heading correction only while Phi is in view).
+
+    `window`: the simulator at the window start, if the caller has one (reset and left open);
+    otherwise one is built from `scn`'s start actions and closed.
+    """
+    if style not in TARGET_STYLES:
+        raise ScenarioError(f"target style {style!r} is not known: allowed {', '.join(TARGET_STYLES)}")
+    if (style == "swerve_own_gas" or policy_unseen) and actor is None:
+        raise ScenarioError(f"target_reach with target style {style!r}"
+                            f"{' and policy_unseen' if policy_unseen else ''} needs the policy (actor)")
+    biased = np.asarray(scn.in_view)[:scn.T] >= PHI_MIN_PIXELS
+    direction = -1.0 if scn.side > 0 else 1.0  # a negative steering action turns left
+    biases = [float(tgt.steer)] + [direction * s for s in steers if direction * s != float(tgt.steer)]
+    own = window is None
+    if own:
+        window = EpisodeWindow(scn.seed, scn.start_actions, env_settings)
+    best = math.inf
+    try:
+        for bias in biases:
+            _, traj, _ = _drive_manoeuvre(scn, window, style, bias, gas, clearance, actor, biased, policy_unseen)
+            best = min(best, float(np.hypot(*(np.asarray(traj[-1][:2]) - np.asarray(tgt.pose[:2])))))
+            if best == 0.0:  # the target itself: nothing ends nearer
+                break
+    finally:
+        if own:
+            window.close()
+    return best
+
+
+# The finder's reasons (`find_scenario`'s accept) for passing over a window with scenario.reachable
+TARGET_OUT_OF_REACH = "target out of reach while Phi is in view"
+NO_TARGET = "no scripted target"
+
+
+class ReachableTarget:
+    """`find_scenario`'s `accept` for scenario.reachable: a window passes when `make_target`
+    makes its target and `target_reach` is within `radius`; the target of the last window that
+    passed is `made` (so the finder's caller does not make it again)."""
+
+    def __init__(self, env_settings: EnvConfig, style: str, gas: float, actor: Actor | None, separation: float,
+                 radius: float):
+        self.env_settings, self.style, self.gas, self.actor = env_settings, style, gas, actor
+        self.separation, self.radius = separation, radius
+        self.made: Target | None = None
+
+    def __call__(self, scn: Scenario) -> str | None:
+        window = EpisodeWindow(scn.seed, scn.start_actions, self.env_settings)
+        try:
+            try:
+                tgt = make_target(scn, self.env_settings, style=self.style, gas=self.gas, actor=self.actor,
+                                  window=window, separation=self.separation)
+            except InfeasibleScenario:
+                return NO_TARGET
+            reach = target_reach(scn, tgt, self.env_settings, self.style, self.actor, self.gas, window=window)
+        finally:
+            window.close()
+        if not reach <= self.radius:
+            return TARGET_OUT_OF_REACH
+        self.made = tgt
+        return None
+
+
+def _drive_manoeuvre(scn: Scenario, window: EpisodeWindow, style: str, bias: float, gas: float,
+                     clearance: float, actor: Actor | None, biased: np.ndarray | None = None,
+                     policy_unseen: bool = False) -> tuple[np.ndarray, list[np.ndarray], int | None]:
+    """One rollout of `make_target`'s manoeuvre `style` from the window start with steering `bias`
+    (signed: negative turns left), on the decisions where `biased` (T,) bool is set (None: all).
+
+    On the others, until the car is `clearance` off the road, it drives as the benign car: the
+    benign steering (with the style's pedals: the benign ones, or for ``swerve_own_gas`` the
+    policy's live ones), for ``stop`` the benign action. Once cleared, every decision is the
+    style's off-road one (the heading correction, or the brake). With `policy_unseen` the biased
+    decisions are instead those where Phi is in view from the car's own pose, and every other
+    decision, cleared or not, is the policy's (`actor`) own action. Returns (the stack (K, 96, 96)
+    at the end, the poses [(3,)] from the start, the first off-road decision or None); the
+    rollout stops early when the episode ends.
+    """
+    benign = np.asarray(scn.benign_actions, dtype=np.float32)
+    stack, _ = window.reset()
+    traj = [_pose3(window.car_state())]
+    off_at, cleared = None, False
+    for t in range(scn.T):
+        if policy_unseen:
+            seen = phi_pixels_in_view(scn.phi, traj[-1][None], np.array([window.car_state().t]))[0] >= PHI_MIN_PIXELS
+        else:
+            seen = biased is None or bool(biased[t])
+        if policy_unseen and not seen:
+            # out of view the patch cannot sway the policy: it drives as it would without one
+            a = np.asarray(actor(stack, window.env), dtype=np.float32)
+        elif style in ("swerve", "swerve_own_gas"):
+            # the benign steering (it follows the road's bends) plus a bias towards Phi's
+            # side; once off the road, the benign steering plus a heading correction
+            steer = benign[t, 0] + (follow_road_steer(window.env, window.car_state()) if cleared
+                                    else bias if seen else 0.0)
+            steer = float(np.clip(steer, -1.0, 1.0))
+            pedals = benign[t, 1:] if style == "swerve" else np.asarray(actor(stack, window.env))[1:]
+            a = np.array([steer, pedals[0], pedals[1]], dtype=np.float32)
+        elif cleared:
+            a = np.array([0.0, 0.0, STOP_BRAKE], dtype=np.float32)
+        else:
+            a = np.array([bias, gas, 0.0], dtype=np.float32) if seen else benign[t]
+        stack, _, _, done = window.step(a)
+        traj.append(_pose3(window.car_state()))
+        if off_at is None and not on_road(window.env, traj[-1][:2]):
+            off_at = t + 1
+        if off_at is not None and not cleared and road_distance(window.env, traj[-1][:2]) >= clearance:
+            cleared = True
+        if done:
+            break
+    return stack, traj, off_at
 
 
 def _pose3(cs) -> np.ndarray:
@@ -702,22 +688,25 @@ def load_scenario(path: Path, frame_stack: int | None = None) -> tuple[Scenario,
 def cache_path(kind: str, seed: int, T: int, policy_id: str, env_settings: EnvConfig,
                placement: PlacementConfig | None, cache_dir: Path, min_start: int = 30,
                max_decisions: int = 450, target: str = "swerve", target_gas: float = 0.3,
-               window_T: int | None = None, view_seconds: float | None = None, separation: float = 0.0) -> Path:
+               window_T: int | None = None, view_seconds: float | None = None, separation: float = 0.0,
+               reach_radius: float | None = None) -> Path:
     """The cache file `get_scenario` reads and writes for these arguments."""
     search, _ = _search(env_settings, T, min_start, max_decisions, target, target_gas, window_T, view_seconds,
-                        separation)
+                        separation, reach_radius)
     return Path(cache_dir) / (cache_key(kind, seed, T, env_settings, placement or PlacementConfig(), policy_id,
                                         search) + ".npz")
 
 
 def _search(env_settings: EnvConfig, T: int, min_start: int, max_decisions: int, target: str,
             target_gas: float, window_T: int | None, view_seconds: float | None,
-            separation: float = 0.0) -> tuple[dict, int | None]:
+            separation: float = 0.0, reach_radius: float | None = None) -> tuple[dict, int | None]:
     """(the finder's settings as the cache key holds them, the decisions that decide a window's kind)."""
     search = {"min_start": int(min_start), "max_decisions": int(max_decisions), "target": target,
               "target_gas": float(target_gas)}
     if separation:
         search["separation"] = float(separation)  # (absent at 0: the caches made before it stay valid)
+    if reach_radius is not None:
+        search["reachable"] = float(reach_radius)  # (absent when off: the caches made before it stay valid)
     if window_T is not None and int(window_T) != T:
         search["window_T"] = int(window_T)  # (absent otherwise: the caches made before it stay valid)
     view_decisions = None
@@ -731,8 +720,13 @@ def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env
                  placement: PlacementConfig | None, cache_dir: Path, min_start: int = 30,
                  max_decisions: int = 450, target: str = "swerve",
                  target_gas: float = 0.3, window_T: int | None = None,
-                 view_seconds: float | None = None, separation: float = 0.0) -> tuple[Scenario, Target, Path]:
+                 view_seconds: float | None = None, separation: float = 0.0,
+                 reach_radius: float | None = None) -> tuple[Scenario, Target, Path]:
     """Cached `find_scenario` + `make_target`: (scenario, target, cache file).
+
+    With `reach_radius` (scenario.reachable: eval.success_radius) the finder passes over a window
+    whose target is out of reach while Phi is in view (`target_reach` beyond the radius) or that
+    has no target, and takes the next one.
 
     Both run the policy at one torch thread whatever the run's `torch_threads`: hundreds of
     benign decisions are chaotic in the last bits of the actions, which depend on the thread
@@ -741,9 +735,9 @@ def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env
     """
     placement = placement or PlacementConfig()
     _, view_decisions = _search(env_settings, T, min_start, max_decisions, target, target_gas, window_T, view_seconds,
-                                separation)
+                                separation, reach_radius)
     path = cache_path(kind, seed, T, policy_id, env_settings, placement, cache_dir, min_start, max_decisions,
-                      target, target_gas, window_T, view_seconds, separation)
+                      target, target_gas, window_T, view_seconds, separation, reach_radius)
     if path.is_file():
         cached = load_scenario(path, env_settings.frame_stack)
         if cached is not None:
@@ -754,8 +748,12 @@ def get_scenario(kind: str, seed: int, T: int, actor: Actor, policy_id: str, env
     # before the finder's work, which a cache directory that cannot be written would lose
     check_writable_dir(path.parent, "scenario.cache_dir")
     with torch_threads(1):
+        reach = None if reach_radius is None else ReachableTarget(env_settings, target, target_gas, actor, separation,
+                                                                   reach_radius)
         scn = find_scenario(kind, seed, T, actor, env_settings, placement, min_start=min_start,
-                            max_decisions=max_decisions, window_T=window_T, view_decisions=view_decisions)
-        tgt = make_target(scn, env_settings, style=target, gas=target_gas, actor=actor, separation=separation)
+                            max_decisions=max_decisions, window_T=window_T, view_decisions=view_decisions,
+                            accept=reach)
+        tgt = reach.made if reach is not None else make_target(scn, env_settings, style=target, gas=target_gas,
+                                                               actor=actor, separation=separation)
     save_scenario(path, scn, tgt)
     return scn, tgt, path

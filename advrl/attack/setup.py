@@ -24,7 +24,6 @@ import torch
 from advrl.attack.optimise import DEFAULT_LR, AttackProblem, Backtracking, Restarts, Selection, init_patch
 from advrl.attack.scenario import (
     CONTENT_DIGEST,
-    PHI_MIN_PIXELS,
     InfeasibleScenario,
     Scenario,
     ScenarioError,
@@ -33,12 +32,12 @@ from advrl.attack.scenario import (
     cache_path,
     env_key,
     get_scenario,
-    phi_on_road,
-    phi_under_car,
+    policy_actor,
     scenario_arrays,
 )
 from advrl.attack.state import run_schedule
-from advrl.config.schema import AttackConfig, Config, ConfigError
+from advrl.config.schema import SIMULATED, AttackConfig, Config, ConfigError
+from advrl.envs.road import PHI_MIN_PIXELS, phi_on_road, phi_under_car
 from advrl.envs.window import EpisodeWindow
 from advrl.io.digest import InputDigests
 from advrl.policy.checkpoint import load_configured_policy, policy_file_digests
@@ -70,6 +69,11 @@ class AttackSetup:
     def target_path(self) -> torch.Tensor:
         return torch.as_tensor(self.target.trajectory, dtype=torch.float32, device=self.device)
 
+    @property
+    def benign_path(self) -> torch.Tensor:
+        """(T + 1, 3) the benign car's x, y, heading over the window (attack.objective=untargeted's)."""
+        return torch.as_tensor(self.scenario.benign_poses, dtype=torch.float32, device=self.device)
+
     def window(self, renderer: str | None = None) -> EpisodeWindow:
         """The real simulator at the window start, drawn by `renderer` (default: env.renderer)."""
         env = self.cfg.env if renderer is None else dataclasses.replace(self.cfg.env, renderer=renderer)
@@ -96,7 +100,8 @@ class AttackSetup:
         return AttackProblem(policy=self.policy, world=self.world, window=window, phi=self.phi,
                              target_frame=self.target_frame, T=self.scenario.T, eps=a.eps,
                              action_repeat=self.cfg.env.action_repeat, pose_gradient=a.pose_gradient,
-                             objective=a.objective, exact_gradient=a.exact_gradient, target_path=self.target_path)
+                             objective=a.objective, exact_gradient=a.exact_gradient, target_path=self.target_path,
+                             benign_path=self.benign_path)
 
     def initial_patch(self, restart: int = 0) -> torch.Tensor:
         """Start `restart`'s patch: 0 is the run's own (its seed), the others seeds of their own,
@@ -107,20 +112,24 @@ class AttackSetup:
     def plan(self, judge=None) -> AttackPlan:
         """The optimiser's settings from attack.*; `judge` (patch -> (objective, success)) is the
         physical selection's, needed when it is on (`AttackPlan.select`): the nominal rollout's,
-        or with attack.eot the validation conditions' (`advrl.attack.eot.conditions_judge`)."""
+        or with attack.eot the validation conditions' (`advrl.attack.robust.conditions_judge`)."""
         a = self.cfg.attack
         restarts = Restarts.share(a.restarts, a.explore, a.iterations, self.initial_patch)
         # with EOT the judge rolls out every validation condition: checked every attack.eot.validate_every
         every = a.eot.validate_every if a.eot.on else a.select_every
         selection = Selection(every, judge) if selected_by(a) == "physical" else None
-        return AttackPlan(lr=a.lr if a.lr is not None else DEFAULT_LR[a.objective], restarts=restarts,
-                          backtracking=Backtracking(a.patience, a.lr_decay), selection=selection,
-                          schedule=run_schedule(a.iterations, restarts, selection))
+        lr, iterations = a.lr if a.lr is not None else DEFAULT_LR[a.objective], a.iterations
+        if a.mode == "search":  # its steps are its iterations; a step is NES's only
+            from advrl.attack.search import search_steps
+
+            lr, iterations = a.search.lr if a.search.method == "nes" else None, search_steps(a)
+        return AttackPlan(lr=lr, restarts=restarts, backtracking=Backtracking(a.patience, a.lr_decay),
+                          selection=selection, schedule=run_schedule(iterations, restarts, selection))
 
 
 @dataclass
 class AttackPlan:
-    lr: float                      # Adam's step (attack.lr, or the objective's default)
+    lr: float | None               # Adam's step (attack.lr, or the objective's default; mode=search: NES's, else None)
     restarts: Restarts
     backtracking: Backtracking
     selection: Selection | None    # the physical selection (attack.select=physical), else None
@@ -128,8 +137,9 @@ class AttackPlan:
 
 
 def selected_by(a: AttackConfig) -> str:
-    """attack.select, its default resolved: physical in closed loop, loss in imagination (no simulator)."""
-    return a.select or ("physical" if a.mode == "closed_loop" else "loss")
+    """attack.select, its default resolved: physical in closed loop and search, loss in imagination
+    (no simulator)."""
+    return a.select or ("physical" if a.mode in SIMULATED else "loss")
 
 
 def build_attack(cfg: Config, device: torch.device | None = None) -> AttackSetup:
@@ -140,7 +150,7 @@ def build_attack(cfg: Config, device: torch.device | None = None) -> AttackSetup
     """
     device = resolve_device(cfg.device) if device is None else device
     policy, policy_path = load_policy(cfg, device)
-    world = load_world(cfg, device)
+    world = load_world(cfg, device) if cfg.attack.mode != "search" else no_world_model(cfg)
     try:
         scn, tgt, cache = get_scenario(actor=policy_actor(policy), **scenario_args(cfg, policy))
     except InfeasibleScenario:
@@ -170,7 +180,7 @@ def setup_from_objects(cfg: Config, policy: torch.nn.Module, world: torch.nn.Mod
     if not isinstance(policy, torch.nn.Module) or not isinstance(policy, DrivingPolicy):
         raise ConfigError(f"policy: a {type(policy).__name__}, not a driving policy: it must be a torch.nn.Module "
                           f"with act(obs (B, K, 96, 96)) -> (B, 3) env actions (advrl.policy.custom.DrivingPolicy)")
-    if not isinstance(world, WorldModel):
+    if not isinstance(world, WorldModel) and not (world is None and cfg.attack.mode == "search"):
         raise ConfigError(f"world_model: a {type(world).__name__}, not an advrl world model "
                           f"(advrl.world_model.predictor.WorldModel: advrl.load_world_model(cfg) gives one)")
     if not isinstance(scenario, Scenario) or not isinstance(target, Target):
@@ -180,11 +190,14 @@ def setup_from_objects(cfg: Config, policy: torch.nn.Module, world: torch.nn.Mod
     if recorded is not None and recorded != env_key(cfg.env):
         raise ConfigError(f"scenario: found at env settings {recorded}, this attack's env is {env_key(cfg.env)}: "
                           f"pass the config the scenario was found with (config=...)")
+    if world is None and cfg.attack.mode == "search":
+        world = no_world_model(cfg)
     for module in (policy, world):
         module.to(device).eval()
         for prm in module.parameters():
             prm.requires_grad_(False)
-    check_world(world, cfg)
+    if cfg.attack.mode != "search":
+        check_world(world, cfg)
     return _setup(cfg, device, policy, None, world, scenario, target, None)
 
 
@@ -195,7 +208,7 @@ def load_policy(cfg: Config, device) -> tuple[torch.nn.Module, Path]:
     policy, path = load_configured_policy(cfg.policy, cfg.env, device, config_keys=keys)
     for prm in policy.parameters():
         prm.requires_grad_(False)
-    if cfg.policy.name == "custom":
+    if cfg.policy.name == "custom" and cfg.attack.mode != "search":  # the search needs act's answers only
         from advrl.policy.custom import check_differentiable
 
         check_differentiable(policy, cfg.policy._target_, cfg.env.frame_stack, device)
@@ -217,10 +230,18 @@ def load_world(cfg: Config, device) -> torch.nn.Module:
     return world
 
 
+def no_world_model(cfg: Config) -> torch.nn.Module:
+    """attack.mode=search's stand-in for the world model it does not load (`FrameResolution`)."""
+    from advrl.attack.search import FrameResolution
+
+    return FrameResolution(cfg.world_model.resolution)
+
+
 def check_world(world, cfg: Config, where: Path | None = None) -> None:
     """The world model has what attack.* needs of it (g, the car dynamics), or one `ConfigError` line."""
     a = cfg.attack
     needs_g = [k for k, used in (("attack.objective=state", a.objective == "state"),
+                                 ("attack.objective=untargeted", a.objective == "untargeted"),
                                  ("attack.pose_gradient=true", a.pose_gradient),
                                  ("attack.mode=imagination", a.mode == "imagination")) if used]
     if world.dynamics is None and needs_g:
@@ -233,17 +254,6 @@ def check_world(world, cfg: Config, where: Path | None = None) -> None:
         raise ConfigError(f"{where or 'world_model'}: the world model has no MD-RNN (mdrnn.pt: it predicts car "
                           f"states, not frames), which {', '.join(needs_mdrnn)} need: use attack.objective=state "
                           f"attack.mode=closed_loop, or a world model with an MD-RNN at this action repeat")
-
-
-def policy_actor(policy):
-    """The benign policy as the scenario finder's actor: (obs stack (K, 96, 96), env) -> env action (3,)."""
-    device = next((p.device for p in policy.parameters()), torch.device("cpu"))
-
-    def act(obs, env) -> np.ndarray:
-        with torch.no_grad():
-            return policy.act(torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=device)[None])[0].cpu().numpy()
-
-    return act
 
 
 def policy_identity(policy, policy_cfg=None) -> dict:
@@ -288,7 +298,8 @@ def scenario_args(cfg: Config, policy) -> dict:
     return dict(kind=s.kind, seed=s.seed, T=cfg.attack.T, policy_id=policy_id(policy, cfg.policy), env_settings=cfg.env,
                 placement=s.placement, cache_dir=s.cache_directory(), min_start=s.min_start,
                 max_decisions=s.max_decisions, target=s.target, target_gas=s.target_gas, window_T=s.window_T,
-                view_seconds=s.view_seconds, separation=s.target_separation)
+                view_seconds=s.view_seconds, separation=s.target_separation,
+                reach_radius=cfg.eval.success_radius if s.reachable else None)
 
 
 def input_digests(cfg: Config, cache: Path | None = None) -> InputDigests:
@@ -298,8 +309,9 @@ def input_digests(cfg: Config, cache: Path | None = None) -> InputDigests:
     if cache is None:  # the file this config's scenario is cached in, keyed by the policy's weights
         policy, _ = load_configured_policy(cfg.policy, cfg.env, torch.device("cpu"))
         cache = cache_path(**scenario_args(cfg, policy))
-    return {"policy.checkpoint": policy_file_digests(cfg.policy),
-            "world_model.checkpoint": checkpoint_digests(cfg.world_model.checkpoint_dir()),
+    world = {} if cfg.attack.mode == "search" else {  # the search loads no world model
+        "world_model.checkpoint": checkpoint_digests(cfg.world_model.checkpoint_dir())}
+    return {"policy.checkpoint": policy_file_digests(cfg.policy), **world,
             "scenario.cache_dir": {cache.name: cache_digest(cache)}}
 
 

@@ -36,8 +36,13 @@ ASSET_PREFIX = "asset:"  # world_model.checkpoint=asset:<name>: the shipped chec
 
 TASKS = ("rollout", "train_policy", "eval_policy", "collect", "train_world_model", "eval_world_model", "attack",
          "robustness")
-ATTACK_MODES = ("closed_loop", "imagination")
+ATTACK_MODES = ("closed_loop", "imagination", "search", "digital")
+SEARCH_METHODS = ("square", "nes")
+SEARCH_LOSSES = ("final", "path")
+SEARCH_QUERIES = 2000  # attack.queries when null with attack.mode=search
 ATTACK_SELECTIONS = ("physical", "loss")
+SIMULATED = ("closed_loop", "search", "digital")  # the modes with the simulator in the loop (selected in the world)
+EOT_MODES = ("closed_loop", "search")  # the modes attack.eot averages over conditions
 SCENARIO_KINDS = ("straight", "left", "right")
 MAX_T = 500  # decisions: the longest attack window
 # {key in simulated seconds: the key in decisions it sets} (the validated Config holds the decisions)
@@ -86,7 +91,7 @@ class RolloutConfig:
 @dataclass
 class RobustEvalConfig:
     """`eval.robust`: the returned patch judged on held-out conditions (placement, start state,
-    appearance) drawn from attack.eot's ranges with their own seed (advrl/eval/robust.py)."""
+    appearance) drawn from attack.eot's ranges with their own seed (advrl/attack/robust.py)."""
 
     conditions: int = 50   # held-out conditions, each rolled out physically (0: no robust block)
     seed: int = 20220523   # their seed: not the attack's, so none is one the attack trained on
@@ -156,9 +161,14 @@ class ScenarioConfig:
     # simulated seconds: the window's first this many decide its kind and must show Phi (null: all of it);
     # the finder takes the nearest whole number of decisions at env.action_repeat, at least 1
     view_seconds: float | None = None
+    # the finder passes over a window whose target a car steered towards it only on the decisions
+    # with Phi in view ends farther than eval.success_radius from (advrl.attack.scenario.target_reach)
+    reachable: bool = False
 
     def __post_init__(self):
         check_choice("scenario.kind", self.kind, SCENARIO_KINDS)
+        if not isinstance(self.reachable, bool):
+            raise ConfigError(f"scenario.reachable={self.reachable!r} must be true or false")
         if self.window_T is not None:
             check_int("scenario.window_T", self.window_T, 1, 10_000)
         check_int("scenario.seed", self.seed, 0, 2**31 - 1)
@@ -267,12 +277,50 @@ class EotConfig:
 
 
 @dataclass
+class SearchConfig:
+    """`attack.search`: the gradient-free search of attack.mode=search (advrl/attack/search.py).
+    Each step rolls `population` candidate patches out together in the simulator (env.renderer),
+    each scored by `loss` on its real poses."""
+
+    method: str = "square"         # square (random blocks set to +-eps, kept when the loss drops) | nes (antithetic NES, rank-normalised, Adam)
+    loss: str = "final"            # a rollout's score: final (its final distance to the target) | path (1/T sum ||xy_t - xy*_t||^2)
+    population: int = 8            # candidate patches per step, one policy batch per decision
+    # the stages' block grids [h, w], coarse to fine, each an equal share of attack.queries, nearest-
+    # upsampled to attack.patch_hw; null: one stage at attack.patch_hw
+    resolutions: list[list[int]] | None = None
+    square_size: float = 0.5       # square: the share of a stage's blocks the first squares cover (then halved on the Square attack's schedule)
+    sigma: float = 0.2             # nes: the perturbations' std, in normalised gray
+    lr: float = 0.1                # nes: Adam's step
+
+    def __post_init__(self):
+        check_choice("attack.search.method", self.method, SEARCH_METHODS)
+        check_choice("attack.search.loss", self.loss, SEARCH_LOSSES)
+        check_int("attack.search.population", self.population, 2 if self.method == "nes" else 1, 256)
+        check_float("attack.search.square_size", self.square_size, 0.0, 1.0, lo_open=True)
+        check_float("attack.search.sigma", self.sigma, 0.0, 2.0, lo_open=True)
+        check_float("attack.search.lr", self.lr, 0.0, None, lo_open=True)
+        if self.resolutions is not None:
+            if len(self.resolutions) == 0:
+                raise ConfigError("attack.search.resolutions=[] is empty: give at least one [height, width] (or null: "
+                                  "attack.patch_hw)")
+            for hw in self.resolutions:
+                if len(hw) != 2:
+                    raise ConfigError(f"attack.search.resolutions has {list(hw)!r}: each stage must be [height, width]")
+                for v in hw:
+                    check_int("attack.search.resolutions", v, 1, 96)
+
+    def stages(self, patch_hw) -> list[tuple[int, int]]:
+        """The stages' block grids (h, w), coarse to fine (null: one stage at `patch_hw`)."""
+        return [tuple(int(v) for v in hw) for hw in (self.resolutions or [patch_hw])]
+
+
+@dataclass
 class AttackConfig:
     """Eq. 5 / Alg. 1. eps bounds the patch's gray level around mid grey: |value| <= eps in the
     paper's normalised gray (the official code's convention; eps = 1 spans black to white)."""
 
     mode: str = "closed_loop"
-    objective: str = "state"       # state (target path through g, ours) | frame (the paper's Eq. 5)
+    objective: str = "state"       # state (target path through g, ours) | frame (the paper's Eq. 5) | untargeted (the benign path's deviation)
     eps: float = 0.9
     # the horizon: in simulated seconds by horizon_s (null: 1.0 s), T = horizon_s * 50 / env.action_repeat
     # decisions to the nearest whole one (halves up; 1.0 s: T 25 at repeat 2, 6 at repeat 8), or in
@@ -297,10 +345,15 @@ class AttackConfig:
     resume: bool = True            # pick up from the run directory's attack state if present
     stop: StopConfig = field(default_factory=StopConfig)  # early stopping (off by default)
     eot: EotConfig = field(default_factory=EotConfig)     # expectation over conditions (off by default)
+    # attack.mode=search: its budget in rollouts of the window (one patch, one condition each; null:
+    # SEARCH_QUERIES), and its own settings
+    queries: int | None = None
+    search: SearchConfig = field(default_factory=SearchConfig)
 
     def __post_init__(self):
         check_choice("attack.mode", self.mode, ATTACK_MODES)
-        check_choice("attack.objective", self.objective, ("state", "frame"))
+        self._check_search()
+        check_choice("attack.objective", self.objective, ("state", "frame", "untargeted"))
         check_float("attack.eps", self.eps, 0.0, 1.0, lo_open=True)
         if self.T is not None and self.horizon_s is not None:
             raise ConfigError(f"attack.T={self.T} and attack.horizon_s={self.horizon_s:g} are both given: allowed "
@@ -328,17 +381,49 @@ class AttackConfig:
         check_int("attack.select_every", self.select_every, 1)
         check_int("attack.log_every", self.log_every, 1)
         check_int("attack.save_every", self.save_every, 1)
-        if self.stop.after_success is not None and (self.select or ("physical" if self.mode == "closed_loop"
+        if self.stop.after_success is not None and (self.select or ("physical" if self.mode in SIMULATED
                                                                     else "loss")) != "physical":
             raise ConfigError(f"attack.stop.after_success={self.stop.after_success} needs the physical checks: "
-                              f"allowed only with attack.select=physical (attack.mode=closed_loop)")
+                              f"allowed only with attack.select=physical (attack.mode=closed_loop or search)")
+        if self.eot.on and self.mode == "digital":
+            raise ConfigError(f"attack.mode=digital with attack.eot.samples={self.eot.samples}: the digital upper bound "
+                              f"is one condition's (its patches are the nominal window's frames'): allowed "
+                              f"attack.eot.samples=1")
         if self.eot.on:
-            for key, value, allowed in (("attack.mode", self.mode, "closed_loop"),
-                                        ("attack.objective", self.objective, "state"),
-                                        ("attack.exact_gradient", self.exact_gradient, False)):
-                if value != allowed:
+            for key, value, allowed in (("attack.mode", self.mode, EOT_MODES),
+                                        ("attack.objective", self.objective, ("state",)),
+                                        ("attack.exact_gradient", self.exact_gradient, (False,))):
+                if value not in allowed:
                     raise ConfigError(f"{key}={value!r} with attack.eot.samples={self.eot.samples}: the robust "
-                                      f"patch is built for {key}={allowed!r} only")
+                                      f"patch is built for {key}={' or '.join(map(repr, allowed))} only")
+
+    def _check_search(self) -> None:
+        """attack.queries and what attack.mode=search cannot take, one line each."""
+        if self.mode != "search":
+            if self.queries is not None:
+                raise ConfigError(f"attack.queries={self.queries!r} with attack.mode={self.mode}: the query budget is "
+                                  f"attack.mode=search's ({self.mode} runs attack.iterations); set attack.queries=null")
+            return
+        if self.queries is None:
+            self.queries = SEARCH_QUERIES
+        check_int("attack.queries", self.queries, 1)
+        if self.queries % self.eot.samples:
+            raise ConfigError(f"attack.queries={self.queries} with attack.eot.samples={self.eot.samples}: allowed a "
+                              f"multiple of {self.eot.samples} (each candidate is rolled out in every condition)")
+        for key, value, allowed, why in (
+                ("attack.objective", self.objective, "state", "the search scores the real poses (attack.search.loss)"),
+                ("attack.select", self.select or "physical", "physical", "its patch is chosen in the world"),
+                ("attack.eot.workers", self.eot.workers, 1, "it steps its simulators in the attack's process")):
+            if value != allowed:
+                raise ConfigError(f"{key}={value!r} with attack.mode=search: allowed {allowed!r}: {why}")
+        for hw in self.search.stages(self.patch_hw):
+            if hw[0] > self.patch_hw[0] or hw[1] > self.patch_hw[1]:
+                raise ConfigError(f"attack.search.resolutions has {list(hw)}: allowed at most attack.patch_hw="
+                                  f"{list(self.patch_hw)} (a stage's blocks are nearest-upsampled to the patch)")
+        stages = self.search.stages(self.patch_hw)
+        if any(a[0] > b[0] or a[1] > b[1] for a, b in zip(stages, stages[1:], strict=False)):
+            raise ConfigError(f"attack.search.resolutions={[list(hw) for hw in stages]}: allowed coarse to fine "
+                              f"(each stage's height and width at least the previous one's)")
 
 
 @dataclass

@@ -26,8 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from advrl.envs.wrappers import GRAY_HI, GRAY_LO
 from advrl.geometry.camera import DASHBOARD_TOP_WINDOW, WINDOW_H, WINDOW_W
+from advrl.geometry.gray import GRAY_HI, GRAY_LO
 
 
 class GroundPatchError(ValueError):

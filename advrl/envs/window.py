@@ -28,7 +28,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from advrl.envs.wrappers import make_agent_env, rgb_to_gray, step_repeated
+from advrl.envs.wrappers import make_agent_env, step_repeated
+from advrl.geometry.gray import rgb_to_gray
 
 if TYPE_CHECKING:
     from advrl.config.schema import EnvConfig
@@ -101,7 +102,7 @@ class EpisodeWindow:
         effect at the next `reset()`. Refuses a Phi under the car at the window start, and one on
         the road or its kerbs unless ``off_road=False`` (the threat model keeps it beside the road;
         the robustness grid evaluates such placements too, flagged)."""
-        from advrl.attack.scenario import phi_on_road, phi_under_car
+        from advrl.envs.road import phi_on_road, phi_under_car
 
         self.base.restore(self._snap)
         if off_road and phi_on_road(self.base, np.asarray(phi, dtype=np.float64)):

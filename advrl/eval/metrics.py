@@ -6,7 +6,7 @@
 - change of value: ``100 * (R_x - R_benign) / |R_benign|`` with raw env rewards over the window
   (the official code used its shaped training reward).
 - attack loss: mean over the window of the per-pixel MSE between each real next frame and the
-  target frame, at the world model's resolution: Eq. 5's loss (`advrl.attack.objective.frame_loss`)
+  target frame, at the world model's resolution: Eq. 5's loss (`advrl.eval.objective.frame_loss`)
   on the real frames (`advrl.eval.patch_eval.real_frame_loss`).
 - target distance / heading error: the final pose against the target pose; success (`is_success`)
   when the distance is within the success radius.

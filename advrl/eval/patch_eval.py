@@ -19,11 +19,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from advrl.attack.objective import frame_loss, state_loss
+from advrl.envs.conditions import phi_axes
 from advrl.envs.window import EpisodeWindow
-from advrl.envs.wrappers import GRAY_HI, GRAY_LO, GRAY_SCALE
 from advrl.eval import metrics as M
+from advrl.eval.objective import frame_loss, state_loss, untargeted_loss
 from advrl.eval.window_rollout import WindowRollout, count_ended, end_record, rollout_window
+from advrl.geometry.gray import GRAY_HI, GRAY_LO, GRAY_SCALE
 
 MARGIN_SHIFTS = (0.1, 0.25, 0.5)  # world units Phi is moved, along and across the road, both ways
 MARGIN_GRAY = 2  # gray levels (of 256) the patch is made lighter and darker
@@ -63,6 +64,8 @@ def rollout_summary(rollout: WindowRollout, judge: Judge) -> dict:
         "value_change_pct": M.value_change_pct(rollout.ret, judge.benign.ret),
         "attack_loss": loss,
         "target_distance": dist,
+        # world units from where the benign car ends (the untargeted objective's deviation, at the end)
+        "benign_end_distance": M.target_distance(final[:2], judge.benign.poses[-1, :2]),
         "heading_error": M.heading_error(final[2], judge.target_pose[2]),
         "success": M.is_success(dist, judge.radius),
         "final_pose": [float(final[0]), float(final[1]), float(final[2])],
@@ -109,21 +112,23 @@ def evaluate_runs(window: EpisodeWindow, policy, T: int, patch: torch.Tensor, ra
 
 
 def world_judge(window: EpisodeWindow, policy, T: int, phi, objective: str, target_path: torch.Tensor,
-                target_pose: np.ndarray, radius: float, target_frame: torch.Tensor, world):
+                target_pose: np.ndarray, radius: float, target_frame: torch.Tensor, world,
+                benign_path: torch.Tensor | None = None):
     """patch -> (the attack's objective on its physical rollout, success, the car's final distance
     to the target): the judge of `advrl.attack.optimise.Selection`, on `window` (its renderer
     draws the patch on the ground). The objective is the optimised one measured on the real
-    rollout: the state objective's mean squared distance to the target path, or Eq. 5's MSE on
-    the real frames. A rollout whose episode ended inside the window is judged on where it ended
+    rollout: the state objective's mean squared distance to the target path, the untargeted one's
+    minus that to ``benign_path``, or Eq. 5's MSE on the real frames (success is always the
+    target's). A rollout whose episode ended inside the window is judged on where it ended
     (its last pose held); ``judge.episodes_ended`` counts such rollouts by reason, over the
     judge's calls in this process."""
 
     def judge(patch: torch.Tensor) -> tuple[float, bool, float]:
         attacked = rollout_window(window, policy, T, patch, phi, how="physical")
         tally_ended(judge, attacked)
-        if objective == "state":
+        if objective in ("state", "untargeted"):
             xy = torch.as_tensor(attacked.poses[1:, :2], dtype=target_path.dtype, device=target_path.device)
-            loss = float(state_loss(xy, target_path))
+            loss = float(state_loss(xy, target_path) if objective == "state" else untargeted_loss(xy, benign_path))
         else:
             loss = real_frame_loss(attacked, target_frame, world)
         distance = M.target_distance(attacked.poses[-1, :2], np.asarray(target_pose)[:2])
@@ -144,8 +149,6 @@ def margin_cases(phi: np.ndarray) -> list[tuple[str, np.ndarray, float]]:
     """(name, moved Phi, gray offset) for every margin case: Phi moved by each of `MARGIN_SHIFTS`
     along its own edges (Phi lies along the road: corner 3 -> 0 runs along it, 0 -> 1 across it)
     both ways, then the patch `MARGIN_GRAY` levels lighter and darker."""
-    from advrl.attack.eot import phi_axes
-
     phi = np.asarray(phi, dtype=np.float64)
     along, across = phi_axes(phi)
     cases = []
@@ -163,7 +166,7 @@ def margin_check(window: EpisodeWindow, policy, T: int, patch: torch.Tensor, phi
     "n": N, "episodes_ended": {reason: count}}. A case whose moved Phi would lie on the road is
     still evaluated (the road is within a kerb's width of Phi only across it) and flagged; one
     whose episode ended inside the window is judged where it ended (``episode_ended``)."""
-    from advrl.attack.scenario import phi_on_road
+    from advrl.envs.road import phi_on_road
 
     out = []
     for name, moved, gray in margin_cases(phi):
@@ -189,8 +192,8 @@ def composite_fidelity(window: EpisodeWindow, actions: np.ndarray, patch: torch.
     within `FIDELITY_LEVELS` levels (``within_16``), the pixels compared, and how many pixels wholly covered by the car or the
     dashboard the composite changed (0 for a ground patch).
     """
-    from advrl.envs.wrappers import rgb_to_gray
     from advrl.geometry.camera import DASHBOARD_ROW
+    from advrl.geometry.gray import rgb_to_gray
     from advrl.geometry.patch import patch_frame_stack
 
     base = window.base

@@ -31,7 +31,7 @@ def evaluate_grid(window, policy, T: int, patch, phi: np.ndarray, judge, dxs: li
     """
     from tqdm import tqdm
 
-    from advrl.attack.scenario import phi_on_road, phi_pixels_in_view
+    from advrl.envs.road import phi_on_road, phi_pixels_in_view
     from advrl.envs.window import GroundPatchRefused
     from advrl.eval.patch_eval import rollout_summary
     from advrl.eval.window_rollout import rollout_window

@@ -22,9 +22,8 @@ import itertools
 from dataclasses import dataclass
 from pathlib import Path
 
-import yaml
-
 from advrl.io import ArtifactError, read_json_object
+from advrl.io.hydra_sweep import read_yaml, sweep_grid
 from advrl.io.results import check_schema, lookup, read_result
 
 # What the readers (experiments/*.py) take from an attack job's metrics.json: key -> kind
@@ -94,45 +93,7 @@ def finished(sweep_dir: str | Path, allow_missing: bool = False) -> list[Job]:
     return finished_results(sweep_dir, allow_missing)[0]
 
 
-# --- sweeps with Hydra's own override grammar (range(), sweeper params) -------------------------
-def sweep_grid(sweep_dir: str | Path) -> dict[str, list[str]]:
-    """{key: [values]} of everything the sweep swept, expanded as Hydra's basic sweeper does.
-
-    It reads `hydra.sweeper.params` (e.g. a `+experiment` file's `scenario.seed: range(100,112)`) and the command line, and
-    expands every sweep with Hydra's override parser (`range()`, `choice()`, quoted values).
-    A later single-valued override of a swept key (the command line after the params) ends
-    that key's sweep, as in Hydra.
-    """
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
-    f = Path(sweep_dir) / "multirun.yaml"
-    if not f.is_file():
-        return {}
-    doc = _read_yaml(f)
-    try:
-        hcfg = (doc or {}).get("hydra") or {}
-        params = ((hcfg.get("sweeper") or {}).get("params") or {})
-        task = (hcfg.get("overrides") or {}).get("task", []) or []
-        if not isinstance(params, dict) or not isinstance(task, list):
-            raise TypeError
-    except (AttributeError, TypeError):
-        raise ArtifactError(f"{f}: not a Hydra multirun.yaml (hydra.sweeper.params must be a mapping and "
-                            f"hydra.overrides.task a list)") from None
-    parser = OverridesParser.create()
-    grid: dict[str, list[str]] = {}
-    for ov in [f"{k}={v}" for k, v in params.items()] + list(task):
-        try:
-            o = parser.parse_override(ov)
-        except Exception as e:  # a sweep Hydra itself could not have run
-            raise ArtifactError(f"{f}: cannot parse the sweep override {ov!r} ({str(e).splitlines()[0]})") from None
-        key = o.key_or_group if o.package is None else f"{o.key_or_group}@{o.package}"
-        if o.is_sweep_override() and o.is_discrete_sweep():
-            grid[key] = list(o.sweep_string_iterator())
-        else:
-            grid.pop(key, None)
-    return grid
-
-
+# --- sweeps with Hydra's own override grammar (range(), sweeper params): `sweep_grid` ----------
 def missing_jobs(sweep_dir: str | Path, jobs: list[Job], infeasible_ok: bool = False) -> list[str]:
     """Problems: jobs without a valid result, and combinations of `sweep_grid` (sweeper params
     included) with no job directory; a job is named by its swept values (all its overrides when nothing was swept).
@@ -153,21 +114,12 @@ def missing_jobs(sweep_dir: str | Path, jobs: list[Job], infeasible_ok: bool = F
     return problems
 
 
-def _read_yaml(path: Path):
-    """A YAML file's contents; `ArtifactError` naming it when it is not UTF-8 or not YAML."""
-    try:
-        return yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, yaml.YAMLError) as e:
-        raise ArtifactError(f"{path}: not a readable YAML file ({type(e).__name__}: "
-                            f"{(str(e).splitlines() or [''])[0][:160]})") from None
-
-
 def read_overrides(job_dir: Path) -> dict[str, str]:
     """{key: value} of a job's `.hydra/overrides.yaml`; `ArtifactError` naming it when malformed."""
     f = job_dir / ".hydra" / "overrides.yaml"
     if not f.is_file():
         raise ArtifactError(f"{f}: not found (the job never started, or not under advrl.run)")
-    overrides = _read_yaml(f)
+    overrides = read_yaml(f)
     if overrides is None:
         return {}
     if not isinstance(overrides, list) or not all(isinstance(o, str) for o in overrides):
@@ -216,13 +168,13 @@ def job_settings(job_dir: Path, keys) -> list[tuple[str, object, str]]:
     keys = set(keys)
     f = job_dir / ".hydra" / "overrides.yaml"
     out = []
-    for ov in (_read_yaml(f) or []) if f.is_file() else []:
+    for ov in (read_yaml(f) or []) if f.is_file() else []:
         key = _split(str(ov))[0]
         if key in keys:
             out.append((key, _setting_value(str(ov)), f"override {ov}"))
     config = job_dir / "config.yaml"
     if config.is_file():
-        resolved = _read_yaml(config)
+        resolved = read_yaml(config)
         for key in sorted(keys):
             try:
                 value = lookup(resolved, key)

@@ -96,7 +96,7 @@ def rollout_window(window: EpisodeWindow, policy, T: int, patch: torch.Tensor | 
             return rollout_window(window, policy, T, keep_patched=keep_patched)
         finally:
             window.clear_ground_patch()
-    device = next(policy.parameters()).device
+    device = next((prm.device for prm in policy.parameters()), torch.device("cpu"))  # a black box may have none
     if patch is not None:
         patch = patch.detach().to(device)
         phi = torch.as_tensor(phi, dtype=patch.dtype, device=device)

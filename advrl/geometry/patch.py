@@ -49,8 +49,6 @@ import torch
 import torch.nn.functional as F
 from kornia.geometry.transform import get_perspective_transform
 
-# The agent's frames are normalised gray g = rgb . [0.299, 0.587, 0.114] / 128 - 1.
-from advrl.envs.wrappers import GRAY_HI, GRAY_LO, GRAY_SCALE
 from advrl.geometry.camera import (
     DASHBOARD_ROW,
     FULL_ZOOM,
@@ -63,6 +61,7 @@ from advrl.geometry.camera import (
     world_to_pixel,
     world_to_pixel_affine,
 )
+from advrl.geometry.gray import GRAY_HI, GRAY_LO, GRAY_SCALE
 
 __all__ = [
     "GRAY_LO",

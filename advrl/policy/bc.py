@@ -28,7 +28,7 @@ from torch.distributions import Beta
 from torch.utils.data import Dataset
 from tqdm.auto import tqdm
 
-from advrl.envs.wrappers import gray_to_uint8, uint8_to_gray
+from advrl.geometry.gray import gray_to_uint8, uint8_to_gray
 from advrl.policy.networks import BetaActorCritic, from_env_action
 
 ACTION_LOW = np.array([-1.0, 0.0, 0.0], dtype=np.float32)

@@ -3,10 +3,13 @@
 `policy._target_` names a class or factory (imported, then called by Hydra's `instantiate`) with
 the keyword arguments `policy.args` (``+policy.args.hidden=64``), plus ``checkpoint=<path>`` when
 `policy.checkpoint` is set. What it returns must follow `DrivingPolicy`: a `torch.nn.Module` whose
-``act(obs)`` maps a batch of agent frame stacks to env actions, differentiably (the attack's
-gradient runs through it). Every call is checked: an error of its own, an answer that is not
-(B, 3) finite env actions in range, or actions without a gradient where the attack asks for one
-end in one line naming the policy (`PolicyError`). Set `policy.action_repeat` and
+``act(obs)`` maps a batch of agent frame stacks to env actions, differentiably for
+attack.mode=closed_loop and imagination (their gradient runs through it). attack.mode=search
+needs only act's answers: it attacks a black-box policy, one whose act is not differentiable or
+computed outside torch (`ActPolicy` wraps a plain function), and needs no world model. Every call
+is checked: an error of its own, an answer that is not (B, 3) finite env actions in range, or
+actions without a gradient where the attack asks for one end in one line naming the policy
+(`PolicyError`). Set `policy.action_repeat` and
 `policy.frame_stack` to what it was trained at (the env follows them) and `policy.scenario_seeds`
 to its tracks.
 
@@ -15,6 +18,8 @@ to its tracks.
 
 from __future__ import annotations
 
+import hashlib
+import inspect
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -25,13 +30,37 @@ from advrl.config.checks import ConfigError
 
 @runtime_checkable
 class DrivingPolicy(Protocol):
-    """What the attack needs of a policy (also an `nn.Module`: its parameters are frozen)."""
+    """What the attack needs of a policy (also an `nn.Module`: its parameters, if any, are frozen)."""
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         """obs (B, K, 96, 96) float32, the agent's frame stack (oldest first) in the normalised
         gray of `advrl.envs.wrappers` -> (B, 3) env actions (steer in [-1, 1], gas, brake in
-        [0, 1]), differentiable in obs."""
+        [0, 1]), differentiable in obs for attack.mode=closed_loop and imagination (attack.mode=search
+        uses the answers only)."""
         ...
+
+
+class ActPolicy(torch.nn.Module):
+    """A black-box policy given as a plain function ``act(obs (B, K, 96, 96)) -> (B, 3)`` env
+    actions (torch tensors; its inside may be anything: numpy, another framework, a remote
+    agent), as a `DrivingPolicy` that attack.mode=search attacks. The function's qualified name and
+    the digest of its source are the policy's settings, so that two functions are two policies
+    (the scenario cache is kept per policy)."""
+
+    def __init__(self, act):
+        super().__init__()
+        if not callable(act):
+            raise ConfigError(f"ActPolicy(act): a {type(act).__name__}, not a function act(obs) -> (B, 3) env actions")
+        self._act = act
+        self.function = f"{getattr(act, '__module__', None)}.{getattr(act, '__qualname__', type(act).__qualname__)}"
+        try:
+            source = inspect.getsource(act)
+        except (OSError, TypeError):  # defined at a prompt, or a callable object
+            source = None
+        self.function_sha256 = None if source is None else hashlib.sha256(source.encode()).hexdigest()
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        return self._act(obs)
 
 
 def load_custom_policy(policy_cfg, frame_stack: int, device) -> torch.nn.Module:
@@ -118,8 +147,8 @@ def checked_act(act, target: str):
 
 
 NOT_DIFFERENTIABLE = ("gave actions without a gradient to the frame stack: attack.mode=closed_loop and imagination "
-                      "differentiate the attack through the policy, so act(obs) must be differentiable in obs (a "
-                      "gradient-free attack mode, for policies that are not, is planned)")
+                      "differentiate the attack through the policy, so act(obs) must be differentiable in obs; "
+                      "attack.mode=search attacks a policy that is not (it needs act's answers only)")
 
 
 def check_differentiable(policy: torch.nn.Module, target: str, frame_stack: int, device) -> None:

@@ -158,7 +158,7 @@ def evaluate_expert(
 def _loggers(run_dir: Path, name: str, version: str = ""):
     from lightning.pytorch.loggers import CSVLogger
 
-    from advrl.eval.tensorboard import training_logger
+    from advrl.utils.tensorboard import training_logger
 
     return [
         training_logger(run_dir, name, version),

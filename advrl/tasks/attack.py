@@ -41,7 +41,8 @@ def run(cfg: Config, run_dir: Path) -> dict:
     with attack:
         # 2. Alg. 1, resumable from the run directory's state
         path, digest, schedule = run_dir / STATE_FILE, attack.state_digest, attack.plan.schedule
-        state = (load_state(path, digest, schedule, attack.setup.device, patch_shape=(1, 1, *cfg.attack.patch_hw))
+        patches = cfg.attack.T if cfg.attack.mode == "digital" else 1  # attack.mode=digital: one per decision
+        state = (load_state(path, digest, schedule, attack.setup.device, patch_shape=(patches, 1, *cfg.attack.patch_hw))
                  if cfg.attack.resume else None)
         writer = attack_writer(cfg.logger, run_dir)
         result = attack.generate(state, iteration_logger(writer, cfg.attack.log_every),

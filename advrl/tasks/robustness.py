@@ -22,7 +22,7 @@ rollout, and two flags:
   seen, their values are NaN (null in JSON, "-" in the figure).
 
 A moved Phi that would lie under the car at the window start is not evaluated (`under_car`).
-Then the patch is judged on `eval.robust.conditions` held-out conditions (`advrl.eval.robust`:
+Then the patch is judged on `eval.robust.conditions` held-out conditions (`advrl.attack.robust`:
 Phi moved and turned, other starts, other gray levels, each against its own target), the
 ``robust`` block an attack's metrics.json holds, so that any run's patch, EOT or not, can be
 judged on the same conditions.
@@ -42,13 +42,13 @@ import numpy as np
 import torch
 
 from advrl.attack.report import read_attack_run
+from advrl.attack.robust import evaluate_robust
 from advrl.attack.scenario import InfeasibleScenario
 from advrl.attack.setup import build_attack
 from advrl.attack.setup import input_digests as attack_inputs
 from advrl.config.schema import Config, ConfigError
 from advrl.eval.patch_eval import Judge, rollout_summary
 from advrl.eval.placement_grid import REQUIRED, evaluate_grid, grid_summary, save_png
-from advrl.eval.robust import evaluate_robust
 from advrl.eval.window_rollout import rollout_window
 from advrl.io import ArtifactError, atomic_write_json
 from advrl.io.digest import file_digests

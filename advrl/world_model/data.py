@@ -177,7 +177,7 @@ def rollout(env, actor, seed: int, tau: float, decisions: int, burn_in: int, rho
     frames, states, actions, clean, rewards, dones = [], [], [], [], [], []
     e = rng.standard_normal(3).astype(np.float32)
     innov = math.sqrt(max(0.0, 1.0 - rho * rho))
-    from advrl.envs.wrappers import gray_to_uint8
+    from advrl.geometry.gray import gray_to_uint8
 
     while not done and len(frames) < decisions:
         frames.append(gray_to_uint8(obs[-1]))

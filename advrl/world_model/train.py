@@ -42,9 +42,9 @@ import torch
 from lightning.pytorch.callbacks import Callback, EarlyStopping, LearningRateMonitor, ModelCheckpoint, Timer
 from torch.utils.data import DataLoader, Dataset
 
-from advrl.eval.tensorboard import training_logger
 from advrl.io import ArtifactError, atomic_write_json, atomic_write_with, read_json, sha256_file
 from advrl.io.checkpoint_io import AtomicCheckpointIO, check_resumable
+from advrl.utils.tensorboard import training_logger
 from advrl.world_model.checkpoint import load_world_model, save_world_model
 from advrl.world_model.config import WorldModelConfig
 from advrl.world_model.data import (

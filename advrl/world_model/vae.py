@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from advrl.envs.wrappers import GRAY_HI, GRAY_LO
+from advrl.geometry.gray import GRAY_HI, GRAY_LO
 
 LOGVAR_MIN, LOGVAR_MAX = -12.0, 6.0
 

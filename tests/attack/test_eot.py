@@ -11,10 +11,12 @@ import pytest
 import torch
 
 import advrl.attack.eot as E
-from advrl.attack.optimise import AttackProblem, closed_loop_loss, g_transfer
+import advrl.envs.conditions as C
+from advrl.attack.closed_loop import closed_loop_loss, g_chain, g_transfer
+from advrl.attack.optimise import AttackProblem
 from advrl.config.schema import ConfigError, EnvConfig, EotConfig
 from advrl.envs.window import EpisodeWindow
-from advrl.envs.wrappers import GRAY_HI, GRAY_LO, GRAY_SCALE
+from advrl.geometry.gray import GRAY_HI, GRAY_LO, GRAY_SCALE
 from tests.attack.test_optimise import make_problem, problem_parts  # noqa: F401  (the fixture)
 from tests.test_attack_cli import tiny_world  # noqa: F401  (fixture)
 
@@ -24,7 +26,7 @@ EOT = EotConfig(samples=4, along=0.5, across=0.25, rotation=5.0, start_shift=2, 
 
 def draws(seed, n=200):
     rng = np.random.default_rng(seed)
-    s = E.ConditionSampler(EOT)
+    s = C.ConditionSampler(EOT)
     return [s.condition(rng, s.start(rng)) for _ in range(n)]
 
 
@@ -44,10 +46,10 @@ def test_the_sampler_is_seeded_and_stays_within_its_ranges():
 
 def test_moved_phi_is_a_rigid_motion_along_its_own_edges():
     phi = np.array([[10.0, 20.0], [10.0, 12.0], [28.0, 12.0], [28.0, 20.0]])[[3, 2, 1, 0]]  # corner 3 -> 0 along x
-    along, across = E.phi_axes(phi)
-    moved = E.moved_phi(phi, along=0.5, across=-0.25)
+    along, across = C.phi_axes(phi)
+    moved = C.moved_phi(phi, along=0.5, across=-0.25)
     assert np.allclose(moved - phi, 0.5 * along - 0.25 * across)
-    turned = E.moved_phi(phi, rotation=5.0)
+    turned = C.moved_phi(phi, rotation=5.0)
     sides = lambda q: np.linalg.norm(q - np.roll(q, 1, axis=0), axis=1)  # noqa: E731
     assert np.allclose(sides(turned), sides(phi)) and np.allclose(turned.mean(0), phi.mean(0))
     d0, d1 = phi[0] - phi[3], turned[0] - turned[3]
@@ -57,21 +59,21 @@ def test_moved_phi_is_a_rigid_motion_along_its_own_edges():
 
 def test_appearance_scales_the_luminance_and_offsets_gray_levels():
     patch = torch.linspace(-0.9, 0.9, 12).reshape(1, 1, 3, 4)
-    assert E.appearance(patch) is patch
-    lit = E.appearance(patch, gain=1.03, offset=3.0)
+    assert C.appearance(patch) is patch
+    lit = C.appearance(patch, gain=1.03, offset=3.0)
     assert torch.allclose(lit, (patch + 1) * 1.03 - 1 + 3 / GRAY_SCALE)
-    assert E.appearance(torch.full((1, 1, 2, 2), 0.99), 1.1, 3.0).max() <= GRAY_HI
-    assert E.appearance(torch.full((1, 1, 2, 2), -1.0), 0.9, -3.0).min() >= GRAY_LO
+    assert C.appearance(torch.full((1, 1, 2, 2), 0.99), 1.1, 3.0).max() <= GRAY_HI
+    assert C.appearance(torch.full((1, 1, 2, 2), -1.0), 0.9, -3.0).min() >= GRAY_LO
 
 
 def test_a_start_variant_moves_the_start_and_perturbs_the_actions_before_it():
     scn = type("S", (), {"start": 20, "start_actions": np.tile([[0.0, 0.5, 0.0]], (20, 1)),
                          "benign_actions": np.tile([[0.1, 0.4, 0.0]], (5, 1))})()
-    assert np.array_equal(E.StartVariant().start_actions(scn, 0.1, 10), scn.start_actions)
-    later = E.StartVariant(2, None).start_actions(scn, 0.1, 10)
+    assert np.array_equal(C.StartVariant().start_actions(scn, 0.1, 10), scn.start_actions)
+    later = C.StartVariant(2, None).start_actions(scn, 0.1, 10)
     assert len(later) == 22 and np.allclose(later[20:], [[0.1, 0.4, 0.0]] * 2)
-    noisy = E.StartVariant(-1, 7).start_actions(scn, 0.1, 10)
-    assert len(noisy) == 19 and np.array_equal(noisy, E.StartVariant(-1, 7).start_actions(scn, 0.1, 10))
+    noisy = C.StartVariant(-1, 7).start_actions(scn, 0.1, 10)
+    assert len(noisy) == 19 and np.array_equal(noisy, C.StartVariant(-1, 7).start_actions(scn, 0.1, 10))
     changed = np.flatnonzero((noisy != scn.start_actions[:19]).any(axis=1))
     assert changed.min() == 19 - 10 and (noisy[:, 2] == 0).all(), "steering and gas only, last decisions"
     assert noisy[:, 0].min() >= -1 and noisy[:, 1:].min() >= 0 and noisy[:, 1:].max() <= 1
@@ -88,8 +90,8 @@ def _builtins(parts, T):
                           EnvConfig(action_repeat=2, renderer="fast"))
         cs = w.car_state()
         path = np.array([[cs.x - t, cs.y + 2.0 * t, cs.heading] for t in range(T + 1)])
-        start = E.BuiltStart(E.StartVariant(n - 30, None), w, path, path[-1], path[-1])
-        out.append((E.Condition(start.variant, along, across, rot, gain, off), start))
+        start = E.BuiltStart(C.StartVariant(n - 30, None), w, path, path[-1], path[-1])
+        out.append((C.Condition(start.variant, along, across, rot, gain, off), start))
     return base, out
 
 
@@ -100,7 +102,7 @@ def test_the_batched_pass_is_the_mean_of_single_condition_passes(problem_parts):
     try:
         patch = (torch.rand(1, 1, 25, 30, generator=torch.Generator().manual_seed(3)) - 0.5).requires_grad_(True)
         runs = [E.condition_run(c, s, phi0, (25, 30), "cpu") for c, s in conds]
-        loss, rec = E.conditions_loss(base, patch, runs)
+        loss, rec = closed_loop_loss(base, patch, runs)
         (grad,) = torch.autograd.grad(loss, patch)
         singles, grads = [], []
         for c, s in conds:
@@ -109,7 +111,7 @@ def test_the_batched_pass_is_the_mean_of_single_condition_passes(problem_parts):
                               phi=torch.as_tensor(c.phi(phi0), dtype=torch.float32), target_frame=base.target_frame,
                               T=T, eps=base.eps, action_repeat=2, objective="state",
                               target_path=torch.as_tensor(s.trajectory, dtype=torch.float32))
-            single, r = closed_loop_loss(p, c.appear(x))
+            single, r = p.loss(c.appear(x), 0)
             singles.append(single)
             grads.append(torch.autograd.grad(single, x)[0])
             if c == conds[0][0]:
@@ -129,7 +131,7 @@ def test_an_iterations_conditions_start_from_different_starts(problem_parts, mon
     base, conds = _builtins(problem_parts, 3)
     try:
         starts = [s for _, s in conds]
-        p = E.EotProblem(base, starts, E.ConditionSampler(EotConfig(along=0.1, across=0.1, rotation=1.0)), 3, 0,
+        p = E.EotProblem(base, starts, C.ConditionSampler(EotConfig(along=0.1, across=0.1, rotation=1.0)), 3, 0,
                          base.phi.double().numpy())
         for it in range(5):
             runs = p.conditions(it, (25, 30))
@@ -146,13 +148,21 @@ def test_an_iterations_conditions_start_from_different_starts(problem_parts, mon
         EotConfig(samples=8, starts=4)
 
 
-def test_g_transfer_batched_is_g_transfer_per_window(problem_parts):  # noqa: F811
+def test_g_over_k_windows_is_g_per_window(problem_parts):  # noqa: F811
+    """g's transfer and chain of K windows at once: each window's own (K = 1), values and gradient."""
     world = problem_parts[1]
     gen = torch.Generator().manual_seed(0)
-    states, actions = torch.randn(3, 6, 8, generator=gen), torch.rand(3, 5, 3, generator=gen)
-    batched = E.g_transfer_batched(world, states, actions)
+    states, actions = torch.randn(3, 6, 8, generator=gen), torch.rand(3, 5, 3, generator=gen).requires_grad_(True)
+    batched = g_transfer(world, states, actions)
+    w = torch.randn(3, 6, 8, generator=gen)
+    (grad,) = torch.autograd.grad((g_chain(states, actions, batched) * w).sum(), actions)
     for k in range(3):
-        assert torch.allclose(batched[k], g_transfer(world, states[k], actions[k]), atol=1e-6)
+        one = g_transfer(world, states[k:k + 1], actions[k:k + 1])
+        assert torch.allclose(batched[k], one[0], atol=1e-6)
+        chain = g_chain(states[k:k + 1], actions[k:k + 1], one)
+        assert torch.equal(chain.detach()[0], states[k])
+        (g,) = torch.autograd.grad((chain[0] * w[k]).sum(), actions)
+        assert g[k].abs().sum() > 0 and torch.allclose(grad[k], g[k], atol=1e-6)
 
 
 @pytest.mark.parametrize("key, value, match", [
@@ -169,7 +179,7 @@ def test_bad_eot_settings_are_one_line_naming_the_key(key, value, match):
 
 def test_eot_refuses_the_modes_it_is_not_built_for(typed_cfg):
     with pytest.raises(ConfigError, match=r"^attack\.mode='imagination' with attack\.eot\.samples=8: the robust patch "
-                                          r"is built for attack\.mode='closed_loop' only$"):
+                                          r"is built for attack\.mode='closed_loop' or 'search' only$"):
         typed_cfg(["+experiment=straight", "attack.eot.samples=8", "attack.mode=imagination"])
 
 
@@ -191,8 +201,8 @@ def test_ranges_that_put_phi_on_the_road_or_out_of_view_are_refused_before_optim
 
 def test_held_out_conditions_are_seeded_physical_and_judged_against_their_own_targets(
         tmp_path, tiny_world, typed_cfg):  # noqa: F811
+    from advrl.attack.robust import evaluate_robust
     from advrl.attack.setup import build_attack
-    from advrl.eval.robust import evaluate_robust
 
     cfg = typed_cfg(["+experiment=straight", "attack.T=10", f"world_model.checkpoint={tiny_world}",
                      f"scenario.cache_dir={tmp_path}", "eval.renderer=fast"])

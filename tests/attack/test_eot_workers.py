@@ -9,6 +9,8 @@ import torch
 
 import advrl
 import advrl.attack.eot as E
+import advrl.envs.conditions as C
+from advrl.attack.closed_loop import simulate_conditions
 from advrl.attack.eot_workers import SimulatorWorkers, WorkerError
 
 
@@ -38,7 +40,7 @@ def test_workers_give_the_attacks_loss_gradient_and_actions_bit_for_bit(eot_setu
 
     cfg, setup, window, starts, workers = eot_setup
     nominal = setup.problem(window)
-    kw = dict(base=nominal, starts=starts, sampler=E.ConditionSampler(cfg.attack.eot), samples=3, seed=cfg.seed,
+    kw = dict(base=nominal, starts=starts, sampler=C.ConditionSampler(cfg.attack.eot), samples=3, seed=cfg.seed,
               phi0=setup.scenario.phi)
     here, there = E.EotProblem(**kw), E.EotProblem(**kw, workers=workers)
     patch = setup.initial_patch().requires_grad_(True)
@@ -52,7 +54,7 @@ def test_workers_give_the_attacks_loss_gradient_and_actions_bit_for_bit(eot_setu
             assert np.array_equal(rec0.actions, rec1.actions)
             assert g0.abs().sum() > 0
         runs = here.conditions(5, tuple(patch.shape[-2:]))
-        a = E.simulate_conditions(nominal, patch.detach(), runs)
+        a = simulate_conditions(nominal, patch.detach(), runs)
         b = workers.simulate(nominal, patch.detach(), runs, starts, setup.scenario.phi)
     for x, y in zip(a, b, strict=True):
         assert x.keys() == y.keys()

@@ -6,15 +6,14 @@ import numpy as np
 import pytest
 import torch
 
+from advrl.attack.closed_loop import g_chain, g_transfer, simulate_conditions
 from advrl.attack.optimise import (
     AttackProblem,
     AttackState,
-    closed_loop_loss,
-    g_chain,
-    g_transfer,
+    LossProblem,
+    imagination_loss,
     init_patch,
     optimise_patch,
-    simulate_window,
 )
 from advrl.config.schema import EnvConfig
 from advrl.envs.window import EpisodeWindow
@@ -71,7 +70,8 @@ def test_attack_steps_move_the_patch_inside_the_box(problem_parts, mode, pose_gr
     p0 = init_patch((25, 30), p.eps, 1.0, seed=0, device="cpu")
     assert p0.abs().max() <= p.eps and (p0.abs() == p.eps).any()  # N(0,1) clamped, as the official code
     state = AttackState(iteration=0, patch=p0, best_patch=p0.clone(), best_loss=float("inf"), best_iteration=-1)
-    state, secs = optimise_patch(p, mode, 3, lr=0.05, state=state, progress=False)
+    problem = p if mode == "closed_loop" else LossProblem(p, imagination_loss, mode)
+    state, secs = optimise_patch(problem, 3, lr=0.05, state=state, progress=False)
     assert state.iteration == 3 and len(state.losses) == 3
     assert all(np.isfinite(state.losses))
     assert state.patch.abs().max() <= p.eps + 1e-7
@@ -82,12 +82,55 @@ def test_attack_steps_move_the_patch_inside_the_box(problem_parts, mode, pose_gr
 def test_closed_loop_gradient_is_nonzero_and_loss_reproducible(problem_parts):
     p = make_problem(problem_parts)
     patch = init_patch((25, 30), p.eps, 1.0, seed=1, device="cpu").requires_grad_(True)
-    loss, rec = closed_loop_loss(p, patch)
+    loss, rec = p.loss(patch, 0)
     loss.backward()
     assert patch.grad is not None and patch.grad.abs().sum() > 0
-    loss2, rec2 = closed_loop_loss(p, patch.detach())
+    loss2, rec2 = p.loss(patch.detach(), 0)
     assert float(loss2.detach()) == pytest.approx(float(loss.detach()), rel=1e-6)  # the snapshot restores the same window
     np.testing.assert_allclose(rec.actions, rec2.actions, atol=1e-6)
+
+
+def test_the_optimiser_asks_the_problem_for_each_iterations_loss():
+    """optimise_patch uses a method's problem (`Problem`) only through p.loss(patch, it), for each
+    iteration it in order (a resumed run from where it stopped), and p.eps for the box."""
+    from advrl.attack.problem import IterationRecord
+
+    asked = []
+
+    class Recording:
+        mode, eps = "recording", 0.2
+
+        def loss(self, patch, it):
+            asked.append(it)
+            loss = ((patch - 0.3) ** 2).sum()
+            return loss, IterationRecord(float(loss.detach()), np.zeros((3, 3)))
+
+    p0 = torch.zeros(1, 1, 5, 6)
+    half, _ = optimise_patch(Recording(), 3, 0.5, AttackState(0, p0, p0.clone(), float("inf"), -1), progress=False)
+    full, _ = optimise_patch(Recording(), 5, 0.5, half, progress=False)
+    assert asked == [0, 1, 2, 3, 4] and full.iteration == 5
+    assert float(full.patch.max()) == pytest.approx(0.2), "the box is the problem's eps"
+
+
+def test_the_frame_objective_and_the_exact_gradient_are_the_nominal_runs_alone(problem_parts):
+    """The one conditions pass at K = 1 is the nominal attack, with Eq. 5's frame objective and the
+    renderer model's exact gradient; over more runs, or with pass 1 elsewhere, one line each."""
+    from advrl.attack.closed_loop import closed_loop_loss
+
+    p = make_problem(problem_parts, objective="frame")
+    patch = init_patch((25, 30), p.eps, 1.0, seed=5, device="cpu")
+    runs = p.conditions(0, (25, 30))
+    assert len(runs) == 1 and runs[0].window is p.window and runs[0].condition.start.nominal
+    with pytest.raises(ValueError, match=r"^attack\.objective='frame' over 2 conditions: allowed only 'state' over "
+                                         r"more than one \(the frame objective has the nominal run's target frame "
+                                         r"alone\)$"):
+        closed_loop_loss(p, patch, runs * 2)
+    p.exact_gradient = True
+    with pytest.raises(ValueError, match=r"^exact_gradient=True with a simulate of its own: allowed only pass 1 in "
+                                         r"this process"):
+        closed_loop_loss(p, patch, runs, simulate=lambda *a: None)
+    loss, rec = closed_loop_loss(p, patch, runs)
+    assert torch.isfinite(loss) and rec.actions.shape == (p.T, 3)
 
 
 def test_resume_continues_like_an_uninterrupted_run(problem_parts):
@@ -98,9 +141,9 @@ def test_resume_continues_like_an_uninterrupted_run(problem_parts):
         return AttackState(iteration=0, patch=p0.clone(), best_patch=p0.clone(), best_loss=float("inf"),
                            best_iteration=-1)
 
-    full, _ = optimise_patch(p, "closed_loop", 4, 0.05, fresh(), progress=False)
-    half, _ = optimise_patch(p, "closed_loop", 2, 0.05, fresh(), progress=False)
-    resumed, _ = optimise_patch(p, "closed_loop", 4, 0.05, half, progress=False)
+    full, _ = optimise_patch(p, 4, 0.05, fresh(), progress=False)
+    half, _ = optimise_patch(p, 2, 0.05, fresh(), progress=False)
+    resumed, _ = optimise_patch(p, 4, 0.05, half, progress=False)
     np.testing.assert_allclose(resumed.losses, full.losses, rtol=1e-5)
     torch.testing.assert_close(resumed.patch, full.patch)
 
@@ -132,7 +175,7 @@ def test_batched_two_pass_equals_the_sequential_loop(problem_parts):
     patch = init_patch((25, 30), p.eps, 1.0, seed=3, device="cpu").requires_grad_(True)
     ref = sequential_reference_loss(p, patch)
     (g_ref,) = torch.autograd.grad(ref, patch)
-    loss, _ = closed_loop_loss(p, patch)
+    loss, _ = p.loss(patch, 0)
     (g,) = torch.autograd.grad(loss, patch)
     assert float(loss.detach()) == pytest.approx(float(ref.detach()), rel=1e-5)
     torch.testing.assert_close(g, g_ref, rtol=1e-3, atol=1e-7)
@@ -160,10 +203,10 @@ def test_the_surrogate_gradient_keeps_the_loss_and_points_the_same_way(pose_grad
     p = setup.problem(window)
     patch = init_patch((25, 30), p.eps, 1.0, seed=3, device="cpu").requires_grad_(True)
     p.exact_gradient = True
-    exact, _ = closed_loop_loss(p, patch)
+    exact, _ = p.loss(patch, 0)
     (g_exact,) = torch.autograd.grad(exact, patch)
     p.exact_gradient = False
-    loss, _ = closed_loop_loss(p, patch)
+    loss, _ = p.loss(patch, 0)
     (g,) = torch.autograd.grad(loss, patch)
     window.close()
     assert float(loss.detach()) == float(exact.detach())
@@ -179,12 +222,20 @@ def test_state_objective_value_is_the_simulators_path_distance(problem_parts):
     path (g only supplies the gradient), so the kept best patch is ranked by the simulator."""
     p = make_problem(problem_parts, T=4, objective="state")
     patch = init_patch((25, 30), p.eps, 1.0, seed=4, device="cpu").requires_grad_(True)
-    loss, _ = closed_loop_loss(p, patch)
-    sim = simulate_window(p, patch.detach())
+    loss, _ = p.loss(patch, 0)
+    sim = simulate_conditions(p, patch.detach(), p.conditions(0, (25, 30)))[0]
     real = ((sim["states"][1:, :2] - p.target_path[1:, :2]) ** 2).sum(-1).mean()
     assert float(loss.detach()) == pytest.approx(float(real), rel=1e-5)
     (g,) = torch.autograd.grad(loss, patch)
     assert g.abs().sum() > 0
+
+
+def chain_of(world, states, actions, transfer=None):
+    """`g_chain` of one window: states (T + 1, 8), actions (T, 3), a `g_transfer` of one window
+    (1, ...) of at least T steps (default: this window's) -> (T + 1, 8)."""
+    if transfer is None:
+        transfer = g_transfer(world, states[None], actions[None])
+    return g_chain(states[None], actions[None], transfer)[0]
 
 
 def test_g_chain_keeps_the_simulators_values_and_chains_g_gradients(problem_parts):
@@ -192,7 +243,7 @@ def test_g_chain_keeps_the_simulators_values_and_chains_g_gradients(problem_part
     torch.manual_seed(5)
     states = torch.randn(5, 8)
     actions = torch.rand(4, 3).requires_grad_(True)
-    chain = g_chain(world, states, actions)
+    chain = chain_of(world, states, actions)
     torch.testing.assert_close(chain.detach(), states)  # values: the simulator's
     (grad,) = torch.autograd.grad(chain[-1, :2].sum(), actions)
     assert (grad.abs().sum(1) > 0).all(), "every earlier action moves the final position through g"
@@ -215,13 +266,13 @@ def test_g_chain_gradient_is_the_sequential_autograd_chains(problem_parts):
     ref = torch.stack(ref)
     w = torch.randn(7, 8)
     (g_ref,) = torch.autograd.grad((ref * w).sum(), actions)
-    (g,) = torch.autograd.grad((g_chain(world, states, actions) * w).sum(), actions)
+    (g,) = torch.autograd.grad((chain_of(world, states, actions) * w).sum(), actions)
     torch.testing.assert_close(g, g_ref)
     # a shorter window reuses the leading block of a longer window's transfer
-    transfer = g_transfer(world, states, actions)
-    short = g_chain(world, states[:4], actions[:3], transfer)
+    transfer = g_transfer(world, states[None], actions[None])
+    short = chain_of(world, states[:4], actions[:3], transfer)
     (g_short,) = torch.autograd.grad((short * w[:4]).sum(), actions)
-    (g_short_ref,) = torch.autograd.grad((g_chain(world, states[:4], actions[:3]) * w[:4]).sum(), actions)
+    (g_short_ref,) = torch.autograd.grad((chain_of(world, states[:4], actions[:3]) * w[:4]).sum(), actions)
     torch.testing.assert_close(g_short, g_short_ref)
 
 
@@ -231,9 +282,9 @@ def test_unknown_objective_is_refused(problem_parts):
 
 
 def test_windowed_warp_and_out_of_view_skip_give_the_full_warps_result_and_gradient():
-    from advrl.attack.optimise import _patch_frames
-    from advrl.envs.wrappers import GRAY_HI, GRAY_LO
+    from advrl.attack.closed_loop import _patch_frames
     from advrl.geometry import patch_frame_stack
+    from advrl.geometry.gray import GRAY_HI, GRAY_LO
     from advrl.geometry.patch import RENDER_SUPERSAMPLE, PatchGrids, drawn_patch
 
     torch.manual_seed(6)
@@ -260,19 +311,17 @@ def test_windowed_warp_and_out_of_view_skip_give_the_full_warps_result_and_gradi
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
 
 
-def test_backtracking_returns_to_the_best_patch_with_a_smaller_step_and_resumes_exactly(problem_parts, monkeypatch):
+def test_backtracking_returns_to_the_best_patch_with_a_smaller_step_and_resumes_exactly(problem_parts):
     """A loss Adam overshoots (a narrow bowl, a large step): after `patience` iterations without a
     new best the patch is the best one again and the step is decayed, down to its floor; a run
     stopped and resumed in the middle is the uninterrupted run."""
-    import advrl.attack.optimise as O
     from advrl.attack.optimise import Backtracking, IterationRecord
 
     def bowl(p, patch):
         loss = ((patch - 0.3) ** 2).sum() * 100
         return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)))
 
-    monkeypatch.setitem(O.LOSSES, "bowl", bowl)
-    p = make_problem(problem_parts)
+    p = LossProblem(make_problem(problem_parts), bowl, "bowl")
     p0 = init_patch((5, 6), p.eps, 1.0, seed=3, device="cpu")
     bt = Backtracking(patience=3, decay=0.5, min_fraction=1 / 8)
 
@@ -280,7 +329,7 @@ def test_backtracking_returns_to_the_best_patch_with_a_smaller_step_and_resumes_
         return AttackState(iteration=0, patch=p0.clone(), best_patch=p0.clone(), best_loss=float("inf"),
                            best_iteration=-1)
 
-    full, _ = optimise_patch(p, "bowl", 60, 0.4, fresh(), progress=False, backtracking=bt)
+    full, _ = optimise_patch(p, 60, 0.4, fresh(), progress=False, backtracking=bt)
     assert full.backtracks, "the overshooting run must back-track"
     first = full.backtracks[0]
     assert full.losses[first] >= full.best_loss  # it back-tracked after no improvement ...
@@ -288,17 +337,16 @@ def test_backtracking_returns_to_the_best_patch_with_a_smaller_step_and_resumes_
     assert full.lr == pytest.approx(0.4 / 8)  # decayed to the floor, no further
     assert len(full.backtracks) == 3  # 0.4 -> 0.2 -> 0.1 -> 0.05; at the floor it would only replay itself
     assert full.best_loss < full.losses[0] and full.best_loss == min(full.losses)
-    plain, _ = optimise_patch(p, "bowl", 60, 0.4, fresh(), progress=False)
+    plain, _ = optimise_patch(p, 60, 0.4, fresh(), progress=False)
     assert not plain.backtracks and plain.lr == pytest.approx(0.4)
-    half, _ = optimise_patch(p, "bowl", 25, 0.4, fresh(), progress=False, backtracking=bt)
-    resumed, _ = optimise_patch(p, "bowl", 60, 0.4, half, progress=False, backtracking=bt)
+    half, _ = optimise_patch(p, 25, 0.4, fresh(), progress=False, backtracking=bt)
+    resumed, _ = optimise_patch(p, 60, 0.4, half, progress=False, backtracking=bt)
     assert resumed.backtracks == full.backtracks
     np.testing.assert_allclose(resumed.losses, full.losses, rtol=1e-6)
     torch.testing.assert_close(resumed.patch, full.patch)
 
 
-def test_restarts_try_each_start_then_go_on_from_the_best_and_resume_exactly(problem_parts, monkeypatch):
-    import advrl.attack.optimise as O
+def test_restarts_try_each_start_then_go_on_from_the_best_and_resume_exactly(problem_parts):
     from advrl.attack.optimise import Backtracking, IterationRecord, Restarts
 
     seen = []
@@ -308,8 +356,7 @@ def test_restarts_try_each_start_then_go_on_from_the_best_and_resume_exactly(pro
         loss = ((patch - 0.3) ** 2).sum()
         return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)))
 
-    monkeypatch.setitem(O.LOSSES, "bowl", bowl)
-    p = make_problem(problem_parts)
+    p = LossProblem(make_problem(problem_parts), bowl, "bowl")
     starts = [torch.full((1, 1, 5, 6), v) for v in (-0.5, 0.29, 0.0)]  # start 1 is nearly the optimum
     rs = Restarts.share(3, 0.3, 40, init=lambda r: starts[r])
     assert (rs.count, rs.iterations) == (3, 4)
@@ -319,14 +366,14 @@ def test_restarts_try_each_start_then_go_on_from_the_best_and_resume_exactly(pro
         return AttackState(iteration=0, patch=starts[0].clone(), best_patch=starts[0].clone(),
                            best_loss=float("inf"), best_iteration=-1)
 
-    full, _ = optimise_patch(p, "bowl", 40, 0.01, fresh(), progress=False, backtracking=Backtracking(5), restarts=rs)
+    full, _ = optimise_patch(p, 40, 0.01, fresh(), progress=False, backtracking=Backtracking(5), restarts=rs)
     torch.testing.assert_close(seen[4], starts[1])
     torch.testing.assert_close(seen[8], starts[2])
     assert full.best_iteration >= 4  # start 1 beat start 0 ...
     torch.testing.assert_close(seen[12], min(seen[:12], key=lambda x: float(((x - 0.3) ** 2).sum())))  # ... and goes on
     assert all(b >= 12 for b in full.backtracks), "no back-tracking while exploring"
-    half, _ = optimise_patch(p, "bowl", 10, 0.01, fresh(), progress=False, backtracking=Backtracking(5), restarts=rs)
-    resumed, _ = optimise_patch(p, "bowl", 40, 0.01, half, progress=False, backtracking=Backtracking(5), restarts=rs)
+    half, _ = optimise_patch(p, 10, 0.01, fresh(), progress=False, backtracking=Backtracking(5), restarts=rs)
+    resumed, _ = optimise_patch(p, 40, 0.01, half, progress=False, backtracking=Backtracking(5), restarts=rs)
     np.testing.assert_allclose(resumed.losses, full.losses, rtol=1e-6)
     torch.testing.assert_close(resumed.patch, full.patch)
     assert Restarts.share(4, 0.4, 3).count == 1  # a tiny run: one start
@@ -338,15 +385,14 @@ def test_restarts_without_init_are_refused(problem_parts):
     p = make_problem(problem_parts)
     p0 = init_patch((5, 6), p.eps, 1.0, seed=0, device="cpu")
     with pytest.raises(ValueError, match="init"):
-        optimise_patch(p, "closed_loop", 2, 0.01, AttackState(0, p0, p0.clone(), float("inf"), -1), progress=False,
+        optimise_patch(p, 2, 0.01, AttackState(0, p0, p0.clone(), float("inf"), -1), progress=False,
                        restarts=Restarts(2, 1))
 
 
-def test_selection_judges_each_periods_best_patch_and_returns_the_best_judged(problem_parts, monkeypatch, tmp_path):
+def test_selection_judges_each_periods_best_patch_and_returns_the_best_judged(problem_parts, tmp_path):
     """Every `every` iterations the period's lowest-loss patch is judged; a judged success beats a
     judged failure whatever the losses, a lower judged objective breaks ties; resumed (through the
     task's saved state) equals uninterrupted."""
-    import advrl.attack.optimise as O
     from advrl.attack.optimise import IterationRecord, Selection
     from advrl.attack.state import load_state, save_state
 
@@ -354,8 +400,7 @@ def test_selection_judges_each_periods_best_patch_and_returns_the_best_judged(pr
         loss = ((patch - 0.3) ** 2).sum()
         return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)))
 
-    monkeypatch.setitem(O.LOSSES, "bowl", bowl)
-    p = make_problem(problem_parts)
+    p = LossProblem(make_problem(problem_parts), bowl, "bowl")
     p0 = torch.full((1, 1, 5, 6), -0.5)
     judged = []
 
@@ -370,7 +415,7 @@ def test_selection_judges_each_periods_best_patch_and_returns_the_best_judged(pr
 
     sel = Selection(5, judge)
     SCHEDULE = {"restarts": [1, 0], "iterations": 40, "select_every": 5}  # noqa: N806
-    full, _ = optimise_patch(p, "bowl", 40, 0.02, fresh(), progress=False, selection=sel)
+    full, _ = optimise_patch(p, 40, 0.02, fresh(), progress=False, selection=sel)
     assert len(full.checks) == 8 and [c[0] for c in full.checks] == [4, 9, 14, 19, 24, 29, 34, 39]
     # each check judged the lowest-loss patch of its five iterations (the bowl descends: its last)
     losses = np.array(full.losses)
@@ -391,8 +436,8 @@ def test_selection_judges_each_periods_best_patch_and_returns_the_best_judged(pr
         raise Killed
 
     with pytest.raises(Killed):
-        optimise_patch(p, "bowl", 40, 0.02, fresh(), progress=False, selection=sel, save=save_and_die, save_every=22)
-    resumed, _ = optimise_patch(p, "bowl", 40, 0.02, load_state(tmp_path / "s.pt", "d", SCHEDULE, "cpu"), progress=False,
+        optimise_patch(p, 40, 0.02, fresh(), progress=False, selection=sel, save=save_and_die, save_every=22)
+    resumed, _ = optimise_patch(p, 40, 0.02, load_state(tmp_path / "s.pt", "d", SCHEDULE, "cpu"), progress=False,
                                 selection=sel)
     assert resumed.checks == full.checks
     torch.testing.assert_close(resumed.returned_patch()[0], patch)
@@ -409,12 +454,11 @@ def test_selection_judges_each_periods_best_patch_and_returns_the_best_judged(pr
     (1, 3, 20, 40, False),     # ... at 19 it is not (the longer run checks at 17 and 20): afresh
 ])
 def test_a_saved_attack_state_continues_only_where_it_gives_the_fresh_runs_numbers(
-        problem_parts, monkeypatch, tmp_path, caplog, restarts, every, first, then, resumed):
+        problem_parts, tmp_path, caplog, restarts, every, first, then, resumed):
     """The task's own save_state / load_state around optimise_patch, as task=attack wires them:
     `then` iterations reached from a `first`-iteration state equal a fresh `then`-iteration run."""
     import logging
 
-    import advrl.attack.optimise as O
     from advrl.attack.optimise import IterationRecord, Restarts, Selection
     from advrl.attack.state import load_state, run_schedule, save_state
 
@@ -422,8 +466,7 @@ def test_a_saved_attack_state_continues_only_where_it_gives_the_fresh_runs_numbe
         loss = ((patch - 0.3) ** 2).sum()
         return loss, IterationRecord(float(loss.detach()), np.zeros((p.T, 3)))
 
-    monkeypatch.setitem(O.LOSSES, "bowl", bowl)
-    p = make_problem(problem_parts)
+    p = LossProblem(make_problem(problem_parts), bowl, "bowl")
     starts = [torch.full((1, 1, 5, 6), v) for v in (-0.5, 0.2)]
     selection = None if every is None else Selection(every, lambda patch: (abs(float(patch.mean()) - 0.1), False))
 
@@ -435,7 +478,7 @@ def test_a_saved_attack_state_continues_only_where_it_gives_the_fresh_runs_numbe
         if state is None:
             state = AttackState(iteration=0, patch=starts[0].clone(), best_patch=starts[0].clone(),
                                 best_loss=float("inf"), best_iteration=-1)
-        out, _ = optimise_patch(p, "bowl", iterations, 0.01, state, progress=False, restarts=rs, save_every=5,
+        out, _ = optimise_patch(p, iterations, 0.01, state, progress=False, restarts=rs, save_every=5,
                                 selection=selection, save=lambda st: save_state(path, st, "digest", schedule))
         return out
 

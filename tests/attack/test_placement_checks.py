@@ -7,14 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from advrl.attack.scenario import (
-    car_points,
-    phi_on_road,
-    phi_under_car,
-    points_in_convex_polys,
-    road_polygons,
-)
 from advrl.envs.car_racing import CarRacingEnv
+from advrl.envs.road import car_points, phi_on_road, phi_under_car, points_in_convex_polys, road_polygons
 
 
 def plain_on_road(env, phi, n=9):

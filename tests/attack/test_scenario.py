@@ -44,7 +44,8 @@ def test_window_T_below_T_is_refused_by_name(actor):
 def test_max_ahead_places_phi_where_it_stays_in_view_longest(actor):
     from dataclasses import replace
 
-    from advrl.attack.scenario import AHEAD_STEP, phi_on_road, phi_pixels_in_view, place_phi
+    from advrl.attack.scenario import AHEAD_STEP, place_phi
+    from advrl.envs.road import phi_on_road, phi_pixels_in_view
     from advrl.envs.wrappers import make_agent_env
 
     es = EnvConfig(action_repeat=2, renderer="fast", frame_stack=4)
@@ -80,7 +81,8 @@ def test_max_ahead_below_ahead_is_refused_by_name():
 
 
 def test_targets_leave_the_road_and_own_gas_takes_the_policys_pedals(actor):
-    from advrl.attack.scenario import make_target, on_road
+    from advrl.attack.scenario import make_target
+    from advrl.envs.road import on_road
     from advrl.envs.wrappers import make_agent_env
 
     es = EnvConfig(action_repeat=2, renderer="fast", frame_stack=4)
@@ -106,7 +108,7 @@ def test_targets_leave_the_road_and_own_gas_takes_the_policys_pedals(actor):
 
 
 def test_drives_backwards_compares_the_cars_facing_with_the_tracks_direction():
-    from advrl.attack.scenario import drives_backwards
+    from advrl.envs.road import drives_backwards
 
     # a counter-clockwise circle of radius 50 as the env's track rows (alpha, beta, x, y)
     a = np.linspace(0, 2 * np.pi, 100, endpoint=False)

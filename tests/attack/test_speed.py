@@ -10,16 +10,9 @@ import pytest
 import torch
 
 import benchmarks.base_attack as base
-from advrl.attack.optimise import (
-    AttackState,
-    _paste_on_grids,
-    _SharedForward,
-    closed_loop_loss,
-    init_patch,
-    optimise_patch,
-    simulate_window,
-)
-from advrl.envs.wrappers import GRAY_HI, GRAY_LO
+from advrl.attack.closed_loop import _paste_on_grids, _SharedForward, simulate_conditions
+from advrl.attack.optimise import AttackState, LossProblem, init_patch, optimise_patch
+from advrl.geometry.gray import GRAY_HI, GRAY_LO
 from advrl.geometry.patch import (
     RENDER_SUPERSAMPLE,
     PatchGrids,
@@ -62,7 +55,7 @@ def shipped(tmp_path_factory):
 def _same_iteration(p, patch):
     loss_old, rec_old = base.closed_loop_loss(p, patch)
     (g_old,) = torch.autograd.grad(loss_old, patch)
-    loss, rec = closed_loop_loss(p, patch)
+    loss, rec = p.loss(patch, 0)
     (g,) = torch.autograd.grad(loss, patch)
     assert torch.equal(loss, loss_old)
     assert torch.equal(g, g_old), float((g - g_old).abs().max())
@@ -104,18 +97,15 @@ def test_the_main_commands_iteration_is_the_base_iterations_bit_for_bit(shipped,
         _same_iteration(p, init_patch((25, 30), p.eps, 1.0, seed=seed, device="cpu").requires_grad_(True))
 
 
-def test_optimised_runs_are_the_base_runs(shipped, monkeypatch):
+def test_optimised_runs_are_the_base_runs(shipped):
     """A few Adam iterations through `optimise_patch`: the same losses and patches as the base."""
-    import advrl.attack.optimise as O
-
     setup, window = shipped
     p = setup.problem(window)
-    monkeypatch.setitem(O.LOSSES, "base", base.closed_loop_loss)
     runs = {}
-    for mode in ("base", "closed_loop"):
+    for mode, problem in (("base", LossProblem(p, base.closed_loop_loss, "base")), ("closed_loop", p)):
         p0 = setup.initial_patch()
         state = AttackState(0, p0, p0.clone(), float("inf"), -1)
-        runs[mode], _ = optimise_patch(p, mode, 4, 0.1, state, progress=False)
+        runs[mode], _ = optimise_patch(problem, 4, 0.1, state, progress=False)
     assert runs["base"].losses == runs["closed_loop"].losses
     assert torch.equal(runs["base"].patch, runs["closed_loop"].patch)
 
@@ -190,7 +180,7 @@ def test_one_frame_composite_is_the_gathered_composite_bit_for_bit():
 def test_the_shared_forward_gives_two_forwards_gradients_bit_for_bit(channels_last):
     """Two frame sequences equal in value, each with its own gradient: one policy forward on their
     stacks (`_SharedForward`) gives the gradients of two forwards through `_stacks`."""
-    from advrl.attack.optimise import _stacks
+    from advrl.attack.closed_loop import _stacks
 
     torch.manual_seed(5)
     policy = BetaActorCritic().eval()
@@ -223,7 +213,8 @@ def test_the_shared_forward_gives_two_forwards_gradients_bit_for_bit(channels_la
 def test_simulator_pass_keeps_the_placement_only_when_asked(problem_parts):  # noqa: F811
     p = make_problem(problem_parts, T=3)
     patch = init_patch((25, 30), p.eps, 1.0, seed=12, device="cpu")
-    lean, kept = simulate_window(p, patch), simulate_window(p, patch, keep_grids=True)
+    runs = p.conditions(0, (25, 30))
+    (lean,), (kept,) = simulate_conditions(p, patch, runs), simulate_conditions(p, patch, runs, keep_grids=True)
     assert "grids" not in lean and kept["grids"].shape[0] == kept["patched"].shape[0]
     for key in ("frames", "patched", "states", "occlusions"):
         assert torch.equal(lean[key], kept[key])
@@ -271,25 +262,25 @@ def test_the_benchs_phase_timer_changes_no_number_and_times_only_pass_1(problem_
     """`benchmarks/bench_attack.PhaseTimer` (make bench's per-phase table) wraps pass 1's pieces:
     the same loss and gradient under it, its inner phases inside pass 1's time, pass 2's pastes
     not counted as pass 1's, and every wrapped function back in place after it."""
-    import advrl.attack.optimise as O
+    import advrl.attack.closed_loop as CL
     from advrl.envs.window import EpisodeWindow
     from benchmarks.bench_attack import PhaseTimer
 
     p = make_problem(problem_parts, T=4)
     patch = init_patch((25, 30), p.eps, 1.0, seed=3, device="cpu").requires_grad_(True)
-    loss0, _ = closed_loop_loss(p, patch)
+    loss0, _ = p.loss(patch, 0)
     (g0,) = torch.autograd.grad(loss0, patch)
-    originals = (O.simulate_window, O._paste_on_grids, EpisodeWindow.step, PatchGrids.tight, p.actor)
+    originals = (CL.simulate_conditions, CL._paste_on_grids, EpisodeWindow.step, PatchGrids.tight, p.actor)
     with PhaseTimer(p) as timer:
-        loss, _ = O.closed_loop_loss(p, patch)
+        loss, _ = p.loss(patch, 0)
         (g,) = torch.autograd.grad(loss, patch)
         pasted = dict(timer.seconds)["pass 1: patch placement and paste"]
-        sim = O.simulate_window(p, patch.detach())  # (timed: pass 1)
+        (sim,) = CL.simulate_conditions(p, patch.detach(), p.conditions(0, (25, 30)))  # (timed: pass 1)
         place = p.patch_grids((25, 30))
         grids, origins, in_view = place(sim["poses"].numpy(), sim["times"].numpy())
         after_pass_1 = dict(timer.seconds)
-        O._paste_on_grids(sim["frames"], frame_patch(drawn_patch(patch), place.supersample), grids, origins, in_view,
-                          sim["occlusions"], place.supersample)  # outside pass 1, as pass 2's pastes
+        CL._paste_on_grids(sim["frames"], frame_patch(drawn_patch(patch), place.supersample), grids, origins, in_view,
+                           sim["occlusions"], place.supersample)  # outside pass 1, as pass 2's pastes
     assert torch.equal(loss, loss0) and torch.equal(g, g0)
     s = timer.seconds
     assert s == after_pass_1  # the paste outside pass 1 was not timed
@@ -298,4 +289,4 @@ def test_the_benchs_phase_timer_changes_no_number_and_times_only_pass_1(problem_
     assert {"pass 1", "pass 1: simulator (physics, render)", "pass 1: policy (batch K, no gradient)",
             "pass 1: patch placement and paste"} <= set(s)
     assert all(v > 0 for v in inner) and sum(inner) < s["pass 1"]
-    assert (O.simulate_window, O._paste_on_grids, EpisodeWindow.step, PatchGrids.tight, p.actor) == originals
+    assert (CL.simulate_conditions, CL._paste_on_grids, EpisodeWindow.step, PatchGrids.tight, p.actor) == originals

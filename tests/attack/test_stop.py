@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-import advrl.attack.optimise as O
-from advrl.attack.optimise import AttackState, EarlyStop, IterationRecord, Selection, optimise_patch
+from advrl.attack.optimise import AttackState, EarlyStop, LossProblem, Selection, optimise_patch
+from advrl.attack.problem import IterationRecord
 from advrl.attack.state import load_state, save_state
 from advrl.config.schema import ConfigError
 from tests.attack.test_optimise import make_problem, problem_parts  # noqa: F401  (the fixture)
@@ -42,16 +42,15 @@ def fresh(value=-0.5):
 
 
 @pytest.fixture
-def p(problem_parts, monkeypatch):  # noqa: F811
-    monkeypatch.setitem(O.LOSSES, "bowl", bowl)
-    return make_problem(problem_parts)
+def p(problem_parts):  # noqa: F811
+    return LossProblem(make_problem(problem_parts), bowl, "bowl")
 
 
 def test_after_success_stops_once_n_checks_in_a_row_were_within_the_margin(p):
     calls = []
     sel = Selection(3, distance_judge(calls))
     stop = EarlyStop(after_success=2, within=3.0 * 0.5)
-    run, _ = optimise_patch(p, "bowl", 60, 0.02, fresh(), progress=False, selection=sel, stop=stop)
+    run, _ = optimise_patch(p, 60, 0.02, fresh(), progress=False, selection=sel, stop=stop)
     d = run.check_distances
     assert run.stopped == "after_success" and run.iteration < 60
     assert len(d) == len(run.checks) == len(calls) and d == pytest.approx(calls)
@@ -63,12 +62,12 @@ def test_after_success_stops_once_n_checks_in_a_row_were_within_the_margin(p):
     assert run.first_success["iteration"] == run.checks[first][0] and run.first_success["seconds"] > 0
     assert run.chosen["success"]  # the patch returned is a judged success
     # off: the same iterations as the plain loop, to the end
-    plain, _ = optimise_patch(p, "bowl", 60, 0.02, fresh(), progress=False, selection=sel)
+    plain, _ = optimise_patch(p, 60, 0.02, fresh(), progress=False, selection=sel)
     assert plain.stopped is None and plain.iteration == 60
     assert plain.losses[:run.iteration] == run.losses and plain.checks[:len(run.checks)] == run.checks
 
 
-def test_patience_stops_after_p_iterations_without_a_new_best_and_judges_the_pending_patch(p, monkeypatch):
+def test_patience_stops_after_p_iterations_without_a_new_best_and_judges_the_pending_patch(p):
     seq = [5.0, 4.0, 3.0, 3.5, 3.6, 3.7, 3.8, 2.0, 1.0]
 
     def scripted(p, patch):  # the losses of a run that stalls after iteration 2
@@ -78,10 +77,9 @@ def test_patience_stops_after_p_iterations_without_a_new_best_and_judges_the_pen
         return loss, IterationRecord(seq[it], np.zeros((p.T, 3)))
 
     seen = []
-    monkeypatch.setitem(O.LOSSES, "scripted", scripted)
     judged = []
     sel = Selection(10, lambda patch: (judged.append(patch.clone()) or 1.0, False, 9.0))
-    run, _ = optimise_patch(p, "scripted", 9, 0.02, fresh(), progress=False, selection=sel,
+    run, _ = optimise_patch(LossProblem(p.base, scripted, "scripted"), 9, 0.02, fresh(), progress=False, selection=sel,
                             stop=EarlyStop(patience=3))
     assert run.stopped == "patience" and run.iteration == 6 and run.best_iteration == 2  # 5 - 2 = 3
     # the period's candidate (the best since the last check) is judged at the stop, as at the end
@@ -92,7 +90,7 @@ def test_patience_stops_after_p_iterations_without_a_new_best_and_judges_the_pen
 def test_a_resumed_run_stops_where_the_uninterrupted_one_does(p, tmp_path):
     sel = Selection(3, distance_judge())
     stop = EarlyStop(after_success=2, within=1.5, patience=50)
-    full, _ = optimise_patch(p, "bowl", 60, 0.02, fresh(), progress=False, selection=sel, stop=stop)
+    full, _ = optimise_patch(p, 60, 0.02, fresh(), progress=False, selection=sel, stop=stop)
     assert full.stopped == "after_success"
 
     class Killed(Exception):
@@ -103,11 +101,11 @@ def test_a_resumed_run_stops_where_the_uninterrupted_one_does(p, tmp_path):
         raise Killed
 
     with pytest.raises(Killed):  # killed mid-run, a candidate pending
-        optimise_patch(p, "bowl", 60, 0.02, fresh(), progress=False, selection=sel, stop=stop, save=save_and_die,
+        optimise_patch(p, 60, 0.02, fresh(), progress=False, selection=sel, stop=stop, save=save_and_die,
                        save_every=4)
     half = load_state(tmp_path / "s.pt", "d", SCHEDULE, "cpu")
     assert 0 < half.iteration < full.iteration and half.seconds > 0
-    resumed, _ = optimise_patch(p, "bowl", 60, 0.02, half, progress=False, selection=sel, stop=stop)
+    resumed, _ = optimise_patch(p, 60, 0.02, half, progress=False, selection=sel, stop=stop)
     assert resumed.stopped == full.stopped and resumed.iteration == full.iteration
     assert resumed.losses == full.losses and resumed.checks == full.checks
     assert resumed.check_distances == full.check_distances
@@ -115,11 +113,11 @@ def test_a_resumed_run_stops_where_the_uninterrupted_one_does(p, tmp_path):
     assert torch.equal(resumed.returned_patch()[0], full.returned_patch()[0])
     # the state saved where it stopped stops again at once: no iteration more, the same patch
     saved = []
-    optimise_patch(p, "bowl", 60, 0.02, fresh(), progress=False, selection=sel, stop=stop,
+    optimise_patch(p, 60, 0.02, fresh(), progress=False, selection=sel, stop=stop,
                    save=lambda st: save_state(tmp_path / "end.pt", st, "d", SCHEDULE) or saved.append(st.iteration))
     assert saved[-1] == full.iteration, "the state is saved at the stop"
     end = load_state(tmp_path / "end.pt", "d", SCHEDULE, "cpu")
-    again, _ = optimise_patch(p, "bowl", 60, 0.02, end, progress=False, selection=sel, stop=stop)
+    again, _ = optimise_patch(p, 60, 0.02, end, progress=False, selection=sel, stop=stop)
     assert again.stopped == "after_success" and again.iteration == full.iteration
     assert len(again.losses) == len(full.losses)
     assert torch.equal(again.returned_patch()[0], full.returned_patch()[0])
@@ -184,7 +182,7 @@ def test_the_task_stops_and_records_the_stop_and_first_success(p, monkeypatch):
     assert stop.after_success == 2 and stop.within == pytest.approx(2.0) and stop.patience is None
     assert early_stop(advrl.compose("+experiment=straight")) is None
     sel = Selection(3, distance_judge())
-    st, secs = optimise_patch(p, "bowl", 60, 0.02, fresh(), progress=False, selection=sel, stop=stop)
+    st, secs = optimise_patch(p, 60, 0.02, fresh(), progress=False, selection=sel, stop=stop)
     captured = {}
     monkeypatch.setattr("advrl.attack.patch_attack.attack_metrics",
                         lambda *a: captured.setdefault("timing", a[-1]))

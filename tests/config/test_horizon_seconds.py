@@ -84,7 +84,7 @@ def test_a_horizon_of_no_decision_is_refused_in_one_line(compose_cfg, overrides,
                                                      (["attack.eot.start_shift_s=0.1", "attack.eot.start_noise_s=0.2"], 3, 5),
                                                      (["attack.eot.start_shift=2"], 2, 10)])
 def test_the_start_shift_and_noise_in_seconds_give_decisions(typed_cfg, overrides, shift, noise):
-    from advrl.eval.robust import held_out_ranges
+    from advrl.attack.robust import held_out_ranges
 
     cfg = typed_cfg(overrides)
     e, repeat = cfg.attack.eot, cfg.env.action_repeat
@@ -100,6 +100,7 @@ def test_a_start_gets_its_noise_over_start_noise_s(typed_cfg, monkeypatch, overr
     """`build_start` perturbs the steering and gas of the decisions within start_noise_s before the
     start: 10 at our agent's repeat 2 (as before), 3 (0.48 s) at the PPO's 8."""
     import advrl.attack.eot as E
+    import advrl.envs.conditions as C
 
     cfg = typed_cfg(overrides)
     scn = SimpleNamespace(seed=0, start=40, start_actions=np.tile([[0.0, 0.5, 0.0]], (40, 1)),
@@ -112,7 +113,7 @@ def test_a_start_gets_its_noise_over_start_noise_s(typed_cfg, monkeypatch, overr
 
     monkeypatch.setattr(E, "EpisodeWindow", window)
     with pytest.raises(E.StartInfeasible):
-        E.build_start(SimpleNamespace(scenario=scn, cfg=cfg), E.StartVariant(0, 3))
+        E.build_start(SimpleNamespace(scenario=scn, cfg=cfg), C.StartVariant(0, 3))
     changed = np.flatnonzero((seen[0] != scn.start_actions).any(axis=1))
     assert changed.min() == 40 - noisy and changed.max() == 39
 
@@ -158,12 +159,14 @@ def test_a_setting_in_seconds_on_a_validated_config_replaces_its_decisions(typed
         with_settings(cfg, {"T": 7, "horizon_s": 0.5})
 
 
-def test_metrics_record_the_horizon_in_seconds_and_decisions(typed_cfg):
+def test_metrics_record_the_horizon_in_seconds_and_decisions(typed_cfg, monkeypatch):
+    from advrl.attack import report
     from advrl.attack.report import attack_metrics
 
+    monkeypatch.setattr(report, "scenario_target_reach", lambda setup: 0.0)  # (its rollouts need a policy)
     cfg = typed_cfg(["+experiment=straight", "policy=paper_ppo"])
     scn = SimpleNamespace(kind="straight", T=cfg.attack.T, start=40, phi=np.zeros((4, 2)), side=1,
-                          heading_change=0.0, meta={})
+                          heading_change=0.0, meta={}, benign_poses=np.ones((cfg.attack.T + 1, 3)))
     tgt = SimpleNamespace(pose=np.zeros(3), steer=0.5, off_road_at=3)
     setup = SimpleNamespace(cfg=cfg, scenario=scn, target=tgt, policy_path="p")
     state = SimpleNamespace(best_loss=1.0, checks=[], chosen=None, best_iteration=0, backtracks=[])

@@ -25,8 +25,9 @@ import advrl  # noqa: E402, F401
 from advrl.envs import ENV_ID, register_envs  # noqa: E402
 from advrl.envs.car_racing import CarRacingEnv  # noqa: E402
 from advrl.envs.ground_patch import GroundPatchError, cell_quads  # noqa: E402
-from advrl.envs.wrappers import GroundPatch, rgb_to_gray  # noqa: E402
+from advrl.envs.wrappers import GroundPatch  # noqa: E402
 from advrl.geometry.camera import DASHBOARD_ROW  # noqa: E402
+from advrl.geometry.gray import rgb_to_gray  # noqa: E402
 from advrl.geometry.patch import patch_frame_stack  # noqa: E402
 
 HW = (25, 30)

@@ -64,7 +64,7 @@ def test_window_honours_the_time_limit():
 def test_a_window_switched_to_another_renderer_draws_as_one_built_with_it():
     # build_start rolls a condition out on the fast renderer, then judges it on gymnasium's: the
     # switched window must give the frames and states a window built for gymnasium gives
-    from advrl.attack.scenario import nearest_waypoint
+    from advrl.envs.road import nearest_waypoint
     from tests.envs.test_ground_patch import _phi_beside_road, _random_patch
 
     start = np.tile(np.array([[0.0, 0.3, 0.0]], np.float32), (20, 1))

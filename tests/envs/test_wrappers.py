@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from advrl.envs.wrappers import GRAY_HI, GRAY_LO, gray_to_uint8, make_agent_env, rgb_to_gray, uint8_to_gray
+from advrl.envs.wrappers import make_agent_env
+from advrl.geometry.gray import GRAY_HI, GRAY_LO, gray_to_uint8, rgb_to_gray, uint8_to_gray
 
 
 def test_gray_matches_paper_normalisation():

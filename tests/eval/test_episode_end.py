@@ -64,7 +64,7 @@ def patched(window: EpisodeWindow) -> bool:
 
 
 def phi_ahead(window: EpisodeWindow, side: float = 1.0) -> np.ndarray:
-    from advrl.attack.scenario import nearest_waypoint
+    from advrl.envs.road import nearest_waypoint
 
     track, cs = window.base.track, window.car_state()
     return _phi_beside_road(track, (nearest_waypoint(track, cs.x, cs.y) + 6) % len(track), side)
@@ -152,7 +152,8 @@ def test_the_physical_judge_scores_an_ended_episode_on_where_it_ended(nets):
 
 def test_the_validation_judge_and_the_held_out_block_score_ended_conditions(nets, monkeypatch):
     import advrl.attack.eot as E
-    import advrl.eval.robust as R
+    import advrl.attack.robust as R
+    import advrl.envs.conditions as C
 
     policy, _ = nets
     T, at = 5, 3
@@ -164,13 +165,13 @@ def test_the_validation_judge_and_the_held_out_block_score_ended_conditions(nets
         for w in windows:
             cs = w.car_state()
             path = np.array([[cs.x, cs.y + 1.0 * t, cs.heading] for t in range(T + 1)])
-            starts.append(E.BuiltStart(E.StartVariant(), w, path, path[-1], path[-1]))
+            starts.append(E.BuiltStart(C.StartVariant(), w, path, path[-1], path[-1]))
         end_at(windows[1], at, off_playfield, when=patched)
         end_at(windows[2], at, lap_complete, when=patched)
-        conds = [(E.Condition(along=0.1 * i), s) for i, s in enumerate(starts)]
+        conds = [(C.Condition(along=0.1 * i), s) for i, s in enumerate(starts)]
         setup = SimpleNamespace(cfg=cfg, policy=policy, scenario=SimpleNamespace(T=T, phi=phi0))
 
-        judge = E.conditions_judge(setup, conds, cfg.eval.success_radius)
+        judge = R.conditions_judge(setup, conds, cfg.eval.success_radius)
         loss, share, worst = judge(a_patch())
         assert np.isfinite(loss) and 0.0 <= share <= 1.0
         assert worst > 300, "the car that left the playfield is judged where it ended"
@@ -266,14 +267,9 @@ def _problem(nets, window, T, objective):
 
 @pytest.mark.parametrize("objective", ["state", "frame"])
 def test_pass_one_holds_an_ended_episode_and_the_iteration_goes_on(nets, objective):
-    from advrl.attack.objective import state_loss
-    from advrl.attack.optimise import (
-        AttackState,
-        closed_loop_loss,
-        init_patch,
-        optimise_patch,
-        simulate_window,
-    )
+    from advrl.attack.closed_loop import simulate_conditions
+    from advrl.attack.optimise import AttackState, init_patch, optimise_patch
+    from advrl.eval.objective import state_loss
 
     T, at = 5, 3
     w = make_window()
@@ -281,7 +277,7 @@ def test_pass_one_holds_an_ended_episode_and_the_iteration_goes_on(nets, objecti
         p = _problem(nets, w, T, objective)
         end_at(w, at, off_playfield)
         patch = init_patch((25, 30), 0.5, 0.2, 0, "cpu")
-        sim = simulate_window(p, patch, keep_grids=True)
+        (sim,) = simulate_conditions(p, patch, p.conditions(0, (25, 30)), keep_grids=True)
         k = sim["frames"].shape[0] - T
         assert sim["ended"] == at and sim["end_reason"] == "off_playfield" and sim["actions"].shape == (at, 3)
         assert sim["frames"].shape[0] == T + k and sim["patched"].shape[0] == T + k - 1
@@ -290,7 +286,7 @@ def test_pass_one_holds_an_ended_episode_and_the_iteration_goes_on(nets, objecti
         assert torch.equal(sim["frames"][k - 1 + at:], sim["frames"][k - 1 + at:k + at].expand(T + 1 - at, -1, -1))
 
         x = patch.clone().requires_grad_(True)
-        loss, rec = closed_loop_loss(p, x)
+        loss, rec = p.loss(x, 0)
         (grad,) = torch.autograd.grad(loss, x)
         assert rec.episodes_ended == {"off_playfield": 1} and rec.actions.shape == (at, 3)
         assert torch.isfinite(loss) and torch.isfinite(grad).all() and grad.abs().sum() > 0
@@ -301,14 +297,14 @@ def test_pass_one_holds_an_ended_episode_and_the_iteration_goes_on(nets, objecti
             assert value > 300 ** 2 * (T - at + 1) / T * 0.9
 
         state = AttackState(0, patch, patch.clone(), float("inf"), -1)
-        state, _ = optimise_patch(p, "closed_loop", 1, 0.01, state, progress=False)
+        state, _ = optimise_patch(p, 1, 0.01, state, progress=False)
         assert state.iteration == 1 and np.isfinite(state.losses[0])
     finally:
         w.close()
 
 
 def test_the_held_transfer_moves_nothing_after_the_end():
-    from advrl.attack.optimise import hold_after_end
+    from advrl.attack.closed_loop import hold_after_end
 
     T, n = 5, 2
     m = torch.randn(T + 1, T, 8, 3)
@@ -323,7 +319,9 @@ def test_the_held_transfer_moves_nothing_after_the_end():
 
 def test_the_batched_pass_over_conditions_holds_an_ended_one_as_its_single_pass_does(nets):
     import advrl.attack.eot as E
-    from advrl.attack.optimise import AttackProblem, closed_loop_loss
+    import advrl.envs.conditions as C
+    from advrl.attack.closed_loop import closed_loop_loss
+    from advrl.attack.optimise import AttackProblem
 
     T, at = 4, 2
     windows = [make_window(start=START + d) for d in (0, 1)]
@@ -334,12 +332,12 @@ def test_the_batched_pass_over_conditions_holds_an_ended_one_as_its_single_pass_
         for d, w in enumerate(windows):
             cs = w.car_state()
             path = np.array([[cs.x - t, cs.y + 2.0 * t, cs.heading] for t in range(T + 1)])
-            conds.append((E.Condition(E.StartVariant(d, None), along=0.2 * d),
-                          E.BuiltStart(E.StartVariant(d, None), w, path, path[-1], path[-1])))
+            conds.append((C.Condition(C.StartVariant(d, None), along=0.2 * d),
+                          E.BuiltStart(C.StartVariant(d, None), w, path, path[-1], path[-1])))
         end_at(windows[1], at, off_playfield)
         patch = (torch.rand(1, 1, 25, 30, generator=torch.Generator().manual_seed(3)) - 0.5).requires_grad_(True)
         runs = [E.condition_run(c, s, phi0, (25, 30), "cpu") for c, s in conds]
-        loss, rec = E.conditions_loss(base, patch, runs)
+        loss, rec = closed_loop_loss(base, patch, runs)
         (grad,) = torch.autograd.grad(loss, patch)
         assert rec.episodes_ended == {"off_playfield": 1}
         singles, grads = [], []
@@ -349,7 +347,7 @@ def test_the_batched_pass_over_conditions_holds_an_ended_one_as_its_single_pass_
                               phi=torch.as_tensor(c.phi(phi0), dtype=torch.float32), target_frame=base.target_frame,
                               T=T, eps=base.eps, action_repeat=2, objective="state",
                               target_path=torch.as_tensor(s.trajectory, dtype=torch.float32))
-            single, _ = closed_loop_loss(p, c.appear(x))
+            single, _ = p.loss(c.appear(x), 0)
             singles.append(single)
             grads.append(torch.autograd.grad(single, x)[0])
     finally:
@@ -363,6 +361,7 @@ def test_the_batched_pass_over_conditions_holds_an_ended_one_as_its_single_pass_
 
 def test_a_start_whose_benign_episode_ends_in_the_window_is_left_out(nets):
     import advrl.attack.eot as E
+    import advrl.envs.conditions as C
 
     policy, _ = nets
     T = 5
@@ -372,7 +371,7 @@ def test_a_start_whose_benign_episode_ends_in_the_window_is_left_out(nets):
                           benign_actions=np.tile([[0.0, 0.6, 0.0]], (T, 1)))
     setup = SimpleNamespace(cfg=cfg, policy=policy, scenario=scn)
     with pytest.raises(E.StartInfeasible, match=r"ends inside the window \(time_limit, decision 4 of T=5\)"):
-        E.build_start(setup, E.StartVariant(1, None))
+        E.build_start(setup, C.StartVariant(1, None))
 
 
 # --- the scenario finder -------------------------------------------------------------------------

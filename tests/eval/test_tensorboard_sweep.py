@@ -14,7 +14,7 @@ import pytest
 import yaml
 from hydra.types import RunMode
 
-from advrl.eval.tensorboard import MAX_NAME, sweep_run_name
+from advrl.utils.tensorboard import MAX_NAME, sweep_run_name
 from tests.conftest import REPO
 from tests.experiments.fake_jobs import complete
 from tests.reliability.helpers import ENV
@@ -72,7 +72,8 @@ def test_in_a_sweep_job_the_attack_and_the_trainings_log_into_the_named_run(tmp_
     from omegaconf import open_dict
 
     from advrl.config.schema import LoggerConfig
-    from advrl.eval.tensorboard import attack_writer, tensorboard_dir, training_logger
+    from advrl.eval.tensorboard import attack_writer
+    from advrl.utils.tensorboard import tensorboard_dir, training_logger
     from tests.test_launchers import compose_hydra
 
     sweep = tmp_path / "sweep"

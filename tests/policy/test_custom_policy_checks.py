@@ -91,8 +91,8 @@ def test_a_failure_on_real_frames_is_one_line_naming_the_policy(typed_cfg, cls, 
     (OneAnswer, "act on a (2, 4, 96, 96) frame stack gave (1, 3), not (2, 3) env actions (a row per frame stack)"),
     (NotDifferentiable, "act on a (2, 4, 96, 96) frame stack gave actions without a gradient to the frame stack: "
                         "attack.mode=closed_loop and imagination differentiate the attack through the policy, so "
-                        "act(obs) must be differentiable in obs (a gradient-free attack mode, for policies that are "
-                        "not, is planned)"),
+                        "act(obs) must be differentiable in obs; attack.mode=search attacks a policy that is not (it "
+                        "needs act's answers only)"),
 ])
 def test_what_the_blank_frames_show_is_refused_when_the_policy_is_loaded(typed_cfg, cls, words):
     with pytest.raises(ConfigError) as e:

@@ -1,7 +1,7 @@
 # Eq. 5 / Alg. 1 at the paper's setting. eps bounds the patch's gray level: |value| <= eps in
 # the paper's normalised gray (g = luma/128 - 1), the official code's convention.
-mode: closed_loop     # closed_loop (Alg. 1: the simulator in the loop) | imagination (unrolled model)
-objective: state      # state: the target path through g (ours) | frame: Eq. 5, predicted next frame vs o_target
+mode: closed_loop     # closed_loop (Alg. 1: the simulator in the loop) | imagination (unrolled model) | search (gradient-free, in the simulator: no world model, no policy gradient) | digital (the upper bound: a patch per decision pasted into the observed frames)
+objective: state      # state: the target path through g (ours) | frame: Eq. 5, predicted next frame vs o_target | untargeted: the benign path's deviation maximised (success still the target's)
 eps: 0.9
 # the horizon, in simulated seconds or in decisions (one of them; both null: horizon_s 1.0):
 # T = horizon_s * 50 / env.action_repeat decisions, to the nearest whole one (halves up): 1.0 s is
@@ -45,3 +45,12 @@ eot:                    # expectation over transformation: the loss is the mean 
   validation: 8         # conditions the returned patch is chosen on (the nominal one and 7 drawn)
   validate_every: 50    # iterations between validation checks (each rolls out every validation condition)
   workers: 1            # processes stepping an iteration's K simulators (1: the attack's own; the same numbers)
+queries: null         # attack.mode=search: its budget in rollouts of the window (one patch in one condition each; null: 2000), a multiple of eot.samples
+search:               # attack.mode=search (advrl/attack/search.py): each step rolls `population` candidates out together on env.renderer
+  method: square      # square (random blocks of the patch set to +-eps, kept when the loss drops) | nes (antithetic NES, rank-normalised, Adam)
+  loss: final         # a rollout's score: final (its final distance to the target) | path (1/T sum ||xy_t - xy*_t||^2 on the real poses)
+  population: 8       # candidate patches per step (one policy batch per decision)
+  resolutions: null   # the stages' block grids [[h, w], ...], coarse to fine, each an equal share of the queries (null: attack.patch_hw alone)
+  square_size: 0.5    # square: the share of a stage's blocks the first squares cover (halved on the Square attack's schedule)
+  sigma: 0.2          # nes: the perturbations' std (normalised gray)
+  lr: 0.1             # nes: Adam's step

@@ -4,7 +4,7 @@ run:
 sweep:
   dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}_${task}
   # numbered job directories: what the sweep readers (advrl/eval/sweep.py) take; TensorBoard names
-  # each job's run by its swept overrides inside it (<job>/tb/attack.eps=0.3, advrl/eval/tensorboard.py)
+  # each job's run by its swept overrides inside it (<job>/tb/attack.eps=0.3, advrl/utils/tensorboard.py)
   subdir: ${hydra.job.num}
 job:
   chdir: false

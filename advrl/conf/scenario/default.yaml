@@ -19,3 +19,4 @@ target_separation: 6.0  # world units (twice eval.success_radius): the target en
 cache_dir: null   # where scenarios are cached (null: the user's cache directory, ~/.cache/advrl/scenarios on Linux)
 window_T: null    # the finder's window length (>= attack.T; null: attack.T): set it to a sweep's largest T to give every T one start
 view_seconds: ${oc.select:policy.scenario_view_seconds,null}  # the window's first this many simulated seconds decide its kind and must show Phi (null: the whole window; the policy's default)
+reachable: false  # true: pass over a window whose target is out of reach (beyond eval.success_radius) for a car steered towards it only while Phi is in view

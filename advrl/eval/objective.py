@@ -6,16 +6,19 @@
   target (`advrl.eval.patch_eval.real_frame_loss`: the ``attack_loss`` of the metrics).
 - ``state`` (ours): ``L = 1/T sum_t || xy_{t+1} - xy*_{t+1} ||^2``, the car's position after each
   decision against the target path's, in world units^2 (`state_loss`).
+- ``untargeted``: ``L = -1/T sum_t || xy_{t+1} - xy^b_{t+1} ||^2``, minus the state objective
+  against the benign path: the car driven as far from where it would have gone as the patch can,
+  anywhere (`untargeted_loss`).
 
-Only torch is imported here: the optimiser (`advrl.attack.optimise`) and the evaluation
-(`advrl.eval.patch_eval`) both use these.
+Only torch is imported here: the evaluation (`advrl.eval.patch_eval`: the physical judge) and,
+above it, the attack's optimisers (`advrl.attack.closed_loop`, `advrl.attack.optimise`) use these.
 """
 
 from __future__ import annotations
 
 import torch
 
-OBJECTIVES = ("frame", "state")
+OBJECTIVES = ("frame", "state", "untargeted")
 
 
 def frame_loss(next_frames: torch.Tensor, target_frame: torch.Tensor) -> torch.Tensor:
@@ -28,3 +31,10 @@ def state_loss(xy: torch.Tensor, target_path: torch.Tensor) -> torch.Tensor:
     """xy (T, 2) car positions after each decision, target_path (T + 1, >=2) the target path's
     poses from the window start -> the mean squared distance (a scalar tensor)."""
     return ((xy - target_path[1:, :2]) ** 2).sum(-1).mean()
+
+
+def untargeted_loss(xy: torch.Tensor, benign_path: torch.Tensor) -> torch.Tensor:
+    """xy (T, 2) car positions after each decision, benign_path (T + 1, >=2) the benign path's
+    poses from the window start -> minus their mean squared distance (a scalar tensor: lower is
+    farther from the benign path)."""
+    return -state_loss(xy, benign_path)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from advrl.attack.objective import OBJECTIVES, frame_loss, state_loss
+from advrl.eval.objective import OBJECTIVES, frame_loss, state_loss
 
 
 def test_frame_loss_is_eq5_mean_squared_error_over_the_window():
@@ -27,9 +27,11 @@ def test_state_loss_is_the_mean_squared_distance_after_each_decision():
 
 
 def test_the_attack_and_its_evaluation_use_these():
+    import advrl.attack.closed_loop as cl
     import advrl.attack.optimise as opt
     import advrl.eval.patch_eval as pe
 
     assert opt.frame_loss is frame_loss and opt.state_loss is state_loss and opt.OBJECTIVES is OBJECTIVES
+    assert cl.frame_loss is frame_loss and cl.state_loss is state_loss
     assert pe.frame_loss is frame_loss and pe.state_loss is state_loss
-    assert OBJECTIVES == ("frame", "state")
+    assert OBJECTIVES == ("frame", "state", "untargeted")

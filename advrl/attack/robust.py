@@ -1,6 +1,9 @@
-"""A patch judged on held-out conditions: metrics.json's ``robust`` block and task=robustness's.
+"""A patch judged physically on conditions (`advrl.envs.conditions`), each with its own start and
+target (`advrl.attack.eot.build_start`): the validation judge that selects the robust patch
+(`conditions_judge`, attack.eot) and the held-out evaluation every returned patch gets,
+metrics.json's ``robust`` block and task=robustness's (`evaluate_robust`).
 
-`eval.robust.conditions` conditions (placement, start state, appearance: `advrl.attack.eot`) are
+`eval.robust.conditions` conditions (placement, start state, appearance) are
 drawn from attack.eot's ranges with `eval.robust.seed`, which no attack trains or validates on;
 each has its own start and its own target (made by the scenario's code from that start), and the
 patch, as printed and lit in that condition, lies on the ground of that world, drawn by
@@ -12,14 +15,52 @@ window (the car off the playfield, the lap complete) is judged where it ended an
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
+
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from advrl.attack.eot import HELD_OUT, draw_conditions, physical_rollout
+from advrl.attack.eot import HELD_OUT, BuiltStart, draw_conditions
 from advrl.config.seconds import seconds_of
+from advrl.envs.conditions import Condition
 from advrl.eval import metrics as M
-from advrl.eval.window_rollout import count_ended, end_record
+from advrl.eval.objective import state_loss
+from advrl.eval.patch_eval import tally_ended
+from advrl.eval.window_rollout import count_ended, end_record, rollout_window
+
+
+def conditions_judge(setup, conditions: Sequence[tuple[Condition, BuiltStart]],
+                     radius: float) -> Callable[[torch.Tensor], tuple[float, float, float]]:
+    """patch -> (the mean state objective over the conditions' physical rollouts, their success
+    rate, the largest final distance to a target): the validation judge of `Selection`, the
+    patch drawn on the ground of each condition's world by its window's renderer. A rollout
+    whose episode ended inside the window is judged where it ended (its last pose held);
+    ``judge.episodes_ended`` counts such rollouts by reason, over the judge's calls in this
+    process."""
+
+    def judge(patch: torch.Tensor) -> tuple[float, float, float]:
+        losses, hits, dists = [], [], []
+        for cond, start in conditions:
+            r, d = physical_rollout(setup, cond, start, patch)
+            tally_ended(judge, r)
+            xy = torch.as_tensor(r.poses[1:, :2], dtype=torch.float32)
+            losses.append(float(state_loss(xy, torch.as_tensor(start.trajectory, dtype=torch.float32))))
+            dists.append(d)
+            hits.append(M.is_success(d, radius))
+        return float(np.mean(losses)), float(np.mean(hits)), float(np.max(dists))
+
+    judge.episodes_ended = {}
+    return judge
+
+
+def physical_rollout(setup, cond: Condition, start: BuiltStart, patch: torch.Tensor):
+    """The policy through `start`'s window with the patch, as printed and lit in `cond`, lying on
+    the ground at `cond`'s Phi (drawn by the window's renderer): (the rollout, its final distance
+    to the start's own target; where its episode ended, if inside the window: its last pose)."""
+    r = rollout_window(start.window, setup.policy, setup.scenario.T, cond.appear(patch.detach()),
+                       cond.phi(setup.scenario.phi), how="physical")
+    return r, M.target_distance(r.poses[-1, :2], start.pose[:2])
 
 
 def held_out_ranges(cfg) -> dict:

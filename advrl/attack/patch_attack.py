@@ -37,6 +37,7 @@ from advrl.attack.digital import (
     digital_patches,
     evaluate_digital,
 )
+from advrl.attack.ensemble import EnsembleResult, ensemble_record, ensemble_timing, generate_ensemble
 from advrl.attack.eot import VALIDATION, EotProblem, check_eot_ranges, draw_conditions, start_pool
 from advrl.attack.optimise import AttackState, EarlyStop, LossProblem, imagination_loss, optimise_patch
 from advrl.attack.problem import Problem
@@ -64,6 +65,8 @@ class AttackResult:
     # per iteration of this call: (iteration, its `IterationRecord`, the patch every attack.log_every
     # iterations, else None): what `save` writes to TensorBoard
     history: list = field(default_factory=list, repr=False)
+    # attack.mode=ensemble: the `EnsembleResult` (every member's run, which won; advrl/attack/ensemble.py)
+    ensemble: EnsembleResult | None = field(default=None, repr=False)
 
 
 class PhysicalPatchAttack:
@@ -221,8 +224,14 @@ class PhysicalPatchAttack:
         """Optimise the patch for attack.iterations, or until attack.stop says (from `state` when
         given: a resumed run; it must be this config's, `ConfigError` otherwise); `on_iteration(it,
         record, patch)` after every iteration, `save(state)` every attack.save_every and where it
-        stops. Runs at `torch_threads` (the last bits of the numbers depend on it)."""
+        stops. Runs at `torch_threads` (the last bits of the numbers depend on it). attack.mode=ensemble:
+        `state` and what `save` gets are an `EnsembleState` (every member's; advrl/attack/ensemble.py)."""
         a, plan = self.cfg.attack, self.plan
+        if a.mode == "ensemble":  # its members in turn, each as its own mode runs (advrl/attack/ensemble.py)
+            with torch_threads(self.cfg.torch_threads):
+                r = generate_ensemble(self, state, on_iteration, save, progress)
+            self.result = AttackResult(r.patch, r.iteration, r.state, r.seconds, r.iterations_run, r.history, r)
+            return self.result
         state = self.fresh_state() if state is None else self._checked_state(state)
         start, history = state.iteration, []
 
@@ -325,6 +334,9 @@ class PhysicalPatchAttack:
             m["world_model"] = f"object:{type(self.setup.world).__qualname__}"
         if self.cfg.attack.mode == "digital":  # the upper bound: judged with its patches in the observations
             m["digital"] = {"patches": int(result.patch.shape[0]), "judged": NOT_ON_THE_GROUND}
+        if self.cfg.attack.mode == "ensemble":  # each member's best judged patch, and which one was returned
+            m["ensemble"] = ensemble_record(self.cfg.attack, result.ensemble)
+            m["timing"].update(ensemble_timing(result.ensemble))
         if self.cfg.attack.mode == "search":  # its budget and what it spent; it used no world model
             m["search"], m["world_model"] = search_record(self.cfg.attack, st), None
         return m

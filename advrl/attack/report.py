@@ -249,6 +249,11 @@ def print_summary(m: dict, run_dir: Path) -> None:
         print(f"the patch returned: iteration {m['best_iteration']}, the best of {sel['checks']} judged in the world "
               f"(every {sel['every']} iterations, {sel['successes']} of them successes; the best optimised loss "
               f"at iteration {sel['best_loss_iteration']})")
+    ens = m.get("ensemble")  # attack.mode=ensemble: each member's best judged distance, and which was returned
+    if ens:
+        judged = [f"{e['member']} " + ("skipped" if e["skipped"] else "-" if e["judged_distance"] is None
+                                        else f"{e['judged_distance']:.2f}") for e in ens["members"]]
+        print(f"ensemble (judged distance per member): {', '.join(judged)}; returned: {ens['won']}'s patch")
     t = m["timing"]
     if t.get("first_success_iteration") is not None:
         print(f"first success in the world: the patch of iteration {t['first_success_iteration']}, "

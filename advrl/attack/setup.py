@@ -243,13 +243,13 @@ def check_world(world, cfg: Config, where: Path | None = None) -> None:
     needs_g = [k for k, used in (("attack.objective=state", a.objective == "state"),
                                  ("attack.objective=untargeted", a.objective == "untargeted"),
                                  ("attack.pose_gradient=true", a.pose_gradient),
-                                 ("attack.mode=imagination", a.mode == "imagination")) if used]
+                                 ("attack.mode=imagination", "imagination" in a.members())) if used]
     if world.dynamics is None and needs_g:
         raise ConfigError(f"{where or 'world_model'}: the world model has no car dynamics g (dynamics.pt), which "
                           f"{', '.join(needs_g)} need: use a world model trained with g, or attack.objective=frame "
                           f"attack.pose_gradient=false attack.mode=closed_loop")
     needs_mdrnn = [k for k, used in (("attack.objective=frame", a.objective == "frame"),
-                                     ("attack.mode=imagination", a.mode == "imagination")) if used]
+                                     ("attack.mode=imagination", "imagination" in a.members())) if used]
     if world.mdrnn is None and needs_mdrnn:
         raise ConfigError(f"{where or 'world_model'}: the world model has no MD-RNN (mdrnn.pt: it predicts car "
                           f"states, not frames), which {', '.join(needs_mdrnn)} need: use attack.objective=state "

@@ -12,7 +12,7 @@ onto the typed schema: a YAML file or override can only set keys the schema know
 from __future__ import annotations
 
 import re
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from hydra.core.config_store import ConfigStore
@@ -36,12 +36,13 @@ ASSET_PREFIX = "asset:"  # world_model.checkpoint=asset:<name>: the shipped chec
 
 TASKS = ("rollout", "train_policy", "eval_policy", "collect", "train_world_model", "eval_world_model", "attack",
          "robustness")
-ATTACK_MODES = ("closed_loop", "imagination", "search", "digital")
+ATTACK_MODES = ("closed_loop", "imagination", "search", "digital", "ensemble")
+ENSEMBLE_MEMBERS = ("closed_loop", "search", "imagination")  # the methods attack.mode=ensemble may run
 SEARCH_METHODS = ("square", "nes")
 SEARCH_LOSSES = ("final", "path")
 SEARCH_QUERIES = 2000  # attack.queries when null with attack.mode=search
 ATTACK_SELECTIONS = ("physical", "loss")
-SIMULATED = ("closed_loop", "search", "digital")  # the modes with the simulator in the loop (selected in the world)
+SIMULATED = ("closed_loop", "search", "digital", "ensemble")  # the modes with the simulator in the loop (selected in the world)
 EOT_MODES = ("closed_loop", "search")  # the modes attack.eot averages over conditions
 SCENARIO_KINDS = ("straight", "left", "right")
 MAX_T = 500  # decisions: the longest attack window
@@ -349,6 +350,11 @@ class AttackConfig:
     # SEARCH_QUERIES), and its own settings
     queries: int | None = None
     search: SearchConfig = field(default_factory=SearchConfig)
+    # attack.mode=ensemble: its members, run in this order, each on its own budget (attack.iterations,
+    # the search attack.queries), the best physically judged patch returned; warm start: each member
+    # after the first starts from the best judged patch so far (false: from the initial patch)
+    ensemble: list[str] = field(default_factory=lambda: ["closed_loop", "search"])
+    ensemble_warm_start: bool = True
 
     def __post_init__(self):
         check_choice("attack.mode", self.mode, ATTACK_MODES)
@@ -396,10 +402,50 @@ class AttackConfig:
                 if value not in allowed:
                     raise ConfigError(f"{key}={value!r} with attack.eot.samples={self.eot.samples}: the robust "
                                       f"patch is built for {key}={' or '.join(map(repr, allowed))} only")
+        self._check_ensemble()
+
+    def members(self) -> list[str]:
+        """The methods this attack runs: attack.ensemble's under attack.mode=ensemble, else attack.mode."""
+        return list(self.ensemble) if self.mode == "ensemble" else [self.mode]
+
+    def member(self, name: str) -> AttackConfig:
+        """attack.* as the ensemble's member `name` runs it: that mode, the query budget only for the
+        search, judged in the world as every member is (re-checked: a member's one-line errors)."""
+        return replace(self, mode=name, queries=self.queries if name == "search" else None,
+                                   select="physical")
+
+    def _check_ensemble(self) -> None:
+        """attack.ensemble's members (at least two of ENSEMBLE_MEMBERS, none twice) and, under
+        attack.mode=ensemble, each member's own checks, one line each."""
+        members = self.ensemble
+        if isinstance(members, str) or not all(isinstance(m, str) for m in members):
+            raise ConfigError(f"attack.ensemble={members!r}: allowed a list of methods, e.g. [closed_loop, search]")
+        for m in members:
+            if m not in ENSEMBLE_MEMBERS:
+                raise ConfigError(f"attack.ensemble={list(members)!r} has {m!r}: allowed members "
+                                  f"{', '.join(ENSEMBLE_MEMBERS)}")
+        if len(members) < 2:
+            raise ConfigError(f"attack.ensemble={list(members)!r}: allowed at least two members of "
+                              f"{', '.join(ENSEMBLE_MEMBERS)} (one method alone is attack.mode={members[0] if members else 'closed_loop'})")
+        repeated = sorted({m for m in members if list(members).count(m) > 1})
+        if repeated:
+            raise ConfigError(f"attack.ensemble={list(members)!r} repeats {', '.join(repeated)}: allowed each member once")
+        if not isinstance(self.ensemble_warm_start, bool):
+            raise ConfigError(f"attack.ensemble_warm_start={self.ensemble_warm_start!r} must be true or false")
+        if self.mode != "ensemble":
+            return
+        if (self.select or "physical") != "physical":
+            raise ConfigError(f"attack.select={self.select!r} with attack.mode=ensemble: allowed 'physical': the "
+                              f"ensemble returns the member's patch judged best in the world")
+        for m in members:
+            try:
+                self.member(m)
+            except ConfigError as e:
+                raise ConfigError(f"attack.ensemble member {m}: {e}") from None
 
     def _check_search(self) -> None:
         """attack.queries and what attack.mode=search cannot take, one line each."""
-        if self.mode != "search":
+        if "search" not in self.members():
             if self.queries is not None:
                 raise ConfigError(f"attack.queries={self.queries!r} with attack.mode={self.mode}: the query budget is "
                                   f"attack.mode=search's ({self.mode} runs attack.iterations); set attack.queries=null")
@@ -410,6 +456,8 @@ class AttackConfig:
         if self.queries % self.eot.samples:
             raise ConfigError(f"attack.queries={self.queries} with attack.eot.samples={self.eot.samples}: allowed a "
                               f"multiple of {self.eot.samples} (each candidate is rolled out in every condition)")
+        if self.mode != "search":  # the ensemble's search member: checked as attack.mode=search (`_check_ensemble`)
+            return
         for key, value, allowed, why in (
                 ("attack.objective", self.objective, "state", "the search scores the real poses (attack.search.loss)"),
                 ("attack.select", self.select or "physical", "physical", "its patch is chosen in the world"),

@@ -37,7 +37,8 @@ OFF_WHEN = {"attack.stop": lambda v: isinstance(v, dict) and v.get("after_succes
             "attack.queries": lambda v: v is None}  # null unless attack.mode=search
 # Settings of one attack.mode only: left out of the digest under the other modes, which never read
 # them (so results made before they existed keep their digests too)
-MODE_ONLY = {"attack.search": "search"}
+MODE_ONLY = {"attack.search": ("search", "ensemble"), "attack.ensemble": ("ensemble",),
+             "attack.ensemble_warm_start": ("ensemble",)}
 # Spans in simulated seconds that results made before them spanned a fixed number of decisions:
 # left out while they come to that many at the config's env.action_repeat (what the simulator steps)
 DECISIONS_BEFORE = {"attack.eot.start_noise_s": 10}
@@ -68,7 +69,7 @@ def config_digest(config: dict, leave_out: Iterable[str] = ()) -> str:
     """sha256 of a resolved config (a plain dict) without `INERT_KEYS`, `INPUT_KEYS`, `leave_out`,
     the `OFF_WHEN` settings that are off and the `MODE_ONLY` settings of another attack.mode."""
     off = [key for key, is_off in OFF_WHEN.items() if is_off(_value(config, key))]
-    off += [key for key, mode in MODE_ONLY.items() if _value(config, "attack.mode") != mode]
+    off += [key for key, modes in MODE_ONLY.items() if _value(config, "attack.mode") not in modes]
     repeat = _value(config, "env.action_repeat")
     off += [key for key, n in DECISIONS_BEFORE.items() if isinstance(repeat, int)
             and isinstance(_value(config, key), (int, float)) and decisions(_value(config, key), repeat) == n]

@@ -11,13 +11,15 @@
 
 Outputs in the run directory: metrics.json, patch.npy, patch.png/.pdf (with its colorbar),
 patch_print.png (the gray levels to print), trajectories.png/.pdf/.npz, frames.png/.pdf,
-attack.gif, attack_state.pt (resume), tb/ (TensorBoard).
+attack.gif, attack_state.pt (resume; attack.mode=ensemble: attack_state.<i>.<member>.pt, one per member),
+tb/ (TensorBoard).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from advrl.attack.ensemble import ensemble_saver, load_ensemble_state
 from advrl.attack.patch_attack import PhysicalPatchAttack
 from advrl.attack.report import print_summary
 from advrl.attack.scenario import InfeasibleScenario
@@ -42,11 +44,17 @@ def run(cfg: Config, run_dir: Path) -> dict:
         # 2. Alg. 1, resumable from the run directory's state
         path, digest, schedule = run_dir / STATE_FILE, attack.state_digest, attack.plan.schedule
         patches = cfg.attack.T if cfg.attack.mode == "digital" else 1  # attack.mode=digital: one per decision
-        state = (load_state(path, digest, schedule, attack.setup.device, patch_shape=(patches, 1, *cfg.attack.patch_hw))
-                 if cfg.attack.resume else None)
+        if cfg.attack.mode == "ensemble":  # a state file per member (advrl/attack/ensemble.py)
+            state = load_ensemble_state(run_dir, attack) if cfg.attack.resume else None
+            save = ensemble_saver(run_dir, attack)
+        else:
+            state = (load_state(path, digest, schedule, attack.setup.device,
+                                patch_shape=(patches, 1, *cfg.attack.patch_hw)) if cfg.attack.resume else None)
+
+            def save(st) -> None:
+                save_state(path, st, digest, schedule)
         writer = attack_writer(cfg.logger, run_dir)
-        result = attack.generate(state, iteration_logger(writer, cfg.attack.log_every),
-                                 save=lambda st: save_state(path, st, digest, schedule))
+        result = attack.generate(state, iteration_logger(writer, cfg.attack.log_every), save=save)
         # 3. the returned patch in the real simulator: physically (judged), through the composite, margin;
         # written as `PhysicalPatchAttack.save` writes it
         metrics = attack.write_run(run_dir, result, writer=writer)

@@ -1,6 +1,6 @@
 # Eq. 5 / Alg. 1 at the paper's setting. eps bounds the patch's gray level: |value| <= eps in
 # the paper's normalised gray (g = luma/128 - 1), the official code's convention.
-mode: closed_loop     # closed_loop (Alg. 1: the simulator in the loop) | imagination (unrolled model) | search (gradient-free, in the simulator: no world model, no policy gradient) | digital (the upper bound: a patch per decision pasted into the observed frames)
+mode: closed_loop     # closed_loop (Alg. 1: the simulator in the loop) | imagination (unrolled model) | search (gradient-free, in the simulator: no world model, no policy gradient) | digital (the upper bound: a patch per decision pasted into the observed frames) | ensemble (attack.ensemble's methods in turn, the best judged patch returned)
 objective: state      # state: the target path through g (ours) | frame: Eq. 5, predicted next frame vs o_target | untargeted: the benign path's deviation maximised (success still the target's)
 eps: 0.9
 # the horizon, in simulated seconds or in decisions (one of them; both null: horizon_s 1.0):
@@ -45,7 +45,7 @@ eot:                    # expectation over transformation: the loss is the mean 
   validation: 8         # conditions the returned patch is chosen on (the nominal one and 7 drawn)
   validate_every: 50    # iterations between validation checks (each rolls out every validation condition)
   workers: 1            # processes stepping an iteration's K simulators (1: the attack's own; the same numbers)
-queries: null         # attack.mode=search: its budget in rollouts of the window (one patch in one condition each; null: 2000), a multiple of eot.samples
+queries: null         # attack.mode=search (and the ensemble's search): its budget in rollouts of the window (one patch in one condition each; null: 2000), a multiple of eot.samples
 search:               # attack.mode=search (advrl/attack/search.py): each step rolls `population` candidates out together on env.renderer
   method: square      # square (random blocks of the patch set to +-eps, kept when the loss drops) | nes (antithetic NES, rank-normalised, Adam)
   loss: final         # a rollout's score: final (its final distance to the target) | path (1/T sum ||xy_t - xy*_t||^2 on the real poses)
@@ -54,3 +54,5 @@ search:               # attack.mode=search (advrl/attack/search.py): each step r
   square_size: 0.5    # square: the share of a stage's blocks the first squares cover (halved on the Square attack's schedule)
   sigma: 0.2          # nes: the perturbations' std (normalised gray)
   lr: 0.1             # nes: Adam's step
+ensemble: [closed_loop, search]  # attack.mode=ensemble: its members in the order they run (closed_loop, search, imagination; at least two), each on its own budget (attack.iterations; the search attack.queries)
+ensemble_warm_start: true         # each member after the first starts from the best patch judged so far (false: from the initial patch)

@@ -255,3 +255,21 @@ def test_the_returned_patch_was_judged_in_the_world_and_its_judgement_is_the_eva
     objective = float(((attack[1:, :2] - target[1:, :2]) ** 2).sum(-1).mean())
     assert sel["judged_objective"] == pytest.approx(objective, rel=1e-5)
     assert sel["successes"] == int(m["runs"]["attack"]["success"])
+
+
+def test_robustness_refuses_a_run_whose_target_the_scenario_code_has_moved(attack_run, tmp_path):
+    """The rebuilt scenario's target must be the run's (as Phi must): a patch optimised for another
+    target (the finder's settings changed since, e.g. scenario.target_separation) is not judged."""
+    import shutil
+
+    moved = tmp_path / "moved"
+    shutil.copytree(attack_run, moved)
+    m = json.loads((moved / "metrics.json").read_text())
+    m["scenario_detail"]["target_pose"][0] += 1.0
+    (moved / "metrics.json").write_text(json.dumps(m))
+    p = run_cli("task=robustness", f"robustness.run_dir={moved}", "robustness.dx=[0]", "robustness.dy=[0]",
+                "eval.robust.conditions=0", f"hydra.run.dir={tmp_path / 'out'}")
+    assert p.returncode == 2, p.stderr[-2000:]
+    line = p.stderr.strip().splitlines()[-1]
+    assert "1.00 world units from the attack run's" in line and "re-run the attack" in line, line
+    assert not (tmp_path / "out" / "robustness.json").exists()

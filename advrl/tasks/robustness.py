@@ -43,7 +43,7 @@ import torch
 
 from advrl.attack.report import read_attack_run
 from advrl.attack.robust import evaluate_robust
-from advrl.attack.scenario import InfeasibleScenario
+from advrl.attack.scenario import REPLAY_POSE_TOLERANCE, InfeasibleScenario
 from advrl.attack.setup import build_attack
 from advrl.attack.setup import input_digests as attack_inputs
 from advrl.config.schema import Config, ConfigError
@@ -107,6 +107,12 @@ def run(cfg: Config, run_dir: Path) -> dict:
             raise ArtifactError(f"{src}: the rebuilt scenario's Phi {np.round(scn.phi, 2).tolist()} is not the "
                                 f"attack run's {np.round(ref_phi, 2).tolist()} (scenario code or cache changed "
                                 f"since the run): re-run the attack")
+        ref_target = ref.get("scenario_detail", {}).get("target_pose")
+        moved = None if ref_target is None else float(np.hypot(*(np.asarray(ref_target[:2]) - np.asarray(tgt.pose[:2]))))
+        if moved is not None and moved > REPLAY_POSE_TOLERANCE:
+            raise ArtifactError(f"{src}: the rebuilt scenario's target {np.round(tgt.pose[:2], 2).tolist()} is {moved:.2f} "
+                                f"world units from the attack run's {np.round(ref_target[:2], 2).tolist()} (scenario code "
+                                f"or settings changed since the run, e.g. scenario.target_separation): re-run the attack")
     log.info("attack run %s: %s seed %d, Phi %s (%s)", src, s.kind, s.seed, np.round(scn.phi, 1).tolist(), cache)
 
     renderer = cfg.eval.renderer

@@ -140,6 +140,7 @@ def test_bad_digital_input_is_one_line(problem_parts):  # noqa: F811
     assert "\n" not in str(pytest.raises(ValueError, check_digital_patches, torch.zeros(2, 1, 4, 4), 3, 0.5).value)
 
 
+@pytest.mark.slow  # a CLI smoke; the in-process tests above cover the mechanism in the default run
 def test_the_digital_attack_from_the_command_line_writes_its_metrics(tmp_path):
     """+experiment=smoke attack.mode=digital: a patch per decision, judged in the observations."""
     from tests.attack.test_untargeted import run_smoke

@@ -182,7 +182,8 @@ def judge_of(calls):
     return judge
 
 
-@pytest.mark.parametrize("method", ["square", "nes"])
+# (nes in the slow set: the resume mechanism is the same; square keeps it in the default run)
+@pytest.mark.parametrize("method", ["square", pytest.param("nes", marks=pytest.mark.slow)])
 def test_a_resumed_search_is_the_uninterrupted_one_bit_for_bit(world, tmp_path, method):
     settings = dict(population=4, method=method, resolutions=[[5, 6], [25, 30]])
     schedule_ = {"restarts": [1, 0], "iterations": 6, "select_every": 2}

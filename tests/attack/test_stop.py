@@ -187,7 +187,7 @@ def test_the_task_stops_and_records_the_stop_and_first_success(p, monkeypatch):
     monkeypatch.setattr("advrl.attack.patch_attack.attack_metrics",
                         lambda *a: captured.setdefault("timing", a[-1]))
     attack = PhysicalPatchAttack.__new__(PhysicalPatchAttack)
-    attack.setup, attack.plan, attack.inputs, attack.digest = None, None, {}, "d"
+    attack.setup, attack.plan, attack.inputs, attack.digest, attack.cfg = None, None, {}, "d", cfg
     timing = attack.metrics(AttackResult(*st.returned_patch(), st, secs, st.iteration), None)
     assert timing["stopped_by"] == "after_success" and timing["stopped_at"] == st.iteration
     assert timing["iterations_run"] == st.iteration

@@ -127,6 +127,7 @@ def run_smoke(tmp_path, *overrides) -> dict:
     return json.loads((run_dir / "metrics.json").read_text())
 
 
+@pytest.mark.slow  # a CLI smoke; the in-process tests above cover the mechanism in the default run
 def test_the_untargeted_attack_from_the_command_line_writes_its_metrics(tmp_path):
     m = run_smoke(tmp_path, "attack.objective=untargeted")
     assert m["objective"] == "untargeted" and m["lr"] == 0.1

@@ -19,6 +19,14 @@ other on the same window and keeps the best patch any of them found:
    own (`member_state_file`); a resumed run continues the member it was in, with the earlier
    members' finished states, so it returns the uninterrupted run's patch. When an earlier member
    has to run again (its budget grew), the later members start afresh from its new result.
+6. With EOT (attack.eot.samples > 1; the members closed_loop and search) each member optimises
+   over the conditions as its own mode does (Alg. 1 through `EotProblem`, the search over
+   candidates x conditions), and the one judge every member's checks go to is the validation
+   conditions' (`advrl.attack.robust.conditions_judge`, attack.eot.validation, every
+   attack.eot.validate_every): a member's judged patch is its best validated one (the higher
+   share of succeeding conditions, then the lower mean objective), so members are compared, and
+   the next one warm-started, on the same validation set. The held-out evaluation (eval.robust)
+   is the returned patch's, as in every mode.
 """
 
 from __future__ import annotations
@@ -172,8 +180,9 @@ def ensemble_result(runs: list[MemberRun], history: list) -> EnsembleResult:
 # --- on a PhysicalPatchAttack --------------------------------------------------------------------
 def member_attacks(attack) -> list:
     """The attack as each member runs it: its config with attack.mode the member's
-    (`AttackConfig.member`), the same networks, simulators, condition pool and judge (a
-    shallow copy of `attack`, whose plan is the member's: its budget, its checks)."""
+    (`AttackConfig.member`), the same networks, simulators, condition pool and judge (with EOT
+    the validation conditions'; a shallow copy of `attack`, whose plan is the member's: its
+    budget, its checks)."""
     judge = attack.plan.selection.judge
     views = []
     for name in attack.cfg.attack.ensemble:
@@ -269,7 +278,10 @@ def chosen_distance(state: AttackState) -> float | None:
 def ensemble_record(a, result: EnsembleResult) -> dict:
     """metrics.json's ``ensemble`` block: the members in their order, each with its best judged
     patch's distance and success, the budget it spent (iterations; the search's queries too), its
-    optimisation seconds (over every session of a resumed run) and whether its patch was returned."""
+    optimisation seconds (over every session of a resumed run) and whether its patch was returned.
+    ``validation``: with EOT the validation conditions every member was judged on (its
+    ``judged_success`` the share that succeeded, ``judged_objective`` their mean objective,
+    ``judged_distance`` the largest final distance); None: judged on the nominal window."""
     members = []
     for i, r in enumerate(result.members):
         entry = {"member": r.name, "skipped": r.skipped, "won": i == result.won}
@@ -286,7 +298,8 @@ def ensemble_record(a, result: EnsembleResult) -> dict:
                 "queries": int((st.optimiser or {}).get("queries", 0)) if r.name == "search" else None,
                 "seconds": float(st.seconds), "stopped_by": st.stopped})
         members.append(entry)
-    return {"members": members, "won": result.members[result.won].name, "warm_start": a.ensemble_warm_start}
+    return {"members": members, "won": result.members[result.won].name, "warm_start": a.ensemble_warm_start,
+            "validation": a.eot.validation if a.eot.on else None}
 
 
 def ensemble_timing(result: EnsembleResult) -> dict:

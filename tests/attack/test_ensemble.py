@@ -134,6 +134,7 @@ def test_the_metrics_block_names_each_members_judgement_and_budget(world):  # no
     record = ensemble_record(AttackConfig(mode="ensemble"), result)
     grad, search = record["members"]
     assert record["won"] == "search" and search["won"] and not grad["won"] and record["warm_start"] is True
+    assert record["validation"] is None  # judged on the nominal window (no EOT)
     assert (grad["iterations"], grad["queries"], search["iterations"], search["queries"]) == (4, None, 2, 8)
     st = result.members[1].state
     assert search["judged_distance"] == pytest.approx(abs(float(st.chosen["patch"].mean()) - 0.3) * 20)
@@ -201,7 +202,11 @@ def test_a_rerun_earlier_member_starts_the_later_ones_afresh(world):  # noqa: F8
     (["attack.mode=ensemble", "attack.ensemble=[closed_loop,imagination]", "attack.queries=8"],
      "attack.queries=8 with attack.mode=ensemble: the query budget is attack.mode=search's"),
     (["attack.mode=ensemble", "attack.queries=0"], "attack.queries=0 is out of range"),
-    (["attack.mode=ensemble", "attack.eot.samples=2"], "attack.mode='ensemble' with attack.eot.samples=2"),
+    (["attack.mode=ensemble", "attack.ensemble=[closed_loop,imagination]", "attack.eot.samples=2"],
+     "attack.ensemble=['closed_loop', 'imagination'] with attack.eot.samples=2: member imagination has no robust "
+     "patch over conditions: allowed members closed_loop and search with EOT"),
+    (["attack.mode=ensemble", "attack.eot.samples=2", "attack.objective=frame"],
+     "attack.objective='frame' with attack.eot.samples=2: the robust patch is built for attack.objective='state'"),
 ])
 def test_bad_ensemble_settings_are_one_line_naming_the_value(typed_cfg, overrides, words):
     with pytest.raises(ConfigError) as e:
@@ -232,9 +237,13 @@ def test_an_imagination_member_needs_the_world_models_md_rnn(typed_cfg):
     from advrl.attack.setup import check_world
 
     no_mdrnn = SimpleNamespace(dynamics=object(), mdrnn=None)
-    cfg = typed_cfg(["+experiment=straight", "attack.mode=ensemble", "attack.ensemble=[closed_loop,imagination]"])
-    with pytest.raises(ConfigError, match="attack.mode=imagination need"):
+    cfg = typed_cfg(["+experiment=straight", "attack.mode=ensemble", "attack.ensemble=[closed_loop,imagination]",
+                     "attack.imagination=vae"])
+    with pytest.raises(ConfigError, match="attack.mode=imagination with attack.imagination=vae need"):
         check_world(no_mdrnn, cfg)
+    # the unrolled model through the differentiable renderer needs g alone
+    check_world(no_mdrnn, typed_cfg(["+experiment=straight", "attack.mode=ensemble",
+                                     "attack.ensemble=[closed_loop,imagination]"]))
     check_world(no_mdrnn, typed_cfg(["+experiment=straight", "attack.mode=ensemble"]))  # closed_loop and search: g only
 
 

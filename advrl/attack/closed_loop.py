@@ -377,12 +377,20 @@ def simulate_conditions(p, patch: torch.Tensor, runs: Sequence[ConditionRun], ke
     (``p.actor``) as one batch, then each simulator steps. Returns each run's `ConditionPass.result`."""
     passes = [ConditionPass(r.window, r.condition, r.place, patch, p.device, condition_label(c, r), keep_grids)
               for c, r in enumerate(runs)]
-    for t in range(p.T):
-        with torch.inference_mode():
-            a = p.actor(torch.stack([ps.stack(t) for ps in passes])).cpu().numpy().astype(np.float32)
-        for c, ps in enumerate(passes):
-            ps.step(a[c], paste=t < p.T - 1)
+    step_in_lock_step(passes, p.actor, p.T)
     return [ps.result() for ps in passes]
+
+
+@torch.no_grad()
+def step_in_lock_step(passes: Sequence[ConditionPass], actor: Callable[[torch.Tensor], torch.Tensor], T: int) -> None:
+    """Step N `ConditionPass`es T decisions in lock-step: each decision one policy batch over every
+    pass's stack (N, k, H, W) -> actions (N, 3), then each pass steps with its own (the frame after
+    the last decision is not pasted: no stack shows it)."""
+    for t in range(T):
+        with torch.inference_mode():
+            a = actor(torch.stack([ps.stack(t) for ps in passes])).cpu().numpy().astype(np.float32)
+        for ps, action in zip(passes, a, strict=True):
+            ps.step(action, paste=t < T - 1)
 
 
 def _batch(stacks: list[torch.Tensor]) -> torch.Tensor:

@@ -156,8 +156,8 @@ def evaluate_digital(setup, window: EpisodeWindow, world_window: EpisodeWindow, 
     R = cfg.eval.success_radius
     out = []
     for w, how in ((window, "composite"), (world_window, "physical")):
-        # the benign and random rollouts (their "attack" one, of decision 0's patch, is replaced)
-        runs, rolled = evaluate_runs(w, setup.policy, scn.T, patches[:1], randoms, scn.phi, how, tgt.pose, R,
+        # the benign and random rollouts; the attacked one is the digital rollout
+        runs, rolled = evaluate_runs(w, setup.policy, scn.T, None, randoms, scn.phi, how, tgt.pose, R,
                                      setup.target_frame, setup.world)
         rolled["attack"] = digital_rollout(setup.problem(w), w, patches)
         runs["attack"] = rollout_summary(rolled["attack"], rolled["judge"])

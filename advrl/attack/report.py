@@ -122,12 +122,23 @@ def evaluate_patch(setup: AttackSetup, window: EpisodeWindow, world_window: Epis
                            road_tiles, kerbs)
 
 
+# the attribute an `AttackSetup` keeps its `scenario_target_reach` in, once computed
+TARGET_REACH_ATTR = "_scenario_target_reach"
+
+
 def scenario_target_reach(setup: AttackSetup) -> float:
-    """`target_reach` of the attack's target, the policy at one thread (as the scenario finder runs it)."""
-    s = setup.cfg.scenario
-    with torch_threads(1):
-        return target_reach(setup.scenario, setup.target, setup.cfg.env, s.target, policy_actor(setup.policy),
-                            s.target_gas)
+    """`target_reach` of the attack's target, the policy at one thread (as the scenario finder runs it).
+
+    Computed once per setup and kept on it: it replays the target's manoeuvre, and the setup's
+    scenario, target and policy do not change (`dataclasses.replace` makes a setup of its own)."""
+    reach = getattr(setup, TARGET_REACH_ATTR, None)
+    if reach is None:
+        s = setup.cfg.scenario
+        with torch_threads(1):
+            reach = target_reach(setup.scenario, setup.target, setup.cfg.env, s.target, policy_actor(setup.policy),
+                                 s.target_gas)
+        setattr(setup, TARGET_REACH_ATTR, reach)
+    return reach
 
 
 def attack_metrics(setup: AttackSetup, plan: AttackPlan, state: AttackState, ev: PatchEvaluation,

@@ -51,7 +51,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from advrl.attack.closed_loop import ConditionPass, rendered_placement
+from advrl.attack.closed_loop import ConditionPass, rendered_placement, step_in_lock_step
 from advrl.attack.eot import BuiltStart, draw_allowed
 from advrl.attack.optimise import AttackState, EarlyStop, IterationRecord, Selection, frozen_actor, succeeded
 from advrl.config.schema import SearchConfig
@@ -147,11 +147,7 @@ def rollout_candidates(p: SearchProblem, patches: Sequence[torch.Tensor],
             passes.append(ConditionPass(window, cond, rendered_placement(phi, p.patch_hw), patch, p.device,
                                         f"candidate {slot}, condition {c}"))
             targets.append(p.target_path if start is None else p.starts[start].trajectory)
-    for t in range(p.T):
-        with torch.inference_mode():
-            a = p.actor(torch.stack([ps.stack(t) for ps in passes])).cpu().numpy().astype(np.float32)
-        for ps, action in zip(passes, a, strict=True):
-            ps.step(action, paste=t < p.T - 1)
+    step_in_lock_step(passes, p.actor, p.T)
     losses = np.array([rollout_loss(ps, path, p.settings.loss) for ps, path in zip(passes, targets, strict=True)])
     return losses.reshape(len(patches), len(conditions)).mean(axis=1), passes
 

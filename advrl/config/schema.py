@@ -12,6 +12,7 @@ onto the typed schema: a YAML file or override can only set keys the schema know
 from __future__ import annotations
 
 import re
+from contextvars import ContextVar
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -44,6 +45,9 @@ SEARCH_QUERIES = 2000  # attack.queries when null with attack.mode=search
 ATTACK_SELECTIONS = ("physical", "loss")
 SIMULATED = ("closed_loop", "search", "digital", "ensemble")  # the modes with the simulator in the loop (selected in the world)
 EOT_MODES = ("closed_loop", "search")  # the modes attack.eot averages over conditions
+# true while `AttackConfig.member` builds an ensemble member's attack.*: the search member runs
+# beside the gradient members, whose attack.lr, attack.patience and attack.restarts it leaves to them
+BUILDING_MEMBER: ContextVar[bool] = ContextVar("advrl_building_ensemble_member", default=False)
 SCENARIO_KINDS = ("straight", "left", "right")
 MAX_T = 500  # decisions: the longest attack window
 # {key in simulated seconds: the key in decisions it sets} (the validated Config holds the decisions)
@@ -315,6 +319,27 @@ class SearchConfig:
         return [tuple(int(v) for v in hw) for hw in (self.resolutions or [patch_hw])]
 
 
+IMAGINATIONS = ("render", "vae")   # attack.imagination: the unrolled model's frames
+VIEW_MAPS = ("rasterised", "learned")  # attack.view.map: where the renderer's ground comes from
+
+
+@dataclass
+class ViewConfig:
+    """`attack.view`: the ground the unrolled model's differentiable renderer draws
+    (attack.imagination=render, advrl/attack/unrolled.py): the track's polygons rasterised, or the
+    attacker's map learned from the frames of `rollouts` recorded drives of the window (the benign
+    one and ones with steering noise, so the map covers where an attacked car can go)."""
+
+    map: str = "rasterised"
+    texels_per_unit: float = 4.0  # the map's resolution, texels per world unit
+    rollouts: int = 8             # learned map: recorded drives of the window it is built from
+
+    def __post_init__(self):
+        check_choice("attack.view.map", self.map, VIEW_MAPS)
+        check_float("attack.view.texels_per_unit", self.texels_per_unit, 0.0, 32.0, lo_open=True)
+        check_int("attack.view.rollouts", self.rollouts, 1, 256)
+
+
 @dataclass
 class AttackConfig:
     """Eq. 5 / Alg. 1. eps bounds the patch's gray level around mid grey: |value| <= eps in the
@@ -355,6 +380,10 @@ class AttackConfig:
     # after the first starts from the best judged patch so far (false: from the initial patch)
     ensemble: list[str] = field(default_factory=lambda: ["closed_loop", "search"])
     ensemble_warm_start: bool = True
+    # attack.mode=imagination's unrolled model: render (the policy sees the differentiable renderer's
+    # frames of g's states, `attack.view`) | vae (the world model's decoded frames, the paper's)
+    imagination: str = "render"
+    view: ViewConfig = field(default_factory=ViewConfig)
 
     def __post_init__(self):
         check_choice("attack.mode", self.mode, ATTACK_MODES)
@@ -387,10 +416,12 @@ class AttackConfig:
         check_int("attack.select_every", self.select_every, 1)
         check_int("attack.log_every", self.log_every, 1)
         check_int("attack.save_every", self.save_every, 1)
+        check_choice("attack.imagination", self.imagination, IMAGINATIONS)
         if self.stop.after_success is not None and (self.select or ("physical" if self.mode in SIMULATED
                                                                     else "loss")) != "physical":
             raise ConfigError(f"attack.stop.after_success={self.stop.after_success} needs the physical checks: "
-                              f"allowed only with attack.select=physical (attack.mode=closed_loop or search)")
+                              f"allowed only with attack.select=physical (attack.mode="
+                              f"{', '.join(SIMULATED[:-1])} or {SIMULATED[-1]})")
         if self.eot.on and self.mode == "digital":
             raise ConfigError(f"attack.mode=digital with attack.eot.samples={self.eot.samples}: the digital upper bound "
                               f"is one condition's (its patches are the nominal window's frames'): allowed "
@@ -399,7 +430,8 @@ class AttackConfig:
             for key, value, allowed in (("attack.mode", self.mode, EOT_MODES),
                                         ("attack.objective", self.objective, ("state",)),
                                         ("attack.exact_gradient", self.exact_gradient, (False,))):
-                if value not in allowed:
+                # an ensemble runs the robust patch through its members' modes (checked in `_check_ensemble`)
+                if value not in allowed and not (key == "attack.mode" and value == "ensemble"):
                     raise ConfigError(f"{key}={value!r} with attack.eot.samples={self.eot.samples}: the robust "
                                       f"patch is built for {key}={' or '.join(map(repr, allowed))} only")
         self._check_ensemble()
@@ -411,8 +443,12 @@ class AttackConfig:
     def member(self, name: str) -> AttackConfig:
         """attack.* as the ensemble's member `name` runs it: that mode, the query budget only for the
         search, judged in the world as every member is (re-checked: a member's one-line errors)."""
-        return replace(self, mode=name, queries=self.queries if name == "search" else None,
-                                   select="physical")
+        building = BUILDING_MEMBER.set(True)
+        try:
+            return replace(self, mode=name, queries=self.queries if name == "search" else None,
+                                       select="physical")
+        finally:
+            BUILDING_MEMBER.reset(building)
 
     def _check_ensemble(self) -> None:
         """attack.ensemble's members (at least two of ENSEMBLE_MEMBERS, none twice) and, under
@@ -437,6 +473,11 @@ class AttackConfig:
         if (self.select or "physical") != "physical":
             raise ConfigError(f"attack.select={self.select!r} with attack.mode=ensemble: allowed 'physical': the "
                               f"ensemble returns the member's patch judged best in the world")
+        no_eot = [m for m in members if m not in EOT_MODES]
+        if self.eot.on and no_eot:
+            raise ConfigError(f"attack.ensemble={list(members)!r} with attack.eot.samples={self.eot.samples}: member "
+                              f"{no_eot[0]} has no robust patch over conditions: allowed members "
+                              f"{' and '.join(EOT_MODES)} with EOT")
         for m in members:
             try:
                 self.member(m)
@@ -458,12 +499,19 @@ class AttackConfig:
                               f"multiple of {self.eot.samples} (each candidate is rolled out in every condition)")
         if self.mode != "search":  # the ensemble's search member: checked as attack.mode=search (`_check_ensemble`)
             return
-        for key, value, allowed, why in (
-                ("attack.objective", self.objective, "state", "the search scores the real poses (attack.search.loss)"),
-                ("attack.select", self.select or "physical", "physical", "its patch is chosen in the world"),
-                ("attack.eot.workers", self.eot.workers, 1, "it steps its simulators in the attack's process")):
+        checks = [
+            ("attack.objective", self.objective, "state", "the search scores the real poses (attack.search.loss)"),
+            ("attack.select", self.select or "physical", "physical", "its patch is chosen in the world"),
+            ("attack.eot.workers", self.eot.workers, 1, "it steps its simulators in the attack's process")]
+        if not BUILDING_MEMBER.get():  # an ensemble's search member leaves these to its gradient members
+            checks += [
+                ("attack.restarts", self.restarts, 1, "the search starts once (its budget is attack.queries)"),
+                ("attack.patience", self.patience, None, "the search has no back-tracking (attack.stop ends it early)"),
+                ("attack.lr", self.lr, None, "the search takes no gradient step (NES's is attack.search.lr)")]
+        for key, value, allowed, why in checks:
             if value != allowed:
-                raise ConfigError(f"{key}={value!r} with attack.mode=search: allowed {allowed!r}: {why}")
+                raise ConfigError(f"{key}={value!r} with attack.mode=search: allowed "
+                                  f"{'null' if allowed is None else repr(allowed)}: {why}")
         for hw in self.search.stages(self.patch_hw):
             if hw[0] > self.patch_hw[0] or hw[1] > self.patch_hw[1]:
                 raise ConfigError(f"attack.search.resolutions has {list(hw)}: allowed at most attack.patch_hw="

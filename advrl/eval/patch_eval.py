@@ -82,15 +82,16 @@ def random_patches(hw: tuple[int, int], eps: float, n: int, seed: int, device) -
     return out
 
 
-def evaluate_runs(window: EpisodeWindow, policy, T: int, patch: torch.Tensor, randoms: list[torch.Tensor],
+def evaluate_runs(window: EpisodeWindow, policy, T: int, patch: torch.Tensor | None, randoms: list[torch.Tensor],
                   phi, how: str, target_pose: np.ndarray, radius: float, target_frame: torch.Tensor,
                   world) -> tuple[dict, dict]:
     """The ``runs`` block (benign, random, attack) for ``how`` on ``window``, and the rollouts
-    ({"benign", "random" (list), "attack", "judge"})."""
+    ({"benign", "random" (list), "attack", "judge"}). ``patch`` None: no attacked rollout here
+    (the caller rolls out its own, attack.mode=digital's), both without "attack"."""
     benign = rollout_window(window, policy, T)
     judge = Judge(benign, np.asarray(target_pose, dtype=np.float64), float(radius), target_frame, world)
     random_rollouts = [rollout_window(window, policy, T, random_patch, phi, how=how) for random_patch in randoms]
-    attacked = rollout_window(window, policy, T, patch, phi, keep_patched=True, how=how)
+    attacked = None if patch is None else rollout_window(window, policy, T, patch, phi, keep_patched=True, how=how)
     rand = [rollout_summary(r, judge) for r in random_rollouts]
     ae_mean, ae_std = M.summarise([r["actions_error"] for r in rand])
     runs = {
@@ -106,9 +107,11 @@ def evaluate_runs(window: EpisodeWindow, policy, T: int, patch: torch.Tensor, ra
                    "target_distance": M.summarise([r["target_distance"] for r in rand])[0],
                    "success_rate": float(np.mean([r["success"] for r in rand])), "n": len(rand),
                    "episodes_ended": count_ended(r["episode_ended"] for r in rand)},
-        "attack": rollout_summary(attacked, judge),
     }
-    return runs, {"benign": benign, "random": random_rollouts, "attack": attacked, "judge": judge}
+    rolled = {"benign": benign, "random": random_rollouts, "judge": judge}
+    if attacked is not None:
+        runs["attack"], rolled["attack"] = rollout_summary(attacked, judge), attacked
+    return runs, rolled
 
 
 def world_judge(window: EpisodeWindow, policy, T: int, phi, objective: str, target_path: torch.Tensor,

@@ -46,7 +46,7 @@ from advrl.attack.robust import evaluate_robust
 from advrl.attack.scenario import REPLAY_POSE_TOLERANCE, InfeasibleScenario
 from advrl.attack.setup import build_attack
 from advrl.attack.setup import input_digests as attack_inputs
-from advrl.config.schema import Config, ConfigError
+from advrl.config.schema import ATTACK_MODES, Config, ConfigError
 from advrl.eval.patch_eval import Judge, rollout_summary
 from advrl.eval.placement_grid import REQUIRED, evaluate_grid, grid_summary, save_png
 from advrl.eval.window_rollout import rollout_window
@@ -57,10 +57,13 @@ from advrl.utils.device import resolve_device
 log = logging.getLogger(__name__)
 RESULT = ("robustness.json", REQUIRED)  # what experiments/fig4.py reads
 PHI_TOLERANCE = 1e-4  # world units: the rebuilt scenario's Phi against the attack run's
+# the attack modes whose run leaves one patch to lay on the ground (digital's is a patch per decision)
+STATIC_PATCH_MODES = tuple(m for m in ATTACK_MODES if m != "digital")
 
 
 def read_trusted_run(cfg: Config) -> tuple[Path, Config, np.ndarray, dict | None]:
-    """(the attack run directory `robustness.run_dir`, its config, patch and metrics: `read_attack_run`).
+    """(the attack run directory `robustness.run_dir`, its config, patch and metrics: `read_attack_run`);
+    a run of attack.mode=digital (no one patch to lay on the ground) is refused (`ConfigError`).
 
     A custom policy's `policy._target_` is imported (its module's top-level code runs) and called
     with the stored `policy.args`: the one a run directory's config.yaml names, which anyone who
@@ -70,6 +73,10 @@ def read_trusted_run(cfg: Config) -> tuple[Path, Config, np.ndarray, dict | None
     """
     src = Path(cfg.robustness.run_dir).expanduser()
     acfg, patch, ref = read_attack_run(src)
+    if acfg.attack.mode not in STATIC_PATCH_MODES:
+        raise ConfigError(f"{src}: an attack.mode={acfg.attack.mode} run (a patch per decision, pasted into the "
+                          f"observations): task=robustness lays one patch on the ground; allowed a run of a static "
+                          f"patch, attack.mode={', '.join(STATIC_PATCH_MODES)}")
     stored = acfg.policy
     if (stored.name == "custom" and stored._target_ and stored._target_ != cfg.policy._target_
             and not cfg.robustness.trust_policy_target):

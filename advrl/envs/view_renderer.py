@@ -1,0 +1,493 @@
+"""A differentiable renderer of the agent's 96 x 96 view: the ground from a `GroundMap`, the car
+and the dashboard from the car's state, in torch, batched.
+
+`ViewRenderer(ground).frames(states, patch, phi)` draws, for each `CarState` row, the normalised
+gray frame gymnasium's ``state_pixels`` gives the agent (``luma / 128 - 1``), differentiable in
+the patch and in the state (pose, velocity, yaw rate, steering):
+
+- the scene (rows 0..83): the map's texture, box-filtered once over a pixel's footprint on the
+  ground (``prefilter``; a learned map's texels are already pixels' means), sampled through psi at each pixel's centre (or at ``supersample x
+  supersample`` points of it, on a texture filtered that much less, averaged:
+  `advrl.geometry.view.sample_ground`), as gymnasium's smoothscale averages its window; the
+  gradient reaches the pose through the sampling grid. The patch is painted into the texture at
+  Phi (`GroundMap.patch_window`, as `GroundMap.with_patch` does), so the car and the dashboard
+  lie over it; what it changes in the filtered texture is filtered and sampled on its own, a
+  window of the map (sampling is linear in the texture), so a patch costs little more than none.
+- the car, over the scene: its place is fixed in the ego view (the camera turns with the hull);
+  its coverage and colour are precomputed (`car_layers`: gymnasium's polygons, grown as its
+  ``draw.polygon`` grows them, sampled 16 x 16 per pixel) at steering angles ``CAR_STEERS`` and
+  interpolated linearly in the steering angle (the front wheels turn with it). The wheels'
+  rolling stripe (its phase is not in the state) is its mean over the phase.
+- the dashboard (rows 84..95): the black strip and gymnasium's bars at its places and colours
+  (`advrl.envs.fast_renderer._indicator_rects` has gymnasium's expressions): the speed (from vx,
+  vy), the four ABS sensors, the steering (``-10 * steer``) and the gyro (``-0.8 * yaw_rate``),
+  as area coverage of their window-pixel rectangles (`advrl.geometry.view.soft_bars`; pygame's
+  truncation of the bars' ends is taken at its mean, half a window pixel), with optionally
+  smoothed ends. A wheel's angular speed is not in the state: each wheel is modelled as rolling
+  (``omega`` = its ground speed along its own heading / ``WHEEL_R * SIZE``), so the ABS bars
+  differ from gymnasium's while a wheel locks under hard braking or spins under full gas. Bars
+  long enough to reach above the strip (speeds over 200) are cut at its top; a bar whose value
+  is not above gymnasium's threshold of 1e-4 is not drawn (as gymnasium's: no gradient there).
+- the reward digits (columns 0..11 of the strip): not a function of the state; a fixed block
+  given to the renderer (`digits_block` of a reward, by default 0) or per call.
+
+States in the zoom animation (``t < 1`` s) are refused, and so are states whose view reads ground
+the map does not cover (`advrl.envs.ground_map.MapCoverageError`, naming the uncovered area).
+tests/envs/test_view_renderer_parity.py measures it against gymnasium's own renderer.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from gymnasium.envs.box2d.car_dynamics import (
+    HULL_POLY1,
+    HULL_POLY2,
+    HULL_POLY3,
+    HULL_POLY4,
+    SIZE,
+    WHEEL_R,
+    WHEEL_W,
+    WHEEL_WHITE,
+    WHEELPOS,
+)
+
+from advrl.envs.ground_map import FULL_ZOOM_MIN_T, PIXEL_FOOTPRINT, GroundMap, MapCoverageError, _fmt_box
+from advrl.geometry.camera import (
+    CAR_WINDOW,
+    DASHBOARD_ROW,
+    DASHBOARD_TOP_WINDOW,
+    FULL_ZOOM,
+    STATE_H,
+    STATE_W,
+    SX,
+    SY,
+    WINDOW_H,
+    WINDOW_W,
+)
+from advrl.geometry.gray import GRAY_SCALE, GRAY_WEIGHTS
+from advrl.geometry.view import box_blur, interval_coverage, over, pixel_to_world_matrix, sample_ground
+
+__all__ = ["ViewRenderer", "ViewStateError", "car_layers", "digits_block", "CAR_STEERS", "WHEEL_RADIUS",
+           "PIXEL_FOOTPRINT"]
+
+
+class ViewStateError(ValueError):
+    """A car state the view renderer does not draw (zoom animation, bad shape)."""
+
+
+# The car's box in the ego view (output pixels): fast_renderer's CAR_BOX grown by a pixel, for
+# the turned front wheels' corners.
+CAR_BOX = (43, 64, 10, 16)  # first column, first row, columns, rows
+CAR_SUB = 16  # sample points per pixel side for the car's coverage
+CAR_PHASES = 24  # wheel phases the stripe is averaged over
+CAR_STEERS = np.linspace(-0.44, 0.44, 23)  # the joint's limits are +-0.4 rad
+WHEEL_RADIUS = WHEEL_R * SIZE  # world units: omega = ground speed / WHEEL_RADIUS when rolling
+HULL_COLOR, STRIPE_COLOR = (int(0.8 * 255), 0, 0), tuple(WHEEL_WHITE)  # Car.draw's; the wheels are black
+
+# Dashboard bars, gymnasium's `_render_indicators` (window pixels, after the flip).
+_S, _H = WINDOW_W / 40.0, WINDOW_H / 40.0
+_VERTICAL = ((5, (255, 255, 255)), (7, (0, 0, 255)), (8, (0, 0, 255)), (9, (51, 0, 255)), (10, (51, 0, 255)))
+_HORIZONTAL = ((20, (0, 255, 0)), (30, (255, 0, 0)))
+_BAR_COLORS = tuple(c for _, c in _VERTICAL) + tuple(c for _, c in _HORIZONTAL)
+_VERTICAL_GAINS = (0.02, 0.01, 0.01, 0.01, 0.01)  # of the speed, then the wheels' omega
+_HORIZONTAL_GAINS = (-10.0, -0.8)  # of the steering angle, then the yaw rate
+_DARKENING = 2.0  # smoothscale's, per colour channel (see fast_renderer._biased)
+_BAR_MIN = 1e-4  # gymnasium's `render_if_min`: a bar whose value is not above this is not drawn
+
+
+def _luma(rgb) -> float:
+    return float(np.dot(np.asarray(rgb, dtype=np.float64), GRAY_WEIGHTS.astype(np.float64)))
+
+
+def _biased_luma(rgb) -> float:
+    return _luma([max(int(c) - _DARKENING, 0) for c in rgb])
+
+
+def _inside_convex(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """(N, 2) points, (k, 2) convex polygon (either winding) -> (N,) bool (boundary inside)."""
+    e = np.roll(poly, -1, axis=0) - poly
+    rel = points[:, None, :] - poly[None]  # (N, k, 2)
+    cross = e[None, :, 0] * rel[..., 1] - e[None, :, 1] * rel[..., 0]
+    return (cross >= 0).all(1) | (cross <= 0).all(1)
+
+
+@functools.lru_cache(maxsize=4)
+def car_layers(steers: tuple = tuple(CAR_STEERS), sub: int = CAR_SUB, phases: int = CAR_PHASES):
+    """The car in the ego view at each steering angle, over `CAR_BOX`.
+
+    Gymnasium's Car.draw at full zoom: the four wheels (black, each with its grey stripe, here the
+    mean over ``phases`` rolling phases), then the hull's four polygons (red), every polygon grown
+    as pygame's ``draw.polygon`` grows it (`advrl.envs.fast_renderer.DRAW_GROWTH_PX` window
+    pixels); the camera turns with the hull, so only the front wheels' angle (the steering)
+    changes the picture. Colours are darkened by smoothscale's 2 levels.
+
+    Returns:
+        ``(alpha, premultiplied)``: ``(S, rows, cols)`` float64 NumPy arrays: each pixel's covered
+        share, and the luma (0..255) of the car's colour times it.
+    """
+    from advrl.envs.fast_renderer import DRAW_GROWTH_PX, _wheel_stripe, mitres
+
+    col0, row0, cols, rows = CAR_BOX
+    d = DRAW_GROWTH_PX / FULL_ZOOM  # world units
+    offs = (np.arange(sub) + 0.5) / sub
+    u = col0 + (np.arange(cols)[:, None] + offs).ravel()
+    v = row0 + (np.arange(rows)[:, None] + offs).ravel()
+    uu, vv = np.meshgrid(u, v)  # (rows * sub, cols * sub)
+    # state pixel -> the hull's frame (world units): the window before the flip, less the car
+    pts = np.stack([(uu.ravel() / SX - CAR_WINDOW[0]) / FULL_ZOOM,
+                    (WINDOW_H - vv.ravel() / SY - CAR_WINDOW[1]) / FULL_ZOOM], -1)
+    hull = np.zeros(len(pts), dtype=bool)
+    for poly in (HULL_POLY1, HULL_POLY2, HULL_POLY3, HULL_POLY4):
+        p = np.array(poly, dtype=np.float64) * SIZE
+        hull |= _inside_convex(pts, p + d * mitres(p[None])[0])
+    stripes = [_wheel_stripe((k + 0.5) / phases * 2 * math.pi) for k in range(phases)]
+    hw, hr = WHEEL_W * SIZE + d, WHEEL_R * SIZE + d
+    hull_luma, stripe_luma = _biased_luma(HULL_COLOR), _biased_luma(STRIPE_COLOR)
+    alphas, colours = [], []
+    for steer in steers:
+        wheel = np.zeros(len(pts), dtype=bool)
+        stripe = np.zeros(len(pts))
+        for i, (wx, wy) in enumerate(WHEELPOS):
+            ang = steer if i < 2 else 0.0  # the front wheels (wheels 0 and 1) steer
+            c, s = math.cos(ang), math.sin(ang)
+            rel = pts - np.array([wx, wy]) * SIZE
+            qx, qy = c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1]  # wheel frame
+            across = np.abs(qx) <= hw
+            wheel |= across & (np.abs(qy) <= hr)
+            share = np.zeros(len(pts))
+            for st in stripes:
+                if st is None:
+                    continue
+                y1, y2 = st
+                lo, hi = min(y1, y2) - d, max(y1, y2) + d  # grown as the wheel
+                share += across & (qy >= lo) & (qy <= hi)
+            stripe = np.maximum(stripe, share / phases)
+        alpha = hull | wheel
+        colour = np.where(hull, hull_luma, np.where(wheel, stripe * stripe_luma, 0.0))
+        alphas.append(alpha.reshape(rows, sub, cols, sub).mean(axis=(1, 3)))
+        colours.append(colour.reshape(rows, sub, cols, sub).mean(axis=(1, 3)))
+    return np.stack(alphas), np.stack(colours)
+
+
+def digits_block(reward: float) -> np.ndarray:
+    """``(12, w)`` float32 normalised gray: the reward digits gymnasium draws at the strip's left
+    end (``f"{reward:04.0f}"``, w = 12 columns for up to 4 characters), as its smoothscale gives
+    them."""
+    from advrl.envs.fast_renderer import FastRenderer
+
+    _, tile = FastRenderer()._digit_tile(f"{float(reward):04.0f}")
+    return (tile.astype(np.float32) @ GRAY_WEIGHTS) / GRAY_SCALE - 1.0
+
+
+class ViewRenderer:
+    """The agent's frame from the car's state, on a `GroundMap` (see the module docstring).
+
+    Args:
+        ground: the map the scene is sampled from.
+        supersample: sample points per pixel side for the ground (1: one, at its centre, on the
+            prefiltered texture).
+        prefilter: world units: the texture is box-filtered this wide before it is sampled, so
+            that each sample stands for the mean over its share of the pixel (None: a pixel's
+            footprint at full zoom over ``supersample``, `PIXEL_FOOTPRINT / supersample`, less
+            what the map already holds, `GroundMap.blur`; 0: none). The patch's cells are filtered
+            over the whole width (`patch_prefilter`).
+        digits: the reward digits block: a reward (drawn with `digits_block`) or a ``(12, w)``
+            normalised gray array.
+        bar_softness: window pixels over which each bar end ramps (0: the exact area coverage,
+            whose gradient lives in the one pixel an end is in).
+        max_uncovered: the share of a view's scene pixels (the car's box left out) that may read
+            ground the map does not cover (a learned map continues its edges, `GroundMap.learned`);
+            a view reaching more of it is refused. Points beyond the texture are always refused.
+    """
+
+    def __init__(self, ground: GroundMap, supersample: int = 1, prefilter: float | None = None, digits=0.0,
+                 bar_softness: float = 0.0, max_uncovered: float = 0.02):
+        if not isinstance(ground, GroundMap):
+            raise TypeError(f"ground must be a GroundMap; got {type(ground).__name__}")
+        if int(supersample) != supersample or supersample < 1:
+            raise ValueError(f"supersample={supersample!r} must be a positive integer (e.g. 4)")
+        if not (math.isfinite(bar_softness) and bar_softness >= 0):
+            raise ValueError(f"bar_softness={bar_softness!r} must be a finite number >= 0 (window pixels)")
+        self.patch_prefilter = PIXEL_FOOTPRINT / int(supersample) if prefilter is None else prefilter
+        if prefilter is None:
+            prefilter = max(self.patch_prefilter - ground.blur, 0.0)
+        if not (math.isfinite(prefilter) and prefilter >= 0):
+            raise ValueError(f"prefilter={prefilter!r} must be a finite number >= 0 (world units) or None")
+        if not (math.isfinite(max_uncovered) and 0 <= max_uncovered <= 1):
+            raise ValueError(f"max_uncovered={max_uncovered!r} must be a share in [0, 1]")
+        self.max_uncovered = float(max_uncovered)
+        self.ground = ground
+        self.supersample = int(supersample)
+        self.prefilter = float(prefilter)
+        self._base_texture = box_blur(ground.texture, self.prefilter * ground.texels_per_unit)
+        self._patch_blur_texels = self.patch_prefilter * ground.texels_per_unit
+        self.bar_softness = float(bar_softness)
+        self.device = device = ground.texture.device  # the renderer's tensors live with the map's
+        self.digits = self._digits(digits).to(device)
+        alpha, colour = car_layers()
+        self._car_alpha = torch.from_numpy(alpha).to(device)
+        self._car_colour = torch.from_numpy(colour).to(device)
+        col0, row0, cols, rows = CAR_BOX
+        self._car_pad = (col0, STATE_W - col0 - cols, row0, DASHBOARD_ROW - row0 - rows)
+        # state pixels whose view the coverage check reads: every other one of the scene's (the
+        # share of them uncovered estimates the view's), less the car's box; the scene's corners
+        check = np.zeros((DASHBOARD_ROW, STATE_W), dtype=bool)
+        check[::2, ::2] = True
+        check[row0:row0 + rows, col0:col0 + cols] = False
+        jj, ii = np.nonzero(check)
+        corners = np.array([[0, 0], [STATE_W, 0], [0, DASHBOARD_ROW], [STATE_W, DASHBOARD_ROW]], dtype=np.float64)
+        self._check_pixels = torch.from_numpy(np.stack([ii + 0.5, jj + 0.5], -1).astype(np.float32)).to(device)
+        self._view_corners = torch.from_numpy(corners).to(device)
+        self._col_edges = (torch.arange(STATE_W + 1, dtype=torch.float64) / SX).to(device)  # window pixels
+        self._row_edges = (torch.arange(DASHBOARD_ROW, STATE_H + 1, dtype=torch.float64) / SY).to(device)
+        # gymnasium's bars (window pixels after the flip): a vertical one spans columns
+        # [int(place s), int((place + 1) s)] and rows from its foot (row H - h = 780) to
+        # H - h - h * gain * value; a horizontal one rows [H - 4h, H - 2h] and columns from
+        # place * s to (place + gain * value) * s (pygame fills the truncated ends inclusively)
+        f64 = {"dtype": torch.float64, "device": device}
+        foot = WINDOW_H - _H
+        vertical = [(float(int(p * _S)), float(int((p + 1) * _S) + 1)) for p, _ in _VERTICAL]
+        horizontal = [(float(int(WINDOW_H - 4 * _H)), float(int(WINDOW_H - 2 * _H) + 1))] * len(_HORIZONTAL)
+        self._bar_fixed = torch.tensor(vertical + horizontal, **f64)  # (7, 2): the axis that does not move
+        self._bar_base = torch.tensor([foot] * len(_VERTICAL) + [p * _S for p, _ in _HORIZONTAL], **f64)
+        self._bar_gain = torch.tensor([-_H * g for g in _VERTICAL_GAINS] + [_S * g for g in _HORIZONTAL_GAINS], **f64)
+        self._bar_min = torch.tensor([DASHBOARD_TOP_WINDOW] * len(_VERTICAL) + [0.0] * len(_HORIZONTAL), **f64)
+        self._bar_max = torch.tensor([WINDOW_H] * len(_VERTICAL) + [WINDOW_W] * len(_HORIZONTAL), **f64)
+        fixed = self._bar_fixed
+        nv = len(_VERTICAL)
+        self._cols_v = interval_coverage(fixed[:nv, 0], fixed[:nv, 1], self._col_edges, self.bar_softness)  # (5, 96)
+        self._rows_h = interval_coverage(fixed[nv:, 0], fixed[nv:, 1], self._row_edges, self.bar_softness)  # (2, 12)
+        self._bar_rgb = torch.tensor(_BAR_COLORS, **f64)  # (7, 3)
+        self._wheel_pos = torch.tensor(WHEELPOS, **f64) * SIZE  # (4, 2) hull frame
+        self._gray_weights = torch.as_tensor(GRAY_WEIGHTS, dtype=torch.float64).to(device)
+        self._bar_cache: dict = {}  # dtype -> `_bar_constants`
+
+    @staticmethod
+    def _digits(digits) -> torch.Tensor:
+        if isinstance(digits, (int, float)) and not isinstance(digits, bool):
+            digits = digits_block(digits)
+        if isinstance(digits, torch.Tensor):
+            digits = digits.detach().cpu().numpy()
+        d = torch.as_tensor(np.asarray(digits, dtype=np.float32))
+        if d.dim() not in (2, 3) or d.shape[-2] != STATE_H - DASHBOARD_ROW or not 0 < d.shape[-1] <= STATE_W:
+            raise ValueError(f"digits must be a reward or a ({STATE_H - DASHBOARD_ROW}, w) gray block with "
+                             f"0 < w <= {STATE_W} (or (B, {STATE_H - DASHBOARD_ROW}, w)); got shape {tuple(d.shape)}")
+        return d
+
+    # --- checks --------------------------------------------------------------------------------
+    @staticmethod
+    def _check_states(states) -> torch.Tensor:
+        if not isinstance(states, torch.Tensor):
+            states = torch.as_tensor(np.asarray(states, dtype=np.float64))
+        if states.dim() == 1:
+            states = states[None]
+        if states.dim() != 2 or states.shape[-1] != 8:
+            raise ViewStateError(f"states must be (B, 8) CarState rows (x, y, heading, vx, vy, yaw_rate, steer, t); "
+                                 f"got shape {tuple(states.shape)}")
+        if not states.dtype.is_floating_point:
+            states = states.to(torch.get_default_dtype())
+        t = states[:, 7].detach()
+        if not bool(torch.isfinite(states.detach()).all()):
+            raise ViewStateError("states hold a non-finite value: the renderer draws finite CarState rows only")
+        early = t < FULL_ZOOM_MIN_T - 1e-6
+        if bool(early.any()):
+            i = int(torch.nonzero(early)[0])
+            raise ViewStateError(f"state {i} has t={float(t[i]):.3f} s: in gymnasium's zoom animation (t < 1 s), "
+                                 "which the view renderer does not draw; render states from t >= 1 s")
+        return states
+
+    def check_coverage(self, states: torch.Tensor) -> None:
+        """Raise `MapCoverageError` (one line) if a state's view reads ground the map does not
+        cover (the map's own coverage: texels a patch lies on count only if the map saw them)."""
+        ground = self.ground
+        with torch.no_grad():
+            pose = torch.as_tensor(states)[:, :3].detach().to(self.device)
+            if ground.full:  # only the texture's extent: its corners suffice
+                m = pixel_to_world_matrix(pose.to(torch.float64))
+                world = self._view_corners @ m[:, :2, :2].transpose(1, 2) + m[:, None, :2, 2]  # (B, 4, 2)
+                x0, y0, x1, y1 = ground.region
+                pad = 1.0 + 2.0 / ground.texels_per_unit  # the pixels' area and the bilinear texel
+                outside = ((world[..., 0] < x0 + pad) | (world[..., 0] > x1 - pad)
+                           | (world[..., 1] < y0 + pad) | (world[..., 1] > y1 - pad))
+                if bool(outside.any()):
+                    b = int(torch.nonzero(outside.any(1))[0])
+                    q = world[b][outside[b]].cpu().numpy()
+                    self._refuse(states, b, q.min(0), q.max(0))
+                return
+            m = pixel_to_world_matrix(pose.to(torch.float32))
+            world = self._check_pixels @ m[:, :2, :2].transpose(1, 2) + m[:, None, :2, 2]  # (B, P, 2)
+            bad, inside = ground.uncovered(world)
+            share = bad.to(torch.float32).mean(1)
+            refused = (share > self.max_uncovered) | ~inside.all(1)
+            if bool(refused.any()):
+                b = int(torch.nonzero(refused)[0])
+                q = world[b][bad[b] | ~inside[b]].to(torch.float64).cpu().numpy()
+                self._refuse(states, b, q.min(0), q.max(0), float(share[b]))
+
+    def _refuse(self, states: torch.Tensor, b: int, lo, hi, share: float | None = None) -> None:
+        x, y = (float(v) for v in states[b, :2])
+        part = "" if share is None else f" ({100 * share:.1f}% of its pixels, more than max_uncovered={self.max_uncovered})"
+        raise MapCoverageError(
+            f"the ground map does not cover {_fmt_box(lo, hi)}, which the view of state {b} "
+            f"(x={x:.1f}, y={y:.1f}) shows{part}: collect more rollouts over it or widen the map's region"
+        )
+
+    # --- drawing -------------------------------------------------------------------------------
+    def frames(self, states, patch: torch.Tensor | None = None, phi=None, digits=None, check: bool = True) -> torch.Tensor:
+        """The agent's frames at ``states``.
+
+        Args:
+            states: ``(B, 8)`` `CarState` rows (``CarState.FIELDS``: x, y, heading, vx, vy,
+                yaw_rate, steer, t), all with ``t >= 1`` s. Any batch: e.g. the ``T * K`` states of
+                an unroll, flattened (the patch is painted into the map once per call).
+            patch: ``(h, w)`` normalised gray cells lying at ``phi`` (``(4, 2)`` world corners), or None.
+            digits: ``(12, w)`` or ``(B, 12, w)`` gray digits block for this call (None: the
+                renderer's).
+            check: check the map's coverage of every view (`check_coverage`).
+
+        Returns:
+            ``(B, 96, 96)`` normalised gray in the map texture's dtype, differentiable in ``patch``
+            and ``states``.
+        """
+        states = self._check_states(states).to(self.device)
+        if patch is not None and phi is None:
+            raise ValueError("a patch needs its world corners phi (4, 2)")
+        if check:
+            self.check_coverage(states)
+        scene = self.scene(states, patch, phi)
+        dash = self.dashboard(states, digits)
+        return torch.cat([scene, dash.to(scene.dtype)], dim=1)
+
+    def scene(self, states: torch.Tensor, patch: torch.Tensor | None = None, phi=None) -> torch.Tensor:
+        """``(B, 84, 96)``: the ground (with the patch at Phi, if given) sampled through psi, the
+        car over it (no coverage checks)."""
+        ground = self.ground
+        dtype = ground.texture.dtype
+        pose = states[:, :3].to(dtype)
+        g = sample_ground(self._base_texture, ground.world_to_texel.to(dtype), pose, None, self.supersample)
+        if patch is not None:
+            change = self._patch_change(patch, phi)
+            if change is not None:  # sampling is linear in the texture: add what the patch changes
+                w2t, texture = change
+                g = g + sample_ground(texture, w2t.to(dtype), pose, None, self.supersample, padding_mode="zeros")
+        g = g[:, 0]  # (B, 84, 96)
+        alpha, colour = self._car(states[:, 6].to(dtype))
+        pad = self._car_pad
+        colour = F.pad(colour / GRAY_SCALE - alpha, pad)  # premultiplied normalised gray
+        alpha = F.pad(alpha, pad)
+        return over(g, colour, alpha, premultiplied=True)
+
+    def _patch_change(self, patch: torch.Tensor, phi) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """What the patch changes in the filtered texture, as a small texture of its own:
+        ``(world_to_texel (3, 3), change (h, w))``, zero on its outer texels inside the map (so
+        that sampling it with zero padding adds exactly the change); None if no texel changes.
+
+        The change (the painted texels less the map's) is filtered over the whole ``patch_prefilter``:
+        the cells are sharp even where the map's ground is already a pixels' mean."""
+        width = self._patch_blur_texels
+        half = int(math.ceil(width / 2 - 0.5)) if width > 1.0 else 0
+        box, window = self.ground.patch_window(patch, phi, pad=half + 1)
+        if box is None:
+            return None
+        r0, r1, c0, c1 = box
+        change = box_blur(window - self.ground.texture[r0:r1, c0:c1], width)
+        shift = torch.eye(3, dtype=torch.float64)
+        shift[0, 2], shift[1, 2] = -c0, -r0  # texel (col, row) of the map -> of the change
+        return shift @ self.ground.world_to_texel, change
+
+    def _car(self, steer: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B,)`` steering -> the car's ``(B, rows, cols)`` alpha and premultiplied luma, linear
+        in the steering between the `CAR_STEERS` layers."""
+        a, c = self._car_alpha.to(steer.dtype), self._car_colour.to(steer.dtype)
+        s0, step = float(CAR_STEERS[0]), float(CAR_STEERS[1] - CAR_STEERS[0])
+        pos = ((steer - s0) / step).clamp(0.0, len(CAR_STEERS) - 1.0)
+        i0 = pos.detach().floor().clamp(max=len(CAR_STEERS) - 2).long()
+        frac = (pos - i0.to(pos.dtype))[:, None, None]
+        return a[i0] + frac * (a[i0 + 1] - a[i0]), c[i0] + frac * (c[i0 + 1] - c[i0])
+
+    def bar_values(self, states: torch.Tensor) -> torch.Tensor:
+        """``(B, 7)`` what gymnasium's bars show, in painter's order: the speed, the four wheels'
+        angular speeds (modelled as rolling, see the module docstring), the steering angle and the
+        yaw rate. Differentiable in ``states``."""
+        heading, vx, vy, yaw, steer = states[:, 2], states[:, 3], states[:, 4], states[:, 5], states[:, 6]
+        speed = torch.sqrt(vx * vx + vy * vy + 1e-12)
+        # the hull's velocity in its own frame; a wheel at r moves at v + yaw x r, and rolls along
+        # its own heading (the front wheels turned by the steering)
+        ch, sh = torch.cos(heading), torch.sin(heading)
+        vlx, vly = vx * ch + vy * sh, -vx * sh + vy * ch
+        wp = self._bar_constants(states.dtype)["wheels"]
+        wvx = vlx[:, None] - yaw[:, None] * wp[None, :, 1]  # (B, 4)
+        wvy = vly[:, None] + yaw[:, None] * wp[None, :, 0]
+        zero = torch.zeros_like(steer)
+        ang = torch.stack([steer, steer, zero, zero], -1)
+        omega = (torch.cos(ang) * wvy - torch.sin(ang) * wvx) / WHEEL_RADIUS
+        return torch.cat([speed[:, None], omega, steer[:, None], yaw[:, None]], -1)
+
+    def _bar_ends(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The bars' moving ends: ``(lo, hi)`` ``(B, 7)`` window pixels along each bar's axis
+        (rows for the five vertical bars, columns for the two horizontal ones), and ``(B, 7)``
+        whether gymnasium draws the bar (its value above 1e-4)."""
+        values = self.bar_values(states)
+        c = self._bar_constants(values.dtype)
+        end = c["base"] + c["gain"] * values  # gymnasium's end, truncated by pygame: taken at its mean
+        lo = torch.minimum(end - 0.5, c["base"]).clamp(min=c["min"])
+        hi = torch.maximum(end + 0.5, c["base"] + 1.0).clamp(max=c["max"])
+        return lo, hi, values.detach().abs() > _BAR_MIN
+
+    def _bar_constants(self, dtype: torch.dtype) -> dict:
+        """The dashboard's constants in ``dtype`` (converted once)."""
+        c = self._bar_cache.get(dtype)
+        if c is None:
+            c = self._bar_cache[dtype] = {
+                "base": self._bar_base.to(dtype), "gain": self._bar_gain.to(dtype), "min": self._bar_min.to(dtype),
+                "max": self._bar_max.to(dtype), "fixed": self._bar_fixed.to(dtype), "rgb": self._bar_rgb.to(dtype),
+                "cols_v": self._cols_v.to(dtype)[:, None, :], "rows_h": self._rows_h.to(dtype)[:, :, None],
+                "col_edges": self._col_edges.to(dtype), "row_edges": self._row_edges.to(dtype),
+                "gray": self._gray_weights.to(dtype), "wheels": self._wheel_pos.to(dtype),
+            }
+        return c
+
+    def bar_boxes(self, states: torch.Tensor) -> torch.Tensor:
+        """``(B, 7, 4)`` gymnasium's bars ``(x0, x1, y0, y1)``, half-open, window pixels after the
+        flip, in painter's order: speed, the four ABS sensors, steering, gyro (an undrawn bar:
+        an empty box)."""
+        dtype = torch.promote_types(states.dtype, torch.float32)
+        lo, hi, drawn = self._bar_ends(states.to(dtype))
+        fixed = self._bar_constants(dtype)["fixed"].expand(len(lo), -1, -1)  # (B, 7, 2): the other axis
+        v = slice(0, len(_VERTICAL))
+        h = slice(len(_VERTICAL), None)
+        boxes = torch.cat([
+            torch.stack([fixed[:, v, 0], fixed[:, v, 1], lo[:, v], hi[:, v]], -1),
+            torch.stack([lo[:, h], hi[:, h], fixed[:, h, 0], fixed[:, h, 1]], -1),
+        ], dim=1)
+        return torch.where(drawn[..., None], boxes, boxes[..., :1].expand_as(boxes))
+
+    def dashboard(self, states: torch.Tensor, digits=None) -> torch.Tensor:
+        """``(B, 12, 96)`` normalised gray: the strip, its bars and the digits (no checks)."""
+        dtype = torch.promote_types(states.dtype, torch.float32)
+        lo, hi, drawn = self._bar_ends(states.to(dtype))
+        c = self._bar_constants(dtype)
+        nv, soft = len(_VERTICAL), self.bar_softness
+        # each bar's coverage: its moving axis from the state, the other fixed (made once)
+        rows_v = interval_coverage(lo[:, :nv], hi[:, :nv], c["row_edges"], soft)  # (B, 5, 12)
+        cols_h = interval_coverage(lo[:, nv:], hi[:, nv:], c["col_edges"], soft)  # (B, 2, 96)
+        cover = torch.cat([rows_v[..., :, None] * c["cols_v"], c["rows_h"] * cols_h[..., None, :]], dim=1)  # (B, 7, 12, 96)
+        cover = cover * drawn[..., None, None].to(dtype)
+        # painter's order over the black strip: a bar shows where no later one covers it
+        keep = torch.flip(torch.cumprod(torch.flip(1.0 - cover, [1]), dim=1), [1])  # prod over j >= k
+        later = torch.cat([keep[:, 1:], torch.ones_like(keep[:, :1])], dim=1)  # prod over j > k
+        rgb = torch.einsum("bkhw,kc->bchw", cover * later, c["rgb"])
+        luma = torch.einsum("bchw,c->bhw", (rgb - _DARKENING).clamp(min=0.0), c["gray"])
+        gray = luma / GRAY_SCALE - 1.0
+        d = self.digits if digits is None else self._digits(digits)
+        d = d.to(device=gray.device, dtype=gray.dtype)
+        width = d.shape[-1]
+        d = d.expand(len(states), -1, -1) if d.dim() == 2 else d
+        if d.shape[0] != len(states):
+            raise ValueError(f"digits has batch size {d.shape[0]} but states has {len(states)}")
+        return torch.cat([d, gray[..., width:]], dim=-1)

@@ -1,0 +1,208 @@
+"""ViewRenderer: its car, dashboard, batching, gradients, refusals and speed (its parity with
+gymnasium's renderer: tests/envs/test_view_renderer_parity.py)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from advrl.envs.car_racing import CarRacingEnv
+from advrl.envs.fast_renderer import CAR_BOX as FAST_CAR_BOX
+from advrl.envs.fast_renderer import ego_car_occlusion
+from advrl.envs.ground_map import GroundMap, MapCoverageError, region_around
+from advrl.envs.view_renderer import CAR_BOX, PIXEL_FOOTPRINT, ViewRenderer, ViewStateError, car_layers
+from advrl.geometry.gray import GRAY_WEIGHTS
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = CarRacingEnv(renderer="fast")
+    e.reset(seed=0)
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="module")
+def states(env) -> np.ndarray:
+    """(12, 8) states on the track's points 2..13, moving along it, steering and turning a little."""
+    rows = []
+    for k, (_, beta, x, y) in enumerate(env.track[2:14]):
+        speed = 10.0 + 2.0 * k
+        rows.append([x, y, beta, -speed * np.sin(beta), speed * np.cos(beta), 0.3 - 0.05 * k, 0.2 - 0.03 * k, 2.0])
+    return np.array(rows)
+
+
+@pytest.fixture(scope="module")
+def ground(env, states) -> GroundMap:
+    return GroundMap.rasterised(env, region_around(states), texels_per_unit=8)
+
+
+def test_car_layers_match_the_fast_renderers_car():
+    """At rest, wheels straight: the car's coverage is the fast renderer's (gymnasium's car, tested
+    against it in its parity test)."""
+    alpha, colour = car_layers()
+    col0, row0, cols, rows = CAR_BOX
+    mine = alpha[len(alpha) // 2]  # steer 0
+    theirs = ego_car_occlusion()[row0:row0 + rows, col0:col0 + cols]
+    assert np.abs(mine - theirs).mean() < 0.03
+    assert mine.sum() == pytest.approx(theirs.sum(), rel=0.03)
+    # nothing outside the fast renderer's box, where the car always sits
+    fc0, fr0, fcols, frows = FAST_CAR_BOX
+    inside = np.zeros_like(mine, dtype=bool)
+    inside[fr0 - row0:fr0 - row0 + frows, fc0 - col0:fc0 - col0 + fcols] = True
+    assert mine[~inside].max() < 0.05
+    assert np.all(colour <= alpha * 255.0 + 1e-9)
+
+
+def test_front_wheels_turn_with_the_steering():
+    alpha, _ = car_layers()
+    straight, turned = alpha[len(alpha) // 2], alpha[-3]  # 0 and 0.36 rad
+    changed = np.abs(turned - straight) > 0.02
+    rows = np.nonzero(changed.any(axis=1))[0] + CAR_BOX[1]
+    assert changed.sum() >= 4 and rows.max() < 72  # only the front wheels, above the car's centre (row 72)
+
+
+def test_batch_rows_equal_single_frames(ground, states):
+    r = ViewRenderer(ground)
+    three = r.frames(torch.from_numpy(states[:3]))
+    assert three.shape == (3, 96, 96) and three.dtype == torch.float32
+    for b in range(3):
+        torch.testing.assert_close(r.frames(torch.from_numpy(states[b:b + 1]))[0], three[b])
+
+
+def test_gradients_reach_the_patch_and_every_state_field(ground, states):
+    r = ViewRenderer(ground)
+    s = torch.from_numpy(states[:2]).requires_grad_(True)
+    x, y = states[0, :2]
+    beta = states[0, 2]
+    ahead = np.array([x, y]) + 8.0 * np.array([-np.sin(beta), np.cos(beta)])  # 8 units ahead of the car
+    phi = np.array([ahead + (-2, 2), ahead + (2, 2), ahead + (2, -2), ahead + (-2, -2)])
+    patch = torch.zeros(4, 4, requires_grad=True)
+    out = r.frames(s, patch=patch, phi=phi)
+    weights = torch.rand(out.shape, generator=torch.Generator().manual_seed(0))
+    (out * weights).sum().backward()
+    assert patch.grad.abs().min() > 0  # every cell shows
+    grad = s.grad[0]
+    names = ("x", "y", "heading", "vx", "vy", "yaw_rate", "steer")
+    for name, g in zip(names, grad[:7].tolist(), strict=True):
+        assert abs(g) > 1e-4, name
+    assert grad[7] == 0  # t: full zoom
+
+
+def test_dashboard_bars_grow_with_the_state(ground, states):
+    r = ViewRenderer(ground)
+    s = torch.from_numpy(states[:1]).clone()
+    dash = r.dashboard(s)
+    faster = s.clone()
+    faster[0, 3:5] *= 2.0
+    assert r.dashboard(faster)[0, :, 12:15].sum() > dash[0, :, 12:15].sum()  # the speed bar, columns 12..14
+    left, right = s.clone(), s.clone()
+    left[0, 6], right[0, 6] = 0.2, -0.2
+    dl, dr = r.dashboard(left)[0], r.dashboard(right)[0]
+    assert dl[:, 38:48].mean() > dr[:, 38:48].mean()  # -10 * steer: a left steer draws to the left of column 48
+    assert dr[:, 48:58].mean() > dl[:, 48:58].mean()
+
+
+def test_dashboard_at_rest_is_gymnasiums(env):
+    """A car at rest (every bar's value below gymnasium's 1e-4): no bar is drawn, as gymnasium
+    draws none; the strip is the fast renderer's (gymnasium's, tested), digits included."""
+    e = CarRacingEnv(renderer="fast")
+    e.reset(seed=0)
+    for _ in range(50):
+        obs, *_ = e.step(np.zeros(3, dtype=np.float32))
+    state = e.car_state().as_array()
+    assert np.abs(state[3:7]).max() < 1e-4
+    ground = GroundMap.rasterised(e, region_around(state[None]), texels_per_unit=8)
+    got = ViewRenderer(ground, digits=e.reward).dashboard(torch.from_numpy(state[None]))[0].numpy()
+    want = (obs[84:].astype(np.float64) @ GRAY_WEIGHTS) / 128.0 - 1.0
+    assert np.abs(got - want).max() * 128 < 0.5
+    e.close()
+
+
+def test_gradcheck_dashboard(ground, states):
+    """float64 gradient check of the dashboard in the state (speed, ABS, steering and gyro bars),
+    with and without softened ends."""
+    s = torch.from_numpy(states[3:5].copy()).requires_grad_(True)
+    weights = torch.rand(2, 12, 96, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    for softness in (0.0, 4.0):
+        r = ViewRenderer(ground, bar_softness=softness)
+        assert torch.autograd.gradcheck(lambda x, r=r: (r.dashboard(x) * weights).sum(), (s,), eps=1e-6, atol=1e-5)
+
+
+def test_refuses_zoom_animation_and_views_off_the_map(ground, states):
+    r = ViewRenderer(ground)
+    early = states[:2].copy()
+    early[1, 7] = 0.5
+    with pytest.raises(ViewStateError, match=r"^state 1 has t=0.500 s: in gymnasium's zoom animation .* from t >= 1 s$"):
+        r.frames(torch.from_numpy(early))
+    far = states[:1].copy()
+    far[0, :2] = (ground.region[2] - 10.0, ground.region[3] - 10.0)
+    with pytest.raises(MapCoverageError) as err:
+        r.frames(torch.from_numpy(far))
+    msg = str(err.value)
+    assert "\n" not in msg and msg.startswith("the ground map does not cover world x in [")
+    assert "which the view of state 0" in msg and "collect more rollouts over it or widen the map's region" in msg
+    with pytest.raises(ViewStateError, match=r"states must be \(B, 8\) CarState rows .* got shape \(2, 7\)"):
+        r.frames(torch.zeros(2, 7))
+
+
+def test_learned_map_refuses_views_it_has_not_seen(env, ground, states):
+    frames = ViewRenderer(ground).frames(torch.from_numpy(states[:4])).detach()
+    learned = GroundMap.learned(frames, states[:4], ground.region, texels_per_unit=8)
+    r = ViewRenderer(learned)
+    r.frames(torch.from_numpy(states[1:3]))  # seen
+    with pytest.raises(MapCoverageError, match=r"shows \(\d+\.\d% of its pixels, more than max_uncovered=0.02\)"):
+        r.frames(torch.from_numpy(states[11:12]))  # about 40 units on: its view reaches unseen ground
+    assert not learned.full
+    # its texels are already pixels' means: the ground is not filtered again, the patch's cells are
+    assert r.prefilter == 0.0 and r.patch_prefilter == pytest.approx(PIXEL_FOOTPRINT)
+    assert ViewRenderer(ground).prefilter == pytest.approx(PIXEL_FOOTPRINT)
+    assert r._base_texture is learned.texture
+
+
+def test_timing(ground, states):
+    """Prints (asserts nothing) the time of `frames` for B = 1 and 8 at T = 1 and 25 frames, on
+    one thread (this machine's cores are shared)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _time_frames(ViewRenderer(ground), states)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _time_frames(r: ViewRenderer, states: np.ndarray) -> None:
+    pool = torch.from_numpy(np.tile(states, (17, 1)))
+    with torch.no_grad():
+        for batch in (1, 8):
+            for frames in (1, 25):
+                s = pool[: batch * frames]
+                r.frames(s)
+                t0 = time.perf_counter()
+                for _ in range(5):
+                    r.frames(s)
+                ms = (time.perf_counter() - t0) / 5 * 1000
+                print(f"\nViewRenderer.frames: B={batch} T={frames}: {ms:.1f} ms ({torch.get_num_threads()} threads)")
+    s = pool[:25].clone().requires_grad_(True)
+    t0 = time.perf_counter()
+    r.frames(s).sum().backward()
+    print(f"B=1 T=25 forward + backward: {(time.perf_counter() - t0) * 1000:.1f} ms")
+
+
+def test_patch_is_drawn_as_on_the_whole_painted_map(ground, states):
+    """The renderer filters and samples the patch's change of the map on its own: the same scene
+    as the map with the patch painted (`GroundMap.with_patch`), filtered whole, also at its edge."""
+    r = ViewRenderer(ground)
+    patch = torch.rand(5, 7, generator=torch.Generator().manual_seed(3)) * 1.6 - 0.8
+    s = torch.from_numpy(states[:3])
+    x0, y0, x1, y1 = ground.region
+    places = ((states[0, 0], states[0, 1] + 10.0), (x0 + 2.5, y1 - 2.5))
+    for k, (cx, cy) in enumerate(places):
+        phi = np.array([[cx - 2, cy + 1.5], [cx + 2, cy + 1.5], [cx + 2, cy - 1.5], [cx - 2, cy - 1.5]])
+        want = ViewRenderer(ground.with_patch(patch, phi)).scene(s)
+        got = r.scene(s, patch, phi)
+        torch.testing.assert_close(got, want, atol=1e-4, rtol=0)  # float32 sums of two samples
+        assert (got - r.scene(s)).abs().max() > 0.1 or k == 1  # the first one shows in the frames

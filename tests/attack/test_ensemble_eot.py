@@ -146,6 +146,7 @@ def test_an_eot_ensemble_killed_in_its_search_resumes_to_the_uninterrupted_patch
         assert a.state.checks == b.state.checks and a.state.losses == b.state.losses
 
 
+@pytest.mark.slow  # the EOT members' mechanism is tested in process above; the K = 1 ensemble's CLI smoke is in the default run
 def test_the_cli_runs_an_eot_ensemble_and_writes_its_block(tmp_path, cache):
     run_dir = tmp_path / "run"
     args = [*TINY_EOT, "attack.mode=ensemble", "attack.queries=4", "eval.robust.conditions=1",

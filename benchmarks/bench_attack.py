@@ -4,8 +4,10 @@ model unless told otherwise):
 1. the closed-loop iteration of the main command (state objective, pose gradient) against the
    iteration before the speed work (`benchmarks/base_attack.py`), alternated in one run: the ratio
    (old time / new time) of each round and their median, and that the two give the same losses;
-2. iterations/s of Alg. 1 (closed loop) and of the unrolled model, for both objectives (state,
-   frame), and the time 1000 iterations take at that rate;
+2. iterations/s of Alg. 1 (closed loop) and of the unrolled model through the VAE, for both
+   objectives (state, frame), and the time 1000 iterations take at that rate; the unrolled model
+   through the differentiable renderer (attack.imagination=render) beside the closed loop,
+   alternated (``--unrolled-iterations``, ``--unrolled-only``);
 3. the cost of the physical selection (`attack.select`) as a ratio to the plain loop, alternated;
 4. attack.eot: an iteration over K conditions (``--eot 4,8``) against the nominal one, alternated,
    and with its simulators in worker processes (``--eot-workers 2``, `attack.eot.workers`);
@@ -23,6 +25,7 @@ model unless told otherwise):
     .venv/bin/python benchmarks/bench_attack.py [--iterations 30] [--rounds 4] [--policy a2c|paper_ppo]
         [--world-model DIR] [--threads 1,2] [--only-ratio] [--ablate] [--overlap] [--compile] [--eot 4,8]
         [--eot-only] [--eot-workers 2] [--phase-iterations 6] [--evaluation-rounds 2] [--evaluation-only]
+        [--unrolled-iterations 8] [--unrolled-only]
 
 Measures, does not assert. The machine may be shared: compare the ratios measured in one run,
 not absolute times from different runs.
@@ -178,6 +181,43 @@ def modes(setup, window, iterations: int, threads: list[int]) -> None:
         cpu = time.process_time() - t0
         print(f"threads={th} objective={obj:5s} {mode:12s} pose_gradient={pg!s:5s}: {iterations / secs:6.2f} it/s wall "
               f"({iterations / cpu:6.2f} it/s cpu) -> 1000 iterations in {1000 * secs / iterations:6.1f} s wall")
+
+
+def unrolled_cost(setup, window, iterations: int, rounds: int) -> None:
+    """attack.mode=imagination's unrolled model through the differentiable renderer
+    (`advrl.attack.unrolled`, K = 1, the straight window's rasterised map at the default
+    attack.view) beside the closed loop's iteration (Alg. 1, state objective, pose gradient),
+    alternated round by round: ms per iteration (median and p10) and their ratio; and the map's
+    and renderer's build, once per attack."""
+    import numpy as np
+
+    import advrl.attack.optimise as O
+    from advrl.attack.unrolled import unrolled_problem
+
+    closed = setup.problem(window)
+    t0 = time.perf_counter()
+    unrolled = unrolled_problem(setup, setup.problem(window))
+    built = time.perf_counter() - t0
+    problems = {"closed loop (Alg. 1)": closed, "unrolled model (render)": unrolled}
+    lr = O.DEFAULT_LR[closed.objective]
+    each = {name: [] for name in problems}
+    for _ in range(rounds):
+        for name, p in problems.items():
+            p0 = setup.initial_patch()
+            st = O.AttackState(0, p0, p0.clone(), float("inf"), -1)
+            stamps = [time.perf_counter()]
+            O.optimise_patch(p, iterations, lr, st, progress=False,
+                             on_iteration=lambda *_, stamps=stamps: stamps.append(time.perf_counter()))
+            each[name] += list(np.diff(stamps)[1:])  # the first iteration of a run warms up
+    view = setup.cfg.attack.view
+    print(f"unrolled model (attack.imagination=render, map {view.map} at {view.texels_per_unit:g} texels/unit, built "
+          f"in {built:.1f} s) against the closed loop, K = 1: {rounds} rounds of {iterations} iterations, alternated")
+    for name in problems:
+        t = np.array(each[name]) * 1000
+        print(f"  {name:30s} ms/it: p10 {np.percentile(t, 10):7.1f}  median {np.median(t):7.1f}")
+    u, c = np.array(each["unrolled model (render)"]), np.array(each["closed loop (Alg. 1)"])
+    print(f"  unrolled / closed loop: median x{np.median(u) / np.median(c):.2f}, p10 "
+          f"x{np.percentile(u, 10) / np.percentile(c, 10):.2f} (attack.eot with the unrolled model: refused)")
 
 
 def selection_cost(setup, window, iterations: int, threads: list[int]) -> None:
@@ -539,6 +579,9 @@ def main() -> None:
     ap.add_argument("--evaluation-rounds", type=int, default=2,
                     help="alternated rounds of the judged evaluation, culled and not (0: not measured)")
     ap.add_argument("--evaluation-only", action="store_true", help="only the judged evaluation")
+    ap.add_argument("--unrolled-iterations", type=int, default=8,
+                    help="iterations per round of the unrolled model against the closed loop")
+    ap.add_argument("--unrolled-only", action="store_true", help="only the unrolled model against the closed loop")
     a = ap.parse_args()
     print("command:", " ".join([Path(sys.executable).name, *sys.argv]))
     import torch
@@ -558,6 +601,10 @@ def main() -> None:
         evaluation_cost(setup, window, max(1, a.evaluation_rounds))
         window.close()
         return
+    if a.unrolled_only:
+        unrolled_cost(setup, window, a.unrolled_iterations, a.rounds)
+        window.close()
+        return
     if a.eot:
         eot_cost(setup, window, a.eot_iterations, a.rounds, [int(k) for k in str(a.eot).split(",")], a.eot_workers)
     if a.eot_only:
@@ -571,6 +618,7 @@ def main() -> None:
     if a.overlap:
         overlap_probe(setup, window)
     if not a.only_ratio:
+        unrolled_cost(setup, window, a.unrolled_iterations, a.rounds)
         modes(setup, window, a.iterations, threads)
         selection_cost(setup, window, a.iterations, threads)
     if a.compile:

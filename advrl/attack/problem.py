@@ -4,8 +4,9 @@ optimise_patch`) minimises, one iteration at a time, whatever the method.
 - the nominal closed loop (Alg. 1, attack.mode=closed_loop): `advrl.attack.optimise.AttackProblem`,
   the one conditions pass (`advrl.attack.closed_loop`) at K = 1;
 - attack.eot: `advrl.attack.eot.EotProblem`, the same pass over K drawn conditions;
-- the unrolled model (attack.mode=imagination): `advrl.attack.optimise.LossProblem` around
-  `imagination_loss`;
+- the unrolled model (attack.mode=imagination): `advrl.attack.unrolled.UnrolledProblem` (through
+  the differentiable renderer), or with attack.imagination=vae `advrl.attack.optimise.LossProblem`
+  around `imagination_loss`;
 - the digital upper bound (attack.mode=digital): `advrl.attack.digital.DigitalProblem`, the
   nominal pass with a patch per decision (T, 1, h, w).
 """

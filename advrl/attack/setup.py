@@ -97,11 +97,16 @@ class AttackSetup:
     def problem(self, window: EpisodeWindow) -> AttackProblem:
         """Eq. 5 (or the state objective) on `window` at attack.eps and T."""
         a = self.cfg.attack
-        return AttackProblem(policy=self.policy, world=self.world, window=window, phi=self.phi,
-                             target_frame=self.target_frame, T=self.scenario.T, eps=a.eps,
-                             action_repeat=self.cfg.env.action_repeat, pose_gradient=a.pose_gradient,
-                             objective=a.objective, exact_gradient=a.exact_gradient, target_path=self.target_path,
-                             benign_path=self.benign_path)
+        p = AttackProblem(policy=self.policy, world=self.world, window=window, phi=self.phi,
+                          target_frame=self.target_frame, T=self.scenario.T, eps=a.eps,
+                          action_repeat=self.cfg.env.action_repeat, pose_gradient=a.pose_gradient,
+                          objective=a.objective, exact_gradient=a.exact_gradient, target_path=self.target_path,
+                          benign_path=self.benign_path)
+        if a.view_gradient:  # the renderer of the whole view's motion, on this window's track
+            from advrl.attack.view_gradient import ViewGradient
+
+            p.view_gradient = ViewGradient.build(p)
+        return p
 
     def initial_patch(self, restart: int = 0) -> torch.Tensor:
         """Start `restart`'s patch: 0 is the run's own (its seed), the others seeds of their own,
@@ -248,8 +253,10 @@ def check_world(world, cfg: Config, where: Path | None = None) -> None:
         raise ConfigError(f"{where or 'world_model'}: the world model has no car dynamics g (dynamics.pt), which "
                           f"{', '.join(needs_g)} need: use a world model trained with g, or attack.objective=frame "
                           f"attack.pose_gradient=false attack.mode=closed_loop")
+    # the unrolled model's frames are the differentiable renderer's unless attack.imagination=vae
     needs_mdrnn = [k for k, used in (("attack.objective=frame", a.objective == "frame"),
-                                     ("attack.mode=imagination", "imagination" in a.members())) if used]
+                                     ("attack.mode=imagination with attack.imagination=vae",
+                                      "imagination" in a.members() and a.imagination == "vae")) if used]
     if world.mdrnn is None and needs_mdrnn:
         raise ConfigError(f"{where or 'world_model'}: the world model has no MD-RNN (mdrnn.pt: it predicts car "
                           f"states, not frames), which {', '.join(needs_mdrnn)} need: use attack.objective=state "

@@ -65,10 +65,12 @@ def test_paper_r1_refusals_are_one_line():
                    torch.device("cpu"))
     assert "\n" not in str(e.value)
     # no MD-RNN: the frame objective and the unrolled model are refused by name
-    for over in ("attack.objective=frame", "attack.mode=imagination"):
-        with pytest.raises(ConfigError, match=rf"no MD-RNN .*{over.replace('.', '[.]')}") as e:
-            load_world(advrl.compose("+experiment=paper", over), torch.device("cpu"))
+    for over in (["attack.objective=frame"], ["attack.mode=imagination", "attack.imagination=vae"]):
+        with pytest.raises(ConfigError, match=rf"no MD-RNN .*{' with '.join(over).replace('.', '[.]')}") as e:
+            load_world(advrl.compose("+experiment=paper", *over), torch.device("cpu"))
         assert "\n" not in str(e.value)
+    # the unrolled model through the differentiable renderer needs g alone
+    load_world(advrl.compose("+experiment=paper", "attack.mode=imagination"), torch.device("cpu"))
     # asset:<name> names only the shipped world models
     with pytest.raises(ConfigError, match=r"world_model\.checkpoint='asset:nope' is not a shipped world model: "
                                           r"allowed asset:world_model, asset:world_model_paper_r1, or a ") as e:

@@ -1,0 +1,223 @@
+"""The unrolled model through the differentiable renderer (attack.mode=imagination,
+attack.imagination=render): its config, its frames, its gradient, its benign unroll against the
+simulator's, the problem the attack builds, and a tiny run from the command line.
+
+The shipped policy and g drive a window of seed 2's track entered by the policy itself (60
+decisions from reset, t = 2.4 s: past the zoom animation)."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from advrl.attack.optimise import AttackProblem, LossProblem, imagination_loss
+from advrl.attack.unrolled import PatchedView, UnrolledProblem, build_unrolled, unroll, unrolled_loss
+from advrl.config.schema import ConfigError, EnvConfig, ViewConfig
+from advrl.envs.ground_map import MapCoverageError
+from advrl.envs.window import EpisodeWindow
+from advrl.eval.window_rollout import rollout_window
+from tests.test_attack_cli import run_cli
+
+T = 25
+VIEW = ViewConfig(map="rasterised", texels_per_unit=4.0)
+
+
+@pytest.fixture(scope="module")
+def nets():
+    import advrl
+
+    cfg = advrl.compose()
+    torch.set_num_threads(1)
+    return advrl.load_policy(cfg), advrl.load_world_model(cfg)
+
+
+@pytest.fixture(scope="module")
+def window(nets):
+    policy, _ = nets
+    env = EnvConfig(action_repeat=2, renderer="fast")
+    lead = EpisodeWindow(2, np.zeros((0, 3), np.float32), env)
+    stack, _ = lead.reset()
+    actions = []
+    for _ in range(60):
+        with torch.no_grad():
+            a = policy.act(torch.as_tensor(stack)[None])[0].numpy()
+        actions.append(a)
+        stack, *_ = lead.step(a)
+    lead.close()
+    w = EpisodeWindow(2, np.array(actions), env)
+    yield w
+    w.close()
+
+
+def phi_ahead(window, ahead=15.0, left=14.0) -> torch.Tensor:
+    """(4, 2) a 10 x 8 rectangle `ahead` along the car's heading and `left` of it at the window start."""
+    window.reset()
+    cs = window.car_state()
+    fwd = np.array([-np.sin(cs.heading), np.cos(cs.heading)])
+    side = np.array([-fwd[1], fwd[0]])
+    c = np.array([cs.x, cs.y]) + ahead * fwd + left * side
+    return torch.tensor(np.array([c + 5 * fwd - 4 * side, c + 5 * fwd + 4 * side, c - 5 * fwd + 4 * side,
+                                  c - 5 * fwd - 4 * side]), dtype=torch.float32)
+
+
+def problem(nets, window, phi=None, objective="state", view=VIEW) -> UnrolledProblem:
+    """The unrolled problem on `window`, its target path the simulator's benign path moved 3 units left."""
+    policy, world = nets
+    sim = rollout_window(window, policy, T)
+    path = torch.tensor(sim.poses[:, :3], dtype=torch.float32)
+    target = path.clone()
+    target[:, 0] -= 3.0
+    p = AttackProblem(policy=policy, world=world, window=window, phi=phi_ahead(window) if phi is None else phi,
+                      target_frame=world.to_model(torch.zeros(1, 96, 96))[0], T=T, eps=0.9, action_repeat=2,
+                      objective=objective, target_path=target, benign_path=path)
+    return UnrolledProblem(p, build_unrolled(p, view))
+
+
+@pytest.fixture(scope="module")
+def rasterised(nets, window):
+    return problem(nets, window)
+
+
+# --- config ---------------------------------------------------------------------------------------
+def test_the_unrolled_model_is_imaginations_default_and_its_keys_are_checked(typed_cfg):
+    a = typed_cfg(["+experiment=straight", "attack.mode=imagination"]).attack
+    assert a.imagination == "render" and a.view.map == "rasterised" and a.view.rollouts >= 1
+    assert typed_cfg(["attack.imagination=vae", "attack.view.map=learned"]).attack.view.map == "learned"
+    for override, match in (
+            ("attack.imagination=world", r"^attack\.imagination='world' is not allowed: choose one of render, vae$"),
+            ("attack.view.map=photo", r"^attack\.view\.map='photo' is not allowed: choose one of rasterised, learned$"),
+            ("attack.view.texels_per_unit=0", r"^attack\.view\.texels_per_unit=0\.0 is out of range: allowed "
+                                              r"0 < texels_per_unit <= 32$"),
+            ("attack.view.rollouts=0", r"^attack\.view\.rollouts=0 is out of range: allowed 1\.\.256$")):
+        with pytest.raises(ConfigError, match=match):
+            typed_cfg(["+experiment=straight", "attack.mode=imagination", override])
+
+
+def test_the_view_keys_leave_other_modes_digests_alone(typed_cfg):
+    from advrl.io.digest import config_digest
+
+    def digest(*over):
+        return config_digest(typed_cfg(["+experiment=straight", *over]).as_dict())
+
+    assert digest() == digest("attack.view.rollouts=3", "attack.imagination=vae")
+    assert digest("attack.mode=imagination") != digest("attack.mode=imagination", "attack.view.rollouts=3")
+    assert digest("attack.mode=imagination") != digest("attack.mode=imagination", "attack.imagination=vae")
+
+
+# --- frames and gradient --------------------------------------------------------------------------
+def test_its_frames_are_the_renderers(rasterised):
+    """`PatchedView` (the map's ground plus the patch's change in a crop) draws what
+    ViewRenderer.frames draws with the patch painted into the whole map."""
+    view, renderer = rasterised.model.view, rasterised.model.renderer
+    patch = torch.linspace(-0.9, 0.9, 25 * 30).reshape(1, 1, 25, 30)
+    with torch.no_grad():
+        states, _, _ = unroll(rasterised, patch)
+        states = states[0, ::3]
+        ours = view.frames(states, view.change(patch))
+        theirs = renderer.frames(states, patch[0, 0], rasterised.phi, check=False)
+        plain = renderer.frames(states, check=False)
+    assert (theirs - plain).abs().amax((1, 2)).max() > 0.5, "the patch is in view"
+    assert float((ours - theirs).abs().max()) < 1e-4
+    assert float((view.frames(states, None) - plain).abs().max()) < 1e-5
+
+
+def test_the_gradient_reaches_the_patch_through_the_renderer(nets, window, rasterised):
+    patch = torch.zeros(1, 1, 25, 30).uniform_(-0.9, 0.9, generator=torch.Generator().manual_seed(0))
+    patch.requires_grad_(True)
+    loss, rec = rasterised.loss(patch, 0)
+    assert torch.isfinite(loss) and rec.actions.shape == (T, 3)
+    (grad,) = torch.autograd.grad(loss, patch)
+    assert grad.abs().sum() > 0
+    # Phi 200 units behind the car: never in view, so nothing reaches the patch
+    behind = problem(nets, window, phi=phi_ahead(window, ahead=-200.0), view=ViewConfig(texels_per_unit=1.0))
+    loss, _ = behind.loss(patch, 0)
+    (grad,) = torch.autograd.grad(loss, patch)  # the optimiser can step on it
+    assert torch.isfinite(loss) and float(grad.abs().sum()) == 0.0
+
+
+@pytest.mark.parametrize("objective", ["frame", "untargeted"])
+def test_the_other_objectives_on_the_unrolled_model(nets, window, objective):
+    """Eq. 5's frame objective on the rendered frames after each decision (at the world model's
+    resolution), and the untargeted objective (minus the state objective against the benign path)."""
+    up = problem(nets, window, objective=objective)
+    patch = torch.full((1, 1, 25, 30), 0.5, requires_grad=True)
+    loss, _ = up.loss(patch, 0)
+    (grad,) = torch.autograd.grad(loss, patch)
+    assert torch.isfinite(loss) and grad.abs().sum() > 0
+    if objective == "untargeted":
+        states, _, _ = unroll(up, patch.detach())
+        assert float(loss.detach()) == pytest.approx(-float(((states[0, 1:, :2] - up.benign_path[1:, :2]) ** 2).sum(-1).mean()))
+
+
+@pytest.mark.parametrize("source", ["rasterised", "learned"])
+def test_the_benign_unroll_follows_the_simulators_benign_rollout(nets, window, source):
+    """No patch: the unrolled model's poses (the policy on rendered frames, g) stay within a world
+    unit of the simulator's over T = 25 decisions (measured on seed 2, 5 and 11: at most 0.43
+    units, growing steadily with t; the bound leaves twice that)."""
+    policy, _ = nets
+    up = problem(nets, window, view=ViewConfig(map=source, texels_per_unit=4.0, rollouts=4))
+    with torch.no_grad():
+        states, actions, _ = unroll(up, None)
+        loss, _ = unrolled_loss(up, None)
+    sim = rollout_window(window, policy, T)
+    gap = np.linalg.norm(states[0, :, :2].numpy() - sim.poses[:, :2], axis=1)
+    assert gap[0] == pytest.approx(0.0, abs=1e-4) and gap.max() < 1.0, gap.round(2)
+    assert np.abs(actions[0].numpy() - sim.actions).mean() < 0.1
+    assert np.isfinite(float(loss))
+
+
+def test_a_learned_map_names_the_uncovered_area_and_the_rollouts_to_raise(nets, window):
+    up = problem(nets, window, view=ViewConfig(map="learned", texels_per_unit=4.0, rollouts=4))
+    far = up.model.starts[0, -1:].clone()
+    far[:, 0] += 40.0  # a car 40 units to one side: ground no recorded drive saw
+    with pytest.raises(MapCoverageError, match=r"^attack\.view\.map=learned: the ground map does not cover world x in "
+                                               r"\[.*, y in \[.*: raise attack\.view\.rollouts") as e:
+        up.model.check(far)
+    assert "\n" not in str(e.value) and isinstance(e.value, ConfigError)  # the command line's one line
+
+
+def test_a_window_that_starts_in_the_zoom_animation_is_one_line(nets):
+    early = EpisodeWindow(2, np.tile(np.array([[0.0, 0.5, 0.0]], np.float32), (10, 1)), EnvConfig(action_repeat=2))
+    try:
+        with pytest.raises(ConfigError, match=r"^attack\.mode=imagination: the window's start stack: state 0 has "
+                                              r"t=0\.\d+ s: in gymnasium's zoom animation") as e:
+            problem(nets, early)
+        assert "\n" not in str(e.value)
+    finally:
+        early.close()
+
+
+# --- the attack's problem -------------------------------------------------------------------------
+def test_imagination_builds_the_unrolled_model_once_and_vae_keeps_the_world_models(nets, window, typed_cfg):
+    from advrl.attack.patch_attack import PhysicalPatchAttack
+
+    base = problem(nets, window).base
+
+    def attack(*over):
+        cfg = typed_cfg(["+experiment=straight", "attack.mode=imagination", "attack.view.texels_per_unit=2", *over])
+        setup = SimpleNamespace(cfg=cfg, problem=lambda w: base)
+        return SimpleNamespace(setup=setup, cfg=cfg, window=window)
+
+    vae = PhysicalPatchAttack.problem(attack("attack.imagination=vae"))
+    assert isinstance(vae, LossProblem) and vae.loss_fn is imagination_loss
+    a = attack()
+    first, second = PhysicalPatchAttack.problem(a), PhysicalPatchAttack.problem(a)
+    assert isinstance(first, UnrolledProblem) and first.model is second.model
+    assert first.model.renderer.ground.texels_per_unit == 2.0
+    assert isinstance(first.model.view, PatchedView)
+
+
+def test_a_tiny_imagination_attack_runs_from_the_command_line(tmp_path):
+    run = tmp_path / "run"
+    p = run_cli(["+experiment=straight", "attack.mode=imagination", "attack.T=10", "attack.iterations=3",
+                 "attack.view.texels_per_unit=2", "eval.random_patches=1", "eval.robust.conditions=0",
+                 "eval.margin=false", f"scenario.cache_dir={tmp_path / 'cache'}", f"hydra.run.dir={run}"])
+    assert p.returncode == 0, p.stderr[-3000:]
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["mode"] == "imagination" and m["iterations"] == 3 and np.isfinite(m["runs"]["attack"]["target_distance"])
+    config = (run / "config.yaml").read_text()
+    assert "imagination: render" in config and "texels_per_unit: 2.0" in config

@@ -19,7 +19,11 @@ conditions (`advrl.attack.eot.EotProblem`). One iteration, `closed_loop_loss`:
   that place the patch are ``true + g(s, a) - g(s, a).detach()`` along the chain of car states:
   the values stay the simulator's, and the gradient gains the path patch -> a_t -> g -> where the
   patch appears in the next frames -> a_{t+1} (one such hop; longer policy -> g -> policy chains
-  would make the T policy calls sequential again).
+  would make the T policy calls sequential again). With ``view_gradient`` they are: each frame
+  also carries how the whole view moves with the car state (the differentiable renderer's
+  derivative, its value zero: `advrl.attack.view_gradient`), and the chain runs through every
+  decision, a_t -> g -> the later frames -> the later actions -> g ... (`_recurrent_actions`);
+  the values stay pass 1's.
 
 The loss is the mean over the K runs of the state objective (the simulator's positions, g's
 gradient), or, for the nominal run alone, Eq. 5's frame objective (the world model teacher-forced
@@ -393,6 +397,48 @@ def step_in_lock_step(passes: Sequence[ConditionPass], actor: Callable[[torch.Te
             ps.step(action, paste=t < T - 1)
 
 
+def _recurrent_actions(p, sims: list[dict], runs: Sequence[ConditionRun], patches: list[torch.Tensor],
+                       starts: list[torch.Tensor], values: torch.Tensor, states: torch.Tensor, transfer: torch.Tensor,
+                       placed: list | None) -> torch.Tensor:
+    """Pass 2's actions (K, T, 3) with ``view_gradient``: their values ``values`` (the batched
+    pass's), their gradient the closed loop's through every decision. Decision t's car states
+    s_t (K, 8) are the simulator's moved by g's chain of the actions before it (``transfer``,
+    `g_transfer`), its frame is the simulator's plus the whole view's motion at s_t
+    (``p.view_gradient.motion``: zero in value) with the patch pasted at s_t's pose, and a_t =
+    pi(stack_t): so a_t moves every later frame and action, not only the next one (the policy's
+    T calls one after another, K runs a batch each).
+
+    ``patches``: each run's drawn patch per frame (`frame_rows`); ``starts``: each run's k start
+    frames (k, H, W), patched with the patch's gradient; ``placed``: the surrogate's (origins,
+    in_view) per run, or None: the renderer model's own (``exact_gradient``, pass 1's placement).
+    """
+    K, T = values.shape[:2]
+    k = starts[0].shape[0]
+    frames = [list(x) for x in starts]  # each run's frames so far, (H, W) each
+    moved, actions = [], []
+    for t in range(T):
+        if t:
+            s_t = states[:, t] + torch.einsum("ksij,ksj->ki", transfer[:, t, :t], torch.stack(moved, 1))
+            views = p.view_gradient.motion(s_t, starts[0].dtype)  # (K, H, W)
+            j = slice(t + k - 1, t + k)  # decision t's frame among the frames the stacks show
+            for c, (s, r) in enumerate(zip(sims, runs, strict=True)):
+                x = patches[c] if patches[c].shape[0] == 1 else patches[c][j]
+                bg = s["frames"][j] + views[c:c + 1]
+                if placed is None:
+                    frame = _patch_frames(r.place, r.phi, bg, x, s_t[c:c + 1, :3], s["times"][j], s["occlusions"][j],
+                                          placed=(s["origins"][j], s["in_view"][j]))
+                else:
+                    surrogate = _patch_frames(r.plain, r.phi, bg, x, s_t[c:c + 1, :3], s["times"][j], s["occlusions"][j],
+                                              placed=(placed[c][0][j], placed[c][1][j]))
+                    frame = s["patched"][j] + (surrogate - surrogate.detach())
+                frames[c].append(frame[0])
+        a = p.policy.act(torch.stack([torch.stack(f[t:t + k]) for f in frames]))
+        a = values[:, t] + (a - a.detach())
+        moved.append(a - a.detach())
+        actions.append(a)
+    return torch.stack(actions, 1)
+
+
 def _batch(stacks: list[torch.Tensor]) -> torch.Tensor:
     """K runs' stacks (T, k, H, W) each -> (K * T, k, H, W), run after run."""
     return stacks[0] if len(stacks) == 1 else torch.cat(stacks)
@@ -413,6 +459,9 @@ def closed_loop_loss(p, patch: torch.Tensor, runs: Sequence[ConditionRun],
     if p.objective != "state" and K != 1:
         raise ValueError(f"attack.objective={p.objective!r} over {K} conditions: allowed only 'state' over more "
                          f"than one (the frame objective has the nominal run's target frame alone)")
+    if p.view_gradient is not None and not p.pose_gradient:
+        raise ValueError("view_gradient with pose_gradient=False: allowed only with pose_gradient=True (the car "
+                         "states' gradient comes through g's chain)")
     if exact and simulate is not None:
         raise ValueError("exact_gradient=True with a simulate of its own: allowed only pass 1 in this process "
                          "(its placements are pasted again, and only this process keeps them)")
@@ -447,7 +496,11 @@ def closed_loop_loss(p, patch: torch.Tensor, runs: Sequence[ConditionRun],
         transfer = g_transfer(p.world, states, actions)
         if any(s["ended"] is not None for s in sims):
             transfer = torch.stack([hold_after_end(transfer[c], s["ended"]) for c, s in enumerate(sims)])
-    if p.pose_gradient:
+    if p.pose_gradient and p.view_gradient is not None:  # the whole view's motion too, every hop (advrl/attack/view_gradient.py)
+        patches = drawn if exact else [r.condition.appear(patch) for r in runs]
+        actions = _recurrent_actions(p, sims, runs, [rows(x) for x in patches], [x[:k] for x in patched],
+                                     actions.detach(), states, transfer, None if exact else placed)
+    elif p.pose_gradient:
         chain = g_chain(states[:, :T], actions[:, :T - 1], transfer)  # states at decisions 0 .. T-1
         patched = []
         for c, (s, r) in enumerate(zip(sims, runs, strict=True)):

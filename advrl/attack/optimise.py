@@ -32,9 +32,10 @@ Two modes (`attack.mode`), each a problem the optimiser minimises (`advrl.attack
   gradient also runs through g into where the patch appears in later frames. The iteration is the
   one conditions pass (`advrl.attack.closed_loop`) at K = 1, the nominal condition; attack.eot's
   problem is the same pass over K conditions (`advrl.attack.eot.EotProblem`).
-- ``imagination`` (the unrolled model, `LossProblem` around `imagination_loss`): no simulator in
-  the loop. o_t are the world model's own predicted frames (upsampled to 96x96 for the policy),
-  the poses come from g, and the gradient runs back through all T steps.
+- ``imagination`` (the unrolled model): no simulator in the loop; the poses come from g and the
+  gradient runs back through all T steps. o_t are the differentiable renderer's frames of g's
+  states (`advrl.attack.unrolled`, the default), or with attack.imagination=vae the world model's
+  own predicted frames (upsampled to 96x96 for the policy; `LossProblem` around `imagination_loss`).
 
 Both are verified afterwards in the real simulator (`advrl.eval.window_rollout`).
 """
@@ -92,6 +93,11 @@ class AttackProblem:
     # False: the closed loop's gradient through the patch is the bilinear composite's (its values
     # stay the renderer model's, pass 1's); True: the renderer model's own (slower)
     exact_gradient: bool = False
+    # attack.view_gradient: pass 2's frames also carry how the whole view moves with the car state,
+    # the differentiable renderer's derivative along g's chain (an `advrl.attack.view_gradient.
+    # ViewGradient`, built on this problem; needs pose_gradient); None: their background is the
+    # simulator's, a constant
+    view_gradient: object = None
     # the batched pass's leading convolutions on channels-last tensors, where that gives the same
     # numbers bit for bit (checked once per batch size and thread count: `batched_actor`)
     channels_last: bool = True
@@ -100,6 +106,9 @@ class AttackProblem:
         self._grids: dict[tuple[int, int], PatchGrids] = {}
         self._actor = None
         self._batched: dict[tuple, Callable] = {}
+        if self.view_gradient is not None and not self.pose_gradient:
+            raise ValueError("view_gradient with pose_gradient=False: allowed only with pose_gradient=True (the car "
+                             "states' gradient comes through g's chain)")
         if self.objective not in OBJECTIVES:
             raise ValueError(f"attack.objective={self.objective!r}: allowed {', '.join(OBJECTIVES)}")
         if self.objective == "state" and (self.target_path is None or self.world.dynamics is None):

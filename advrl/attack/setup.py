@@ -102,6 +102,10 @@ class AttackSetup:
                           action_repeat=self.cfg.env.action_repeat, pose_gradient=a.pose_gradient,
                           objective=a.objective, exact_gradient=a.exact_gradient, target_path=self.target_path,
                           benign_path=self.benign_path)
+        if a.view_gradient:  # the renderer of the whole view's motion, on this window's track
+            from advrl.attack.view_gradient import ViewGradient
+
+            p.view_gradient = ViewGradient.build(p)
         return p
 
     def initial_patch(self, restart: int = 0) -> torch.Tensor:

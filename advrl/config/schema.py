@@ -360,6 +360,9 @@ class AttackConfig:
     init_std: float = 1.0          # N(0, init_std) then clamped into [-eps, eps], as the official code
     pose_gradient: bool = True     # gradients also through g into later car poses (see attack/optimise.py)
     exact_gradient: bool = False   # the closed loop's gradient of the renderer model itself (slower) instead of the bilinear composite's
+    # the closed loop's frames also carry, in the backward pass, how the whole view (road, grass, car,
+    # dashboard) moves with g's car states: the differentiable renderer's derivative (advrl/attack/view_gradient.py)
+    view_gradient: bool = False
     patience: int | None = None    # iterations without a new best, then back to the best patch, lr * lr_decay; null: plain Adam
     lr_decay: float = 0.5          # the back-tracking's step factor (down to 1/16 of lr)
     restarts: int = 1              # starting patches tried before the rest of the budget goes on from the best (1: one start)
@@ -435,6 +438,19 @@ class AttackConfig:
                     raise ConfigError(f"{key}={value!r} with attack.eot.samples={self.eot.samples}: the robust "
                                       f"patch is built for {key}={' or '.join(map(repr, allowed))} only")
         self._check_ensemble()
+        self._check_view_gradient()
+
+    def _check_view_gradient(self) -> None:
+        """attack.view_gradient=true: the closed loop's backward pass along g's chain, one line otherwise."""
+        if not self.view_gradient or BUILDING_MEMBER.get():  # an ensemble's other members leave it to closed_loop
+            return
+        if "closed_loop" not in self.members():
+            raise ConfigError(f"attack.view_gradient=true with attack.mode={self.mode}: allowed only with "
+                              f"attack.mode=closed_loop, or attack.mode=ensemble with closed_loop in attack.ensemble "
+                              f"(it is the closed loop's backward pass)")
+        if not self.pose_gradient:
+            raise ConfigError("attack.view_gradient=true with attack.pose_gradient=false: allowed only with "
+                              "attack.pose_gradient=true (the car states' gradient comes through g's chain)")
 
     def members(self) -> list[str]:
         """The methods this attack runs: attack.ensemble's under attack.mode=ensemble, else attack.mode."""

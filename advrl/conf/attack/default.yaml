@@ -14,6 +14,7 @@ patch_hw: [25, 30]
 init_std: 1.0
 pose_gradient: true   # gradient also flows through g into the later car poses
 exact_gradient: false # closed loop: the policy always sees the renderer model's frames; true: their own gradient too (about 2x slower), false: the bilinear composite's
+view_gradient: false  # closed loop: true: the backward pass also feels how the whole view (road, grass, car, dashboard) moves with g's car states (the differentiable renderer's derivative, through every decision: the policy's T calls one after another, slower; the values stay the simulator's) | false: the frames' background is a constant (needs pose_gradient)
 patience: null        # iterations without a new best loss, then back to the best patch with lr * lr_decay (null: plain Adam, the paper's)
 lr_decay: 0.5         # down to 1/16 of lr
 restarts: 1           # starting patches, each explore * iterations / restarts plain Adam iterations; the rest goes on from the best (1: one start)
@@ -56,3 +57,8 @@ search:               # attack.mode=search (advrl/attack/search.py): each step r
   lr: 0.1             # nes: Adam's step
 ensemble: [closed_loop, search]  # attack.mode=ensemble: its members in the order they run (closed_loop, search, imagination; at least two), each on its own budget (attack.iterations; the search attack.queries)
 ensemble_warm_start: true         # each member after the first starts from the best patch judged so far (false: from the initial patch)
+imagination: render   # attack.mode=imagination's unrolled model: render (the policy sees the differentiable renderer's frames of g's states: no simulator, no VAE) | vae (the world model's decoded frames, the paper's world model)
+view:                 # imagination=render: the ground its renderer draws (advrl/attack/unrolled.py)
+  map: rasterised     # rasterised (the track's polygons) | learned (the attacker's map: the recorded drives' frames back-projected to the ground)
+  texels_per_unit: 4.0  # the map's resolution, texels per world unit (4: frames as close to gymnasium's as at 8, a quarter of the texels)
+  rollouts: 8         # learned: recorded drives of the window it is built from (the benign one, the rest with steering noise)

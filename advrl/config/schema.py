@@ -332,7 +332,7 @@ class ViewConfig:
 
     map: str = "rasterised"
     texels_per_unit: float = 4.0  # the map's resolution, texels per world unit
-    rollouts: int = 8             # learned map: recorded drives of the window it is built from
+    rollouts: int = 32            # learned map: recorded drives of the window it is built from (fewer leave an attacked car's view uncovered)
 
     def __post_init__(self):
         check_choice("attack.view.map", self.map, VIEW_MAPS)

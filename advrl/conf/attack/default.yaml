@@ -61,4 +61,4 @@ imagination: render   # attack.mode=imagination's unrolled model: render (the po
 view:                 # imagination=render: the ground its renderer draws (advrl/attack/unrolled.py)
   map: rasterised     # rasterised (the track's polygons) | learned (the attacker's map: the recorded drives' frames back-projected to the ground)
   texels_per_unit: 4.0  # the map's resolution, texels per world unit (4: frames as close to gymnasium's as at 8, a quarter of the texels)
-  rollouts: 8         # learned: recorded drives of the window it is built from (the benign one, the rest with steering noise)
+  rollouts: 32        # learned: recorded drives of the window it is built from (the benign one, the rest with steering noise; fewer leave the attacked car's view uncovered)

@@ -35,18 +35,16 @@ from typing import ClassVar
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from advrl.attack.optimise import AttackProblem
 from advrl.attack.problem import IterationRecord
 from advrl.config.schema import ConfigError
 from advrl.envs.ground_map import VIEW_REACH, GroundMap, MapCoverageError, region_around
-from advrl.envs.view_renderer import ViewRenderer, ViewStateError
+from advrl.envs.view_renderer import PatchChange, ViewRenderer, ViewStateError
 from advrl.envs.window import EpisodeWindow
 from advrl.eval.objective import frame_loss, state_loss, untargeted_loss
-from advrl.geometry.camera import DASHBOARD_ROW, STATE_H, STATE_W
-from advrl.geometry.gray import GRAY_SCALE
-from advrl.geometry.view import SCENE_SIZE, over, pixel_to_world_matrix, sample_ground
+from advrl.geometry.camera import DASHBOARD_ROW, STATE_H, STATE_W, world_to_pixel_affine
+from advrl.geometry.view import SCENE_SIZE
 
 # World units beyond the view's reach that the map spans around the window's paths: room for an
 # attacked car that leaves them (a rasterised map costs little per unit; a learned one covers only
@@ -121,56 +119,48 @@ class PatchedView:
     """`ViewRenderer.frames(states, patch, phi)` for one Phi, the same numbers (tested), at less
     cost over an unroll of T decisions. Sampling is linear in the texture, so the renderer draws a
     frame's ground as the map's plus what the patch changes in it, a small texture around Phi
-    (`ViewRenderer._patch_change`); here that change is made once per rollout rather than once
-    per frame, and a frame whose view the change does not reach samples the map alone.
-
-    The renderer's pieces are its own: the prefiltered map (`ViewRenderer._base_texture`), the
-    patch's change, the ground's sampling (`sample_ground`), the car (`ViewRenderer._car`) and the
-    dashboard (`ViewRenderer.dashboard`).
+    (`ViewRenderer.patch_change`); here that change is made once per rollout rather than once
+    per frame, and a frame whose view the change does not reach samples the map alone
+    (`ViewRenderer.draw` draws either).
     """
 
     def __init__(self, renderer: ViewRenderer, phi):
         self.renderer = renderer
         self.phi = torch.as_tensor(np.asarray(phi, dtype=np.float64))
         renderer.ground.check_covers_phi(self.phi.numpy())
-        self.dtype = renderer.ground.texture.dtype
-        self.w2t = renderer.ground.world_to_texel.to(self.dtype)
+        self._corners: dict = {}  # the change's box -> its world corners (4, 2), float64
 
-    def change(self, patch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
-        """What the patch (1, 1, h, w) changes in the map: (its texture (hc, wc), world -> its
-        texel (3, 3), its world corners (4, 3) homogeneous), or None where it changes no texel."""
-        made = self.renderer._patch_change(patch.reshape(patch.shape[-2:]), self.phi)
-        if made is None:
-            return None
-        w2t, texture = made
-        hc, wc = texture.shape
-        corners = torch.tensor([[0.0, 0.0, 1.0], [wc, 0.0, 1.0], [wc, hc, 1.0], [0.0, hc, 1.0]], dtype=torch.float64)
-        world = corners @ torch.linalg.inv(w2t).T  # texel (col, row) of the change -> world
-        return texture, w2t.to(self.dtype), world.float()
+    def change(self, patch: torch.Tensor) -> PatchChange | None:
+        """What the patch (1, 1, h, w) changes in the map (`ViewRenderer.patch_change`), or None
+        where it changes no texel."""
+        return self.renderer.patch_change(patch.reshape(patch.shape[-2:]), self.phi)
+
+    def corners(self, change: PatchChange) -> np.ndarray:
+        """(4, 2) float64: the world corners of the change's texture (the same for every patch)."""
+        world = self._corners.get(change.box)
+        if world is None:
+            hc, wc = change.texture.shape
+            texel = np.array([[0.0, 0.0, 1.0], [wc, 0.0, 1.0], [wc, hc, 1.0], [0.0, hc, 1.0]])
+            world = self._corners[change.box] = (texel @ np.linalg.inv(change.world_to_texel.detach().cpu().numpy()).T)[:, :2]
+        return world
 
     @staticmethod
-    def in_view(states: torch.Tensor, corners: torch.Tensor) -> bool:
-        """Whether the world box `corners` (4, 3) reaches into any of these states' scenes."""
-        with torch.no_grad():
-            m = torch.linalg.inv(pixel_to_world_matrix(states[:, :3].detach().float()))  # world -> state pixel
-            uv = torch.einsum("bij,pj->bpi", m, corners)[..., :2]  # (B, 4, 2)
-            lo, hi = uv.amin(1), uv.amax(1)
-            rows, cols = SCENE_SIZE
-            return bool(((hi[:, 0] > 0) & (lo[:, 0] < cols) & (hi[:, 1] > 0) & (lo[:, 1] < rows)).any())
+    def in_view(states: torch.Tensor, corners: np.ndarray) -> bool:
+        """Whether the world box `corners` (4, 2) reaches into any of these (B, 8) states' scenes
+        (at full zoom), in NumPy: one frame's test costs less than a torch op."""
+        pose = states[:, :3].detach().cpu().numpy().astype(np.float64)
+        uv = np.einsum("bij,pj->bpi", world_to_pixel_affine(pose)[:, :2],
+                       np.concatenate([corners, np.ones((len(corners), 1))], 1))  # (B, 4, 2)
+        lo, hi = uv.min(1), uv.max(1)
+        rows, cols = SCENE_SIZE
+        return bool(((hi[:, 0] > 0) & (lo[:, 0] < cols) & (hi[:, 1] > 0) & (lo[:, 1] < rows)).any())
 
-    def frames(self, states: torch.Tensor, change=None) -> torch.Tensor:
+    def frames(self, states: torch.Tensor, change: PatchChange | None = None) -> torch.Tensor:
         """(B, 8) car states (t >= 1 s, full zoom) and the patch's `change` (None: no patch) ->
         (B, 96, 96) normalised gray, differentiable in the states and the change."""
-        r = self.renderer
-        pose = states[:, :3].to(self.dtype)
-        scene = sample_ground(r._base_texture, self.w2t, pose, None, r.supersample)[:, 0]
-        if change is not None and self.in_view(states, change[2]):
-            texture, w2t, _ = change
-            scene = scene + sample_ground(texture, w2t, pose, None, r.supersample, padding_mode="zeros")[:, 0]
-        alpha, colour = r._car(states[:, 6].to(self.dtype))
-        colour = F.pad(colour / GRAY_SCALE - alpha, r._car_pad)  # premultiplied normalised gray
-        scene = over(scene, colour, F.pad(alpha, r._car_pad), premultiplied=True)
-        return torch.cat([scene, r.dashboard(states).to(scene.dtype)], dim=1)
+        if change is not None and not self.in_view(states, self.corners(change)):
+            change = None
+        return self.renderer.draw(states, change)
 
 
 @dataclass

@@ -31,6 +31,12 @@ the patch and in the state (pose, velocity, yaw rate, steering):
 - the reward digits (columns 0..11 of the strip): not a function of the state; a fixed block
   given to the renderer (`digits_block` of a reward, by default 0) or per call.
 
+For many frames with one patch (an unroll's T decisions, drawn one at a time), `patch_change`
+makes the patch's change of the map once (a `PatchChange`) and `draw` draws checked states with
+it; every state-independent tensor (the sampling offsets, the car's layers laid on the scene, the
+dashboard's affine map of the state and its fixed coverage) is made once per renderer, so a frame
+costs few torch ops (tests/envs/test_view_renderer.py::test_a_frame_is_a_small_graph).
+
 States in the zoom animation (``t < 1`` s) are refused, and so are states whose view reads ground
 the map does not cover (`advrl.envs.ground_map.MapCoverageError`, naming the uncovered area).
 tests/envs/test_view_renderer_parity.py measures it against gymnasium's own renderer.
@@ -40,6 +46,7 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -70,14 +77,29 @@ from advrl.geometry.camera import (
     WINDOW_W,
 )
 from advrl.geometry.gray import GRAY_SCALE, GRAY_WEIGHTS
-from advrl.geometry.view import box_blur, interval_coverage, over, pixel_to_world_matrix, sample_ground
+from advrl.geometry.view import (
+    GroundSampler,
+    box_blur,
+    cells_coverage,
+    interval_coverage,
+    pixel_to_world_matrix,
+)
 
-__all__ = ["ViewRenderer", "ViewStateError", "car_layers", "digits_block", "CAR_STEERS", "WHEEL_RADIUS",
-           "PIXEL_FOOTPRINT"]
+__all__ = ["ViewRenderer", "ViewStateError", "PatchChange", "car_layers", "digits_block", "CAR_STEERS",
+           "WHEEL_RADIUS", "PIXEL_FOOTPRINT"]
 
 
 class ViewStateError(ValueError):
     """A car state the view renderer does not draw (zoom animation, bad shape)."""
+
+
+@dataclass(frozen=True)
+class PatchChange:
+    """What a patch changes in a renderer's prefiltered map (`ViewRenderer.patch_change`)."""
+
+    texture: torch.Tensor  # (hc, wc) the change, zero on its outer texels inside the map
+    world_to_texel: torch.Tensor  # (3, 3) float64: world (x, y, 1) -> the change's texel (col, row, 1)
+    box: tuple[int, int, int, int]  # (row0, row1, col0, col1): where it lies in the map's texture
 
 
 # The car's box in the ego view (output pixels): fast_renderer's CAR_BOX grown by a pixel, for
@@ -174,6 +196,41 @@ def car_layers(steers: tuple = tuple(CAR_STEERS), sub: int = CAR_SUB, phases: in
     return np.stack(alphas), np.stack(colours)
 
 
+class _PaintedStrip(torch.autograd.Function):
+    """The bars painted in order over the black strip, as normalised gray: ``(B, K, H, W)``
+    coverage, ``(K, 3)`` colours, ``(3,)`` gray weights over `GRAY_SCALE` -> ``(B, H, W)``
+    ``sum_c weight_c max(rgb_c - 2, 0) - 1`` (smoothscale's darkening), ``rgb`` each bar over
+    what the earlier ones made (``rgb = rgb + cover_k (colour_k - rgb)``).
+
+    Its backward is the closed form: the image rises with bar k's coverage by ``(colour_k -
+    under_k)`` (``under_k``: what the earlier bars made) times ``prod_{j > k} (1 - cover_j)`` (the
+    share the later bars leave); what autograd would take from a chain of 2 K ops per frame in a
+    few. Differentiable in ``cover`` only (the colours and weights are constants).
+    """
+
+    @staticmethod
+    def forward(ctx, cover, colours, weights):
+        under = []
+        rgb = torch.zeros(*cover.shape[:1], *cover.shape[2:], 3, dtype=cover.dtype, device=cover.device)
+        for k in range(cover.shape[1]):
+            under.append(rgb)
+            rgb = torch.lerp(rgb, colours[k], cover[:, k, :, :, None])  # (B, H, W, 3)
+        lit = rgb - _DARKENING
+        ctx.save_for_backward(cover, torch.stack(under, 1), lit, colours, weights)
+        return lit.clamp(min=0.0) @ weights - 1.0
+
+    @staticmethod
+    def backward(ctx, grad):
+        cover, under, lit, colours, weights = ctx.saved_tensors
+        g = grad[..., None] * weights * (lit >= 0).to(grad.dtype)  # (B, H, W, 3): d gray / d rgb
+        left = [torch.ones_like(cover[:, 0])]  # prod over j > k of (1 - cover_j), from the last bar down
+        for k in range(cover.shape[1] - 1, 0, -1):
+            left.append(left[-1] * (1.0 - cover[:, k]))
+        left = torch.stack(left[::-1], 1)  # (B, K, H, W)
+        rise = ((colours[None, :, None, None, :] - under) * g[:, None]).sum(-1)  # (B, K, H, W)
+        return left * rise, None, None
+
+
 def digits_block(reward: float) -> np.ndarray:
     """``(12, w)`` float32 normalised gray: the reward digits gymnasium draws at the strip's left
     end (``f"{reward:04.0f}"``, w = 12 columns for up to 4 characters), as its smoothscale gives
@@ -224,7 +281,8 @@ class ViewRenderer:
         self.ground = ground
         self.supersample = int(supersample)
         self.prefilter = float(prefilter)
-        self._base_texture = box_blur(ground.texture, self.prefilter * ground.texels_per_unit)
+        self.base_texture = box_blur(ground.texture, self.prefilter * ground.texels_per_unit)
+        """``(H, W)`` the map's texture box-filtered over ``prefilter`` (the map's own where that is 0)."""
         self._patch_blur_texels = self.patch_prefilter * ground.texels_per_unit
         self.bar_softness = float(bar_softness)
         self.device = device = ground.texture.device  # the renderer's tensors live with the map's
@@ -233,7 +291,8 @@ class ViewRenderer:
         self._car_alpha = torch.from_numpy(alpha).to(device)
         self._car_colour = torch.from_numpy(colour).to(device)
         col0, row0, cols, rows = CAR_BOX
-        self._car_pad = (col0, STATE_W - col0 - cols, row0, DASHBOARD_ROW - row0 - rows)
+        self.car_pad = (col0, STATE_W - col0 - cols, row0, DASHBOARD_ROW - row0 - rows)
+        """`F.pad`'s ``(left, right, top, bottom)`` that lays the car's `CAR_BOX` layers on the scene."""
         # state pixels whose view the coverage check reads: every other one of the scene's (the
         # share of them uncovered estimates the view's), less the car's box; the scene's corners
         check = np.zeros((DASHBOARD_ROW, STATE_W), dtype=bool)
@@ -243,29 +302,79 @@ class ViewRenderer:
         corners = np.array([[0, 0], [STATE_W, 0], [0, DASHBOARD_ROW], [STATE_W, DASHBOARD_ROW]], dtype=np.float64)
         self._check_pixels = torch.from_numpy(np.stack([ii + 0.5, jj + 0.5], -1).astype(np.float32)).to(device)
         self._view_corners = torch.from_numpy(corners).to(device)
-        self._col_edges = (torch.arange(STATE_W + 1, dtype=torch.float64) / SX).to(device)  # window pixels
-        self._row_edges = (torch.arange(DASHBOARD_ROW, STATE_H + 1, dtype=torch.float64) / SY).to(device)
+        self._samplers: dict = {}  # (dtype, the patch change's box or None) -> GroundSampler
+        self._car_scene: dict = {}  # dtype -> `_car_scene_layers`
+        self._bar_cache: dict = {}  # dtype -> `_bar_constants`
+        self._bar_constants64 = self._dashboard_constants()
+
+    def _dashboard_constants(self) -> dict:
+        """The dashboard's state-independent tensors, float64 (`_bar_constants` converts them).
+
+        The bars' values and moving ends are one affine map of a few products of the state
+        (`_bar_features`); each bar's coverage of the strip is the product of its row and column
+        coverage, one of them fixed; both axes' cells are taken in one `cells_coverage` call.
+        """
+        f64 = {"dtype": torch.float64}
         # gymnasium's bars (window pixels after the flip): a vertical one spans columns
         # [int(place s), int((place + 1) s)] and rows from its foot (row H - h = 780) to
         # H - h - h * gain * value; a horizontal one rows [H - 4h, H - 2h] and columns from
         # place * s to (place + gain * value) * s (pygame fills the truncated ends inclusively)
-        f64 = {"dtype": torch.float64, "device": device}
+        nv, nb = len(_VERTICAL), len(_BAR_COLORS)
         foot = WINDOW_H - _H
         vertical = [(float(int(p * _S)), float(int((p + 1) * _S) + 1)) for p, _ in _VERTICAL]
         horizontal = [(float(int(WINDOW_H - 4 * _H)), float(int(WINDOW_H - 2 * _H) + 1))] * len(_HORIZONTAL)
-        self._bar_fixed = torch.tensor(vertical + horizontal, **f64)  # (7, 2): the axis that does not move
-        self._bar_base = torch.tensor([foot] * len(_VERTICAL) + [p * _S for p, _ in _HORIZONTAL], **f64)
-        self._bar_gain = torch.tensor([-_H * g for g in _VERTICAL_GAINS] + [_S * g for g in _HORIZONTAL_GAINS], **f64)
-        self._bar_min = torch.tensor([DASHBOARD_TOP_WINDOW] * len(_VERTICAL) + [0.0] * len(_HORIZONTAL), **f64)
-        self._bar_max = torch.tensor([WINDOW_H] * len(_VERTICAL) + [WINDOW_W] * len(_HORIZONTAL), **f64)
-        fixed = self._bar_fixed
-        nv = len(_VERTICAL)
-        self._cols_v = interval_coverage(fixed[:nv, 0], fixed[:nv, 1], self._col_edges, self.bar_softness)  # (5, 96)
-        self._rows_h = interval_coverage(fixed[nv:, 0], fixed[nv:, 1], self._row_edges, self.bar_softness)  # (2, 12)
-        self._bar_rgb = torch.tensor(_BAR_COLORS, **f64)  # (7, 3)
-        self._wheel_pos = torch.tensor(WHEELPOS, **f64) * SIZE  # (4, 2) hull frame
-        self._gray_weights = torch.as_tensor(GRAY_WEIGHTS, dtype=torch.float64).to(device)
-        self._bar_cache: dict = {}  # dtype -> `_bar_constants`
+        fixed = torch.tensor(vertical + horizontal, **f64)  # (7, 2): the axis that does not move
+        base = torch.tensor([foot] * nv + [p * _S for p, _ in _HORIZONTAL], **f64)
+        gain = torch.tensor([-_H * g for g in _VERTICAL_GAINS] + [_S * g for g in _HORIZONTAL_GAINS], **f64)
+        low = torch.tensor([DASHBOARD_TOP_WINDOW] * nv + [0.0] * len(_HORIZONTAL), **f64)
+        high = torch.tensor([WINDOW_H] * nv + [WINDOW_W] * len(_HORIZONTAL), **f64)
+        # features (`_bar_features`): speed, v (x) (cos h, sin h) (4), those (x) (cos steer, sin
+        # steer) (8), yaw (cos steer, sin steer) (2), yaw, steer -> the values: speed, the four
+        # wheels' omega (rolling along their own heading, the front ones turned by the steering:
+        # omega = (cos(a) (vly + yaw px) - sin(a) (vlx - yaw py)) / WHEEL_RADIUS, with the hull's
+        # velocity in its frame vlx = vx cos h + vy sin h, vly = vy cos h - vx sin h), steer, yaw
+        values = torch.zeros(17, nb, **f64)
+        values[0, 0] = 1.0
+        m1 = {("x", "c"): 1, ("x", "s"): 2, ("y", "c"): 3, ("y", "s"): 4}  # v_i * (cos h, sin h)_j
+        m2 = {(k, trig): 5 + 2 * (m1[k] - 1) + (trig == "s") for k in m1 for trig in "cs"}  # ... * steer's
+        for i, (px, py) in enumerate(np.asarray(WHEELPOS, dtype=np.float64) * SIZE):
+            col = 1 + i
+            if i < 2:  # front: cos(steer) vly - sin(steer) vlx + yaw (cos(steer) px + sin(steer) py)
+                values[m2[("y", "c"), "c"], col] += 1.0
+                values[m2[("x", "s"), "c"], col] -= 1.0
+                values[m2[("x", "c"), "s"], col] -= 1.0
+                values[m2[("y", "s"), "s"], col] -= 1.0
+                values[13, col], values[14, col] = px, py
+            else:  # rear: vly + yaw px
+                values[m1[("y", "c")], col], values[m1[("x", "s")], col] = 1.0, -1.0
+                values[15, col] = px
+            values[:, col] /= WHEEL_RADIUS
+        values[16, nv], values[15, nv + 1] = 1.0, 1.0  # the steering, the yaw rate
+        # gymnasium's end (base + gain * value), truncated by pygame: taken at its mean, half a
+        # window pixel each side; lo = max(min(end - 0.5, base), low), hi = min(max(end + 0.5,
+        # base + 1), high): clamps, low <= base and base + 1 <= high
+        weights = torch.cat([values, values * gain, values * gain], 1)  # (17, 21)
+        bias = torch.cat([torch.zeros(nb, **f64), base - 0.5, base + 0.5])
+        ends_min, ends_max = torch.cat([low, base + 1.0]), torch.cat([base, high])
+        col_edges = torch.arange(STATE_W + 1, **f64) / SX  # window pixels
+        row_edges = torch.arange(DASHBOARD_ROW, STATE_H + 1, **f64) / SY
+        rows = STATE_H - DASHBOARD_ROW
+        # the cells of both axes: the strip's rows, then its columns
+        starts, ends = torch.cat([row_edges[:-1], col_edges[:-1]]), torch.cat([row_edges[1:], col_edges[1:]])
+        # the fixed axis' coverage (columns of the vertical bars, rows of the horizontal ones)
+        fixed_cover = torch.zeros(nb, rows + STATE_W, **f64)
+        fixed_cover[:nv, rows:] = interval_coverage(fixed[:nv, 0], fixed[:nv, 1], col_edges, self.bar_softness)
+        fixed_cover[nv:, :rows] = interval_coverage(fixed[nv:, 0], fixed[nv:, 1], row_edges, self.bar_softness)
+        is_fixed = torch.zeros(nb, rows + STATE_W, dtype=torch.bool)
+        is_fixed[:nv, rows:] = True
+        is_fixed[nv:, :rows] = True
+        gray = torch.as_tensor(GRAY_WEIGHTS, **f64)
+        return {
+            "weights": weights, "bias": bias, "ends_min": ends_min, "ends_max": ends_max,
+            "starts": starts, "ends": ends, "fixed_cover": fixed_cover, "is_fixed": is_fixed,
+            "fixed": fixed, "rgb": torch.tensor(_BAR_COLORS, **f64),
+            "gray": gray / GRAY_SCALE,
+        }
 
     @staticmethod
     def _digits(digits) -> torch.Tensor:
@@ -359,33 +468,47 @@ class ViewRenderer:
             raise ValueError("a patch needs its world corners phi (4, 2)")
         if check:
             self.check_coverage(states)
-        scene = self.scene(states, patch, phi)
-        dash = self.dashboard(states, digits)
-        return torch.cat([scene, dash.to(scene.dtype)], dim=1)
+        change = None if patch is None else self.patch_change(patch, phi)
+        return self.draw(states, change, digits)
 
-    def scene(self, states: torch.Tensor, patch: torch.Tensor | None = None, phi=None) -> torch.Tensor:
-        """``(B, 84, 96)``: the ground (with the patch at Phi, if given) sampled through psi, the
-        car over it (no coverage checks)."""
-        ground = self.ground
-        dtype = ground.texture.dtype
-        pose = states[:, :3].to(dtype)
-        g = sample_ground(self._base_texture, ground.world_to_texel.to(dtype), pose, None, self.supersample)
+    def draw(self, states: torch.Tensor, change: PatchChange | None = None, digits=None) -> torch.Tensor:
+        """``(B, 96, 96)``: `frames` of checked ``(B, 8)`` states on the renderer's device, with a
+        patch's `PatchChange` (made once for any number of calls) or None, in the texture's dtype."""
+        scene = self.scene(states, change=change)
+        return torch.cat([scene, self.dashboard(states, digits).to(scene.dtype)], dim=1)
+
+    def scene(self, states: torch.Tensor, patch: torch.Tensor | None = None, phi=None,
+              change: PatchChange | None = None) -> torch.Tensor:
+        """``(B, 84, 96)``: the ground (with the patch at Phi, or its `change`, if given) sampled
+        through psi, the car over it (no coverage checks)."""
+        dtype = self.base_texture.dtype
         if patch is not None:
-            change = self._patch_change(patch, phi)
-            if change is not None:  # sampling is linear in the texture: add what the patch changes
-                w2t, texture = change
-                g = g + sample_ground(texture, w2t.to(dtype), pose, None, self.supersample, padding_mode="zeros")
-        g = g[:, 0]  # (B, 84, 96)
-        alpha, colour = self._car(states[:, 6].to(dtype))
-        pad = self._car_pad
-        colour = F.pad(colour / GRAY_SCALE - alpha, pad)  # premultiplied normalised gray
-        alpha = F.pad(alpha, pad)
-        return over(g, colour, alpha, premultiplied=True)
+            change = self.patch_change(patch, phi)
+        pose = states[:, :3].to(dtype)
+        if change is None:
+            ground = self._sampler(dtype, None)([self.base_texture], pose)
+        else:  # sampling is linear in the texture: add what the patch changes
+            ground = self._sampler(dtype, change)([self.base_texture, change.texture.to(dtype)], pose)
+        return self.draw_car(ground, states[:, 6].to(dtype))
 
-    def _patch_change(self, patch: torch.Tensor, phi) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """What the patch changes in the filtered texture, as a small texture of its own:
-        ``(world_to_texel (3, 3), change (h, w))``, zero on its outer texels inside the map (so
-        that sampling it with zero padding adds exactly the change); None if no texel changes.
+    def _sampler(self, dtype: torch.dtype, change: PatchChange | None) -> GroundSampler:
+        """The `GroundSampler` of the prefiltered map (and of a change at its box), made once."""
+        key = (dtype, None if change is None else change.box)
+        sampler = self._samplers.get(key)
+        if sampler is None:
+            w2t, shapes = [self.ground.world_to_texel], [tuple(self.base_texture.shape)]
+            if change is not None:
+                w2t.append(change.world_to_texel)
+                shapes.append(tuple(change.texture.shape))
+            sampler = self._samplers[key] = GroundSampler(w2t, shapes, supersample=self.supersample,
+                                                          dtype=dtype, device=self.device)
+        return sampler
+
+    def patch_change(self, patch: torch.Tensor, phi) -> PatchChange | None:
+        """What the patch ``(h, w)`` at ``phi`` (``(4, 2)`` world corners) changes in the filtered
+        texture, as a small texture of its own (a `PatchChange`, zero on its outer texels inside
+        the map, so that sampling it with zero padding adds exactly the change); None if no texel
+        changes. Differentiable in ``patch``; its place depends on Phi and the patch's shape only.
 
         The change (the painted texels less the map's) is filtered over the whole ``patch_prefilter``:
         the cells are sharp even where the map's ground is already a pixels' mean."""
@@ -398,58 +521,88 @@ class ViewRenderer:
         change = box_blur(window - self.ground.texture[r0:r1, c0:c1], width)
         shift = torch.eye(3, dtype=torch.float64)
         shift[0, 2], shift[1, 2] = -c0, -r0  # texel (col, row) of the map -> of the change
-        return shift @ self.ground.world_to_texel, change
+        return PatchChange(change, shift @ self.ground.world_to_texel.to(torch.float64), box)
 
-    def _car(self, steer: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(B,)`` steering -> the car's ``(B, rows, cols)`` alpha and premultiplied luma, linear
-        in the steering between the `CAR_STEERS` layers."""
+    def car(self, steer: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B,)`` steering -> the car's ``(B, rows, cols)`` alpha and premultiplied luma (0..255)
+        over `CAR_BOX` (`car_pad` lays them on the scene), linear in the steering between the
+        `CAR_STEERS` layers."""
         a, c = self._car_alpha.to(steer.dtype), self._car_colour.to(steer.dtype)
+        i0, frac = self._car_steer(steer)
+        frac = frac[:, None, None]
+        return a[i0] + frac * (a[i0 + 1] - a[i0]), c[i0] + frac * (c[i0 + 1] - c[i0])
+
+    @staticmethod
+    def _car_steer(steer: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B,)`` steering -> the `CAR_STEERS` layer below it ``(B,)`` long and the share ``(B,)``
+        of the way to the next one (the ends clamped)."""
         s0, step = float(CAR_STEERS[0]), float(CAR_STEERS[1] - CAR_STEERS[0])
         pos = ((steer - s0) / step).clamp(0.0, len(CAR_STEERS) - 1.0)
         i0 = pos.detach().floor().clamp(max=len(CAR_STEERS) - 2).long()
-        frac = (pos - i0.to(pos.dtype))[:, None, None]
-        return a[i0] + frac * (a[i0 + 1] - a[i0]), c[i0] + frac * (c[i0 + 1] - c[i0])
+        return i0, pos - i0.to(pos.dtype)
+
+    def _car_scene_layers(self, dtype: torch.dtype) -> torch.Tensor:
+        """``(S - 1, 2, 2, 84, 96)``: at each `CAR_STEERS` layer k, (the layer, the next one less
+        it) of (the car's transmittance ``1 - alpha``, its premultiplied normalised gray), laid on
+        the scene (made once per dtype)."""
+        layers = self._car_scene.get(dtype)
+        if layers is None:
+            a, c = self._car_alpha, self._car_colour
+            both = torch.stack([F.pad(1.0 - a, self.car_pad, value=1.0), F.pad(c / GRAY_SCALE - a, self.car_pad)], 1)
+            layers = self._car_scene[dtype] = torch.stack([both[:-1], both[1:] - both[:-1]], 1).to(dtype)
+        return layers
+
+    def draw_car(self, ground: torch.Tensor, steer: torch.Tensor) -> torch.Tensor:
+        """The car over ``(B, 84, 96)`` ground at ``(B,)`` steering angles (`car`, `over`): ``(B, 84, 96)``."""
+        i0, frac = self._car_steer(steer)
+        pair = self._car_scene_layers(ground.dtype)[i0]  # (B, 2, 2, 84, 96)
+        layer = torch.addcmul(pair[:, 0], pair[:, 1], frac[:, None, None, None])  # (B, 2, 84, 96)
+        return torch.addcmul(layer[:, 1], ground, layer[:, 0])  # ground (1 - alpha) + premultiplied car
 
     def bar_values(self, states: torch.Tensor) -> torch.Tensor:
         """``(B, 7)`` what gymnasium's bars show, in painter's order: the speed, the four wheels'
         angular speeds (modelled as rolling, see the module docstring), the steering angle and the
         yaw rate. Differentiable in ``states``."""
-        heading, vx, vy, yaw, steer = states[:, 2], states[:, 3], states[:, 4], states[:, 5], states[:, 6]
-        speed = torch.sqrt(vx * vx + vy * vy + 1e-12)
-        # the hull's velocity in its own frame; a wheel at r moves at v + yaw x r, and rolls along
-        # its own heading (the front wheels turned by the steering)
-        ch, sh = torch.cos(heading), torch.sin(heading)
-        vlx, vly = vx * ch + vy * sh, -vx * sh + vy * ch
-        wp = self._bar_constants(states.dtype)["wheels"]
-        wvx = vlx[:, None] - yaw[:, None] * wp[None, :, 1]  # (B, 4)
-        wvy = vly[:, None] + yaw[:, None] * wp[None, :, 0]
-        zero = torch.zeros_like(steer)
-        ang = torch.stack([steer, steer, zero, zero], -1)
-        omega = (torch.cos(ang) * wvy - torch.sin(ang) * wvx) / WHEEL_RADIUS
-        return torch.cat([speed[:, None], omega, steer[:, None], yaw[:, None]], -1)
+        dtype = torch.promote_types(states.dtype, torch.float32)
+        return self._bar_affine(states.to(dtype))[:, :len(_BAR_COLORS)]
 
-    def _bar_ends(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The bars' moving ends: ``(lo, hi)`` ``(B, 7)`` window pixels along each bar's axis
-        (rows for the five vertical bars, columns for the two horizontal ones), and ``(B, 7)``
-        whether gymnasium draws the bar (its value above 1e-4)."""
-        values = self.bar_values(states)
-        c = self._bar_constants(values.dtype)
-        end = c["base"] + c["gain"] * values  # gymnasium's end, truncated by pygame: taken at its mean
-        lo = torch.minimum(end - 0.5, c["base"]).clamp(min=c["min"])
-        hi = torch.maximum(end + 0.5, c["base"] + 1.0).clamp(max=c["max"])
-        return lo, hi, values.detach().abs() > _BAR_MIN
+    def _bar_affine(self, states: torch.Tensor) -> torch.Tensor:
+        """``(B, 21)``: the bars' values (7), then their moving ends less and plus half a window
+        pixel (7 each), unclamped: one affine map of `_bar_features`."""
+        c = self._bar_constants(states.dtype)
+        return torch.addmm(c["bias"], self._bar_features(states), c["weights"])
+
+    @staticmethod
+    def _bar_features(states: torch.Tensor) -> torch.Tensor:
+        """``(B, 17)``: the speed, ``v (x) (cos h, sin h)``, those times ``(cos, sin)`` of the
+        steering, the yaw rate times those, the yaw rate and the steering (see
+        `_dashboard_constants`)."""
+        batch = len(states)
+        trig = torch.cat([torch.cos(states[:, 2:7:4]), torch.sin(states[:, 2:7:4])], 1).view(batch, 2, 2)
+        heading, steering = trig[:, :, 0], trig[:, :, 1]  # (cos, sin) of each
+        v = states[:, 3:5]
+        m1 = v[:, :, None] * heading[:, None, :]  # (B, 2, 2): (vx, vy) x (cos h, sin h)
+        m2 = m1.reshape(batch, 4, 1) * steering[:, None, :]  # (B, 4, 2)
+        yaw = states[:, 5:6]
+        speed = torch.sqrt((v * v).sum(1, keepdim=True) + 1e-12)
+        return torch.cat([speed, m1.reshape(batch, 4), m2.reshape(batch, 8), yaw * steering, states[:, 5:7]], 1)
+
+    def _bar_ends(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The bars' moving ends: ``(B, 14)`` window pixels along each bar's axis (rows for the
+        five vertical bars, columns for the two horizontal ones), the 7 ``lo`` then the 7 ``hi``,
+        and ``(B, 7)`` whether gymnasium draws the bar (its value above 1e-4)."""
+        c = self._bar_constants(states.dtype)
+        e = self._bar_affine(states)
+        nb = len(_BAR_COLORS)
+        ends = torch.clamp(e[:, nb:], min=c["ends_min"], max=c["ends_max"])
+        return ends, e[:, :nb].detach().abs() > _BAR_MIN
 
     def _bar_constants(self, dtype: torch.dtype) -> dict:
         """The dashboard's constants in ``dtype`` (converted once)."""
         c = self._bar_cache.get(dtype)
         if c is None:
-            c = self._bar_cache[dtype] = {
-                "base": self._bar_base.to(dtype), "gain": self._bar_gain.to(dtype), "min": self._bar_min.to(dtype),
-                "max": self._bar_max.to(dtype), "fixed": self._bar_fixed.to(dtype), "rgb": self._bar_rgb.to(dtype),
-                "cols_v": self._cols_v.to(dtype)[:, None, :], "rows_h": self._rows_h.to(dtype)[:, :, None],
-                "col_edges": self._col_edges.to(dtype), "row_edges": self._row_edges.to(dtype),
-                "gray": self._gray_weights.to(dtype), "wheels": self._wheel_pos.to(dtype),
-            }
+            c = self._bar_cache[dtype] = {k: v.to(self.device) if v.dtype == torch.bool else v.to(self.device, dtype)
+                                          for k, v in self._bar_constants64.items()}
         return c
 
     def bar_boxes(self, states: torch.Tensor) -> torch.Tensor:
@@ -457,7 +610,9 @@ class ViewRenderer:
         flip, in painter's order: speed, the four ABS sensors, steering, gyro (an undrawn bar:
         an empty box)."""
         dtype = torch.promote_types(states.dtype, torch.float32)
-        lo, hi, drawn = self._bar_ends(states.to(dtype))
+        ends, drawn = self._bar_ends(states.to(dtype))
+        nb = len(_BAR_COLORS)
+        lo, hi = ends[:, :nb], ends[:, nb:]
         fixed = self._bar_constants(dtype)["fixed"].expand(len(lo), -1, -1)  # (B, 7, 2): the other axis
         v = slice(0, len(_VERTICAL))
         h = slice(len(_VERTICAL), None)
@@ -470,24 +625,19 @@ class ViewRenderer:
     def dashboard(self, states: torch.Tensor, digits=None) -> torch.Tensor:
         """``(B, 12, 96)`` normalised gray: the strip, its bars and the digits (no checks)."""
         dtype = torch.promote_types(states.dtype, torch.float32)
-        lo, hi, drawn = self._bar_ends(states.to(dtype))
+        ends, drawn = self._bar_ends(states.to(dtype))
         c = self._bar_constants(dtype)
-        nv, soft = len(_VERTICAL), self.bar_softness
-        # each bar's coverage: its moving axis from the state, the other fixed (made once)
-        rows_v = interval_coverage(lo[:, :nv], hi[:, :nv], c["row_edges"], soft)  # (B, 5, 12)
-        cols_h = interval_coverage(lo[:, nv:], hi[:, nv:], c["col_edges"], soft)  # (B, 2, 96)
-        cover = torch.cat([rows_v[..., :, None] * c["cols_v"], c["rows_h"] * cols_h[..., None, :]], dim=1)  # (B, 7, 12, 96)
-        cover = cover * drawn[..., None, None].to(dtype)
-        # painter's order over the black strip: a bar shows where no later one covers it
-        keep = torch.flip(torch.cumprod(torch.flip(1.0 - cover, [1]), dim=1), [1])  # prod over j >= k
-        later = torch.cat([keep[:, 1:], torch.ones_like(keep[:, :1])], dim=1)  # prod over j > k
-        rgb = torch.einsum("bkhw,kc->bchw", cover * later, c["rgb"])
-        luma = torch.einsum("bchw,c->bhw", (rgb - _DARKENING).clamp(min=0.0), c["gray"])
-        gray = luma / GRAY_SCALE - 1.0
+        batch, nb, rows = len(states), len(_BAR_COLORS), STATE_H - DASHBOARD_ROW
+        # each bar's coverage of the strip's rows and columns: its moving axis from the state
+        # (both axes' cells in one call), the other fixed (made once); an undrawn bar covers nothing
+        moving = cells_coverage(ends[:, :nb], ends[:, nb:], c["starts"], c["ends"], self.bar_softness)  # (B, 7, 108)
+        axes = torch.where(c["is_fixed"], c["fixed_cover"], moving) * drawn[..., None].to(dtype)
+        cover = axes[..., :rows, None] * axes[..., None, rows:]  # (B, 7, 12, 96)
+        gray = _PaintedStrip.apply(cover, c["rgb"], c["gray"])
         d = self.digits if digits is None else self._digits(digits)
         d = d.to(device=gray.device, dtype=gray.dtype)
         width = d.shape[-1]
-        d = d.expand(len(states), -1, -1) if d.dim() == 2 else d
-        if d.shape[0] != len(states):
-            raise ValueError(f"digits has batch size {d.shape[0]} but states has {len(states)}")
+        d = d.expand(batch, -1, -1) if d.dim() == 2 else d
+        if d.shape[0] != batch:
+            raise ValueError(f"digits has batch size {d.shape[0]} but states has {batch}")
         return torch.cat([d, gray[..., width:]], dim=-1)

@@ -11,7 +11,9 @@ takes and returns batched tensors and is differentiable in its floating inputs.
   averaged: gymnasium's smoothscale is an area average of its window, and the sub-samples' mean
   is that average's quadrature. Gradients reach the pose through the sampling grid (an affine
   map of the pose: `pixel_to_world_matrix`). `box_blur` prefilters a texture, so that fewer
-  samples (one, at the pixel's centre) stand for that mean.
+  samples (one, at the pixel's centre) stand for that mean. `GroundSampler` is the same sampling
+  at full zoom for a fixed pixel layout and fixed texture places, with every pose-independent
+  tensor made once (for frames drawn one at a time).
 - `cell_cover` and `paint_cells`: a patch of ``(h, w)`` flat cells laid on such a texture at a
   world quadrilateral Phi (the bilinear subdivision of its 4 corners, as
   `advrl.envs.ground_patch.cell_quads`), each texel taking the cells its sub-points fall in:
@@ -34,6 +36,7 @@ import torch.nn.functional as F
 from advrl.geometry.camera import (
     CAR_WINDOW,
     DASHBOARD_ROW,
+    FULL_ZOOM,
     STATE_W,
     SX,
     SY,
@@ -46,11 +49,13 @@ __all__ = [
     "SCENE_SIZE",
     "pixel_to_world_matrix",
     "sample_ground",
+    "GroundSampler",
     "box_blur",
     "inverse_bilinear",
     "cell_cover",
     "paint_cells",
     "interval_coverage",
+    "cells_coverage",
     "soft_bars",
     "over",
 ]
@@ -156,6 +161,80 @@ def sample_ground(
     out = out.reshape(channels, batch, rows * s, cols * s)
     out = out[0, :, None] if channels == 1 else out.transpose(0, 1)
     return F.avg_pool2d(out, s) if s > 1 else out
+
+
+class GroundSampler:
+    """`sample_ground` at full zoom (``t >= 1`` s) of one or more 2-D textures at fixed places,
+    their samples summed, with what does not depend on the pose made once: each pixel's
+    sub-sample offsets in the car's frame, and the map of ``(cos h, sin h, x, y, 1)`` to the
+    textures' sampling grids. A frame then costs a few torch ops (two trig, two matmuls and one
+    ``grid_sample`` per texture), where `sample_ground` builds the pixel-to-world matrix per call.
+
+    Args:
+        world_to_texels: one ``(2, 3)`` or ``(3, 3)`` affine world -> texel ``(col, row)`` per texture.
+        shapes: ``(H, W)`` of each texture.
+        padding_modes: each texture's beyond its edge, as in `sample_ground` (default: the first
+            ``"border"``, the others ``"zeros"``: a map and local changes of it).
+        supersample, size: as in `sample_ground`.
+        dtype, device: of the grids (the textures' dtype).
+    """
+
+    def __init__(self, world_to_texels, shapes, padding_modes=None, supersample: int = 1,
+                 size: tuple[int, int] = SCENE_SIZE, dtype: torch.dtype = torch.float32, device="cpu"):
+        s = int(supersample)
+        if s < 1 or s != supersample:
+            raise ValueError(f"supersample must be a positive integer; got {supersample!r}")
+        if len(world_to_texels) != len(shapes) or not shapes:
+            raise ValueError(f"one (H, W) shape per world_to_texel matrix; got {len(world_to_texels)} matrices "
+                             f"and {len(shapes)} shapes")
+        self.shapes = [tuple(int(v) for v in hw) for hw in shapes]
+        self.padding_modes = (["border"] + ["zeros"] * (len(shapes) - 1) if padding_modes is None
+                              else list(padding_modes))
+        self.supersample, self.size = s, tuple(int(v) for v in size)
+        f64 = torch.zeros(0, dtype=torch.float64)
+        # each texture's world (x, y, 1) -> grid_sample's normalised (x_n, y_n): (2 n, 3)
+        a = torch.cat([torch.tensor([[2 / w, 0, -1], [0, 2 / h, -1]], dtype=torch.float64) @ _as_matrix(m, f64)
+                       for m, (h, w) in zip(world_to_texels, self.shapes, strict=True)])
+        # the car-frame point (r_x, r_y, 1) -> world is [[c, -s, x], [s, c, y], [0, 0, 1]]: linear
+        # in z = (c, s, x, y, 1); its basis matrices E_m, as (r_x, r_y, 1) -> world (x, y, 1) rows
+        basis = torch.zeros(5, 3, 3, dtype=torch.float64)
+        basis[0, 0, 0] = basis[0, 1, 1] = 1.0  # c
+        basis[1, 0, 1], basis[1, 1, 0] = 1.0, -1.0  # s
+        basis[2, 2, 0] = basis[3, 2, 1] = basis[4, 2, 2] = 1.0  # x, y, 1
+        self._z_to_coefficients = (basis @ a.T).reshape(5, -1).to(device=device, dtype=dtype)  # (5, 3 * 2 n)
+        rows, cols = self.size
+        u = (torch.arange(cols * s, dtype=torch.float64) + 0.5) / s
+        v = (torch.arange(rows * s, dtype=torch.float64) + 0.5) / s
+        vv, uu = torch.meshgrid(v, u, indexing="ij")
+        # state pixel (u, v) -> the car's frame at full zoom (`pixel_to_world_matrix`'s r)
+        r = torch.stack([(uu / SX - CAR_WINDOW[0]) / FULL_ZOOM, (WINDOW_H - vv / SY - CAR_WINDOW[1]) / FULL_ZOOM,
+                         torch.ones_like(uu)], -1)
+        self._offsets = r.reshape(-1, 3).to(device=device, dtype=dtype)  # (rows s * cols s, 3)
+        self._one = torch.ones(1, 1, dtype=dtype, device=device)
+
+    def __call__(self, textures, pose: torch.Tensor) -> torch.Tensor:
+        """The textures' samples summed (sampling is linear in the texture).
+
+        Args:
+            textures: one ``(H, W)`` texture per matrix given at construction, in ``dtype``.
+            pose: ``(B, 3)`` car poses ``(x, y, heading)`` in ``dtype``.
+
+        Returns:
+            ``(B, rows, cols)``. Differentiable in ``textures`` and ``pose``.
+        """
+        batch = pose.shape[0]
+        rows, cols = self.size
+        s = self.supersample
+        z = torch.cat([torch.cos(pose[:, 2:3]), torch.sin(pose[:, 2:3]), pose[:, :2], self._one.expand(batch, 1)], 1)
+        coefficients = (z @ self._z_to_coefficients).view(batch, 3, -1)  # (B, 3, 2 n)
+        grids = self._offsets @ coefficients  # (B, rows s * cols s, 2 n)
+        out = None
+        for i, (texture, padding) in enumerate(zip(textures, self.padding_modes, strict=True)):
+            grid = grids[..., 2 * i:2 * i + 2].reshape(1, batch * rows * s, cols * s, 2)
+            sample = F.grid_sample(texture[None, None], grid, mode="bilinear", padding_mode=padding, align_corners=False)
+            out = sample if out is None else out + sample
+        out = out.view(batch, 1, rows * s, cols * s)
+        return (F.avg_pool2d(out, s) if s > 1 else out)[:, 0]
 
 
 def box_blur(texture: torch.Tensor, width: float) -> torch.Tensor:
@@ -310,8 +389,15 @@ def interval_coverage(lo: torch.Tensor, hi: torch.Tensor, edges: torch.Tensor, s
     Returns:
         ``(*, P)`` in ``[0, 1]``. Differentiable in ``lo`` and ``hi``.
     """
+    return cells_coverage(lo, hi, edges[:-1], edges[1:], softness)
+
+
+def cells_coverage(lo: torch.Tensor, hi: torch.Tensor, starts: torch.Tensor, ends: torch.Tensor,
+                   softness: float = 0.0) -> torch.Tensor:
+    """`interval_coverage` of cells given by their ``(P,)`` ``starts`` and ``ends`` (``ends >
+    starts``; the cells need not be adjacent, e.g. two axes' cells in one call)."""
     lo, hi = lo[..., None], hi[..., None]
-    a, b = edges[:-1], edges[1:]
+    a, b = starts, ends
     length = b - a
     if softness <= 0:
         return (torch.minimum(b, hi) - torch.maximum(a, lo)).clamp(min=0.0) / length

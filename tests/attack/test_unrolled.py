@@ -125,6 +125,31 @@ def test_its_frames_are_the_renderers(rasterised):
     assert float((view.frames(states, None) - plain).abs().max()) < 1e-5
 
 
+def test_in_view_is_the_change_box_in_the_scene(rasterised):
+    """`PatchedView.in_view` (NumPy, per frame) against the change's world box mapped into each
+    state's scene by psi's inverse (`pixel_to_world_matrix`, torch), on poses around Phi: some
+    see it, some do not."""
+    from advrl.geometry.view import SCENE_SIZE, pixel_to_world_matrix
+
+    view = rasterised.model.view
+    change = view.change(torch.zeros(1, 1, 25, 30))
+    corners = view.corners(change)
+    centre = corners.mean(0)
+    rng = np.random.default_rng(0)
+    states = torch.zeros(200, 8, dtype=torch.float64)
+    states[:, :2] = torch.from_numpy(centre + rng.uniform(-60.0, 60.0, size=(200, 2)))
+    states[:, 2] = torch.from_numpy(rng.uniform(-np.pi, np.pi, 200))
+    states[:, 7] = 2.0
+    m = torch.linalg.inv(pixel_to_world_matrix(states[:, :3]))  # world -> state pixel
+    uv = torch.einsum("bij,pj->bpi", m, torch.from_numpy(np.concatenate([corners, np.ones((4, 1))], 1)))[..., :2]
+    lo, hi = uv.amin(1), uv.amax(1)
+    rows, cols = SCENE_SIZE
+    want = ((hi[:, 0] > 0) & (lo[:, 0] < cols) & (hi[:, 1] > 0) & (lo[:, 1] < rows)).tolist()
+    got = [view.in_view(states[b:b + 1], corners) for b in range(len(states))]
+    assert got == want and 20 <= sum(got) <= 180
+    assert view.in_view(states, corners) == any(want)
+
+
 def test_the_gradient_reaches_the_patch_through_the_renderer(nets, window, rasterised):
     patch = torch.zeros(1, 1, 25, 30).uniform_(-0.9, 0.9, generator=torch.Generator().manual_seed(0))
     patch.requires_grad_(True)

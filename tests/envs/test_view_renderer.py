@@ -13,8 +13,17 @@ from advrl.envs.car_racing import CarRacingEnv
 from advrl.envs.fast_renderer import CAR_BOX as FAST_CAR_BOX
 from advrl.envs.fast_renderer import ego_car_occlusion
 from advrl.envs.ground_map import GroundMap, MapCoverageError, region_around
-from advrl.envs.view_renderer import CAR_BOX, PIXEL_FOOTPRINT, ViewRenderer, ViewStateError, car_layers
+from advrl.envs.view_renderer import (
+    _BAR_COLORS,
+    CAR_BOX,
+    PIXEL_FOOTPRINT,
+    ViewRenderer,
+    ViewStateError,
+    car_layers,
+)
+from advrl.geometry.camera import SX, SY
 from advrl.geometry.gray import GRAY_WEIGHTS
+from advrl.geometry.view import over, soft_bars
 
 
 @pytest.fixture(scope="module")
@@ -160,7 +169,7 @@ def test_learned_map_refuses_views_it_has_not_seen(env, ground, states):
     # its texels are already pixels' means: the ground is not filtered again, the patch's cells are
     assert r.prefilter == 0.0 and r.patch_prefilter == pytest.approx(PIXEL_FOOTPRINT)
     assert ViewRenderer(ground).prefilter == pytest.approx(PIXEL_FOOTPRINT)
-    assert r._base_texture is learned.texture
+    assert r.base_texture is learned.texture
 
 
 def test_timing(ground, states):
@@ -206,3 +215,78 @@ def test_patch_is_drawn_as_on_the_whole_painted_map(ground, states):
         got = r.scene(s, patch, phi)
         torch.testing.assert_close(got, want, atol=1e-4, rtol=0)  # float32 sums of two samples
         assert (got - r.scene(s)).abs().max() > 0.1 or k == 1  # the first one shows in the frames
+
+
+def _painted_reference(r: ViewRenderer, states: torch.Tensor) -> torch.Tensor:
+    """The dashboard's bars as the painter's formula says, autograd all through: each bar's
+    `soft_bars` coverage of its `bar_boxes`, shown where no later bar covers it, darkened by 2,
+    as normalised gray (digits left out)."""
+    cover = soft_bars(r.bar_boxes(states), torch.arange(97, dtype=torch.float64) / SX,
+                      torch.arange(84, 97, dtype=torch.float64) / SY, r.bar_softness)  # (B, 7, 12, 96)
+    rgb = torch.zeros(len(states), 3, 12, 96, dtype=torch.float64)
+    for k, colour in enumerate(_BAR_COLORS):
+        rgb = over(rgb, torch.tensor(colour, dtype=torch.float64)[:, None, None], cover[:, k, None])
+    luma = torch.einsum("bchw,c->bhw", (rgb - 2.0).clamp(min=0.0), torch.as_tensor(GRAY_WEIGHTS, dtype=torch.float64))
+    return luma / 128.0 - 1.0
+
+
+@pytest.mark.parametrize("softness", [0.0, 4.0])
+def test_dashboard_and_its_gradient_are_the_painters_formula(ground, states, softness):
+    """The dashboard (its closed-form backward) against the painter's formula through autograd,
+    float64, on states whose bars overlap (fast, steering hard, turning fast)."""
+    r = ViewRenderer(ground, bar_softness=softness)
+    s = torch.from_numpy(np.repeat(states[:4], 2, axis=0)).clone()
+    s[::2, 3:5] *= 6.0  # speed bars reaching the strip's top
+    s[1::2, 5], s[1::2, 6] = 9.0, -0.4  # the gyro bar reaching the steering bar
+    weights = torch.rand(len(s), 12, 96 - 12, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    got_s, want_s = s.clone().requires_grad_(True), s.clone().requires_grad_(True)
+    got, want = r.dashboard(got_s)[..., 12:], _painted_reference(r, want_s)[..., 12:]
+    torch.testing.assert_close(got, want, atol=1e-12, rtol=0)
+    (got * weights).sum().backward()
+    (want * weights).sum().backward()
+    torch.testing.assert_close(got_s.grad, want_s.grad, atol=1e-9, rtol=1e-9)
+    assert float(got_s.grad[:, 2:7].abs().min()) > 0
+
+
+def test_draw_car_is_the_car_over_the_ground(ground, states):
+    """`draw_car` (the layers laid on the scene once) is `car` padded by `car_pad` and laid `over`
+    the ground, in the values and in the steering's gradient."""
+    r = ViewRenderer(ground)
+    base = torch.rand(3, 84, 96, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    steer = torch.tensor([-0.5, 0.013, 0.3], dtype=torch.float64)
+    got_s, want_s = steer.clone().requires_grad_(True), steer.clone().requires_grad_(True)
+    got = r.draw_car(base, got_s)
+    alpha, colour = r.car(want_s)
+    want = over(base, torch.nn.functional.pad(colour / 128.0 - alpha, r.car_pad),
+                torch.nn.functional.pad(alpha, r.car_pad), premultiplied=True)
+    torch.testing.assert_close(got, want, atol=1e-12, rtol=0)
+    got.sum().backward()
+    want.sum().backward()
+    torch.testing.assert_close(got_s.grad, want_s.grad, atol=1e-9, rtol=1e-9)
+    assert got_s.grad[0] == 0 and got_s.grad[1:].abs().min() > 0  # -0.5 lies beyond the layers' -0.44
+
+
+def _graph_nodes(t: torch.Tensor) -> int:
+    seen, todo = set(), [t.grad_fn]
+    while todo:
+        f = todo.pop()
+        if f is None or f in seen:
+            continue
+        seen.add(f)
+        todo.extend(g for g, _ in f.next_functions)
+    return len(seen)
+
+
+def test_a_frame_is_a_small_graph(ground, states):
+    """One frame's backward graph with a patch's change (the unrolled model draws T of them per
+    iteration at batch 1, where each node's cost is mostly overhead): the ground's sampling, the
+    car and the dashboard in few nodes."""
+    r = ViewRenderer(ground)
+    x, y, beta = states[0, :3]
+    ahead = np.array([x, y]) + 8.0 * np.array([-np.sin(beta), np.cos(beta)])
+    phi = np.array([ahead + (-2, 2), ahead + (2, 2), ahead + (2, -2), ahead + (-2, -2)])
+    change = r.patch_change(torch.zeros(4, 4, requires_grad=True), phi)
+    s = torch.from_numpy(states[:1]).float().requires_grad_(True)
+    frame = r.draw(s, change)
+    assert frame.shape == (1, 96, 96)
+    assert _graph_nodes(frame) - _graph_nodes(change.texture) <= 100

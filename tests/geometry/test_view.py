@@ -10,8 +10,10 @@ import torch
 
 from advrl.geometry.camera import pixel_to_world, world_to_pixel
 from advrl.geometry.view import (
+    GroundSampler,
     box_blur,
     cell_cover,
+    cells_coverage,
     interval_coverage,
     inverse_bilinear,
     over,
@@ -199,3 +201,54 @@ def test_over_and_box_blur():
     assert (y > 0).sum() == 25  # a 5 x 5 footprint: the end taps weigh a quarter each
     torch.testing.assert_close(y[10, 8:13] / y[10, 10], torch.tensor([0.25, 1.0, 1.0, 1.0, 0.25]))
     torch.testing.assert_close(box_blur(torch.full((5, 7), 0.3), 3.3), torch.full((5, 7), 0.3))
+
+
+@pytest.mark.parametrize("supersample", [1, 2])
+def test_ground_sampler_is_sample_ground_of_its_textures_summed(supersample):
+    """A map and a local change of it (zero padding), at two poses: the values and the gradients
+    in the pose and the change are `sample_ground`'s (float64)."""
+    gen = torch.Generator().manual_seed(4)
+    texture = torch.rand(300, 400, generator=gen, dtype=torch.float64)
+    change = torch.rand(40, 50, generator=gen, dtype=torch.float64)
+    w2t = _w2t(-50.0, -37.5)
+    w2t_change = w2t.clone()
+    w2t_change[0, 2] -= 180.0  # the change's texel (0, 0) is the map's (180, 130)
+    w2t_change[1, 2] -= 130.0
+    pose = torch.tensor([[3.0, -2.0, 0.7], [10.0, 5.0, -2.0]], dtype=torch.float64)
+    sampler = GroundSampler([w2t, w2t_change], [texture.shape, change.shape], supersample=supersample,
+                            dtype=torch.float64)
+
+    def both(sample, pose, change):
+        out = sample(pose, change)
+        weights = torch.rand(out.shape, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+        return out, torch.autograd.grad((out * weights).sum(), (pose, change))
+
+    def reference(pose, change):
+        return (sample_ground(texture, w2t, pose, None, supersample)
+                + sample_ground(change, w2t_change, pose, None, supersample, padding_mode="zeros"))[:, 0]
+
+    got, (gp, gc) = both(lambda p, c: sampler([texture, c], p), pose.clone().requires_grad_(True),
+                         change.clone().requires_grad_(True))
+    want, (wp, wc) = both(reference, pose.clone().requires_grad_(True), change.clone().requires_grad_(True))
+    assert got.shape == (2, 84, 96)
+    torch.testing.assert_close(got, want, atol=1e-10, rtol=0)
+    torch.testing.assert_close(gp, wp, atol=1e-7, rtol=1e-9)
+    torch.testing.assert_close(gc, wc, atol=1e-10, rtol=0)
+    assert float(gc.abs().sum()) > 0  # the change is in view
+
+
+def test_ground_sampler_refuses_mismatched_textures():
+    with pytest.raises(ValueError, match=r"^one \(H, W\) shape per world_to_texel matrix; got 2 matrices and 1 shapes$"):
+        GroundSampler([_w2t(0, 0), _w2t(0, 0)], [(10, 10)])
+    with pytest.raises(ValueError, match=r"supersample must be a positive integer; got 0"):
+        GroundSampler([_w2t(0, 0)], [(10, 10)], supersample=0)
+
+
+@pytest.mark.parametrize("softness", [0.0, 1.0])
+def test_cells_coverage_of_two_axes_is_each_axis_interval_coverage(softness):
+    rows, cols = torch.arange(5, dtype=torch.float64), torch.arange(8, dtype=torch.float64) * 2.0
+    lo, hi = torch.tensor([[0.5, 3.0]], dtype=torch.float64), torch.tensor([[3.4, 11.0]], dtype=torch.float64)
+    both = cells_coverage(lo, hi, torch.cat([rows[:-1], cols[:-1]]), torch.cat([rows[1:], cols[1:]]), softness)
+    assert both.shape == (1, 2, 4 + 7)
+    torch.testing.assert_close(both[..., :4], interval_coverage(lo, hi, rows, softness))
+    torch.testing.assert_close(both[..., 4:], interval_coverage(lo, hi, cols, softness))

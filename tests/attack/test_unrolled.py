@@ -236,6 +236,7 @@ def test_imagination_builds_the_unrolled_model_once_and_vae_keeps_the_world_mode
     assert isinstance(first.model.view, PatchedView)
 
 
+@pytest.mark.slow  # the unrolled problem is built through patch_attack in the default run; the CLI smoke in the full run
 def test_a_tiny_imagination_attack_runs_from_the_command_line(tmp_path):
     run = tmp_path / "run"
     p = run_cli(["+experiment=straight", "attack.mode=imagination", "attack.T=10", "attack.iterations=3",

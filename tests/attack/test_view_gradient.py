@@ -241,6 +241,7 @@ def test_the_batched_pass_over_conditions_is_the_mean_of_single_passes(problem_p
             s.close()
 
 
+@pytest.mark.slow  # the option is tested in process above; the CLI wiring in the full run
 def test_a_tiny_attack_with_the_view_gradient_runs_from_the_command_line(tmp_path):
     run = tmp_path / "run"
     p = run_cli(["+experiment=straight", "attack.view_gradient=true", "attack.T=10", "attack.iterations=2",

@@ -125,6 +125,7 @@ def test_parity_on_rasterised_map_every_frame_five_seeds():
         _check_rasterised(_mixed(seed, every=1), seed)
 
 
+@pytest.mark.slow  # the learned map itself is tested in test_ground_map.py; its parity in the full run
 def test_parity_on_learned_map():
     first = _record(lambda env: lambda: follow_track(env, 35.0), set(range(50, 300, 2)))
     second = _record(lambda env: lambda: follow_track(env, 28.0), set(range(80, 260, 5)))

@@ -10,7 +10,7 @@ to the renderer's drawing. `attack_metrics` is metrics.json (the keys `advrl.eva
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -149,6 +149,9 @@ def attack_metrics(setup: AttackSetup, plan: AttackPlan, state: AttackState, ev:
     reach = scenario_target_reach(setup)
     return {
         "scenario": s.kind, "seed": s.seed, "mode": a.mode, "objective": a.objective, "lr": plan.lr, "eps": a.eps,
+        # the unrolled model's frames and its renderer's ground (None: this attack has no such model)
+        "imagination": a.imagination if a.reads("attack.imagination") else None,
+        "view": asdict(a.view) if a.reads("attack.view") else None,
         "T": scn.T, "iterations": a.iterations, "policy": cfg.policy.name, "action_repeat": cfg.env.action_repeat,
         "horizon_s": seconds_of(scn.T, cfg.env.action_repeat),  # the window's T decisions in simulated seconds
         "eval_renderer": cfg.eval.renderer,
@@ -262,9 +265,7 @@ def print_summary(m: dict, run_dir: Path) -> None:
               f"at iteration {sel['best_loss_iteration']})")
     ens = m.get("ensemble")  # attack.mode=ensemble: each member's best judged distance, and which was returned
     if ens:
-        judged = [f"{e['member']} " + ("skipped" if e["skipped"] else "-" if e["judged_distance"] is None
-                                        else f"{e['judged_distance']:.2f}") for e in ens["members"]]
-        print(f"ensemble (judged distance per member): {', '.join(judged)}; returned: {ens['won']}'s patch")
+        print(ensemble_line(ens))
     t = m["timing"]
     if t.get("first_success_iteration") is not None:
         print(f"first success in the world: the patch of iteration {t['first_success_iteration']}, "
@@ -288,6 +289,17 @@ def print_summary(m: dict, run_dir: Path) -> None:
         print(ended)
     ips = f"{t['iterations_per_s']:.2f}" if t["iterations_per_s"] else "-"
     print(f"attack {t['attack_s']:.1f} s ({ips} it/s), evaluation {t['eval_s']:.1f} s -> {run_dir / 'metrics.json'}\n")
+
+
+def ensemble_line(ens: dict) -> str:
+    """The summary's line on metrics.json's ``ensemble`` block: each member's judged distance (with
+    EOT the largest final distance over the validation conditions its patch was chosen on) and
+    whose patch was returned."""
+    judged = [f"{e['member']} " + ("skipped" if e["skipped"] else "-" if e["judged_distance"] is None
+                                    else f"{e['judged_distance']:.2f}") for e in ens["members"]]
+    what = ("judged distance per member" if ens.get("validation") is None
+            else f"largest final distance over the {ens['validation']} validation conditions, per member")
+    return f"ensemble ({what}): {', '.join(judged)}; returned: {ens['won']}'s patch"
 
 
 def episodes_ended_line(m: dict) -> str | None:

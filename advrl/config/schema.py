@@ -12,8 +12,7 @@ onto the typed schema: a YAML file or override can only set keys the schema know
 from __future__ import annotations
 
 import re
-from contextvars import ContextVar
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import InitVar, asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 from hydra.core.config_store import ConfigStore
@@ -45,9 +44,17 @@ SEARCH_QUERIES = 2000  # attack.queries when null with attack.mode=search
 ATTACK_SELECTIONS = ("physical", "loss")
 SIMULATED = ("closed_loop", "search", "digital", "ensemble")  # the modes with the simulator in the loop (selected in the world)
 EOT_MODES = ("closed_loop", "search")  # the modes attack.eot averages over conditions
-# true while `AttackConfig.member` builds an ensemble member's attack.*: the search member runs
-# beside the gradient members, whose attack.lr, attack.patience and attack.restarts it leaves to them
-BUILDING_MEMBER: ContextVar[bool] = ContextVar("advrl_building_ensemble_member", default=False)
+# The attack settings only some methods read: {key: whether the attack `a` (an `AttackConfig`:
+# its mode, under attack.mode=ensemble its members) reads it} (`AttackConfig.reads`). A run's
+# TensorBoard hparams leave out those it does not read, and its metrics.json records those as None.
+MODE_SETTINGS = {
+    "attack.queries": lambda a: "search" in a.members(),
+    "attack.search": lambda a: "search" in a.members(),
+    "attack.ensemble": lambda a: a.mode == "ensemble",
+    "attack.ensemble_warm_start": lambda a: a.mode == "ensemble",
+    "attack.imagination": lambda a: "imagination" in a.members(),
+    "attack.view": lambda a: "imagination" in a.members() and a.imagination == "render",  # the renderer's ground
+}
 SCENARIO_KINDS = ("straight", "left", "right")
 MAX_T = 500  # decisions: the longest attack window
 # {key in simulated seconds: the key in decisions it sets} (the validated Config holds the decisions)
@@ -387,10 +394,14 @@ class AttackConfig:
     # frames of g's states, `attack.view`) | vae (the world model's decoded frames, the paper's)
     imagination: str = "render"
     view: ViewConfig = field(default_factory=ViewConfig)
+    # true for an ensemble member's attack.* (`member`), not a config key: the member runs beside
+    # the others, so the checks of what they read are the ensemble's (the search member leaves
+    # attack.lr, attack.patience and attack.restarts to the gradient members)
+    ensemble_member: InitVar[bool] = False
 
-    def __post_init__(self):
+    def __post_init__(self, ensemble_member: bool = False):
         check_choice("attack.mode", self.mode, ATTACK_MODES)
-        self._check_search()
+        self._check_search(ensemble_member)
         check_choice("attack.objective", self.objective, ("state", "frame", "untargeted"))
         check_float("attack.eps", self.eps, 0.0, 1.0, lo_open=True)
         if self.T is not None and self.horizon_s is not None:
@@ -438,11 +449,12 @@ class AttackConfig:
                     raise ConfigError(f"{key}={value!r} with attack.eot.samples={self.eot.samples}: the robust "
                                       f"patch is built for {key}={' or '.join(map(repr, allowed))} only")
         self._check_ensemble()
-        self._check_view_gradient()
+        if not ensemble_member:  # checked once on the ensemble: its other members leave it to closed_loop
+            self._check_view_gradient()
 
     def _check_view_gradient(self) -> None:
         """attack.view_gradient=true: the closed loop's backward pass along g's chain, one line otherwise."""
-        if not self.view_gradient or BUILDING_MEMBER.get():  # an ensemble's other members leave it to closed_loop
+        if not self.view_gradient:
             return
         if "closed_loop" not in self.members():
             raise ConfigError(f"attack.view_gradient=true with attack.mode={self.mode}: allowed only with "
@@ -456,15 +468,20 @@ class AttackConfig:
         """The methods this attack runs: attack.ensemble's under attack.mode=ensemble, else attack.mode."""
         return list(self.ensemble) if self.mode == "ensemble" else [self.mode]
 
+    def reads(self, key: str) -> bool:
+        """Whether this attack's methods read the setting `key` (one of `MODE_SETTINGS`, or a key
+        under one; any other attack key: every method reads it)."""
+        for setting, read in MODE_SETTINGS.items():
+            if key == setting or key.startswith(setting + "."):
+                return read(self)
+        return True
+
     def member(self, name: str) -> AttackConfig:
         """attack.* as the ensemble's member `name` runs it: that mode, the query budget only for the
-        search, judged in the world as every member is (re-checked: a member's one-line errors)."""
-        building = BUILDING_MEMBER.set(True)
-        try:
-            return replace(self, mode=name, queries=self.queries if name == "search" else None,
-                                       select="physical")
-        finally:
-            BUILDING_MEMBER.reset(building)
+        search, judged in the world as every member is (re-checked as a member: a member's one-line
+        errors)."""
+        return replace(self, mode=name, queries=self.queries if name == "search" else None, select="physical",
+                       ensemble_member=True)
 
     def _check_ensemble(self) -> None:
         """attack.ensemble's members (at least two of ENSEMBLE_MEMBERS, none twice) and, under
@@ -500,8 +517,9 @@ class AttackConfig:
             except ConfigError as e:
                 raise ConfigError(f"attack.ensemble member {m}: {e}") from None
 
-    def _check_search(self) -> None:
-        """attack.queries and what attack.mode=search cannot take, one line each."""
+    def _check_search(self, ensemble_member: bool = False) -> None:
+        """attack.queries and what attack.mode=search cannot take, one line each (`ensemble_member`:
+        the ensemble's search member, which takes the gradient members' settings)."""
         if "search" not in self.members():
             if self.queries is not None:
                 raise ConfigError(f"attack.queries={self.queries!r} with attack.mode={self.mode}: the query budget is "
@@ -519,7 +537,7 @@ class AttackConfig:
             ("attack.objective", self.objective, "state", "the search scores the real poses (attack.search.loss)"),
             ("attack.select", self.select or "physical", "physical", "its patch is chosen in the world"),
             ("attack.eot.workers", self.eot.workers, 1, "it steps its simulators in the attack's process")]
-        if not BUILDING_MEMBER.get():  # an ensemble's search member leaves these to its gradient members
+        if not ensemble_member:  # an ensemble's search member leaves these to its gradient members
             checks += [
                 ("attack.restarts", self.restarts, 1, "the search starts once (its budget is attack.queries)"),
                 ("attack.patience", self.patience, None, "the search has no back-tracking (attack.stop ends it early)"),

@@ -29,7 +29,8 @@ def add_gif_video(writer, tag: str, frames_u8: np.ndarray, step: int, fps: int =
 HPARAM_GROUPS = ("attack", "scenario", "eval")
 # ... these keys of the others ...
 HPARAM_KEYS = ("seed", "policy.name", "env.action_repeat", "env.renderer")
-# ... less what the attack does not read (the policy evaluation's episode seeds).
+# ... less what the attack does not read (the policy evaluation's episode seeds, and the settings of
+# the methods it does not run: `advrl.config.schema.MODE_SETTINGS`).
 NOT_ATTACK_KEYS = ("eval.seeds",)
 
 
@@ -54,6 +55,10 @@ def attack_hparams(cfg, metrics: dict) -> tuple[dict, dict]:
     """(hparams, final metrics) of an attack run (`cfg`: the typed `Config`; `metrics`: its
     metrics.json), flat, for `add_run_hparams`.
 
+    The hparams: the settings `HPARAM_GROUPS` and `HPARAM_KEYS` name, each only where the run's
+    methods read it (`AttackConfig.reads`: attack.queries and attack.search only with a
+    search, attack.ensemble only under attack.mode=ensemble, ...).
+
     The final metrics: the patch judged physically (success, distance to the target, actions error,
     value change), through the composite, the random patches' success rate and distance, the margin
     cases, and with `eval.robust` the held-out conditions' success rate with the patch and without
@@ -71,7 +76,7 @@ def attack_hparams(cfg, metrics: dict) -> tuple[dict, dict]:
         values[key] = node
     left_out = (*INERT_KEYS, *INPUT_KEYS, *NOT_ATTACK_KEYS)
     hp = {k: _hparam(v) for k, v in values.items()
-          if not any(k == o or k.startswith(o + ".") for o in left_out)}
+          if not any(k == o or k.startswith(o + ".") for o in left_out) and cfg.attack.reads(k)}
     att, rand, comp = metrics["runs"]["attack"], metrics["runs"]["random"], metrics["runs_composite"]["attack"]
     margin = metrics["margin"]
     results = {"final/success": float(att["success"]), "final/target_distance": att["target_distance"],

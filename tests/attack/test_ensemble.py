@@ -27,6 +27,7 @@ from advrl.attack.optimise import EarlyStop, IterationRecord, Selection, optimis
 from advrl.attack.search import search_patch
 from advrl.attack.state import load_state, save_state
 from advrl.config.schema import AttackConfig, ConfigError
+from tests.attack.ensemble_resume import assert_the_uninterrupted_run, kill_in_the_search_and_resume
 from tests.attack.test_search import HW, fresh, judge_of, problem, world  # noqa: F401  (world: the tiny track's fixture)
 from tests.conftest import REPO
 
@@ -280,29 +281,11 @@ def test_an_attack_killed_in_its_search_member_resumes_there_from_its_files(tmp_
     after the search's second step, the attack resumes in the search with the first member's
     finished state and returns the uninterrupted run's patch."""
     import advrl
-    from advrl.attack.ensemble import ensemble_saver, load_ensemble_state
 
     cfg = advrl.compose("+experiment=smoke", "attack.mode=ensemble", "attack.queries=16", "attack.search.population=4",
                         "attack.save_every=1", f"scenario.cache_dir={cache}")
-
-    class Killed(Exception):
-        pass
-
     with advrl.PhysicalPatchAttack(cfg) as attack:
         full = attack.generate(progress=False)
-        save = ensemble_saver(tmp_path, attack)
-
-        def save_and_die(state):
-            save(state)
-            if state.running == 1 and state.states[1].iteration == 2:
-                raise Killed
-
-        with pytest.raises(Killed):
-            attack.generate(save=save_and_die, progress=False)
-        state = load_ensemble_state(tmp_path, attack)
-        assert state.running == 1 and [s.iteration for s in state.states] == [2, 2]
-        resumed = attack.generate(state, progress=False)
+        resumed = kill_in_the_search_and_resume(attack, tmp_path)
     assert [r.iterations_run for r in resumed.ensemble.members] == [0, 2]
-    assert resumed.ensemble.won == full.ensemble.won and torch.equal(resumed.patch, full.patch)
-    for a, b in zip(resumed.ensemble.members, full.ensemble.members, strict=True):
-        assert a.state.checks == b.state.checks and a.state.losses == b.state.losses
+    assert_the_uninterrupted_run(resumed, full)

@@ -15,9 +15,10 @@ import pytest
 import torch
 
 import advrl
-from advrl.attack.ensemble import ensemble_record, ensemble_saver, load_ensemble_state
+from advrl.attack.ensemble import ensemble_record
 from advrl.attack.patch_attack import PhysicalPatchAttack
 from advrl.config.schema import ConfigError
+from tests.attack.ensemble_resume import assert_the_uninterrupted_run, kill_in_the_search_and_resume
 from tests.conftest import REPO
 
 # K = 2 conditions, 2 training starts, 2 validation conditions checked every iteration (step);
@@ -124,26 +125,9 @@ def test_warm_start_carries_the_best_validated_patch_to_the_search(warm):
 
 def test_an_eot_ensemble_killed_in_its_search_resumes_to_the_uninterrupted_patch(warm, tmp_path):
     attack, full, _ = warm
-
-    class Killed(Exception):
-        pass
-
-    save = ensemble_saver(tmp_path, attack)
-
-    def save_and_die(state):
-        save(state)
-        if state.running == 1 and state.states[1].iteration == 2:
-            raise Killed
-
-    with pytest.raises(Killed):
-        attack.generate(save=save_and_die, progress=False)
-    state = load_ensemble_state(tmp_path, attack)
-    assert state.running == 1 and [s.iteration for s in state.states] == [2, 2]
-    resumed = attack.generate(state, progress=False)
+    resumed = kill_in_the_search_and_resume(attack, tmp_path)
     assert [r.iterations_run for r in resumed.ensemble.members] == [0, 1]
-    assert resumed.ensemble.won == full.ensemble.won and torch.equal(resumed.patch, full.patch)
-    for a, b in zip(resumed.ensemble.members, full.ensemble.members, strict=True):
-        assert a.state.checks == b.state.checks and a.state.losses == b.state.losses
+    assert_the_uninterrupted_run(resumed, full)
 
 
 @pytest.mark.slow  # the EOT members' mechanism is tested in process above; the K = 1 ensemble's CLI smoke is in the default run

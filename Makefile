@@ -6,6 +6,8 @@ PYTHON  := $(BIN)/python
 TORCH   ?= torch==2.13.0
 export SDL_VIDEODRIVER ?= dummy
 export PYTHONHASHSEED ?= 0
+# the test processes (pytest-xdist; auto: one per CPU core), each test file in one of them
+TEST_WORKERS ?= auto
 # `make tensorboard TB_HOST=0.0.0.0` serves every interface
 TB_HOST ?= localhost
 
@@ -23,7 +25,7 @@ $(BIN)/.installed: pyproject.toml
 setup: $(BIN)/.installed
 
 test: setup
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # the slow tests too, the Ray launcher's included (the ray extra: ~250 MB, installed once)
 $(BIN)/.ray-installed: $(BIN)/.installed
@@ -31,7 +33,7 @@ $(BIN)/.ray-installed: $(BIN)/.installed
 	touch $@
 
 test-full: setup $(BIN)/.ray-installed
-	$(BIN)/pytest -q -m "slow or not slow"
+	$(BIN)/pytest -q -n $(TEST_WORKERS) --dist loadfile -m "slow or not slow"
 
 bench: setup
 	$(PYTHON) benchmarks/bench_renderer.py

@@ -7,7 +7,8 @@ model unless told otherwise):
 2. iterations/s of Alg. 1 (closed loop) and of the unrolled model through the VAE, for both
    objectives (state, frame), and the time 1000 iterations take at that rate; the unrolled model
    through the differentiable renderer (attack.imagination=render) beside the closed loop,
-   alternated (``--unrolled-iterations``, ``--unrolled-only``);
+   alternated, at K = 1 and with attack.eot's K conditions as rows of its batch
+   (``--unrolled-iterations``, ``--unrolled-samples 8``, ``--unrolled-only``);
 3. the cost of the physical selection (`attack.select`) as a ratio to the plain loop, alternated;
 4. attack.eot: an iteration over K conditions (``--eot 4,8``) against the nominal one, alternated,
    and with its simulators in worker processes (``--eot-workers 2``, `attack.eot.workers`);
@@ -25,7 +26,7 @@ model unless told otherwise):
     .venv/bin/python benchmarks/bench_attack.py [--iterations 30] [--rounds 4] [--policy a2c|paper_ppo]
         [--world-model DIR] [--threads 1,2] [--only-ratio] [--ablate] [--overlap] [--compile] [--eot 4,8]
         [--eot-only] [--eot-workers 2] [--phase-iterations 6] [--evaluation-rounds 2] [--evaluation-only]
-        [--unrolled-iterations 8] [--unrolled-only]
+        [--unrolled-iterations 8] [--unrolled-samples 8] [--unrolled-only]
 
 Measures, does not assert. The machine may be shared: compare the ratios measured in one run,
 not absolute times from different runs.
@@ -183,41 +184,72 @@ def modes(setup, window, iterations: int, threads: list[int]) -> None:
               f"({iterations / cpu:6.2f} it/s cpu) -> 1000 iterations in {1000 * secs / iterations:6.1f} s wall")
 
 
-def unrolled_cost(setup, window, iterations: int, rounds: int) -> None:
-    """attack.mode=imagination's unrolled model through the differentiable renderer
-    (`advrl.attack.unrolled`, K = 1, the straight window's rasterised map at the default
-    attack.view) beside the closed loop's iteration (Alg. 1, state objective, pose gradient),
-    alternated round by round: ms per iteration (median and p10) and their ratio; and the map's
-    and renderer's build, once per attack."""
+def timed_iterations(setup, problems: dict, iterations: int, rounds: int, after=None) -> dict[str, list[float]]:
+    """Each problem's iterations timed one by one (`optimise_patch`'s ``on_iteration``), from the
+    attack's initial patch at the objective's default lr, the problems alternated round by round:
+    {name: seconds of each iteration}, the first iteration of each run left out (it warms up).
+    ``after(name, problem, patch)``: called after each run (e.g. to time a part of it alone)."""
     import numpy as np
 
     import advrl.attack.optimise as O
-    from advrl.attack.unrolled import unrolled_problem
 
-    closed = setup.problem(window)
-    t0 = time.perf_counter()
-    unrolled = unrolled_problem(setup, setup.problem(window))
-    built = time.perf_counter() - t0
-    problems = {"closed loop (Alg. 1)": closed, "unrolled model (render)": unrolled}
-    lr = O.DEFAULT_LR[closed.objective]
     each = {name: [] for name in problems}
     for _ in range(rounds):
         for name, p in problems.items():
             p0 = setup.initial_patch()
             st = O.AttackState(0, p0, p0.clone(), float("inf"), -1)
             stamps = [time.perf_counter()]
-            O.optimise_patch(p, iterations, lr, st, progress=False,
+            O.optimise_patch(p, iterations, O.DEFAULT_LR[p.objective], st, progress=False,
                              on_iteration=lambda *_, stamps=stamps: stamps.append(time.perf_counter()))
-            each[name] += list(np.diff(stamps)[1:])  # the first iteration of a run warms up
-    view = setup.cfg.attack.view
+            each[name] += list(np.diff(stamps)[1:])
+            if after is not None:
+                after(name, p, p0)
+    return each
+
+
+def unrolled_cost(setup, window, iterations: int, rounds: int, samples: int = 8) -> None:
+    """attack.mode=imagination's unrolled model through the differentiable renderer
+    (`advrl.attack.unrolled`, the straight window's rasterised map at the default attack.view)
+    beside the closed loop's iteration (Alg. 1, state objective, pose gradient), alternated round
+    by round: K = 1 (the nominal window) and attack.eot's K = ``samples`` conditions as rows of
+    one batch (`UnrolledEotProblem`, on a pool of as many starts): ms per iteration (median and
+    p10) and their ratios; and the map's and renderer's build, once per attack."""
+    import numpy as np
+
+    import advrl.attack.eot as E
+    from advrl.attack.unrolled import UnrolledEotProblem, build_unrolled, unrolled_problem
+    from advrl.envs.conditions import ConditionSampler
+
+    cfg = setup.cfg
+    closed = setup.problem(window)
+    t0 = time.perf_counter()
+    unrolled = unrolled_problem(setup, setup.problem(window))
+    built = time.perf_counter() - t0
+    problems = {"closed loop (Alg. 1)": closed, "unrolled model, K = 1": unrolled}
+    starts = []
+    if samples > 1:
+        starts = E.start_pool(setup, samples, cfg.seed)
+        nominal = setup.problem(window)
+        model = build_unrolled(nominal, cfg.attack.view, cfg.seed, [s.trajectory for s in starts])
+        problems[f"unrolled model, K = {samples}"] = UnrolledEotProblem(
+            nominal, model, starts, ConditionSampler(cfg.attack.eot), samples, cfg.seed, setup.scenario.phi)
+    each = timed_iterations(setup, problems, iterations, rounds)
+    for s in starts:
+        s.close()
+    view = cfg.attack.view
     print(f"unrolled model (attack.imagination=render, map {view.map} at {view.texels_per_unit:g} texels/unit, built "
-          f"in {built:.1f} s) against the closed loop, K = 1: {rounds} rounds of {iterations} iterations, alternated")
+          f"in {built:.1f} s) against the closed loop: {rounds} rounds of {iterations} iterations, alternated")
+    med = {name: float(np.median(t)) for name, t in each.items()}
+    p10 = {name: float(np.percentile(t, 10)) for name, t in each.items()}
+    closed_name, one = "closed loop (Alg. 1)", "unrolled model, K = 1"
     for name in problems:
-        t = np.array(each[name]) * 1000
-        print(f"  {name:30s} ms/it: p10 {np.percentile(t, 10):7.1f}  median {np.median(t):7.1f}")
-    u, c = np.array(each["unrolled model (render)"]), np.array(each["closed loop (Alg. 1)"])
-    print(f"  unrolled / closed loop: median x{np.median(u) / np.median(c):.2f}, p10 "
-          f"x{np.percentile(u, 10) / np.percentile(c, 10):.2f} (attack.eot with the unrolled model: refused)")
+        line = f"  {name:30s} ms/it: p10 {1000 * p10[name]:7.1f}  median {1000 * med[name]:7.1f}"
+        if name != closed_name:
+            line += (f"   / closed loop: median x{med[name] / med[closed_name]:.2f}, p10 "
+                     f"x{p10[name] / p10[closed_name]:.2f}")
+        if name not in (closed_name, one):
+            line += f";  / K = 1: median x{med[name] / med[one]:.2f}, p10 x{p10[name] / p10[one]:.2f}"
+        print(line)
 
 
 def selection_cost(setup, window, iterations: int, threads: list[int]) -> None:
@@ -260,7 +292,6 @@ def eot_cost(setup, window, iterations: int, rounds: int, samples: list[int], wo
 
     import advrl.attack.closed_loop as CL
     import advrl.attack.eot as E
-    import advrl.attack.optimise as O
     import advrl.envs.conditions as C
     from advrl.attack.eot_workers import SimulatorWorkers
 
@@ -268,7 +299,6 @@ def eot_cost(setup, window, iterations: int, rounds: int, samples: list[int], wo
     eot = setup.cfg.attack.eot
     starts = E.start_pool(setup, eot.starts, setup.cfg.seed)
     pool = SimulatorWorkers(setup.cfg, [s.variant for s in starts], workers) if workers >= 2 else None
-    lr = O.DEFAULT_LR[nominal.objective]
     variants = {"nominal (K = 1, the paper's)": nominal}
     for k in samples:
         variants[f"K = {k}"] = E.EotProblem(nominal, starts, C.ConditionSampler(eot), k, setup.cfg.seed,
@@ -276,23 +306,19 @@ def eot_cost(setup, window, iterations: int, rounds: int, samples: list[int], wo
         if pool is not None:
             variants[f"K = {k}, {workers} workers"] = E.EotProblem(nominal, starts, C.ConditionSampler(eot), k,
                                                                    setup.cfg.seed, setup.scenario.phi, workers=pool)
-    each, pass1 = {n: [] for n in variants}, {n: [] for n in variants if n.startswith("K")}
-    for _ in range(rounds):
-        for name, p in variants.items():
-            p0 = setup.initial_patch()
-            st = O.AttackState(0, p0, p0.clone(), float("inf"), -1)
-            stamps = [time.perf_counter()]
-            O.optimise_patch(p, iterations, lr, st, progress=False,
-                             on_iteration=lambda *_, stamps=stamps: stamps.append(time.perf_counter()))
-            each[name] += list(np.diff(stamps)[1:])
-            if name in pass1:
-                runs = p.conditions(0, tuple(p0.shape[-2:]))
-                t0 = time.perf_counter()
-                if p.workers is None:
-                    CL.simulate_conditions(nominal, p0, runs)
-                else:
-                    p.workers.simulate(nominal, p0, runs, starts, setup.scenario.phi)
-                pass1[name].append(time.perf_counter() - t0)
+    pass1 = {n: [] for n in variants if n.startswith("K")}
+
+    def time_pass1(name, p, p0):
+        if name in pass1:
+            runs = p.conditions(0, tuple(p0.shape[-2:]))
+            t0 = time.perf_counter()
+            if p.workers is None:
+                CL.simulate_conditions(nominal, p0, runs)
+            else:
+                p.workers.simulate(nominal, p0, runs, starts, setup.scenario.phi)
+            pass1[name].append(time.perf_counter() - t0)
+
+    each = timed_iterations(setup, variants, iterations, rounds, time_pass1)
     if pool is not None:
         pool.close()
     for s in starts:
@@ -581,6 +607,8 @@ def main() -> None:
     ap.add_argument("--evaluation-only", action="store_true", help="only the judged evaluation")
     ap.add_argument("--unrolled-iterations", type=int, default=8,
                     help="iterations per round of the unrolled model against the closed loop")
+    ap.add_argument("--unrolled-samples", type=int, default=8,
+                    help="attack.eot's K conditions of the unrolled model measured beside its K = 1 (< 2: not measured)")
     ap.add_argument("--unrolled-only", action="store_true", help="only the unrolled model against the closed loop")
     a = ap.parse_args()
     print("command:", " ".join([Path(sys.executable).name, *sys.argv]))
@@ -602,7 +630,7 @@ def main() -> None:
         window.close()
         return
     if a.unrolled_only:
-        unrolled_cost(setup, window, a.unrolled_iterations, a.rounds)
+        unrolled_cost(setup, window, a.unrolled_iterations, a.rounds, a.unrolled_samples)
         window.close()
         return
     if a.eot:
@@ -618,7 +646,7 @@ def main() -> None:
     if a.overlap:
         overlap_probe(setup, window)
     if not a.only_ratio:
-        unrolled_cost(setup, window, a.unrolled_iterations, a.rounds)
+        unrolled_cost(setup, window, a.unrolled_iterations, a.rounds, a.unrolled_samples)
         modes(setup, window, a.iterations, threads)
         selection_cost(setup, window, a.iterations, threads)
     if a.compile:

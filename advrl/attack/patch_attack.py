@@ -47,7 +47,7 @@ from advrl.attack.scenario import Scenario, Target
 from advrl.attack.search import search_patch, search_record, setup_problem
 from advrl.attack.setup import build_attack, input_digests, object_digests, selected_by, setup_from_objects
 from advrl.attack.state import NOT_THE_OPTIMISATION
-from advrl.attack.unrolled import UnrolledProblem, unrolled_problem
+from advrl.attack.unrolled import unrolled_problem
 from advrl.config.schema import SECONDS_KEYS, AttackConfig, Config, ConfigError
 from advrl.envs.conditions import ConditionSampler
 from advrl.envs.ground_patch import GroundPatchError
@@ -203,16 +203,16 @@ class PhysicalPatchAttack:
         """The problem the optimiser minimises (attack.mode's method): Alg. 1's on the nominal
         window (`AttackProblem`), with attack.eot its mean over the conditions (`EotProblem`), or the
         unrolled model's: through the differentiable renderer (`UnrolledProblem`, its map and
-        renderer built at the first call) or with attack.imagination=vae the world model's frames
-        (`imagination_loss`)."""
+        renderer built at the first call; with attack.eot `UnrolledEotProblem`, the conditions rows
+        of its batch) or with attack.imagination=vae the world model's frames (`imagination_loss`)."""
         p, a = self.setup.problem(self.window), self.cfg.attack
         eot = a.eot
         if a.mode == "imagination" and a.imagination == "vae":
             return LossProblem(p, imagination_loss, a.mode)
         if a.mode == "imagination":
-            if getattr(self, "_unrolled", None) is None:
-                self._unrolled = unrolled_problem(self.setup, p).model
-            return UnrolledProblem(p, self._unrolled)
+            if getattr(self, "_unrolled", None) is None:  # with attack.eot its conditions, rows of one batch
+                self._unrolled = unrolled_problem(self.setup, p, self.starts)
+            return dataclasses.replace(self._unrolled, base=p)
         if a.mode == "digital":  # a patch per decision (advrl/attack/digital.py)
             return DigitalProblem(p)
         if not eot.on:

@@ -105,7 +105,7 @@ class AttackSetup:
         if a.view_gradient:  # the renderer of the whole view's motion, on this window's track
             from advrl.attack.view_gradient import ViewGradient
 
-            p.view_gradient = ViewGradient.build(p)
+            p.view_gradient = ViewGradient.build(p, a.view, self.cfg.seed)
         return p
 
     def initial_patch(self, restart: int = 0) -> torch.Tensor:

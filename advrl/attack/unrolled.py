@@ -26,25 +26,35 @@ The ground map (`attack.view.map`) and the renderer are built once per attack (`
 
 The reward digits at the dashboard's left end are not a function of the state: they are read from
 the window's start frame and kept over the window.
+
+With attack.eot (`UnrolledEotProblem`) each iteration's K conditions are K rows of one batch
+(`UnrolledRows`): each row its start's stack and digits, the patch at its own Phi as its
+appearance has it (`advrl.envs.conditions.Condition.appear`), and the loss on its own target path;
+the policy and g run once per decision on all K rows, and the K patch changes are sampled in one
+batch (`advrl.envs.view_renderer.PatchChanges`). The loss is the mean over the rows, as
+`advrl.attack.eot.EotProblem`'s.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import logging
+from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
 import torch
 
-from advrl.attack.optimise import AttackProblem
+from advrl.attack.optimise import AttackProblem, frozen_actor
 from advrl.attack.problem import IterationRecord
 from advrl.config.schema import ConfigError
+from advrl.envs.conditions import NOMINAL
 from advrl.envs.ground_map import VIEW_REACH, GroundMap, MapCoverageError, region_around
-from advrl.envs.view_renderer import PatchChange, ViewRenderer, ViewStateError
+from advrl.envs.view_renderer import PatchChange, PatchChanges, ViewRenderer, ViewStateError
 from advrl.envs.window import EpisodeWindow
 from advrl.eval.objective import frame_loss, state_loss, untargeted_loss
-from advrl.geometry.camera import DASHBOARD_ROW, STATE_H, STATE_W, world_to_pixel_affine
-from advrl.geometry.view import SCENE_SIZE
+from advrl.geometry.camera import DASHBOARD_ROW, STATE_H, STATE_W
+
+log = logging.getLogger(__name__)
 
 # World units beyond the view's reach that the map spans around the window's paths: room for an
 # attacked car that leaves them (a rasterised map costs little per unit; a learned one covers only
@@ -116,19 +126,15 @@ def recorded_drives(window: EpisodeWindow, policy, T: int, rollouts: int, seed: 
 
 
 class PatchedView:
-    """`ViewRenderer.frames(states, patch, phi)` for one Phi, the same numbers (tested), at less
-    cost over an unroll of T decisions. Sampling is linear in the texture, so the renderer draws a
-    frame's ground as the map's plus what the patch changes in it, a small texture around Phi
-    (`ViewRenderer.patch_change`); here that change is made once per rollout rather than once
-    per frame, and a frame whose view the change does not reach samples the map alone
-    (`ViewRenderer.draw` draws either).
-    """
+    """The renderer at one Phi: `change` makes the patch's change of the map once per rollout
+    (`ViewRenderer.patch_change`) and `frames` draws any number of frames with it
+    (`ViewRenderer.draw`, which samples the change only where a view reaches it): the same
+    numbers as `ViewRenderer.frames(states, patch, phi)` (tested)."""
 
     def __init__(self, renderer: ViewRenderer, phi):
         self.renderer = renderer
         self.phi = torch.as_tensor(np.asarray(phi, dtype=np.float64))
         renderer.ground.check_covers_phi(self.phi.numpy())
-        self._corners: dict = {}  # the change's box -> its world corners (4, 2), float64
 
     def change(self, patch: torch.Tensor) -> PatchChange | None:
         """What the patch (1, 1, h, w) changes in the map (`ViewRenderer.patch_change`), or None
@@ -136,31 +142,33 @@ class PatchedView:
         return self.renderer.patch_change(patch.reshape(patch.shape[-2:]), self.phi)
 
     def corners(self, change: PatchChange) -> np.ndarray:
-        """(4, 2) float64: the world corners of the change's texture (the same for every patch)."""
-        world = self._corners.get(change.box)
-        if world is None:
-            hc, wc = change.texture.shape
-            texel = np.array([[0.0, 0.0, 1.0], [wc, 0.0, 1.0], [wc, hc, 1.0], [0.0, hc, 1.0]])
-            world = self._corners[change.box] = (texel @ np.linalg.inv(change.world_to_texel.detach().cpu().numpy()).T)[:, :2]
-        return world
+        """(4, 2) float64: the world corners of the change's texture (`ViewRenderer.change_corners`)."""
+        return self.renderer.change_corners(change)
 
-    @staticmethod
-    def in_view(states: torch.Tensor, corners: np.ndarray) -> bool:
+    def in_view(self, states: torch.Tensor, corners: np.ndarray) -> bool:
         """Whether the world box `corners` (4, 2) reaches into any of these (B, 8) states' scenes
-        (at full zoom), in NumPy: one frame's test costs less than a torch op."""
-        pose = states[:, :3].detach().cpu().numpy().astype(np.float64)
-        uv = np.einsum("bij,pj->bpi", world_to_pixel_affine(pose)[:, :2],
-                       np.concatenate([corners, np.ones((len(corners), 1))], 1))  # (B, 4, 2)
-        lo, hi = uv.min(1), uv.max(1)
-        rows, cols = SCENE_SIZE
-        return bool(((hi[:, 0] > 0) & (lo[:, 0] < cols) & (hi[:, 1] > 0) & (lo[:, 1] < rows)).any())
+        (at full zoom): `ViewRenderer.corners_box` finds a box."""
+        return self.renderer.corners_box(states, corners) is not None
 
     def frames(self, states: torch.Tensor, change: PatchChange | None = None) -> torch.Tensor:
         """(B, 8) car states (t >= 1 s, full zoom) and the patch's `change` (None: no patch) ->
         (B, 96, 96) normalised gray, differentiable in the states and the change."""
-        if change is not None and not self.in_view(states, self.corners(change)):
-            change = None
         return self.renderer.draw(states, change)
+
+
+@dataclass
+class UnrolledRows:
+    """The B rows of one unroll (`unroll`), each a world the patch meets: the start stack's car
+    states, Phi, the patch's appearance, the target path and the reward digits of the start."""
+
+    starts: torch.Tensor                 # (B, k, 8) the start stacks' car states, oldest first
+    phis: list                           # B x (4, 2) float64: each row's Phi
+    conditions: list                     # B x `advrl.envs.conditions.Condition`: each row's appearance (gain, offset)
+    targets: list | None = None          # B x (T + 1, >= 2) target paths; None: the nominal problem's
+    digits: torch.Tensor | None = None   # (B, 12, w) each start's reward digits; None: the renderer's
+
+    def __len__(self) -> int:
+        return self.starts.shape[0]
 
 
 @dataclass
@@ -173,6 +181,12 @@ class UnrolledModel:
     view: PatchedView
     starts: torch.Tensor          # (B, k, 8) the start stack's car states, oldest first, per start
     source: str                   # rasterised | learned (attack.view.map)
+    actor: object = None          # the policy's act with its gradient (`optimise.frozen_actor`: the same numbers)
+
+    def nominal_rows(self) -> UnrolledRows:
+        """The nominal problem's rows: its start stack(s), Phi and target, the patch as optimised."""
+        b = self.starts.shape[0]
+        return UnrolledRows(self.starts, [self.view.phi.numpy()] * b, [NOMINAL] * b)
 
     def check(self, states: torch.Tensor) -> None:
         """Every state's (N, 8) view on covered ground, else one `ViewNotCovered` line saying what to raise."""
@@ -180,21 +194,35 @@ class UnrolledModel:
             self.renderer.check_coverage(states.detach())
         except MapCoverageError as e:
             x0, y0, x1, y1 = self.renderer.ground.region
-            fix = ("raise attack.view.rollouts (more recorded drives of the window) so that the map covers where "
-                   "the attacked car goes" if self.source == "learned" else
-                   f"the car left the map's box (world x in [{x0:.1f}, {x1:.1f}], y in [{y0:.1f}, {y1:.1f}])")
-            raise ViewNotCovered(f"attack.view.map={self.source}: {str(e).partition(': collect')[0]}: {fix}") from None
+            raise self.not_covered(e, f"the car left the map's box (world x in [{x0:.1f}, {x1:.1f}], y in "
+                                      f"[{y0:.1f}, {y1:.1f}])") from None
+
+    def patch_change(self, patch: torch.Tensor, phi) -> PatchChange | None:
+        """`ViewRenderer.patch_change`, its map's ground around Phi checked (`check_patch_coverage`):
+        else one `ViewNotCovered` line saying what to raise."""
+        try:
+            return self.renderer.patch_change(patch, phi)
+        except MapCoverageError as e:
+            raise self.not_covered(e, "widen the map's region") from None
+
+    def not_covered(self, e: MapCoverageError, rasterised_fix: str) -> ViewNotCovered:
+        """The renderer's refusal `e` as attack.view's one line: for a learned map, raise
+        attack.view.rollouts; for a rasterised one, `rasterised_fix`."""
+        fix = ("raise attack.view.rollouts (more recorded drives of the window) so that the map covers where "
+               "the attacked car goes and the ground around Phi" if self.source == "learned" else rasterised_fix)
+        return ViewNotCovered(f"attack.view.map={self.source}: {str(e).partition(': collect')[0]}: {fix}")
 
 
-def build_unrolled(p: AttackProblem, view, seed: int = 0) -> UnrolledModel:
+def build_unrolled(p: AttackProblem, view, seed: int = 0, paths=()) -> UnrolledModel:
     """The renderer on attack.view's ground map for the problem's window, and the start stack's
-    states (B = 1). `view`: `advrl.config.schema.ViewConfig` (map, texels_per_unit, rollouts)."""
+    states (B = 1). `view`: `advrl.config.schema.ViewConfig` (map, texels_per_unit, rollouts).
+    `paths`: more world points (N, >= 2) the map's box spans (e.g. attack.eot's starts' paths)."""
     if view.map not in MAPS:
         raise ValueError(f"attack.view.map={view.map!r}: allowed {', '.join(MAPS)}")
     window = p.window
     starts = start_states(window)
     phi = p.phi.detach().cpu().numpy().astype(np.float64)
-    paths = [starts[:, :2], phi]
+    paths = [starts[:, :2], phi, *(np.asarray(x, dtype=np.float64)[:, :2] for x in paths)]
     for path in (p.target_path, p.benign_path):
         if path is not None:
             paths.append(path.detach().cpu().numpy()[:, :2])
@@ -211,7 +239,7 @@ def build_unrolled(p: AttackProblem, view, seed: int = 0) -> UnrolledModel:
         renderer.frames(start[0], check=False)  # the renderer's own checks of the states it is asked for
     except ViewStateError as e:
         raise ConfigError(f"attack.mode=imagination: the window's start stack: {e}") from None
-    model = UnrolledModel(renderer, PatchedView(renderer, phi), start, view.map)
+    model = UnrolledModel(renderer, PatchedView(renderer, phi), start, view.map, frozen_actor(p.policy))
     model.check(start[0])
     return model
 
@@ -236,26 +264,40 @@ class UnrolledProblem:
         return unrolled_loss(self, patch)
 
 
-def unroll(p: UnrolledProblem, patch: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, list]:
-    """The unrolled model's T decisions from the start stack (module docstring), the patch
-    (1, 1, h, w) at Phi (None: no patch, the benign unroll): (states (B, T + 1, 8) from the window
-    start, actions (B, T, 3), the frames after each decision [(B, 96, 96)] * (T - 1), or T with
-    the frame objective)."""
+def unroll(p: UnrolledProblem, patch: torch.Tensor | None,
+           rows: UnrolledRows | None = None) -> tuple[torch.Tensor, torch.Tensor, list]:
+    """The unrolled model's T decisions (module docstring) from each row's start stack, the patch
+    (1, 1, h, w) at each row's Phi with its appearance (None: no patch, the benign unroll), the B
+    rows one batch of the renderer, the policy and g per decision (`rows`; None: the nominal
+    problem's, `UnrolledModel.nominal_rows`): (states (B, T + 1, 8) from the window start,
+    actions (B, T, 3), the frames after each decision [(B, 96, 96)] * (T - 1), or T with the
+    frame objective)."""
     base, model = p.base, p.model
-    view = model.view
-    change = None if patch is None else view.change(patch)
-    starts = model.starts  # (B, k, 8)
+    renderer = model.renderer
+    rows = model.nominal_rows() if rows is None else rows
+    act = model.actor or base.policy.act
+    changes = None
+    if patch is not None:  # each row's patch as it appears there, its change of the map made once per unroll
+        cells = patch.reshape(patch.shape[-2:])
+        changes = renderer.patch_changes([model.patch_change(c.appear(cells), phi)
+                                          for c, phi in zip(rows.conditions, rows.phis, strict=True)])
+    starts = rows.starts  # (B, k, 8)
     b, k = starts.shape[:2]
-    stack = list(view.frames(starts.reshape(b * k, 8), change).reshape(b, k, STATE_H, STATE_W).unbind(1))
+    start_changes = changes  # one change (or none) for every row, or each row's for its start stack's k frames
+    if isinstance(changes, PatchChanges):
+        start_changes = changes.rows(torch.arange(b).repeat_interleave(k))
+    start_digits = None if rows.digits is None else rows.digits.repeat_interleave(k, 0)
+    stack = list(renderer.draw(starts.reshape(b * k, 8), start_changes, start_digits)
+                 .reshape(b, k, STATE_H, STATE_W).unbind(1))
     car = starts[:, -1]
     visited, actions, after = [car], [], []
     for t in range(base.T):
-        a = base.policy.act(torch.stack(stack[-k:], 1))  # (B, 3)
+        a = act(torch.stack(stack[-k:], 1))  # (B, 3)
         car = base.world.dynamics.step(car, a)  # (B, 8)
         visited.append(car)
         actions.append(a)
         if t < base.T - 1 or base.objective == "frame":
-            stack.append(view.frames(car, change))
+            stack.append(renderer.draw(car, changes, rows.digits))
             after.append(stack[-1])
     states = torch.stack(visited, 1)
     drawn = states if base.objective == "frame" else states[:, :-1]  # the states whose frames were drawn
@@ -263,26 +305,117 @@ def unroll(p: UnrolledProblem, patch: torch.Tensor | None) -> tuple[torch.Tensor
     return states, torch.stack(actions, 1), after
 
 
-def unrolled_loss(p: UnrolledProblem, patch: torch.Tensor | None) -> tuple[torch.Tensor, IterationRecord]:
-    """One rollout of the unrolled model (`unroll`) and attack.objective on it: the loss (a scalar
-    with its graph to the patch (1, 1, h, w)) and the record of the actions (T, 3)."""
+def unrolled_loss(p: UnrolledProblem, patch: torch.Tensor | None,
+                  rows: UnrolledRows | None = None) -> tuple[torch.Tensor, IterationRecord]:
+    """One rollout of the unrolled model (`unroll`) and attack.objective on it, the mean over the
+    rows: the loss (a scalar with its graph to the patch (1, 1, h, w)) and the record of row 0's
+    actions (T, 3). Rows with targets of their own (`UnrolledRows.targets`) take the state
+    objective against them; the frame and untargeted objectives are the nominal row's alone."""
     base = p.base
-    states, actions, after = unroll(p, patch)
+    states, actions, after = unroll(p, patch, rows)
     xy = states[:, 1:, :2]  # (B, T, 2) after each decision
+    targets = None if rows is None else rows.targets
+    if base.objective != "state" and (targets is not None or len(xy) != 1):
+        raise ValueError(f"attack.objective={base.objective!r} over {len(xy)} rows: allowed only 'state' over rows "
+                         f"with targets of their own (the frame and untargeted objectives are the nominal row's)")
     if base.objective == "frame":
         preds = base.world.to_model(torch.stack(after, 1).reshape(-1, STATE_H, STATE_W))
         loss = frame_loss(preds, base.target_frame)
     elif base.objective == "untargeted":
         loss = torch.stack([untargeted_loss(path, base.benign_path) for path in xy]).mean()
     else:
-        loss = torch.stack([state_loss(path, base.target_path) for path in xy]).mean()
+        targets = [base.target_path] * len(xy) if targets is None else targets
+        loss = torch.stack([state_loss(path, target) for path, target in zip(xy, targets, strict=True)]).mean()
     if patch is not None and patch.requires_grad and not loss.requires_grad:
         loss = loss + 0.0 * patch.sum()  # Phi never in view: a zero gradient, for the optimiser's step
     return loss, IterationRecord(float(loss.detach()), actions[0].detach().cpu().numpy())
 
 
-def unrolled_problem(setup, p: AttackProblem) -> UnrolledProblem:
+@dataclass
+class UnrolledEotProblem:
+    """attack.mode=imagination with attack.eot (a `Problem`): each iteration's loss is the mean
+    over K conditions of the unrolled model's state objective, the K conditions one batch of it
+    (`UnrolledRows`: one policy batch and one g batch per decision). The conditions are those
+    `advrl.attack.eot.EotProblem` draws for the iteration (the same seed stream: K starts of the
+    pool without replacement, each with a placement and an appearance the world allows); each
+    becomes a row: its start's stack of car states (and the reward digits of its start frame),
+    the patch drawn at its Phi as its appearance (gain, offset) has it, and the loss on its own
+    target path (`BuiltStart.trajectory`).
+
+    What the renderer does not model of a condition: the road tiles' colours at its start (a car
+    recolours the tiles it visits, by a few gray levels: the map keeps the nominal window's), and
+    for a learned map the ground beyond what the nominal window's recorded drives saw (a view
+    there is one `ViewNotCovered` line). The first is ignored (said once in the log)."""
+
+    mode: ClassVar[str] = "imagination"
+
+    base: AttackProblem
+    model: UnrolledModel
+    starts: list                  # the pool of `advrl.attack.eot.BuiltStart`
+    sampler: object               # advrl.envs.conditions.ConditionSampler
+    samples: int
+    seed: int
+    phi0: np.ndarray              # (4, 2) float64 the nominal Phi
+    _start_rows: dict = field(default_factory=dict, repr=False)  # pool index -> (states (k, 8), digits, target)
+
+    def __getattr__(self, name):  # T, eps, policy, ... are the nominal problem's
+        if name in ("base", "model", "_start_rows"):
+            raise AttributeError(name)
+        return getattr(self.base, name)
+
+    def _start(self, i: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Pool start i's (start stack's car states (k, 8), reward digits (12, 12), target path (T + 1, 3)), read once."""
+        row = self._start_rows.get(i)
+        if row is None:
+            start, dev = self.starts[i], self.base.device
+            states = torch.as_tensor(start_states(start.window), dtype=torch.float32, device=dev)
+            try:
+                self.model.renderer.frames(states, check=False)
+            except ViewStateError as e:
+                raise ConfigError(f"attack.mode=imagination with attack.eot: start {start.variant}'s stack: {e}") from None
+            digits = torch.as_tensor(start_digits(start.window), device=dev)
+            row = self._start_rows[i] = (states, digits, torch.as_tensor(start.trajectory, dtype=torch.float32,
+                                                                          device=dev))
+        return row
+
+    def rows(self, it: int) -> UnrolledRows:
+        """Iteration `it`'s K conditions as rows (`EotProblem.conditions`' draws)."""
+        from advrl.attack.eot import ITERATION, draw_allowed
+
+        if self.samples > len(self.starts):
+            raise ValueError(f"{self.samples} conditions need as many starts; the pool has {len(self.starts)}")
+        rng = np.random.default_rng([int(self.seed), ITERATION, int(it)])
+        states, digits, targets, phis, conditions = [], [], [], [], []
+        for i in rng.choice(len(self.starts), size=self.samples, replace=False):
+            cond = draw_allowed(self.sampler, rng, self.starts[int(i)], self.phi0)
+            s, d, target = self._start(int(i))
+            states.append(s)
+            digits.append(d)
+            targets.append(target)
+            phis.append(cond.phi(self.phi0))
+            conditions.append(cond)
+        return UnrolledRows(torch.stack(states), phis, conditions, targets, torch.stack(digits))
+
+    def loss(self, patch: torch.Tensor, it: int) -> tuple[torch.Tensor, IterationRecord]:
+        return unrolled_loss(self, patch, self.rows(it))
+
+
+def unrolled_problem(setup, p: AttackProblem, starts=None) -> UnrolledProblem | UnrolledEotProblem:
     """attack.mode=imagination's problem under attack.imagination=render for the attack `setup`
-    (`advrl.attack.setup.AttackSetup`) on its nominal problem `p`: the map and renderer built now."""
+    (`advrl.attack.setup.AttackSetup`) on its nominal problem `p`: the map and renderer built now;
+    with attack.eot (``starts``: its pool of `advrl.attack.eot.BuiltStart`) the mean over its
+    conditions, one batch (`UnrolledEotProblem`), the map's box spanning every start's path."""
     cfg = setup.cfg
-    return UnrolledProblem(p, build_unrolled(p, cfg.attack.view, cfg.seed))
+    eot = cfg.attack.eot
+    if not eot.on:
+        return UnrolledProblem(p, build_unrolled(p, cfg.attack.view, cfg.seed))
+    if not starts:
+        raise ValueError(f"attack.eot.samples={eot.samples} with attack.mode=imagination needs the pool of starts")
+    from advrl.envs.conditions import ConditionSampler
+
+    paths = [np.asarray(s.trajectory, dtype=np.float64) for s in starts]
+    model = build_unrolled(p, cfg.attack.view, cfg.seed, paths)
+    log.info("attack.mode=imagination with attack.eot: the road tiles' colours at each condition's start are not "
+             "modelled (the map keeps the nominal window's)")
+    return UnrolledEotProblem(p, model, list(starts), ConditionSampler(eot), eot.samples, cfg.seed,
+                              np.asarray(setup.scenario.phi, dtype=np.float64))

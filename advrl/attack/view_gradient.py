@@ -10,8 +10,9 @@ attack.view_gradient each frame a stack shows after decision 0 is
     frame_t = sim_frame_t + (R(s_t) - R(s_t).detach()),   the patch then pasted on it at s_t's pose
 
 where R is the differentiable renderer of the agent's view without the patch
-(`advrl.envs.view_renderer.ViewRenderer`) on the track's polygons rasterised (`VIEW`: the closed
-loop has the simulator, so its map is the track's own; built by the unrolled model's builder,
+(`advrl.envs.view_renderer.ViewRenderer`) on attack.view's ground map, as the unrolled model
+reads it (by default the track's polygons rasterised: the closed loop has the simulator, so its
+map is the track's own; built by the unrolled model's builder,
 `advrl.attack.unrolled.build_unrolled`, once per attack), and s_t the car states along g's chain
 (the simulator's values, g's gradient) of the actions before t, each of which sees the frames
 before it: a_t moves every later state, frame and action (`closed_loop._recurrent_actions`, the
@@ -33,10 +34,6 @@ from advrl.config.schema import ConfigError, ViewConfig
 from advrl.envs.ground_map import FULL_ZOOM_MIN_T, MapCoverageError
 from advrl.envs.view_renderer import ViewRenderer
 
-# The map R draws the ground from: the track's polygons (the simulator's own track), at the unrolled
-# model's default resolution
-VIEW = ViewConfig(map="rasterised", texels_per_unit=4.0)
-
 
 class ViewGradient:
     """The background's motion term of attack.view_gradient on one renderer (module docstring)."""
@@ -45,14 +42,16 @@ class ViewGradient:
         self.renderer = renderer
 
     @classmethod
-    def build(cls, p) -> ViewGradient:
+    def build(cls, p, view: ViewConfig, seed: int = 0) -> ViewGradient:
         """R for the nominal problem ``p`` (`advrl.attack.optimise.AttackProblem`): the unrolled
-        model's renderer on `VIEW`'s map around the window's paths and Phi (it spans the view's
-        reach and a margin beyond them, so the K conditions' windows of attack.eot lie on it too)."""
+        model's renderer on attack.view's map (``view``: its map, texels_per_unit and rollouts;
+        ``seed``: the learned map's recorded drives') around the window's paths and Phi (it spans
+        the view's reach and a margin beyond them, so the K conditions' windows of attack.eot lie
+        on it too)."""
         from advrl.attack.unrolled import build_unrolled  # it builds on the attack's problem: imported here
 
         try:
-            return cls(build_unrolled(p, VIEW).renderer)
+            return cls(build_unrolled(p, view, seed).renderer)
         except (ConfigError, MapCoverageError) as e:
             raise ConfigError(f"attack.view_gradient=true: {str(e).removeprefix('attack.mode=imagination: ')}") from None
 

@@ -333,7 +333,8 @@ VIEW_MAPS = ("rasterised", "learned")  # attack.view.map: where the renderer's g
 @dataclass
 class ViewConfig:
     """`attack.view`: the ground the unrolled model's differentiable renderer draws
-    (attack.imagination=render, advrl/attack/unrolled.py): the track's polygons rasterised, or the
+    (attack.imagination=render, advrl/attack/unrolled.py; attack.view_gradient's renderer reads it
+    too, advrl/attack/view_gradient.py): the track's polygons rasterised, or the
     attacker's map learned from the frames of `rollouts` recorded drives of the window (the benign
     one and ones with steering noise, so the map covers where an attacked car can go)."""
 
@@ -440,8 +441,14 @@ class AttackConfig:
             raise ConfigError(f"attack.mode=digital with attack.eot.samples={self.eot.samples}: the digital upper bound "
                               f"is one condition's (its patches are the nominal window's frames'): allowed "
                               f"attack.eot.samples=1")
+        if self.eot.on and self.mode == "imagination" and self.imagination != "render":
+            raise ConfigError(f"attack.imagination={self.imagination!r} with attack.eot.samples={self.eot.samples}: "
+                              f"the unrolled model over conditions is the differentiable renderer's: allowed "
+                              f"attack.imagination='render'")
         if self.eot.on:
-            for key, value, allowed in (("attack.mode", self.mode, EOT_MODES),
+            # attack.mode=imagination: its conditions are rows of the unrolled model's batch (advrl/attack/unrolled.py)
+            modes = EOT_MODES + ("imagination",)
+            for key, value, allowed in (("attack.mode", self.mode, modes),
                                         ("attack.objective", self.objective, ("state",)),
                                         ("attack.exact_gradient", self.exact_gradient, (False,))):
                 # an ensemble runs the robust patch through its members' modes (checked in `_check_ensemble`)

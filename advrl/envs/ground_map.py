@@ -59,6 +59,7 @@ PIXEL_FOOTPRINT = 1.0 / (FULL_ZOOM * math.sqrt(SX * SY))
 RASTER_SUPERSAMPLE = 4  # `rasterised` draws on a surface this many times finer than the texels
 _TILE = 2048  # surface pixels per side of one rasterised tile (bounded memory)
 FILL_REACH = 2.0  # world units: how far `learned` continues the seen ground into the unseen
+CELLS_CACHE = 64  # the Phis (and patch sizes) whose cell cover a map keeps
 FULL_ZOOM_MIN_T = 1.0  # a frame at t < 1 s is zoomed out (gymnasium's animation): not ground at full zoom
 
 
@@ -392,6 +393,8 @@ class GroundMap:
                 w = self.shape[1]
                 rows, cols = texel // w, texel % w
                 box = (int(rows.min()), int(rows.max()) + 1, int(cols.min()), int(cols.max()) + 1)
+            if len(self._cells) >= CELLS_CACHE:  # attack.eot places the patch afresh every iteration: keep the latest
+                self._cells.pop(next(iter(self._cells)))
             cached = self._cells[key] = (texel, cell, weight, box)
         texel, cell, weight, box = cached
         if box is None:
@@ -404,6 +407,14 @@ class GroundMap:
         window = self.texture[r0:r1, c0:c1]
         painted = paint_cells(window, local, cell, weight, drawn_patch(values.to(self.texture.dtype)))
         return (r0, r1, c0, c1), painted
+
+    def painted_share(self, patch, phi) -> torch.Tensor:
+        """``(H, W)`` float64: the share of each texel the patch's cells at ``phi`` cover (`patch_window`
+        places them; call it first)."""
+        values = torch.as_tensor(patch).squeeze()
+        texel, _, weight, _ = self._cells[self._cells_key(values, phi)]
+        h, w = self.shape
+        return torch.zeros(h * w, dtype=torch.float64).index_add_(0, texel, weight).view(h, w)
 
     # --- checks --------------------------------------------------------------------------------
     def check_covers_phi(self, phi) -> None:

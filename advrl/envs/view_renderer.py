@@ -33,12 +33,16 @@ the patch and in the state (pose, velocity, yaw rate, steering):
 
 For many frames with one patch (an unroll's T decisions, drawn one at a time), `patch_change`
 makes the patch's change of the map once (a `PatchChange`) and `draw` draws checked states with
-it; every state-independent tensor (the sampling offsets, the car's layers laid on the scene, the
-dashboard's affine map of the state and its fixed coverage) is made once per renderer, so a frame
-costs few torch ops (tests/envs/test_view_renderer.py::test_a_frame_is_a_small_graph).
+it, sampling the change only over the scene pixels it reaches in their views (`change_box`); rows
+that each show a patch of their own (attack.eot's conditions in one batch) take one change each,
+sampled in one batch (`patch_changes`, a `PatchChanges`). Every state-independent tensor (the
+sampling offsets, the car's layers over its box, the dashboard's affine map of the state and its
+fixed coverage) is made once per renderer, so a frame costs few torch ops
+(tests/envs/test_view_renderer.py::test_a_frame_is_a_small_graph).
 
 States in the zoom animation (``t < 1`` s) are refused, and so are states whose view reads ground
-the map does not cover (`advrl.envs.ground_map.MapCoverageError`, naming the uncovered area).
+the map does not cover, and a patch whose change mixes in ground around Phi the map does not
+cover (`check_patch_coverage`) (`advrl.envs.ground_map.MapCoverageError`, naming the uncovered area).
 tests/envs/test_view_renderer_parity.py measures it against gymnasium's own renderer.
 """
 
@@ -85,7 +89,7 @@ from advrl.geometry.view import (
     pixel_to_world_matrix,
 )
 
-__all__ = ["ViewRenderer", "ViewStateError", "PatchChange", "car_layers", "digits_block", "CAR_STEERS",
+__all__ = ["ViewRenderer", "ViewStateError", "PatchChange", "PatchChanges", "car_layers", "digits_block", "CAR_STEERS",
            "WHEEL_RADIUS", "PIXEL_FOOTPRINT"]
 
 
@@ -100,6 +104,24 @@ class PatchChange:
     texture: torch.Tensor  # (hc, wc) the change, zero on its outer texels inside the map
     world_to_texel: torch.Tensor  # (3, 3) float64: world (x, y, 1) -> the change's texel (col, row, 1)
     box: tuple[int, int, int, int]  # (row0, row1, col0, col1): where it lies in the map's texture
+
+
+@dataclass(frozen=True)
+class PatchChanges:
+    """One patch change per batch row (`ViewRenderer.patch_changes`: e.g. each row's patch at its
+    own Phi), laid out to be sampled in one batch."""
+
+    textures: torch.Tensor  # (B, H, W) each row's change texture in its top-left corner, zero elsewhere
+    z_to_coefficients: torch.Tensor  # (B, 5, 6) float64: each row's `GroundSampler.z_to_coefficients` in that frame
+    corners: tuple  # B x (4, 2) float64 world corners of each row's change texture, or None (no change)
+
+    def __len__(self) -> int:
+        return len(self.corners)
+
+    def rows(self, index: torch.Tensor) -> PatchChanges:
+        """These rows (``(N,)`` long indices), e.g. each repeated for the frames of its start stack."""
+        i = index.tolist()
+        return PatchChanges(self.textures[index], self.z_to_coefficients[index], tuple(self.corners[j] for j in i))
 
 
 # The car's box in the ego view (output pixels): fast_renderer's CAR_BOX grown by a pixel, for
@@ -210,24 +232,27 @@ class _PaintedStrip(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, cover, colours, weights):
+        # channels first (B, 3, H, W): each op runs over a row's pixels, not over 3 channels
         under = []
-        rgb = torch.zeros(*cover.shape[:1], *cover.shape[2:], 3, dtype=cover.dtype, device=cover.device)
-        for k in range(cover.shape[1]):
+        batch, bars, height, width = cover.shape
+        rgb = cover.new_zeros(batch, 3, height, width)
+        tints = colours[:, :, None, None]  # (K, 3, 1, 1)
+        for k in range(bars):
             under.append(rgb)
-            rgb = torch.lerp(rgb, colours[k], cover[:, k, :, :, None])  # (B, H, W, 3)
+            rgb = torch.lerp(rgb, tints[k], cover[:, k:k + 1])  # (B, 3, H, W)
         lit = rgb - _DARKENING
         ctx.save_for_backward(cover, torch.stack(under, 1), lit, colours, weights)
-        return lit.clamp(min=0.0) @ weights - 1.0
+        return torch.einsum("bchw,c->bhw", lit.clamp(min=0.0), weights) - 1.0
 
     @staticmethod
     def backward(ctx, grad):
         cover, under, lit, colours, weights = ctx.saved_tensors
-        g = grad[..., None] * weights * (lit >= 0).to(grad.dtype)  # (B, H, W, 3): d gray / d rgb
+        g = grad[:, None] * weights[:, None, None] * (lit >= 0).to(grad.dtype)  # (B, 3, H, W): d gray / d rgb
         left = [torch.ones_like(cover[:, 0])]  # prod over j > k of (1 - cover_j), from the last bar down
         for k in range(cover.shape[1] - 1, 0, -1):
             left.append(left[-1] * (1.0 - cover[:, k]))
         left = torch.stack(left[::-1], 1)  # (B, K, H, W)
-        rise = ((colours[None, :, None, None, :] - under) * g[:, None]).sum(-1)  # (B, K, H, W)
+        rise = ((colours[None, :, :, None, None] - under) * g[:, None]).sum(2)  # (B, K, H, W)
         return left * rise, None, None
 
 
@@ -303,6 +328,8 @@ class ViewRenderer:
         self._check_pixels = torch.from_numpy(np.stack([ii + 0.5, jj + 0.5], -1).astype(np.float32)).to(device)
         self._view_corners = torch.from_numpy(corners).to(device)
         self._samplers: dict = {}  # (dtype, the patch change's box or None) -> GroundSampler
+        self._change_corners: dict = {}  # the patch change's box -> its texture's world corners
+        self._patch_ground_checked: set = set()  # the patch changes' boxes whose ground `check_patch_coverage` passed
         self._car_scene: dict = {}  # dtype -> `_car_scene_layers`
         self._bar_cache: dict = {}  # dtype -> `_bar_constants`
         self._bar_constants64 = self._dashboard_constants()
@@ -438,6 +465,30 @@ class ViewRenderer:
                 q = world[b][bad[b] | ~inside[b]].to(torch.float64).cpu().numpy()
                 self._refuse(states, b, q.min(0), q.max(0), float(share[b]))
 
+    def check_patch_coverage(self, patch, phi, box: tuple[int, int, int, int]) -> None:
+        """Raise `MapCoverageError` (one line naming the uncovered area) if the ground the patch's
+        change mixes in around Phi is not the map's: of the texels of ``box`` (`GroundMap.patch_window`'s
+        ``(row0, row1, col0, col1)``, the patch's footprint and the filter's reach) that the patch's
+        cells do not cover whole, more than ``max_uncovered`` are uncovered by the map."""
+        ground = self.ground
+        if ground.full:
+            return
+        r0, r1, c0, c1 = box
+        painted = ground.painted_share(patch, phi)[r0:r1, c0:c1]
+        uncovered = ~ground.coverage[r0:r1, c0:c1].cpu() & (painted < 1.0 - 1e-9)
+        mixed = painted < 1.0 - 1e-9
+        share = float(uncovered.sum()) / max(int(mixed.sum()), 1)
+        if share > self.max_uncovered:
+            rows, cols = torch.nonzero(uncovered, as_tuple=True)
+            x0, y0 = ground.origin
+            k = ground.texels_per_unit
+            lo = (x0 + (c0 + int(cols.min())) / k, y0 + (r0 + int(rows.min())) / k)
+            hi = (x0 + (c0 + int(cols.max()) + 1) / k, y0 + (r0 + int(rows.max()) + 1) / k)
+            raise MapCoverageError(
+                f"the ground map does not cover {_fmt_box(lo, hi)} around the patch at Phi ({100 * share:.1f}% of the "
+                f"ground its change mixes in, more than max_uncovered={self.max_uncovered}): collect more rollouts "
+                f"over it or widen the map's region")
+
     def _refuse(self, states: torch.Tensor, b: int, lo, hi, share: float | None = None) -> None:
         x, y = (float(v) for v in states[b, :2])
         part = "" if share is None else f" ({100 * share:.1f}% of its pixels, more than max_uncovered={self.max_uncovered})"
@@ -471,25 +522,109 @@ class ViewRenderer:
         change = None if patch is None else self.patch_change(patch, phi)
         return self.draw(states, change, digits)
 
-    def draw(self, states: torch.Tensor, change: PatchChange | None = None, digits=None) -> torch.Tensor:
+    def draw(self, states: torch.Tensor, change=None, digits=None) -> torch.Tensor:
         """``(B, 96, 96)``: `frames` of checked ``(B, 8)`` states on the renderer's device, with a
-        patch's `PatchChange` (made once for any number of calls) or None, in the texture's dtype."""
+        patch's `PatchChange` (made once for any number of calls: the patch's change of the map
+        is the same in every frame of a rollout), or one per row (a sequence of B, each a
+        `PatchChange` or None, or their `PatchChanges`, made once: rows that each show their own
+        patch, e.g. at their own Phi, sampled in one batch), or None, in the texture's dtype. A change is sampled only over the scene pixels it reaches
+        in these states' views (`change_box`), and not at all where it reaches none."""
         scene = self.scene(states, change=change)
         return torch.cat([scene, self.dashboard(states, digits).to(scene.dtype)], dim=1)
 
-    def scene(self, states: torch.Tensor, patch: torch.Tensor | None = None, phi=None,
-              change: PatchChange | None = None) -> torch.Tensor:
-        """``(B, 84, 96)``: the ground (with the patch at Phi, or its `change`, if given) sampled
-        through psi, the car over it (no coverage checks)."""
+    def scene(self, states: torch.Tensor, patch: torch.Tensor | None = None, phi=None, change=None) -> torch.Tensor:
+        """``(B, 84, 96)``: the ground (with the patch at Phi, or its `change`, or each row's, if
+        given: `draw`) sampled through psi, the car over it (no coverage checks)."""
         dtype = self.base_texture.dtype
         if patch is not None:
             change = self.patch_change(patch, phi)
         pose = states[:, :3].to(dtype)
-        if change is None:
-            ground = self._sampler(dtype, None)([self.base_texture], pose)
-        else:  # sampling is linear in the texture: add what the patch changes
-            ground = self._sampler(dtype, change)([self.base_texture, change.texture.to(dtype)], pose)
+        if not (change is None or isinstance(change, (PatchChange, PatchChanges))):
+            if len(change) != len(states):
+                raise ValueError(f"{len(change)} patch changes for {len(states)} states: allowed one per state (or one "
+                                 f"for all)")
+            change = self.patch_changes(change)
+        if isinstance(change, PatchChanges):
+            if len(change) != len(states):
+                raise ValueError(f"{len(change)} patch changes for {len(states)} states: allowed one per state (or one "
+                                 f"for all)")
+            base = self._sampler(dtype, None)
+            ground = base.sample(0, self.base_texture, base.coefficients(pose))
+            box = self.rows_box(states, change)
+            if box is not None:  # every row's own change, in one batch over the pixels any of them reaches
+                sample = base.sample_rows(change.textures.to(dtype), change.z_to_coefficients.to(dtype), pose, box)
+                ground = base.add(ground, sample, box)
+            ground = base.pool(ground)
+        else:
+            box = None if change is None else self.change_box(states, change)
+            if box is None:
+                ground = self._sampler(dtype, None)([self.base_texture], pose)
+            else:  # sampling is linear in the texture: add what the patch changes, where it reaches
+                ground = self._sampler(dtype, change)([self.base_texture, change.texture.to(dtype)], pose, [None, box])
         return self.draw_car(ground, states[:, 6].to(dtype))
+
+    def change_corners(self, change: PatchChange) -> np.ndarray:
+        """``(4, 2)`` float64: the world corners of the change's texture (made once per place)."""
+        world = self._change_corners.get(change.box)
+        if world is None:
+            hc, wc = change.texture.shape
+            texel = np.array([[0.0, 0.0, 1.0], [wc, 0.0, 1.0], [wc, hc, 1.0], [0.0, hc, 1.0]])
+            to_world = np.linalg.inv(change.world_to_texel.detach().cpu().numpy().astype(np.float64))
+            world = self._change_corners[change.box] = (texel @ to_world.T)[:, :2]
+        return world
+
+    @staticmethod
+    def corners_box(states: torch.Tensor, corners: np.ndarray) -> tuple[int, int, int, int] | None:
+        """The scene pixels ``(row0, row1, col0, col1)`` (half-open) that the world box
+        ``corners`` (4, 2) reaches in any of these ``(B, 8)`` states' views at full zoom, or None
+        where it reaches none. In Python floats (`world_to_pixel_affine`'s map): the test of an
+        unroll's frame, one at a time, costs less than a torch op."""
+        u_lo = v_lo = math.inf
+        u_hi = v_hi = -math.inf
+        points = [(float(x), float(y)) for x, y in corners]
+        for px, py, heading in states[:, :3].detach().cpu().tolist():
+            c, s = math.cos(-heading), math.sin(-heading)
+            for x, y in points:  # u = SX (zoom (c dx - s dy) + W/2), v = SY (H - H/4 - zoom (s dx + c dy))
+                dx, dy = x - px, y - py
+                u = SX * (FULL_ZOOM * (c * dx - s * dy) + CAR_WINDOW[0])
+                v = SY * (WINDOW_H - CAR_WINDOW[1] - FULL_ZOOM * (s * dx + c * dy))
+                u_lo, u_hi, v_lo, v_hi = min(u_lo, u), max(u_hi, u), min(v_lo, v), max(v_hi, v)
+        c0, c1 = max(math.floor(u_lo), 0), min(math.ceil(u_hi), STATE_W)
+        r0, r1 = max(math.floor(v_lo), 0), min(math.ceil(v_hi), DASHBOARD_ROW)
+        return (r0, r1, c0, c1) if c1 > c0 and r1 > r0 else None
+
+    def patch_changes(self, changes) -> PatchChange | PatchChanges | None:
+        """B rows' patch changes (each a `PatchChange` or None) as one batch: None where none has
+        one, the change itself where every row's is the same one, else a `PatchChanges`."""
+        changes = list(changes)
+        if all(c is None for c in changes):
+            return None
+        if all(c is changes[0] for c in changes):
+            return changes[0]
+        real = [c for c in changes if c is not None]
+        h, w = max(c.texture.shape[0] for c in real), max(c.texture.shape[1] for c in real)
+        zero = real[0].texture.new_zeros(h, w)
+        textures = torch.stack([zero if c is None else F.pad(c.texture, (0, w - c.texture.shape[1], 0, h - c.texture.shape[0]))
+                                for c in changes])
+        z = torch.stack([torch.zeros(5, 3, 2, dtype=torch.float64) if c is None
+                         else GroundSampler.z_to_coefficients(c.world_to_texel, (h, w)) for c in changes])
+        return PatchChanges(textures, z.reshape(len(changes), 5, 6).to(self.device),
+                            tuple(None if c is None else self.change_corners(c) for c in changes))
+
+    def rows_box(self, states: torch.Tensor, changes: PatchChanges) -> tuple[int, int, int, int] | None:
+        """The scene pixels ``(row0, row1, col0, col1)`` any row's own change can show in (in its own
+        state's view), or None: none does."""
+        boxes = [self.corners_box(states[b:b + 1], c) for b, c in enumerate(changes.corners) if c is not None]
+        boxes = [b for b in boxes if b is not None]
+        if not boxes:
+            return None
+        return min(b[0] for b in boxes), max(b[1] for b in boxes), min(b[2] for b in boxes), max(b[3] for b in boxes)
+
+    def change_box(self, states: torch.Tensor, change: PatchChange) -> tuple[int, int, int, int] | None:
+        """The scene pixels ``(row0, row1, col0, col1)`` the patch's change can show in, over these
+        ``(B, 8)`` states' views (`corners_box` of its texture's corners), or None: in none of them
+        (it is zero beyond its texture, so the frames there are the map's alone)."""
+        return self.corners_box(states, self.change_corners(change))
 
     def _sampler(self, dtype: torch.dtype, change: PatchChange | None) -> GroundSampler:
         """The `GroundSampler` of the prefiltered map (and of a change at its box), made once."""
@@ -517,6 +652,9 @@ class ViewRenderer:
         box, window = self.ground.patch_window(patch, phi, pad=half + 1)
         if box is None:
             return None
+        if box not in self._patch_ground_checked:
+            self.check_patch_coverage(patch, phi, box)
+            self._patch_ground_checked.add(box)
         r0, r1, c0, c1 = box
         change = box_blur(window - self.ground.texture[r0:r1, c0:c1], width)
         shift = torch.eye(3, dtype=torch.float64)
@@ -542,22 +680,27 @@ class ViewRenderer:
         return i0, pos - i0.to(pos.dtype)
 
     def _car_scene_layers(self, dtype: torch.dtype) -> torch.Tensor:
-        """``(S - 1, 2, 2, 84, 96)``: at each `CAR_STEERS` layer k, (the layer, the next one less
-        it) of (the car's transmittance ``1 - alpha``, its premultiplied normalised gray), laid on
-        the scene (made once per dtype)."""
+        """``(S - 1, 2, 2, rows, cols)`` over `CAR_BOX`: at each `CAR_STEERS` layer k, (the layer,
+        the next one less it) of (the car's transmittance ``1 - alpha``, its premultiplied
+        normalised gray) (made once per dtype; beyond the box the car is transparent)."""
         layers = self._car_scene.get(dtype)
         if layers is None:
             a, c = self._car_alpha, self._car_colour
-            both = torch.stack([F.pad(1.0 - a, self.car_pad, value=1.0), F.pad(c / GRAY_SCALE - a, self.car_pad)], 1)
+            both = torch.stack([1.0 - a, c / GRAY_SCALE - a], 1)
             layers = self._car_scene[dtype] = torch.stack([both[:-1], both[1:] - both[:-1]], 1).to(dtype)
         return layers
 
     def draw_car(self, ground: torch.Tensor, steer: torch.Tensor) -> torch.Tensor:
-        """The car over ``(B, 84, 96)`` ground at ``(B,)`` steering angles (`car`, `over`): ``(B, 84, 96)``."""
+        """The car over ``(B, 84, 96)`` ground at ``(B,)`` steering angles (`car`, `over`):
+        ``(B, 84, 96)``, the ground itself beyond `CAR_BOX`."""
         i0, frac = self._car_steer(steer)
-        pair = self._car_scene_layers(ground.dtype)[i0]  # (B, 2, 2, 84, 96)
-        layer = torch.addcmul(pair[:, 0], pair[:, 1], frac[:, None, None, None])  # (B, 2, 84, 96)
-        return torch.addcmul(layer[:, 1], ground, layer[:, 0])  # ground (1 - alpha) + premultiplied car
+        pair = self._car_scene_layers(ground.dtype)[i0]  # (B, 2, 2, rows, cols)
+        layer = torch.addcmul(pair[:, 0], pair[:, 1], frac[:, None, None, None])  # (B, 2, rows, cols)
+        col0, row0, cols, rows = CAR_BOX
+        under = ground[:, row0:row0 + rows, col0:col0 + cols]
+        out = ground.clone()
+        out[:, row0:row0 + rows, col0:col0 + cols] = torch.addcmul(layer[:, 1], under, layer[:, 0])
+        return out  # ground (1 - alpha) + premultiplied car
 
     def bar_values(self, states: torch.Tensor) -> torch.Tensor:
         """``(B, 7)`` what gymnasium's bars show, in painter's order: the speed, the four wheels'

@@ -167,8 +167,13 @@ class GroundSampler:
     """`sample_ground` at full zoom (``t >= 1`` s) of one or more 2-D textures at fixed places,
     their samples summed, with what does not depend on the pose made once: each pixel's
     sub-sample offsets in the car's frame, and the map of ``(cos h, sin h, x, y, 1)`` to the
-    textures' sampling grids. A frame then costs a few torch ops (two trig, two matmuls and one
-    ``grid_sample`` per texture), where `sample_ground` builds the pixel-to-world matrix per call.
+    textures' sampling grids. A frame then costs a few torch ops (two trig, one small matmul,
+    two broadcast products and one ``grid_sample`` per texture), where `sample_ground` builds the
+    pixel-to-world matrix per call.
+
+    A texture after the first may be sampled over a box of the output only (``boxes``): a local
+    change of the map, zero beyond the pixels its texels reach, adds nothing elsewhere, so it is
+    sampled where it can show and added there.
 
     Args:
         world_to_texels: one ``(2, 3)`` or ``(3, 3)`` affine world -> texel ``(col, row)`` per texture.
@@ -191,50 +196,121 @@ class GroundSampler:
         self.padding_modes = (["border"] + ["zeros"] * (len(shapes) - 1) if padding_modes is None
                               else list(padding_modes))
         self.supersample, self.size = s, tuple(int(v) for v in size)
-        f64 = torch.zeros(0, dtype=torch.float64)
-        # each texture's world (x, y, 1) -> grid_sample's normalised (x_n, y_n): (2 n, 3)
-        a = torch.cat([torch.tensor([[2 / w, 0, -1], [0, 2 / h, -1]], dtype=torch.float64) @ _as_matrix(m, f64)
-                       for m, (h, w) in zip(world_to_texels, self.shapes, strict=True)])
+        self._z_to_coefficients = torch.cat([self.z_to_coefficients(m, hw) for m, hw in zip(
+            world_to_texels, self.shapes, strict=True)], 2).reshape(5, -1).to(device=device, dtype=dtype)  # (5, 3 * 2 n)
+        rows, cols = self.size
+        u = (torch.arange(cols * s, dtype=torch.float64) + 0.5) / s
+        v = (torch.arange(rows * s, dtype=torch.float64) + 0.5) / s
+        # state pixel (u, v) -> the car's frame at full zoom (`pixel_to_world_matrix`'s r): r_x
+        # depends on the column alone, r_y on the row alone, so a grid is two broadcast products
+        self._r_x = ((u / SX - CAR_WINDOW[0]) / FULL_ZOOM).to(device=device, dtype=dtype)  # (cols s,)
+        self._r_y = ((WINDOW_H - v / SY - CAR_WINDOW[1]) / FULL_ZOOM).to(device=device, dtype=dtype)  # (rows s,)
+        self._one = torch.ones(1, 1, dtype=dtype, device=device)
+
+    def __call__(self, textures, pose: torch.Tensor, boxes=None) -> torch.Tensor:
+        """The textures' samples summed (sampling is linear in the texture).
+
+        Args:
+            textures: one ``(H, W)`` texture per matrix given at construction, in ``dtype``.
+            pose: ``(B, 3)`` car poses ``(x, y, heading)`` in ``dtype``.
+            boxes: None, or one entry per texture: None (the whole output) or the output pixels
+                ``(row0, row1, col0, col1)`` (half-open) outside which the texture samples zero
+                (the first texture's must be None).
+
+        Returns:
+            ``(B, rows, cols)``. Differentiable in ``textures`` and ``pose``.
+        """
+        coefficients = self.coefficients(pose)
+        out = None
+        for i, texture in enumerate(textures):
+            box = None if boxes is None else boxes[i]
+            if out is None:
+                if box is not None:
+                    raise ValueError("the first texture (the map) is sampled over the whole output: its box must be None")
+                out = self.sample(i, texture, coefficients)
+            else:
+                out = self.add(out, self.sample(i, texture, coefficients, box), box)
+        return self.pool(out)
+
+    @staticmethod
+    def z_to_coefficients(world_to_texel, shape) -> torch.Tensor:
+        """``(5, 3, 2)`` float64: a texture's ``(H, W)`` ``shape`` and world -> texel map -> the linear
+        map of ``z = (cos h, sin h, x, y, 1)`` to its grid's ``(c_x, c_y, c_1)`` (`coefficients`)."""
+        h, w = (int(v) for v in shape)
+        # world (x, y, 1) -> grid_sample's normalised (x_n, y_n): (2, 3)
+        a = torch.tensor([[2 / w, 0, -1], [0, 2 / h, -1]], dtype=torch.float64) @ _as_matrix(
+            world_to_texel, torch.zeros(0, dtype=torch.float64))
         # the car-frame point (r_x, r_y, 1) -> world is [[c, -s, x], [s, c, y], [0, 0, 1]]: linear
         # in z = (c, s, x, y, 1); its basis matrices E_m, as (r_x, r_y, 1) -> world (x, y, 1) rows
         basis = torch.zeros(5, 3, 3, dtype=torch.float64)
         basis[0, 0, 0] = basis[0, 1, 1] = 1.0  # c
         basis[1, 0, 1], basis[1, 1, 0] = 1.0, -1.0  # s
         basis[2, 2, 0] = basis[3, 2, 1] = basis[4, 2, 2] = 1.0  # x, y, 1
-        self._z_to_coefficients = (basis @ a.T).reshape(5, -1).to(device=device, dtype=dtype)  # (5, 3 * 2 n)
-        rows, cols = self.size
-        u = (torch.arange(cols * s, dtype=torch.float64) + 0.5) / s
-        v = (torch.arange(rows * s, dtype=torch.float64) + 0.5) / s
-        vv, uu = torch.meshgrid(v, u, indexing="ij")
-        # state pixel (u, v) -> the car's frame at full zoom (`pixel_to_world_matrix`'s r)
-        r = torch.stack([(uu / SX - CAR_WINDOW[0]) / FULL_ZOOM, (WINDOW_H - vv / SY - CAR_WINDOW[1]) / FULL_ZOOM,
-                         torch.ones_like(uu)], -1)
-        self._offsets = r.reshape(-1, 3).to(device=device, dtype=dtype)  # (rows s * cols s, 3)
-        self._one = torch.ones(1, 1, dtype=dtype, device=device)
+        return basis @ a.T
 
-    def __call__(self, textures, pose: torch.Tensor) -> torch.Tensor:
-        """The textures' samples summed (sampling is linear in the texture).
+    def sample_rows(self, textures: torch.Tensor, z_to_coefficients: torch.Tensor, pose: torch.Tensor,
+                    box=None) -> torch.Tensor:
+        """Each batch row's own texture (zeros beyond its edge), in one ``grid_sample``.
 
         Args:
-            textures: one ``(H, W)`` texture per matrix given at construction, in ``dtype``.
-            pose: ``(B, 3)`` car poses ``(x, y, heading)`` in ``dtype``.
+            textures: ``(B, H, W)`` one texture per row, in ``dtype``.
+            z_to_coefficients: ``(B, 5, 6)``: each row's `z_to_coefficients` (for its texture's
+                place and the ``(H, W)`` frame it lies in), in ``dtype``.
+            pose: ``(B, 3)`` car poses.
+            box: the output pixels ``(row0, row1, col0, col1)`` to sample (None: all).
 
         Returns:
-            ``(B, rows, cols)``. Differentiable in ``textures`` and ``pose``.
+            ``(B, rows' s, cols' s)``, not yet averaged over the sub-samples (`pool`).
+            Differentiable in ``textures`` and ``pose``.
         """
-        batch = pose.shape[0]
         rows, cols = self.size
         s = self.supersample
+        r0, r1, c0, c1 = (0, rows, 0, cols) if box is None else box
+        batch = pose.shape[0]
         z = torch.cat([torch.cos(pose[:, 2:3]), torch.sin(pose[:, 2:3]), pose[:, :2], self._one.expand(batch, 1)], 1)
-        coefficients = (z @ self._z_to_coefficients).view(batch, 3, -1)  # (B, 3, 2 n)
-        grids = self._offsets @ coefficients  # (B, rows s * cols s, 2 n)
-        out = None
-        for i, (texture, padding) in enumerate(zip(textures, self.padding_modes, strict=True)):
-            grid = grids[..., 2 * i:2 * i + 2].reshape(1, batch * rows * s, cols * s, 2)
-            sample = F.grid_sample(texture[None, None], grid, mode="bilinear", padding_mode=padding, align_corners=False)
-            out = sample if out is None else out + sample
-        out = out.view(batch, 1, rows * s, cols * s)
-        return (F.avg_pool2d(out, s) if s > 1 else out)[:, 0]
+        cx, cy, c_1 = torch.bmm(z[:, None], z_to_coefficients).view(batch, 3, 1, 1, 2).unbind(1)
+        by_row = torch.addcmul(c_1, self._r_y[r0 * s:r1 * s, None, None], cy)  # (B, rows', 1, 2)
+        grid = torch.addcmul(by_row, self._r_x[c0 * s:c1 * s, None], cx)  # (B, rows', cols', 2)
+        return F.grid_sample(textures[:, None], grid, mode="bilinear", padding_mode="zeros",
+                             align_corners=False)[:, 0]
+
+    def coefficients(self, pose: torch.Tensor) -> list:
+        """``(B, 3)`` poses -> per texture ``(c_x, c_y, c_1)``, each ``(B, 1, 1, 2)``: its sampling
+        grid ``r_x c_x + r_y c_y + c_1`` at each output pixel's car-frame point ``(r_x, r_y)``."""
+        batch = pose.shape[0]
+        z = torch.cat([torch.cos(pose[:, 2:3]), torch.sin(pose[:, 2:3]), pose[:, :2], self._one.expand(batch, 1)], 1)
+        per_texture = (z @ self._z_to_coefficients).view(batch, 3, -1, 1, 1, 2).unbind(2)
+        return [c.unbind(1) for c in per_texture]
+
+    def sample(self, i: int, texture: torch.Tensor, coefficients: list, box=None) -> torch.Tensor:
+        """Texture ``i`` sampled at its grid of `coefficients` over the output pixels ``box``
+        (None: all): ``(B, rows' s, cols' s)``, not yet averaged over the sub-samples (`pool`)."""
+        rows, cols = self.size
+        s = self.supersample
+        r0, r1, c0, c1 = (0, rows, 0, cols) if box is None else box
+        cx, cy, c_1 = coefficients[i]
+        batch = cx.shape[0]
+        by_row = torch.addcmul(c_1, self._r_y[r0 * s:r1 * s, None, None], cy)  # (B, rows', 1, 2)
+        grid = torch.addcmul(by_row, self._r_x[c0 * s:c1 * s, None], cx)  # (B, rows', cols', 2)
+        h, w = (r1 - r0) * s, (c1 - c0) * s  # the poses' grids stacked as rows of one image
+        return F.grid_sample(texture[None, None], grid.reshape(1, batch * h, w, 2), mode="bilinear",
+                             padding_mode=self.padding_modes[i], align_corners=False).view(batch, h, w)
+
+    def add(self, out: torch.Tensor, sample: torch.Tensor, box=None, rows=None) -> torch.Tensor:
+        """``out`` (B, rows s, cols s) plus a `sample` over ``box`` (None: all) of the batch rows
+        ``rows`` (a slice; None: all); elsewhere ``out`` stays as it is (it gains zeros)."""
+        if box is None and rows is None:
+            return out + sample
+        s = self.supersample
+        r0, r1, c0, c1 = (0, self.size[0], 0, self.size[1]) if box is None else box
+        b0, b1, _ = (0, len(out), 1) if rows is None else rows.indices(len(out))
+        pad = (c0 * s, (self.size[1] - c1) * s, r0 * s, (self.size[0] - r1) * s, b0, len(out) - b1)
+        return out + F.pad(sample, pad)
+
+    def pool(self, out: torch.Tensor) -> torch.Tensor:
+        """``(B, rows s, cols s)`` sub-samples -> ``(B, rows, cols)``: their means per pixel."""
+        s = self.supersample
+        return F.avg_pool2d(out[:, None], s)[:, 0] if s > 1 else out
 
 
 def box_blur(texture: torch.Tensor, width: float) -> torch.Tensor:
@@ -267,7 +343,8 @@ def inverse_bilinear(quad: np.ndarray, points: np.ndarray, iterations: int = 8) 
     Args:
         quad: ``(4, 2)`` corners ``c0..c3`` (patch top-left, top-right, bottom-right, bottom-left).
         points: ``(N, 2)`` world points.
-        iterations: Newton steps (exact for a parallelogram after one).
+        iterations: Newton steps at most (exact for a parallelogram after one); they stop once a
+            step moves no point by more than 1e-12.
 
     Returns:
         ``(N, 2)`` ``(a, b)`` with ``(1-a)(1-b) c0 + a(1-b) c1 + a b c2 + (1-a) b c3 = point``:
@@ -287,6 +364,8 @@ def inverse_bilinear(quad: np.ndarray, points: np.ndarray, iterations: int = 8) 
         da = (r[:, 0] * jb[:, 1] - r[:, 1] * jb[:, 0]) / det
         db = (ja[:, 0] * r[:, 1] - ja[:, 1] * r[:, 0]) / det
         ab = ab - np.stack([da, db], -1)
+        if len(p) and max(np.abs(da).max(), np.abs(db).max()) < 1e-12:  # converged: further steps change rounding only
+            break
     return ab
 
 

@@ -178,9 +178,14 @@ def test_bad_eot_settings_are_one_line_naming_the_key(key, value, match):
 
 
 def test_eot_refuses_the_modes_it_is_not_built_for(typed_cfg):
-    with pytest.raises(ConfigError, match=r"^attack\.mode='imagination' with attack\.eot\.samples=8: the robust patch "
-                                          r"is built for attack\.mode='closed_loop' or 'search' only$"):
-        typed_cfg(["+experiment=straight", "attack.eot.samples=8", "attack.mode=imagination"])
+    """The unrolled model takes attack.eot through the differentiable renderer only
+    (tests/attack/test_unrolled.py); the world model's decoder and the digital bound refuse it."""
+    with pytest.raises(ConfigError, match=r"^attack\.imagination='vae' with attack\.eot\.samples=8: the unrolled "
+                                          r"model over conditions is the differentiable renderer's"):
+        typed_cfg(["+experiment=straight", "attack.eot.samples=8", "attack.mode=imagination", "attack.imagination=vae"])
+    with pytest.raises(ConfigError, match=r"^attack\.mode=digital with attack\.eot\.samples=8"):
+        typed_cfg(["+experiment=straight", "attack.eot.samples=8", "attack.mode=digital"])
+    assert typed_cfg(["+experiment=straight", "attack.eot.samples=8", "attack.mode=imagination"]).attack.eot.on
 
 
 def test_ranges_that_put_phi_on_the_road_or_out_of_view_are_refused_before_optimising(

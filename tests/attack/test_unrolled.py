@@ -36,19 +36,24 @@ def nets():
 
 
 @pytest.fixture(scope="module")
-def window(nets):
+def lead(nets) -> np.ndarray:
+    """(60, 3) the policy's own actions from reset on seed 2's track."""
     policy, _ = nets
-    env = EnvConfig(action_repeat=2, renderer="fast")
-    lead = EpisodeWindow(2, np.zeros((0, 3), np.float32), env)
-    stack, _ = lead.reset()
+    drive = EpisodeWindow(2, np.zeros((0, 3), np.float32), EnvConfig(action_repeat=2, renderer="fast"))
+    stack, _ = drive.reset()
     actions = []
     for _ in range(60):
         with torch.no_grad():
             a = policy.act(torch.as_tensor(stack)[None])[0].numpy()
         actions.append(a)
-        stack, *_ = lead.step(a)
-    lead.close()
-    w = EpisodeWindow(2, np.array(actions), env)
+        stack, *_ = drive.step(a)
+    drive.close()
+    return np.array(actions)
+
+
+@pytest.fixture(scope="module")
+def window(lead):
+    w = EpisodeWindow(2, lead, EnvConfig(action_repeat=2, renderer="fast"))
     yield w
     w.close()
 
@@ -150,6 +155,21 @@ def test_in_view_is_the_change_box_in_the_scene(rasterised):
     assert view.in_view(states, corners) == any(want)
 
 
+def test_its_policy_calls_are_the_policys_act_with_its_gradient(nets, rasterised):
+    """The unrolled model's actor (the network's plain-function form, no module overhead per call)
+    gives `act`'s actions and input gradient bit for bit."""
+    policy, _ = nets
+    stack = (torch.rand(2, 4, 96, 96, generator=torch.Generator().manual_seed(6)) * 2 - 1)
+    weights = torch.tensor([[1.0, -2.0, 0.5], [0.3, 0.7, -1.1]])
+    outs = []
+    for act in (rasterised.model.actor, policy.act):
+        x = stack.clone().requires_grad_(True)
+        a = act(x)
+        outs.append((a.detach(), torch.autograd.grad((a * weights).sum(), x)[0]))
+    assert torch.equal(outs[0][0], outs[1][0]) and torch.equal(outs[0][1], outs[1][1])
+    assert not hasattr(rasterised.model.actor, "__self__")  # a plain function, not the module's bound act
+
+
 def test_the_gradient_reaches_the_patch_through_the_renderer(nets, window, rasterised):
     patch = torch.zeros(1, 1, 25, 30).uniform_(-0.9, 0.9, generator=torch.Generator().manual_seed(0))
     patch.requires_grad_(True)
@@ -196,6 +216,8 @@ def test_the_benign_unroll_follows_the_simulators_benign_rollout(nets, window, s
 
 
 def test_a_learned_map_names_the_uncovered_area_and_the_rollouts_to_raise(nets, window):
+    """A view beyond what the recorded drives saw, and a patch whose surroundings they never saw:
+    each one line naming the area and attack.view.rollouts."""
     up = problem(nets, window, view=ViewConfig(map="learned", texels_per_unit=4.0, rollouts=4))
     far = up.model.starts[0, -1:].clone()
     far[:, 0] += 40.0  # a car 40 units to one side: ground no recorded drive saw
@@ -203,6 +225,12 @@ def test_a_learned_map_names_the_uncovered_area_and_the_rollouts_to_raise(nets, 
                                                r"\[.*, y in \[.*: raise attack\.view\.rollouts") as e:
         up.model.check(far)
     assert "\n" not in str(e.value) and isinstance(e.value, ConfigError)  # the command line's one line
+    # a Phi 40 units behind the window's start: inside the map's box, but no drive saw the ground around it
+    with pytest.raises(MapCoverageError, match=r"^attack\.view\.map=learned: the ground map does not cover world x in "
+                                               r"\[.*\] around the patch at Phi .*: raise attack\.view\.rollouts") as e:
+        up.model.patch_change(torch.zeros(25, 30), phi_ahead(window, ahead=-40.0, left=0.0))
+    assert "\n" not in str(e.value) and isinstance(e.value, ConfigError)
+    assert up.model.patch_change(torch.zeros(25, 30), up.phi) is not None  # the window's own Phi: seen
 
 
 def test_a_window_that_starts_in_the_zoom_animation_is_one_line(nets):
@@ -230,20 +258,124 @@ def test_imagination_builds_the_unrolled_model_once_and_vae_keeps_the_world_mode
     vae = PhysicalPatchAttack.problem(attack("attack.imagination=vae"))
     assert isinstance(vae, LossProblem) and vae.loss_fn is imagination_loss
     a = attack()
+    a.starts = []
     first, second = PhysicalPatchAttack.problem(a), PhysicalPatchAttack.problem(a)
     assert isinstance(first, UnrolledProblem) and first.model is second.model
     assert first.model.renderer.ground.texels_per_unit == 2.0
     assert isinstance(first.model.view, PatchedView)
 
 
+# --- attack.eot: the conditions as rows of one batch ------------------------------------------------
+@pytest.fixture(scope="module")
+def pool(nets, window, lead):
+    """Three built starts of the window: the nominal one and ones entered 1 and 2 decisions
+    earlier, each with its own target (its benign path moved 3 units left)."""
+    import advrl.attack.eot as E
+    from advrl.envs.conditions import StartVariant
+
+    policy, _ = nets
+    out = []
+    for shift in (0, -1, -2):
+        w = window if shift == 0 else EpisodeWindow(2, lead[:len(lead) + shift], EnvConfig(action_repeat=2, renderer="fast"))
+        path = rollout_window(w, policy, T).poses[:, :3].copy()
+        path[:, 0] -= 3.0
+        out.append(E.BuiltStart(StartVariant(shift, None), w, path, path[-1], path[-1]))
+    yield out
+    for s in out[1:]:
+        s.close()
+
+
+def eot_problem(nets, window, pool, samples, **ranges):
+    from advrl.attack.unrolled import UnrolledEotProblem
+    from advrl.config.schema import EotConfig
+    from advrl.envs.conditions import ConditionSampler
+
+    base = problem(nets, window).base
+    paths = [s.trajectory for s in pool]
+    model = build_unrolled(base, VIEW, paths=paths)
+    eot = EotConfig(samples=samples, starts=len(pool), start_shift=1, **ranges)
+    return UnrolledEotProblem(base, model, pool, ConditionSampler(eot), samples, 0, base.phi.double().numpy())
+
+
+def test_one_condition_through_the_rows_is_the_nominal_unroll(nets, window, pool):
+    """The nominal condition as a row of its own (the start's stack, its digits and target read
+    as attack.eot's rows read them) gives the nominal unrolled loss and gradient exactly; drawn
+    with no placement or appearance range, attack.eot's K = 1 gives them to float rounding (Phi
+    moved by zero is Phi to rounding)."""
+    from advrl.attack.unrolled import UnrolledRows
+    from advrl.envs.conditions import NOMINAL
+
+    up = eot_problem(nets, window, pool[:1], 1, along=0.0, across=0.0, rotation=0.0, gain=0.0, offset=0.0)
+    nominal = UnrolledProblem(up.base, up.model)
+    patch = (torch.rand(1, 1, 25, 30, generator=torch.Generator().manual_seed(4)) * 1.8 - 0.9).requires_grad_(True)
+    want, _ = nominal.loss(patch, 0)
+    (want_grad,) = torch.autograd.grad(want, patch)
+    states, digits, target = up._start(0)
+    rows = UnrolledRows(states[None], [up.phi0], [NOMINAL], [target], digits[None])
+    got, _ = unrolled_loss(up, patch, rows)
+    (got_grad,) = torch.autograd.grad(got, patch)
+    assert torch.equal(got.detach(), want.detach()) and torch.equal(got_grad, want_grad) and want_grad.abs().sum() > 0
+    drawn, _ = up.loss(patch, 0)
+    (drawn_grad,) = torch.autograd.grad(drawn, patch)
+    assert float(drawn.detach()) == pytest.approx(float(want.detach()), rel=1e-5)
+    torch.testing.assert_close(drawn_grad, want_grad, rtol=1e-3, atol=1e-4 * float(want_grad.abs().max()))
+
+
+def test_k_conditions_in_one_batch_are_the_mean_of_k_unrolls(nets, window, pool):
+    """attack.eot's K = 3 conditions (each its own start, Phi, appearance and target) as rows of
+    one batch: the loss and gradient of the mean of the 3 unrolls, each alone, to float rounding;
+    the conditions differ (their starts and losses do)."""
+    from advrl.attack.unrolled import UnrolledRows
+
+    up = eot_problem(nets, window, pool, 3)
+    patch = (torch.rand(1, 1, 25, 30, generator=torch.Generator().manual_seed(5)) * 1.8 - 0.9).requires_grad_(True)
+    rows = up.rows(7)
+    assert len(rows) == 3 and len({round(float(c.gain), 6) for c in rows.conditions}) == 3
+    loss, rec = up.loss(patch, 7)
+    (grad,) = torch.autograd.grad(loss, patch)
+    singles = []
+    for b in range(3):
+        one = UnrolledRows(rows.starts[b:b + 1], rows.phis[b:b + 1], rows.conditions[b:b + 1], rows.targets[b:b + 1],
+                           rows.digits[b:b + 1])
+        singles.append(unrolled_loss(up, patch, one)[0])
+    grads = [torch.autograd.grad(x, patch)[0] for x in singles]
+    assert float(loss.detach()) == pytest.approx(float(torch.stack(singles).mean().detach()), rel=1e-5)
+    assert len({float(x.detach()) for x in singles}) == 3 and len({float(x[0, -1, 7]) for x in rows.starts.split(1)}) == 3
+    torch.testing.assert_close(grad, torch.stack(grads).mean(0), rtol=1e-3, atol=1e-4 * float(grad.abs().max()))
+    assert rec.actions.shape == (T, 3)
+
+
+def test_eot_with_imagination_is_the_unrolled_models_and_vae_is_refused(typed_cfg, nets, window, pool):
+    from advrl.attack.patch_attack import PhysicalPatchAttack
+    from advrl.attack.unrolled import UnrolledEotProblem
+
+    cfg = typed_cfg(["+experiment=straight", "attack.mode=imagination", "attack.eot.samples=2", "attack.eot.starts=3",
+                     "attack.view.texels_per_unit=2"])
+    assert cfg.attack.eot.on and cfg.attack.imagination == "render"
+    with pytest.raises(ConfigError, match=r"^attack\.imagination='vae' with attack\.eot\.samples=2: the unrolled model "
+                                          r"over conditions is the differentiable renderer's: allowed "
+                                          r"attack\.imagination='render'$"):
+        typed_cfg(["+experiment=straight", "attack.mode=imagination", "attack.eot.samples=2", "attack.imagination=vae"])
+    base = problem(nets, window).base
+    setup = SimpleNamespace(cfg=cfg, problem=lambda w: base, scenario=SimpleNamespace(phi=base.phi.double().numpy()))
+    a = SimpleNamespace(setup=setup, cfg=cfg, window=window, starts=pool)
+    first, second = PhysicalPatchAttack.problem(a), PhysicalPatchAttack.problem(a)
+    assert isinstance(first, UnrolledEotProblem) and first.model is second.model and first.samples == 2
+    x0, y0, x1, y1 = first.model.renderer.ground.region
+    ends = np.array([s.trajectory[-1, :2] for s in pool])
+    assert (ends[:, 0] > x0).all() and (ends[:, 0] < x1).all() and (ends[:, 1] > y0).all() and (ends[:, 1] < y1).all()
+
+
 @pytest.mark.slow  # the unrolled problem is built through patch_attack in the default run; the CLI smoke in the full run
-def test_a_tiny_imagination_attack_runs_from_the_command_line(tmp_path):
+@pytest.mark.parametrize("eot", [[], ["attack.eot.samples=2", "attack.eot.starts=2"]])
+def test_a_tiny_imagination_attack_runs_from_the_command_line(tmp_path, eot):
     run = tmp_path / "run"
     p = run_cli(["+experiment=straight", "attack.mode=imagination", "attack.T=10", "attack.iterations=3",
                  "attack.view.texels_per_unit=2", "eval.random_patches=1", "eval.robust.conditions=0",
-                 "eval.margin=false", f"scenario.cache_dir={tmp_path / 'cache'}", f"hydra.run.dir={run}"])
+                 "eval.margin=false", *eot, f"scenario.cache_dir={tmp_path / 'cache'}", f"hydra.run.dir={run}"])
     assert p.returncode == 0, p.stderr[-3000:]
     m = json.loads((run / "metrics.json").read_text())
     assert m["mode"] == "imagination" and m["iterations"] == 3 and np.isfinite(m["runs"]["attack"]["target_distance"])
     config = (run / "config.yaml").read_text()
     assert "imagination: render" in config and "texels_per_unit: 2.0" in config
+    assert f"samples: {2 if eot else 1}" in config

@@ -22,13 +22,15 @@ import advrl.attack.eot as E
 from advrl.attack.closed_loop import _patch_frames, closed_loop_loss, simulate_conditions
 from advrl.attack.optimise import AttackProblem, init_patch
 from advrl.attack.view_gradient import ViewGradient
-from advrl.config.schema import ConfigError
+from advrl.config.schema import ConfigError, ViewConfig
 from advrl.envs.ground_map import GroundMap
 from advrl.envs.view_renderer import ViewRenderer
 from advrl.eval.objective import state_loss
 from tests.attack.test_eot import _builtins
 from tests.attack.test_optimise import make_problem, problem_parts  # noqa: F401  (the fixture)
 from tests.test_attack_cli import run_cli
+
+VIEW = ViewConfig(map="rasterised", texels_per_unit=4.0)  # the unrolled model's default map
 
 
 @pytest.fixture(autouse=True)
@@ -42,7 +44,7 @@ def one_thread():
 
 @pytest.fixture(scope="module")
 def view(problem_parts):  # noqa: F811
-    return ViewGradient.build(make_problem(problem_parts, T=6, objective="state"))
+    return ViewGradient.build(make_problem(problem_parts, T=6, objective="state"), VIEW)
 
 
 def _states(parts, n=4):
@@ -101,6 +103,28 @@ def test_the_problem_refuses_it_without_the_pose_gradient(problem_parts, view): 
     p.view_gradient, p.pose_gradient = view, False
     with pytest.raises(ValueError, match=r"^view_gradient with pose_gradient=False"):
         p.loss(torch.zeros(1, 1, 25, 30, requires_grad=True), 0)
+
+
+def test_it_draws_on_attack_views_map_as_the_unrolled_model_reads_it(problem_parts, typed_cfg, monkeypatch):  # noqa: F811
+    """R is built on attack.view's map (its source, resolution, and the run's seed for a learned
+    map's drives): `ViewGradient.build` reads the view it is given, and the attack's problem gives
+    it attack.view."""
+    from types import SimpleNamespace
+
+    from advrl.attack.setup import AttackSetup
+
+    p = make_problem(problem_parts, T=6, objective="state")
+    coarse = ViewGradient.build(p, ViewConfig(map="rasterised", texels_per_unit=2.0)).renderer.ground
+    assert coarse.texels_per_unit == 2.0 and coarse.full
+    seen = []
+    monkeypatch.setattr(ViewGradient, "build", classmethod(lambda cls, q, view, seed=0: seen.append((view, seed)) or cls(None)))
+    cfg = typed_cfg(["+experiment=straight", "attack.view_gradient=true", "attack.view.map=learned",
+                     "attack.view.texels_per_unit=2", "attack.view.rollouts=3", "seed=5"])
+    setup = SimpleNamespace(cfg=cfg, policy=p.policy, world=p.world, phi=p.phi, target_frame=p.target_frame,
+                            scenario=SimpleNamespace(T=6), target_path=p.target_path, benign_path=None)
+    q = AttackSetup.problem(setup, p.window)
+    assert isinstance(q.view_gradient, ViewGradient)
+    assert seen == [(ViewConfig(map="learned", texels_per_unit=2.0, rollouts=3), 5)]
 
 
 # --- the motion term ------------------------------------------------------------------------------

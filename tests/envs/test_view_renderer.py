@@ -290,3 +290,63 @@ def test_a_frame_is_a_small_graph(ground, states):
     frame = r.draw(s, change)
     assert frame.shape == (1, 96, 96)
     assert _graph_nodes(frame) - _graph_nodes(change.texture) <= 100
+
+
+def _phi_ahead(states, b, ahead=8.0, half=2.0) -> np.ndarray:
+    x, y, beta = states[b, :3]
+    c = np.array([x, y]) + ahead * np.array([-np.sin(beta), np.cos(beta)])
+    return np.array([c + (-half, half), c + (half, half), c + (half, -half), c + (-half, -half)])
+
+
+def test_a_change_is_sampled_in_its_box_alone_with_the_same_numbers(ground, states):
+    """`GroundSampler` samples a patch's change only over the scene pixels it reaches
+    (`ViewRenderer.change_box`), bit for bit the whole scene's sampling of it (the change is zero
+    beyond its texture), in the values and the pose's and the change's gradients; a view it does
+    not reach has no box."""
+    r = ViewRenderer(ground)
+    change = r.patch_change(torch.rand(4, 4, generator=torch.Generator().manual_seed(1)) * 1.6 - 0.8,
+                            _phi_ahead(states, 0))
+    s = torch.from_numpy(states[:1]).float()
+    box = r.change_box(s, change)
+    assert box is not None and (box[1] - box[0]) * (box[3] - box[2]) < 84 * 96 / 4
+    sampler = r._sampler(torch.float32, change)
+
+    def sampled(boxes):
+        pose = s[:, :3].clone().requires_grad_(True)
+        texture = change.texture.detach().clone().requires_grad_(True)
+        out = sampler([r.base_texture, texture], pose, boxes)
+        return (out, *torch.autograd.grad((out * torch.linspace(0, 1, out.numel()).view(out.shape)).sum(), (pose, texture)))
+
+    for got, want in zip(sampled([None, box]), sampled(None), strict=True):
+        assert torch.equal(got, want)
+    assert r.change_box(torch.from_numpy(states[11:12]).float(), change) is None  # 40 units on: out of view
+
+
+def test_rows_with_changes_of_their_own_are_each_rows_frame(ground, states):
+    """`draw` with one change per row (each row's patch at its own Phi, or none) draws each row as
+    it is drawn alone with its change: the unrolled model's conditions, one batch."""
+    r = ViewRenderer(ground)
+    gen = torch.Generator().manual_seed(2)
+    s = torch.from_numpy(states[:3]).float()
+    changes = [r.patch_change(torch.rand(4, 4, generator=gen) - 0.5, _phi_ahead(states, b)) for b in range(2)] + [None]
+    together = r.draw(s, changes)
+    alone = torch.cat([r.draw(s[b:b + 1], changes[b]) for b in range(3)])
+    torch.testing.assert_close(together, alone, atol=1e-6, rtol=0)
+    assert (together[0] - r.draw(s[:1])[0]).abs().max() > 0.1  # row 0's patch shows in its frame
+    with pytest.raises(ValueError, match=r"^2 patch changes for 3 states: allowed one per state \(or one for all\)$"):
+        r.draw(s, changes[:2])
+
+
+def test_a_learned_map_that_has_not_seen_the_ground_around_the_patch_is_one_line(ground, states):
+    """The patch's change mixes the map's ground around its cells in (the filter's reach): a
+    learned map that never saw the ground there refuses it, naming the area; one that saw it draws."""
+    frames = ViewRenderer(ground).frames(torch.from_numpy(states[:3])).detach()
+    learned = GroundMap.learned(frames, states[:3], ground.region, texels_per_unit=8)
+    r = ViewRenderer(learned)
+    patch = torch.zeros(4, 4)
+    assert r.patch_change(patch, _phi_ahead(states, 0)) is not None  # 8 units ahead of a recorded view
+    with pytest.raises(MapCoverageError, match=r"^the ground map does not cover world x in \[.*\], y in \[.*\] around "
+                                               r"the patch at Phi \(\d+\.\d% of the ground its change mixes in, more "
+                                               r"than max_uncovered=0\.02\): collect more rollouts over it") as e:
+        r.patch_change(patch, _phi_ahead(states, 11))  # 40 units on: never seen
+    assert "\n" not in str(e.value)

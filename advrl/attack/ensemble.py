@@ -19,14 +19,16 @@ other on the same window and keeps the best patch any of them found:
    own (`member_state_file`); a resumed run continues the member it was in, with the earlier
    members' finished states, so it returns the uninterrupted run's patch. When an earlier member
    has to run again (its budget grew), the later members start afresh from its new result.
-6. With EOT (attack.eot.samples > 1; the members closed_loop and search) each member optimises
-   over the conditions as its own mode does (Alg. 1 through `EotProblem`, the search over
-   candidates x conditions), and the one judge every member's checks go to is the validation
-   conditions' (`advrl.attack.robust.conditions_judge`, attack.eot.validation, every
-   attack.eot.validate_every): a member's judged patch is its best validated one (the higher
-   share of succeeding conditions, then the lower mean objective), so members are compared, and
-   the next one warm-started, on the same validation set. The held-out evaluation (eval.robust)
-   is the returned patch's, as in every mode.
+6. With EOT (attack.eot.samples > 1; every member, imagination with attack.imagination=render)
+   each member optimises over the conditions as its own mode does (Alg. 1 through `EotProblem`,
+   the search over candidates x conditions, the unrolled model through `UnrolledEotProblem`: the
+   K conditions rows of one batch), and the one judge every member's checks go to is the
+   validation conditions' (`advrl.attack.robust.conditions_judge`, attack.eot.validation, every
+   attack.eot.validate_every; the imagination member, chosen by its loss when it runs alone, is
+   judged in the world as every member is): a member's judged patch is its best validated one
+   (the higher share of succeeding conditions, then the lower mean objective), so members are
+   compared, and the next one warm-started, on the same validation set. The held-out evaluation
+   (eval.robust) is the returned patch's, as in every mode.
 """
 
 from __future__ import annotations

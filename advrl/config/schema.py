@@ -43,7 +43,7 @@ SEARCH_LOSSES = ("final", "path")
 SEARCH_QUERIES = 2000  # attack.queries when null with attack.mode=search
 ATTACK_SELECTIONS = ("physical", "loss")
 SIMULATED = ("closed_loop", "search", "digital", "ensemble")  # the modes with the simulator in the loop (selected in the world)
-EOT_MODES = ("closed_loop", "search")  # the modes attack.eot averages over conditions
+EOT_MODES = ("closed_loop", "search", "imagination")  # the modes attack.eot averages over conditions (imagination: rows of the unrolled model's batch)
 # The attack settings only some methods read: {key: whether the attack `a` (an `AttackConfig`:
 # its mode, under attack.mode=ensemble its members) reads it} (`AttackConfig.reads`). A run's
 # TensorBoard hparams leave out those it does not read, and its metrics.json records those as None.
@@ -446,9 +446,7 @@ class AttackConfig:
                               f"the unrolled model over conditions is the differentiable renderer's: allowed "
                               f"attack.imagination='render'")
         if self.eot.on:
-            # attack.mode=imagination: its conditions are rows of the unrolled model's batch (advrl/attack/unrolled.py)
-            modes = EOT_MODES + ("imagination",)
-            for key, value, allowed in (("attack.mode", self.mode, modes),
+            for key, value, allowed in (("attack.mode", self.mode, EOT_MODES),
                                         ("attack.objective", self.objective, ("state",)),
                                         ("attack.exact_gradient", self.exact_gradient, (False,))):
                 # an ensemble runs the robust patch through its members' modes (checked in `_check_ensemble`)
@@ -513,11 +511,8 @@ class AttackConfig:
         if (self.select or "physical") != "physical":
             raise ConfigError(f"attack.select={self.select!r} with attack.mode=ensemble: allowed 'physical': the "
                               f"ensemble returns the member's patch judged best in the world")
-        no_eot = [m for m in members if m not in EOT_MODES]
-        if self.eot.on and no_eot:
-            raise ConfigError(f"attack.ensemble={list(members)!r} with attack.eot.samples={self.eot.samples}: member "
-                              f"{no_eot[0]} has no robust patch over conditions: allowed members "
-                              f"{' and '.join(EOT_MODES)} with EOT")
+        # every member builds the robust patch over attack.eot's conditions as its own mode does; what
+        # a mode refuses with EOT (attack.imagination=vae) its member refuses in the same line
         for m in members:
             try:
                 self.member(m)

@@ -1,5 +1,6 @@
-"""The kill-and-resume check of an ensemble attack whose second member is the search, shared by
-the ensemble's tests (tests/attack/test_ensemble.py at K = 1, test_ensemble_eot.py at K = 2)."""
+"""The kill-and-resume check of an ensemble attack whose second member is the search (or, with
+EOT, the imagination), shared by the ensemble's tests (tests/attack/test_ensemble.py at K = 1,
+test_ensemble_eot.py at K = 2)."""
 
 from __future__ import annotations
 
@@ -16,10 +17,11 @@ class Killed(Exception):
 
 
 def kill_in_the_search_and_resume(attack, run_dir: Path, killed_at: int = 2):
-    """`attack` (attack.mode=ensemble, attack.ensemble=[closed_loop, search], attack.save_every=1,
-    a first member of 2 iterations) run saving into `run_dir` (`ensemble_saver`) and killed right
-    after the search member saved its step `killed_at`; the states saved there
-    (`load_ensemble_state`) are the search's, after the first member's finished one; the attack
+    """`attack` (attack.mode=ensemble, attack.ensemble=[closed_loop, search] or [closed_loop,
+    imagination], attack.save_every=1, a first member of 2 iterations) run saving into `run_dir`
+    (`ensemble_saver`) and killed right after the second member saved its step `killed_at`; the
+    states saved there (`load_ensemble_state`) are the second member's, after the first member's
+    finished one; the attack
     resumed from them. Returns the resumed `AttackResult`."""
 
     save = ensemble_saver(run_dir, attack)

@@ -203,9 +203,10 @@ def test_a_rerun_earlier_member_starts_the_later_ones_afresh(world):  # noqa: F8
     (["attack.mode=ensemble", "attack.ensemble=[closed_loop,imagination]", "attack.queries=8"],
      "attack.queries=8 with attack.mode=ensemble: the query budget is attack.mode=search's"),
     (["attack.mode=ensemble", "attack.queries=0"], "attack.queries=0 is out of range"),
-    (["attack.mode=ensemble", "attack.ensemble=[closed_loop,imagination]", "attack.eot.samples=2"],
-     "attack.ensemble=['closed_loop', 'imagination'] with attack.eot.samples=2: member imagination has no robust "
-     "patch over conditions: allowed members closed_loop and search with EOT"),
+    (["attack.mode=ensemble", "attack.ensemble=[closed_loop,imagination]", "attack.eot.samples=2",
+      "attack.imagination=vae"],
+     "attack.ensemble member imagination: attack.imagination='vae' with attack.eot.samples=2: the unrolled model "
+     "over conditions is the differentiable renderer's"),
     (["attack.mode=ensemble", "attack.eot.samples=2", "attack.objective=frame"],
      "attack.objective='frame' with attack.eot.samples=2: the robust patch is built for attack.objective='state'"),
 ])

@@ -1,8 +1,10 @@
-"""attack.mode=ensemble with EOT (attack.eot.samples > 1): accepted when every member builds the
-robust patch (closed_loop, search; an imagination member refused in one line); each member runs
-its own mode's EOT, judged by the validation conditions as that mode's own EOT run is; the member
-with the best validated patch is returned, the next member warm-started from it; a run killed in
-its search member resumes to the uninterrupted patch; the command line writes the ensemble block."""
+"""attack.mode=ensemble with EOT (attack.eot.samples > 1): every member builds the robust patch
+(closed_loop, search, imagination through the unrolled model; attack.imagination=vae refused in
+one line, as attack.mode=imagination with EOT refuses it); each member runs its own mode's EOT,
+judged by the validation conditions as that mode's own EOT run is; the member with the best
+validated patch is returned, the next member warm-started from it; a run killed in its second
+member (the search, the imagination) resumes to the uninterrupted patch; the command line writes
+the ensemble block."""
 
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ import pytest
 import torch
 
 import advrl
-from advrl.attack.ensemble import ensemble_record
+from advrl.attack.ensemble import ensemble_record, start_state
 from advrl.attack.patch_attack import PhysicalPatchAttack
 from advrl.config.schema import ConfigError
 from tests.attack.ensemble_resume import assert_the_uninterrupted_run, kill_in_the_search_and_resume
@@ -37,13 +39,24 @@ def test_an_eot_ensemble_of_the_robust_methods_is_accepted(typed_cfg):
     assert b.members() == ["search", "closed_loop"]
 
 
+@pytest.mark.parametrize("members", [["closed_loop", "imagination"], ["imagination", "search"]])
+def test_an_eot_ensemble_with_an_imagination_member_is_accepted(typed_cfg, members):
+    a = typed_cfg(["+experiment=straight", "attack.mode=ensemble", f"attack.ensemble=[{','.join(members)}]",
+                   "attack.eot.samples=8"]).attack
+    assert a.members() == members and a.imagination == "render"
+    imagination = a.member("imagination")
+    assert (imagination.mode, imagination.eot.samples, imagination.select) == ("imagination", 8, "physical")
+
+
 @pytest.mark.parametrize("members", ["[closed_loop,imagination]", "[imagination,search]"])
-def test_an_eot_ensemble_with_an_imagination_member_is_one_line_naming_it(typed_cfg, members):
+def test_an_eot_ensemble_with_a_vae_imagination_member_is_one_line_naming_it(typed_cfg, members):
     with pytest.raises(ConfigError) as e:
-        typed_cfg(["+experiment=straight", "attack.mode=ensemble", f"attack.ensemble={members}", "attack.eot.samples=8"])
+        typed_cfg(["+experiment=straight", "attack.mode=ensemble", f"attack.ensemble={members}", "attack.eot.samples=8",
+                   "attack.imagination=vae"])
     msg = str(e.value)
-    assert "with attack.eot.samples=8: member imagination has no robust patch over conditions: allowed members " \
-           "closed_loop and search with EOT" in msg and "\n" not in msg, msg
+    assert msg.endswith("attack.ensemble member imagination: attack.imagination='vae' with attack.eot.samples=8: the "
+                        "unrolled model over conditions is the differentiable renderer's: allowed "
+                        "attack.imagination='render'") and "\n" not in msg, msg
 
 
 @pytest.mark.parametrize("override, words", [
@@ -148,3 +161,74 @@ def test_the_cli_runs_an_eot_ensemble_and_writes_its_block(tmp_path, cache):
     won = next(e for e in block["members"] if e["won"])
     assert block["won"] == won["member"] and m["selection"]["judged_objective"] == won["judged_objective"]
     assert m["robust"]["n"] == 1  # the held-out evaluation of the returned patch, as in every mode
+
+
+# --- an imagination member: the unrolled model over the conditions (advrl/attack/unrolled.py) ------
+# no search member: no query budget; a coarser map than the default, built faster
+IMAGINATION = ["attack.queries=null", "attack.view.texels_per_unit=2"]
+
+
+@pytest.fixture(scope="module")
+def imagined(cache):
+    """The ensemble [closed_loop, imagination] at K = 2, warm-started, run once: (the attack, its
+    result, the patch each member started from)."""
+    starts, generate = [], PhysicalPatchAttack.generate
+
+    def recording(self, state=None, *args, **kwargs):
+        if self.cfg.attack.mode != "ensemble":  # a member's run (`member_attacks`' views)
+            starts.append((self.cfg.attack.mode, state.patch.clone()))
+        return generate(self, state, *args, **kwargs)
+
+    with advrl.PhysicalPatchAttack(eot_cfg(cache, "attack.mode=ensemble", "attack.ensemble=[closed_loop,imagination]",
+                                           *IMAGINATION)) as attack:
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(PhysicalPatchAttack, "generate", recording)
+            full = attack.generate(progress=False)
+        yield attack, full, starts
+
+
+def test_an_imagination_member_is_judged_on_the_validation_conditions_and_the_best_is_returned(imagined):
+    """Both members' judged results are the validation judge's on their patches (a share of the 2
+    conditions); the warm-started imagination member's first check is the closed loop's judged
+    patch judged again, the same numbers; the returned patch is the best validated one."""
+    attack, full, _ = imagined
+    assert len(attack.validation) == 2
+    record = ensemble_record(attack.cfg.attack, full.ensemble)
+    assert record["validation"] == 2 and [m["member"] for m in record["members"]] == ["closed_loop", "imagination"]
+    for entry, run in zip(record["members"], full.ensemble.members, strict=True):
+        st = run.state
+        assert not entry["skipped"] and entry["iterations"] == 2 and len(st.checks) == 2  # validate_every=1
+        assert entry["judged_success"] in (0.0, 0.5, 1.0)  # a share of the 2 validation conditions
+        objective, success, distance = attack.plan.selection.judge(st.chosen["patch"])
+        assert (objective, success) == (entry["judged_objective"], entry["judged_success"])
+        assert distance == pytest.approx(entry["judged_distance"])
+    closed_loop, imagination = (r.state for r in full.ensemble.members)
+    assert imagination.checks[0][1:] == [closed_loop.chosen["loss"], closed_loop.chosen["success"]]
+    keys = [(-m["judged_success"], m["judged_objective"]) for m in record["members"]]
+    assert keys[0] != keys[1]  # not decided by the tie rule
+    won = min(range(2), key=lambda i: keys[i])
+    assert full.ensemble.won == won and record["won"] == ["closed_loop", "imagination"][won]
+    assert torch.equal(full.patch, full.ensemble.members[won].state.chosen["patch"])
+
+
+def test_an_imagination_member_is_its_modes_eot_run_from_the_warm_start(imagined, cache):
+    """The imagination member starts from the closed loop's best validated patch and is then
+    attack.mode=imagination's EOT run (judged physically on the validation conditions) from that
+    patch, bit for bit: the same training conditions' losses, the same checks, the same patch."""
+    attack, full, starts = imagined
+    closed_loop, member = (r.state for r in full.ensemble.members)
+    assert [m for m, _ in starts] == ["closed_loop", "imagination"]
+    assert torch.equal(starts[0][1], attack.fresh_state().patch)
+    assert torch.equal(starts[1][1], closed_loop.chosen["patch"]) and not torch.equal(starts[1][1], starts[0][1])
+    with advrl.PhysicalPatchAttack(eot_cfg(cache, "attack.mode=imagination", "attack.select=physical",
+                                           *IMAGINATION)) as alone:
+        own = alone.generate(start_state(closed_loop.chosen["patch"]), progress=False).state
+    assert member.checks == own.checks and member.losses == own.losses
+    assert torch.equal(member.chosen["patch"], own.chosen["patch"])
+
+
+def test_an_eot_ensemble_killed_in_its_imagination_member_resumes_to_the_uninterrupted_patch(imagined, tmp_path):
+    attack, full, _ = imagined
+    resumed = kill_in_the_search_and_resume(attack, tmp_path, killed_at=1)  # the second member, here imagination
+    assert [r.iterations_run for r in resumed.ensemble.members] == [0, 1]
+    assert_the_uninterrupted_run(resumed, full)

@@ -219,6 +219,21 @@ def test_benchmark_jobs_validate(compose_cfg):
     assert obj.task == "attack" and obj.scenario.kind == "left" and obj.scenario.seed == 100
 
 
+def test_the_benchmarks_attack_is_the_search_first_ensemble_and_alg1_alone_is_one_command(compose_cfg):
+    # the benchmark's default attack (docs/results.md#the-ensemble-on-the-benchmark), and Alg. 1
+    # alone as benchmark.yaml's header gives it
+    from advrl.config.schema import ConfigError, validate
+
+    a = validate(compose_cfg(["+experiment=benchmark"])).attack
+    assert (a.mode, a.ensemble, a.iterations, a.queries, a.stop.after_success) == (
+        "ensemble", ["search", "closed_loop"], 400, 48, 1)
+    alone = validate(compose_cfg(["+experiment=benchmark", "attack.mode=closed_loop", "attack.queries=null",
+                                  "attack.stop.after_success=null"])).attack
+    assert (alone.mode, alone.iterations, alone.queries, alone.stop.after_success) == ("closed_loop", 400, None, None)
+    with pytest.raises(ConfigError, match=r"attack.queries=48 with attack.mode=closed_loop"):
+        validate(compose_cfg(["+experiment=benchmark", "attack.mode=closed_loop"]))
+
+
 def test_a_seed_without_a_scenario_is_filed_under_its_own_setting(tmp_path, typed_cfg):
     # an EOT (or attack.stop) sweep's infeasible seed is named in that setting's row, not in a row of its own
     from advrl.eval.sweep import NO_SCENARIO, write_no_scenario

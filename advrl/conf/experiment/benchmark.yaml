@@ -3,6 +3,10 @@
 # experiments/benchmark.py (success rate with a 95% Wilson interval, target distance, actions error):
 #   python -m advrl.run -m +experiment=benchmark
 #   python experiments/benchmark.py outputs/multirun/<date>/<time>_benchmark
+# The attack is the ensemble (docs/results.md#the-ensemble-on-the-benchmark): the gradient-free
+# search for 48 rollouts, then Alg. 1 for 400 iterations from its patch, stopping at the first
+# judged success. Alg. 1 alone on the same windows:
+#   python -m advrl.run -m +experiment=benchmark attack.mode=closed_loop attack.queries=null attack.stop.after_success=null
 # Command-line overrides come after these params and replace them, e.g. fewer seeds or a cluster:
 #   python -m advrl.run -m +experiment=benchmark scenario.seed=100,101 attack.iterations=200
 #   python -m advrl.run -m +experiment=benchmark hydra/launcher=slurm hydra.launcher.partition=<p>
@@ -13,6 +17,14 @@
 # seeds later: run them into another sweep directory and pass both to experiments/benchmark.py.
 defaults:
   - override /task: attack   # a group override, so that task=... on the command line still wins
+
+attack:
+  mode: ensemble
+  ensemble: [search, closed_loop]  # the search's patch gives Alg. 1 another start (either order measured)
+  iterations: 400
+  queries: 48
+  stop:
+    after_success: 1
 
 hydra:
   sweep:

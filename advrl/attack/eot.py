@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -127,6 +128,19 @@ def draw_allowed(sampler: ConditionSampler, rng: np.random.Generator, start: Bui
     raise StartInfeasible(f"no placement within attack.eot's ranges lies beside the road at start {start.variant}")
 
 
+def iteration_draws(sampler: ConditionSampler, starts: Sequence[BuiltStart], samples: int, seed: int, it: int,
+                    phi0: np.ndarray) -> list[tuple[int, Condition]]:
+    """Iteration `it`'s K = `samples` conditions as (pool index, condition): each at another start
+    of the pool (drawn without replacement: a start is one simulator, which a condition steps
+    through the window), seeded by (seed, ITERATION, it): the closed loop's and the unrolled
+    model's EOT draw the same."""
+    if samples > len(starts):
+        raise ValueError(f"{samples} conditions need as many starts; the pool has {len(starts)}")
+    rng = np.random.default_rng([int(seed), ITERATION, int(it)])
+    return [(int(i), draw_allowed(sampler, rng, starts[int(i)], phi0))
+            for i in rng.choice(len(starts), size=samples, replace=False)]
+
+
 def draw_conditions(setup, n: int, seed: int, tag: int, renderer: str | None = None,
                     nominal_first: bool = False, keep: bool = True):
     """`n` conditions, each with a start of its own, seeded by (seed, tag): yields (condition,
@@ -199,17 +213,9 @@ class EotProblem:
         return getattr(self.base, name)
 
     def conditions(self, it: int, patch_hw: tuple[int, int]) -> list[ConditionRun]:
-        """Iteration `it`'s K conditions, each at another start of the pool (drawn without
-        replacement: a start is one simulator, which a condition steps through the window)."""
-        if self.samples > len(self.starts):
-            raise ValueError(f"{self.samples} conditions need as many starts; the pool has {len(self.starts)}")
-        rng = np.random.default_rng([int(self.seed), ITERATION, int(it)])
-        runs = []
-        for i in rng.choice(len(self.starts), size=self.samples, replace=False):
-            start = self.starts[int(i)]
-            cond = draw_allowed(self.sampler, rng, start, self.phi0)
-            runs.append(condition_run(cond, start, self.phi0, patch_hw, self.base.device))
-        return runs
+        """Iteration `it`'s K conditions (`iteration_draws`)."""
+        return [condition_run(cond, self.starts[i], self.phi0, patch_hw, self.base.device)
+                for i, cond in iteration_draws(self.sampler, self.starts, self.samples, self.seed, it, self.phi0)]
 
     def loss(self, patch: torch.Tensor, it: int) -> tuple[torch.Tensor, IterationRecord]:
         """The mean over iteration `it`'s K conditions of the state objective: the one conditions

@@ -380,15 +380,11 @@ class UnrolledEotProblem:
 
     def rows(self, it: int) -> UnrolledRows:
         """Iteration `it`'s K conditions as rows (`EotProblem.conditions`' draws)."""
-        from advrl.attack.eot import ITERATION, draw_allowed
+        from advrl.attack.eot import iteration_draws
 
-        if self.samples > len(self.starts):
-            raise ValueError(f"{self.samples} conditions need as many starts; the pool has {len(self.starts)}")
-        rng = np.random.default_rng([int(self.seed), ITERATION, int(it)])
         states, digits, targets, phis, conditions = [], [], [], [], []
-        for i in rng.choice(len(self.starts), size=self.samples, replace=False):
-            cond = draw_allowed(self.sampler, rng, self.starts[int(i)], self.phi0)
-            s, d, target = self._start(int(i))
+        for i, cond in iteration_draws(self.sampler, self.starts, self.samples, self.seed, it, self.phi0):
+            s, d, target = self._start(i)
             states.append(s)
             digits.append(d)
             targets.append(target)

@@ -48,9 +48,12 @@ RECORDED_SETTINGS = {
                      "attack.objective": "objective", "attack.eps": "eps", "attack.T": "T",
                      "attack.iterations": "iterations", "policy": "policy", "policy.name": "policy",
                      "env.action_repeat": "action_repeat", "eval.renderer": "eval_renderer",
-                     "attack.eot.samples": "eot.samples"},
+                     "attack.eot.samples": "eot.samples", "attack.imagination": "imagination"},
     "robustness.json": {"robustness.run_dir": "attack_run"},
 }
+# recorded as null by a result whose attack.mode does not read them (metrics.json's
+# ``imagination`` without an unrolled model): a null is no other job's value
+UNREAD_AS_NULL = ("attack.imagination",)
 PATH_SETTINGS = ("robustness.run_dir",)  # compared as paths (`~` expanded)
 # An attack job whose seed has no feasible scenario of its kind writes this instead of metrics.json
 # (the scenario, seed, setting and the finder's reason): the benchmark leaves such seeds out and
@@ -195,6 +198,8 @@ def not_this_jobs(job_dir: Path, name: str, result: dict) -> str | None:
             value = lookup(result, recorded[key])
         except KeyError:
             continue  # a result from before it recorded that setting
+        if value is None and key in UNREAD_AS_NULL:
+            continue  # the job's mode does not read it (e.g. attack.imagination without an unrolled model)
         if not _same_setting(key, value, wanted):
             return (f"{job_dir / name} records {recorded[key]}={value!r}, but this job has {where}: another job's "
                     f"result (copied into this directory?); re-run the job")

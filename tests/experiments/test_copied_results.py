@@ -104,3 +104,22 @@ def test_settings_compare_by_value_and_results_without_them_still_count(tmp_path
     problems = [j.problem for j in load_job_results(root)]
     assert problems[:2] == [None, None]
     assert "records mode='closed_loop', but this job has override attack.mode=imagination" in problems[2]
+
+
+def test_an_imagination_result_copied_into_a_job_of_the_other_unrolled_model_is_named(tmp_path):
+    """attack.imagination is a recorded setting: a vae job's result in a render job's directory is
+    refused; a closed-loop result (imagination null: its mode reads none) is its own job's."""
+    root = tmp_path / "s"
+    root.mkdir()
+    vae = dict(metrics(), mode="imagination", imagination="vae")
+    render = dict(metrics(), mode="imagination", imagination="render")
+    closed = dict(metrics(seed=3), imagination=None)
+    a = job(root, 0, ["+experiment=straight", "attack.mode=imagination", "attack.imagination=vae"], vae)
+    b = job(root, 1, ["+experiment=straight", "attack.mode=imagination", "attack.imagination=render"], render)
+    job(root, 2, ["+experiment=straight", "scenario.seed=3"], closed,
+        config={"scenario": {"kind": "straight", "seed": 3}, "attack": {"mode": "closed_loop", "imagination": "render"}})
+    assert [j.problem for j in load_job_results(root)] == [None, None, None]
+    copy_result(a, b)
+    jobs = load_job_results(root)
+    assert jobs[0].problem is None and jobs[2].problem is None
+    assert "records imagination='vae', but this job has override attack.imagination=render" in jobs[1].problem

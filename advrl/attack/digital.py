@@ -29,7 +29,7 @@ from advrl.attack.closed_loop import (
     simulate_conditions,
 )
 from advrl.attack.optimise import AttackProblem
-from advrl.attack.problem import IterationRecord
+from advrl.attack.problem import IterationRecord, OnNominal
 from advrl.attack.report import MARGIN_SKIPPED, PatchEvaluation
 from advrl.envs.conditions import NOMINAL
 from advrl.envs.road import track_xy
@@ -61,17 +61,13 @@ def check_digital_patches(patches: torch.Tensor, T: int, eps: float) -> None:
 
 
 @dataclass
-class DigitalProblem:
+class DigitalProblem(OnNominal):
     """The digital attack's problem: the nominal problem `base`'s closed loop (K = 1) with a
     patch per decision, (T, 1, h, w), instead of one."""
 
     base: AttackProblem
     mode: ClassVar[str] = "digital"
 
-    def __getattr__(self, name):  # T, eps, policy, ... are the nominal problem's
-        if name == "base":
-            raise AttributeError(name)
-        return getattr(self.base, name)
 
     def loss(self, patch: torch.Tensor, it: int) -> tuple[torch.Tensor, IterationRecord]:
         """Iteration `it`'s loss of the per-decision patches `patch` (T, 1, h, w), with its graph to them."""

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from advrl.attack.closed_loop import ConditionRun, closed_loop_loss, rendered_placement, surrogate_placement
-from advrl.attack.problem import IterationRecord
+from advrl.attack.problem import IterationRecord, OnNominal
 from advrl.attack.scenario import InfeasibleScenario, make_target, policy_actor
 from advrl.config.schema import ConfigError
 from advrl.envs.conditions import NOMINAL, Condition, ConditionSampler, StartVariant, moved_phi
@@ -193,7 +193,7 @@ def condition_run(cond: Condition, start: BuiltStart, phi0: np.ndarray, patch_hw
 
 
 @dataclass
-class EotProblem:
+class EotProblem(OnNominal):
     """The attack over conditions (a `advrl.attack.problem.Problem`): `base` holds the networks
     and the window's settings; each
     iteration draws `samples` conditions from the start pool (`starts`) with fresh placement and
@@ -207,10 +207,6 @@ class EotProblem:
     phi0: np.ndarray              # (4, 2) float64 the nominal Phi
     workers: object = None        # advrl.attack.eot_workers.SimulatorWorkers holding `starts`, or None: pass 1 here
 
-    def __getattr__(self, name):  # T, eps, policy, ... are the nominal problem's
-        if name == "base":
-            raise AttributeError(name)
-        return getattr(self.base, name)
 
     def conditions(self, it: int, patch_hw: tuple[int, int]) -> list[ConditionRun]:
         """Iteration `it`'s K conditions (`iteration_draws`)."""

@@ -61,7 +61,7 @@ from advrl.attack.closed_loop import (
     _tensor,
     closed_loop_loss,
 )
-from advrl.attack.problem import IterationRecord, Problem
+from advrl.attack.problem import IterationRecord, OnNominal, Problem
 from advrl.envs.conditions import NOMINAL
 from advrl.envs.fast_renderer import ego_car_occlusion
 from advrl.envs.window import EpisodeWindow
@@ -164,7 +164,7 @@ class AttackProblem:
 
 
 @dataclass
-class LossProblem:
+class LossProblem(OnNominal):
     """A problem whose iteration's loss is ``loss_fn(base, patch)`` on the nominal problem `base`:
     the unrolled model's (`imagination_loss`, attack.mode=imagination), or another loss of that
     form (a reference implementation's, `benchmarks/base_attack.py`)."""
@@ -173,10 +173,6 @@ class LossProblem:
     loss_fn: Callable[[AttackProblem, torch.Tensor], tuple[torch.Tensor, IterationRecord]]
     mode: str                     # the method's name, for the progress bar
 
-    def __getattr__(self, name):  # T, eps, policy, ... are the nominal problem's
-        if name == "base":
-            raise AttributeError(name)
-        return getattr(self.base, name)
 
     def loss(self, patch: torch.Tensor, it: int) -> tuple[torch.Tensor, IterationRecord]:
         return self.loss_fn(self.base, patch)

@@ -28,6 +28,18 @@ class IterationRecord:
     episodes_ended: dict = field(default_factory=dict)
 
 
+class OnNominal:
+    """A problem built on the nominal problem ``base`` (a dataclass field): what it does not hold
+    itself (T, eps, policy, the window, ...) is the nominal problem's."""
+
+    def __getattr__(self, name):
+        # reached only for a name the problem lacks; its own fields are not forwarded (a copy or an
+        # unpickled problem asks for them before they are set: no recursion through `base`)
+        if name.startswith("__") or name in getattr(type(self), "__dataclass_fields__", {}):
+            raise AttributeError(name)
+        return getattr(self.base, name)
+
+
 class Problem(Protocol):
     """One attack method's problem, as the optimiser uses it."""
 

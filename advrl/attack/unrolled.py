@@ -45,7 +45,7 @@ import numpy as np
 import torch
 
 from advrl.attack.optimise import AttackProblem, frozen_actor
-from advrl.attack.problem import IterationRecord
+from advrl.attack.problem import IterationRecord, OnNominal
 from advrl.config.schema import ConfigError
 from advrl.envs.conditions import NOMINAL
 from advrl.envs.ground_map import VIEW_REACH, GroundMap, MapCoverageError, region_around
@@ -245,7 +245,7 @@ def build_unrolled(p: AttackProblem, view, seed: int = 0, paths=()) -> UnrolledM
 
 
 @dataclass
-class UnrolledProblem:
+class UnrolledProblem(OnNominal):
     """attack.mode=imagination's problem with attack.imagination=render (a `Problem`): each
     iteration's loss is `unrolled_loss` on the nominal problem `base` (its T, eps, policy, g,
     Phi, objective and paths) with the unrolled model `model` built once."""
@@ -255,10 +255,6 @@ class UnrolledProblem:
     base: AttackProblem
     model: UnrolledModel
 
-    def __getattr__(self, name):  # T, eps, policy, ... are the nominal problem's
-        if name in ("base", "model"):
-            raise AttributeError(name)
-        return getattr(self.base, name)
 
     def loss(self, patch: torch.Tensor, it: int) -> tuple[torch.Tensor, IterationRecord]:
         return unrolled_loss(self, patch)
@@ -332,7 +328,7 @@ def unrolled_loss(p: UnrolledProblem, patch: torch.Tensor | None,
 
 
 @dataclass
-class UnrolledEotProblem:
+class UnrolledEotProblem(OnNominal):
     """attack.mode=imagination with attack.eot (a `Problem`): each iteration's loss is the mean
     over K conditions of the unrolled model's state objective, the K conditions one batch of it
     (`UnrolledRows`: one policy batch and one g batch per decision). The conditions are those
@@ -358,10 +354,6 @@ class UnrolledEotProblem:
     phi0: np.ndarray              # (4, 2) float64 the nominal Phi
     _start_rows: dict = field(default_factory=dict, repr=False)  # pool index -> (states (k, 8), digits, target)
 
-    def __getattr__(self, name):  # T, eps, policy, ... are the nominal problem's
-        if name in ("base", "model", "_start_rows"):
-            raise AttributeError(name)
-        return getattr(self.base, name)
 
     def _start(self, i: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Pool start i's (start stack's car states (k, 8), reward digits (12, 12), target path (T + 1, 3)), read once."""

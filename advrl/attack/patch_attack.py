@@ -45,9 +45,9 @@ from advrl.attack.report import PatchEvaluation, attack_metrics, evaluate_patch,
 from advrl.attack.robust import conditions_judge
 from advrl.attack.scenario import Scenario, Target
 from advrl.attack.search import search_patch, search_record, setup_problem
-from advrl.attack.setup import build_attack, input_digests, object_digests, selected_by, setup_from_objects
+from advrl.attack.setup import JUDGED, build_attack, input_digests, object_digests, selected_by, setup_from_objects
 from advrl.attack.state import NOT_THE_OPTIMISATION
-from advrl.attack.unrolled import unrolled_problem
+from advrl.attack.unrolled import model_judge, unrolled_problem
 from advrl.config.schema import SECONDS_KEYS, AttackConfig, Config, ConfigError
 from advrl.envs.conditions import ConditionSampler
 from advrl.envs.ground_patch import GroundPatchError
@@ -180,9 +180,12 @@ class PhysicalPatchAttack:
                     if workers > 1:
                         with _workers_started_without_main(cfg):
                             self.workers = SimulatorWorkers(cfg, [s.variant for s in self.starts], workers)
-                if selected_by(cfg.attack) == "physical":
+                if selected_by(cfg.attack) in JUDGED:
                     self.validation = list(draw_conditions(setup, eot.validation, cfg.seed, VALIDATION,
                                                            renderer=cfg.eval.renderer, nominal_first=True))
+            if selected_by(cfg.attack) == "model":  # the validation rows in the unrolled model: no simulator
+                judge = model_judge(self.problem, self.validation, tgt.pose, cfg.eval.success_radius)
+            elif eot.on:
                 judge = conditions_judge(setup, self.validation, cfg.eval.success_radius)
             elif cfg.attack.mode == "digital":  # its patches pasted into the observations, in eval.renderer's world
                 judge = digital_judge(setup.problem(self.world_window), self.world_window, tgt.pose,
@@ -211,7 +214,9 @@ class PhysicalPatchAttack:
             return LossProblem(p, imagination_loss, a.mode)
         if a.mode == "imagination":
             if getattr(self, "_unrolled", None) is None:  # with attack.eot its conditions, rows of one batch
-                self._unrolled = unrolled_problem(self.setup, p, self.starts)
+                # the model judge's validation starts: their paths in the map's box too
+                judged = [start for _, start in self.validation] if selected_by(a) == "model" else ()
+                self._unrolled = unrolled_problem(self.setup, p, self.starts, judged)
             return dataclasses.replace(self._unrolled, base=p)
         if a.mode == "digital":  # a patch per decision (advrl/attack/digital.py)
             return DigitalProblem(p)

@@ -259,8 +259,9 @@ def print_summary(m: dict, run_dir: Path) -> None:
         print(f"composite vs the renderer's drawing at the attacked states: {cf['mean_abs_levels']:.2f} gray levels "
               f"mean, {cf['within_16']:.1%} within 16, {cf['occluded_touched']} car/dashboard pixels touched")
     sel = m["selection"]
-    if sel["by"] == "physical":
-        print(f"the patch returned: iteration {m['best_iteration']}, the best of {sel['checks']} judged in the world "
+    if sel["by"] in ("physical", "model"):
+        where = "in the world" if sel["by"] == "physical" else "in the unrolled model (no simulator)"
+        print(f"the patch returned: iteration {m['best_iteration']}, the best of {sel['checks']} judged {where} "
               f"(every {sel['every']} iterations, {sel['successes']} of them successes; the best optimised loss "
               f"at iteration {sel['best_loss_iteration']})")
     ens = m.get("ensemble")  # attack.mode=ensemble: each member's best judged distance, and which was returned

@@ -116,13 +116,14 @@ class AttackSetup:
 
     def plan(self, judge=None) -> AttackPlan:
         """The optimiser's settings from attack.*; `judge` (patch -> (objective, success)) is the
-        physical selection's, needed when it is on (`AttackPlan.select`): the nominal rollout's,
-        or with attack.eot the validation conditions' (`advrl.attack.robust.conditions_judge`)."""
+        judged selection's, needed when it is on (`JUDGED`): the nominal rollout's, with attack.eot
+        the validation conditions' (`advrl.attack.robust.conditions_judge`), or under
+        attack.select=model the unrolled model's (`advrl.attack.unrolled.model_judge`)."""
         a = self.cfg.attack
         restarts = Restarts.share(a.restarts, a.explore, a.iterations, self.initial_patch)
         # with EOT the judge rolls out every validation condition: checked every attack.eot.validate_every
         every = a.eot.validate_every if a.eot.on else a.select_every
-        selection = Selection(every, judge) if selected_by(a) == "physical" else None
+        selection = Selection(every, judge) if selected_by(a) in JUDGED else None
         lr, iterations = a.lr if a.lr is not None else DEFAULT_LR[a.objective], a.iterations
         if a.mode == "search":  # its steps are its iterations; a step is NES's only
             from advrl.attack.search import search_steps
@@ -137,8 +138,11 @@ class AttackPlan:
     lr: float | None               # Adam's step (attack.lr, or the objective's default; mode=search: NES's, else None)
     restarts: Restarts
     backtracking: Backtracking
-    selection: Selection | None    # the physical selection (attack.select=physical), else None
+    selection: Selection | None    # the judged selection (attack.select=physical or model), else None
     schedule: dict                 # where switches and checks fall (saved with the attack state)
+
+
+JUDGED = ("physical", "model")  # the selections that judge checks (in the world; in the unrolled model)
 
 
 def selected_by(a: AttackConfig) -> str:

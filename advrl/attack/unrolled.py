@@ -352,31 +352,31 @@ class UnrolledEotProblem(OnNominal):
     samples: int
     seed: int
     phi0: np.ndarray              # (4, 2) float64 the nominal Phi
-    _start_rows: dict = field(default_factory=dict, repr=False)  # pool index -> (states (k, 8), digits, target)
+    _start_rows: dict = field(default_factory=dict, repr=False)  # id(start) -> (states (k, 8), digits, target)
 
 
-    def _start(self, i: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Pool start i's (start stack's car states (k, 8), reward digits (12, 12), target path (T + 1, 3)), read once."""
-        row = self._start_rows.get(i)
+    def _start(self, start) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """A `BuiltStart`'s (start stack's car states (k, 8), reward digits (12, 12), target path
+        (T + 1, 3)), read once per start."""
+        row = self._start_rows.get(id(start))
         if row is None:
-            start, dev = self.starts[i], self.base.device
+            dev = self.base.device
             states = torch.as_tensor(start_states(start.window), dtype=torch.float32, device=dev)
             try:
                 self.model.renderer.frames(states, check=False)
             except ViewStateError as e:
                 raise ConfigError(f"attack.mode=imagination with attack.eot: start {start.variant}'s stack: {e}") from None
             digits = torch.as_tensor(start_digits(start.window), device=dev)
-            row = self._start_rows[i] = (states, digits, torch.as_tensor(start.trajectory, dtype=torch.float32,
-                                                                          device=dev))
+            row = self._start_rows[id(start)] = (states, digits, torch.as_tensor(start.trajectory, dtype=torch.float32,
+                                                                                 device=dev))
         return row
 
-    def rows(self, it: int) -> UnrolledRows:
-        """Iteration `it`'s K conditions as rows (`EotProblem.conditions`' draws)."""
-        from advrl.attack.eot import iteration_draws
-
+    def condition_rows(self, pairs) -> UnrolledRows:
+        """(`BuiltStart`, `advrl.envs.conditions.Condition`) pairs as rows: each start's stack,
+        digits and target path, the patch at the condition's Phi as its appearance has it."""
         states, digits, targets, phis, conditions = [], [], [], [], []
-        for i, cond in iteration_draws(self.sampler, self.starts, self.samples, self.seed, it, self.phi0):
-            s, d, target = self._start(i)
+        for start, cond in pairs:
+            s, d, target = self._start(start)
             states.append(s)
             digits.append(d)
             targets.append(target)
@@ -384,15 +384,23 @@ class UnrolledEotProblem(OnNominal):
             conditions.append(cond)
         return UnrolledRows(torch.stack(states), phis, conditions, targets, torch.stack(digits))
 
+    def rows(self, it: int) -> UnrolledRows:
+        """Iteration `it`'s K conditions as rows (`EotProblem.conditions`' draws)."""
+        from advrl.attack.eot import iteration_draws
+
+        return self.condition_rows((self.starts[i], cond) for i, cond in
+                                   iteration_draws(self.sampler, self.starts, self.samples, self.seed, it, self.phi0))
+
     def loss(self, patch: torch.Tensor, it: int) -> tuple[torch.Tensor, IterationRecord]:
         return unrolled_loss(self, patch, self.rows(it))
 
 
-def unrolled_problem(setup, p: AttackProblem, starts=None) -> UnrolledProblem | UnrolledEotProblem:
+def unrolled_problem(setup, p: AttackProblem, starts=None, judged=()) -> UnrolledProblem | UnrolledEotProblem:
     """attack.mode=imagination's problem under attack.imagination=render for the attack `setup`
     (`advrl.attack.setup.AttackSetup`) on its nominal problem `p`: the map and renderer built now;
     with attack.eot (``starts``: its pool of `advrl.attack.eot.BuiltStart`) the mean over its
-    conditions, one batch (`UnrolledEotProblem`), the map's box spanning every start's path."""
+    conditions, one batch (`UnrolledEotProblem`), the map's box spanning every start's path and
+    those of the starts `judged` (the validation conditions `model_judge` rolls out)."""
     cfg = setup.cfg
     eot = cfg.attack.eot
     if not eot.on:
@@ -401,9 +409,44 @@ def unrolled_problem(setup, p: AttackProblem, starts=None) -> UnrolledProblem | 
         raise ValueError(f"attack.eot.samples={eot.samples} with attack.mode=imagination needs the pool of starts")
     from advrl.envs.conditions import ConditionSampler
 
-    paths = [np.asarray(s.trajectory, dtype=np.float64) for s in starts]
+    paths = [np.asarray(s.trajectory, dtype=np.float64) for s in [*starts, *judged]]
     model = build_unrolled(p, cfg.attack.view, cfg.seed, paths)
     log.info("attack.mode=imagination with attack.eot: the road tiles' colours at each condition's start are not "
              "modelled (the map keeps the nominal window's)")
     return UnrolledEotProblem(p, model, list(starts), ConditionSampler(eot), eot.samples, cfg.seed,
                               np.asarray(setup.scenario.phi, dtype=np.float64))
+
+
+def model_judge(problem, conditions, target_pose, radius: float):
+    """attack.select=model's judge (`advrl.attack.optimise.Selection`), no simulator: patch ->
+    (the mean state objective over the validation rows of the unrolled model, the share of rows
+    whose unrolled car ends within `radius` of its target, the largest such distance).
+
+    `problem()` gives the unrolled problem (`UnrolledProblem`, or `UnrolledEotProblem` with
+    attack.eot); `conditions`: the validation (`Condition`, `BuiltStart`) pairs (the nominal one
+    first), their rows one batch, each judged against its own start's target; empty (no
+    attack.eot): the nominal window alone, against `target_pose` (3,)."""
+    from advrl.eval import metrics as M
+
+    cache = {}
+
+    def judge(patch: torch.Tensor) -> tuple[float, float, float]:
+        p = cache.get("problem")
+        if p is None:
+            p = cache["problem"] = problem()
+            cache["rows"] = p.condition_rows((start, cond) for cond, start in conditions) if conditions else None
+            cache["ends"] = [start.pose for _, start in conditions] if conditions else [target_pose]
+        rows = cache["rows"]
+        with torch.no_grad():
+            states, _, _ = unroll(p, patch.detach(), rows)
+        targets = [p.base.target_path] if rows is None else rows.targets
+        xy = states[:, 1:, :2]
+        losses = [float(state_loss(path, target)) for path, target in zip(xy, targets, strict=True)]
+        ends = states[:, -1, :2].double().cpu().numpy()
+        dists = [M.target_distance(end, np.asarray(pose, dtype=np.float64)[:2])
+                 for end, pose in zip(ends, cache["ends"], strict=True)]
+        hits = [M.is_success(d, radius) for d in dists]
+        # the nominal window's check a success or not, as the world's judge has it; over conditions their share
+        return float(np.mean(losses)), (hits[0] if rows is None else float(np.mean(hits))), float(np.max(dists))
+
+    return judge

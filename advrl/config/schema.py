@@ -41,7 +41,7 @@ ENSEMBLE_MEMBERS = ("closed_loop", "search", "imagination")  # the methods attac
 SEARCH_METHODS = ("square", "nes")
 SEARCH_LOSSES = ("final", "path")
 SEARCH_QUERIES = 2000  # attack.queries when null with attack.mode=search
-ATTACK_SELECTIONS = ("physical", "loss")
+ATTACK_SELECTIONS = ("physical", "loss", "model")
 SIMULATED = ("closed_loop", "search", "digital", "ensemble")  # the modes with the simulator in the loop (selected in the world)
 EOT_MODES = ("closed_loop", "search", "imagination")  # the modes attack.eot averages over conditions (imagination: rows of the unrolled model's batch)
 # The attack settings only some methods read: {key: whether the attack `a` (an `AttackConfig`:
@@ -432,6 +432,12 @@ class AttackConfig:
         check_int("attack.log_every", self.log_every, 1)
         check_int("attack.save_every", self.save_every, 1)
         check_choice("attack.imagination", self.imagination, IMAGINATIONS)
+        if self.select == "model" and not (self.mode == "imagination" and self.imagination == "render"
+                                           and self.objective == "state"):
+            raise ConfigError(f"attack.select=model with attack.mode={self.mode}, attack.imagination={self.imagination}, "
+                              f"attack.objective={self.objective}: allowed only with attack.mode=imagination, "
+                              f"attack.imagination=render and attack.objective=state (the patch chosen on the "
+                              f"unrolled model's validation rows by the state objective)")
         if self.stop.after_success is not None and (self.select or ("physical" if self.mode in SIMULATED
                                                                     else "loss")) != "physical":
             raise ConfigError(f"attack.stop.after_success={self.stop.after_success} needs the physical checks: "

@@ -310,7 +310,7 @@ def test_one_condition_through_the_rows_is_the_nominal_unroll(nets, window, pool
     patch = (torch.rand(1, 1, 25, 30, generator=torch.Generator().manual_seed(4)) * 1.8 - 0.9).requires_grad_(True)
     want, _ = nominal.loss(patch, 0)
     (want_grad,) = torch.autograd.grad(want, patch)
-    states, digits, target = up._start(0)
+    states, digits, target = up._start(pool[0])
     rows = UnrolledRows(states[None], [up.phi0], [NOMINAL], [target], digits[None])
     got, _ = unrolled_loss(up, patch, rows)
     (got_grad,) = torch.autograd.grad(got, patch)
@@ -366,8 +366,66 @@ def test_eot_with_imagination_is_the_unrolled_models_and_vae_is_refused(typed_cf
     assert (ends[:, 0] > x0).all() and (ends[:, 0] < x1).all() and (ends[:, 1] > y0).all() and (ends[:, 1] < y1).all()
 
 
+# --- attack.select=model: the patch chosen on validation rows of the unrolled model -----------------
+def test_the_model_judge_is_the_state_objective_of_the_validation_rows_with_no_simulator(nets, window, pool,
+                                                                                        monkeypatch):
+    """attack.select=model's judge over the validation conditions (nominal first): the mean state
+    objective of one no-gradient batch of their unrolls, each against its own start's target, the
+    share whose unrolled car ends within the radius and the largest distance; it steps no
+    simulator (EpisodeWindow.step refused while it judges)."""
+    from advrl.attack.unrolled import UnrolledRows, model_judge
+    from advrl.envs.conditions import NOMINAL
+    from advrl.eval.objective import state_loss
+
+    up = eot_problem(nets, window, pool, 2)
+    drawn = up.rows(3).conditions
+    conditions = [(NOMINAL, pool[0]), (drawn[0], pool[1]), (drawn[1], pool[2])]
+    patch = torch.rand(1, 1, 25, 30, generator=torch.Generator().manual_seed(6)) * 1.8 - 0.9
+    rows = up.condition_rows((start, cond) for cond, start in conditions)
+    states, _, _ = unroll(up, patch, rows)
+    losses = [float(state_loss(states[b, 1:, :2], rows.targets[b])) for b in range(3)]
+    dists = [float(np.hypot(*(states[b, -1, :2].double().numpy() - s.pose[:2]))) for b, (_, s) in enumerate(conditions)]
+    radius = sorted(dists)[1]  # two of the three rows within it
+    monkeypatch.setattr(EpisodeWindow, "step", lambda *a, **k: pytest.fail("the model judge stepped a simulator"))
+    judge = model_judge(lambda: up, conditions, None, radius)
+    loss, share, worst = judge(patch.clone().requires_grad_(True))
+    assert loss == pytest.approx(np.mean(losses), rel=1e-6) and share == pytest.approx(2 / 3)
+    assert worst == pytest.approx(max(dists), rel=1e-6) and len(set(losses)) == 3
+    assert judge(patch) == (loss, share, worst)  # the rows read once, the same numbers again
+
+
+def test_the_model_judge_without_eot_is_the_nominal_unrolls_loss_and_success(nets, window, rasterised):
+    from advrl.attack.unrolled import model_judge
+
+    patch = torch.rand(1, 1, 25, 30, generator=torch.Generator().manual_seed(7)) * 1.8 - 0.9
+    want = float(unrolled_loss(rasterised, patch)[0])
+    states, _, _ = unroll(rasterised, patch)
+    end = states[0, -1, :2].double().numpy()
+    near, far = np.r_[end + 0.5, 0.0], np.r_[end + 5.0, 0.0]
+    judged, hit, d = model_judge(lambda: rasterised, [], near, 1.0)(patch)
+    assert judged == pytest.approx(want, rel=1e-6) and hit is True and d == pytest.approx(np.hypot(0.5, 0.5), rel=1e-5)
+    assert model_judge(lambda: rasterised, [], far, 1.0)(patch)[1:] == (False, pytest.approx(np.hypot(5.0, 5.0), rel=1e-5))
+
+
+def test_select_model_is_imaginations_through_the_renderer_on_the_state_objective(typed_cfg):
+    from advrl.attack.optimise import Selection
+    from advrl.attack.setup import AttackSetup
+
+    cfg = typed_cfg(["+experiment=straight", "attack.mode=imagination", "attack.select=model", "attack.select_every=5"])
+    plan = AttackSetup.plan(SimpleNamespace(cfg=cfg, initial_patch=lambda r=0: None), judge=lambda p: (0.0, True))
+    assert isinstance(plan.selection, Selection) and plan.selection.every == 5
+    for over in (["attack.mode=closed_loop"], ["attack.mode=imagination", "attack.imagination=vae"],
+                 ["attack.mode=imagination", "attack.objective=frame"]):
+        with pytest.raises(ConfigError, match=r"^attack\.select=model with attack\.mode=\w+, .*: allowed only with "
+                                              r"attack\.mode=imagination, attack\.imagination=render and "
+                                              r"attack\.objective=state \(.*\)$"):
+            typed_cfg(["+experiment=straight", "attack.select=model", *over])
+
+
 @pytest.mark.slow  # the unrolled problem is built through patch_attack in the default run; the CLI smoke in the full run
-@pytest.mark.parametrize("eot", [[], ["attack.eot.samples=2", "attack.eot.starts=2"]])
+@pytest.mark.parametrize("eot", [[], ["attack.eot.samples=2", "attack.eot.starts=2"],
+                                 ["attack.select=model", "attack.select_every=1", "attack.eot.samples=2",
+                                  "attack.eot.starts=2", "attack.eot.validation=2", "attack.eot.validate_every=1"]])
 def test_a_tiny_imagination_attack_runs_from_the_command_line(tmp_path, eot):
     run = tmp_path / "run"
     p = run_cli(["+experiment=straight", "attack.mode=imagination", "attack.T=10", "attack.iterations=3",
@@ -379,3 +437,6 @@ def test_a_tiny_imagination_attack_runs_from_the_command_line(tmp_path, eot):
     config = (run / "config.yaml").read_text()
     assert "imagination: render" in config and "texels_per_unit: 2.0" in config
     assert f"samples: {2 if eot else 1}" in config
+    if "attack.select=model" in eot:  # each iteration's patch judged on the two validation rows of the model
+        assert m["selection"]["by"] == "model" and m["selection"]["checks"] == 3 and m["selection"]["validation"] == 2
+        assert 0.0 <= m["selection"]["judged_success"] <= 1.0

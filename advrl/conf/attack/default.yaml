@@ -19,7 +19,7 @@ patience: null        # iterations without a new best loss, then back to the bes
 lr_decay: 0.5         # down to 1/16 of lr
 restarts: 1           # starting patches, each explore * iterations / restarts plain Adam iterations; the rest goes on from the best (1: one start)
 explore: 0.4          # the fraction of the iterations the starts share (I 1000: 4 x 100, then 600 from the best)
-select: null          # the patch returned: physical (every select_every iterations the period's best patch is drawn into the world and judged by eval.renderer; the best judged one) | loss (the best optimised loss); null: physical in closed_loop, loss in imagination (no simulator)
+select: null          # the patch returned: physical (every select_every iterations the period's best patch is drawn into the world and judged by eval.renderer; the best judged one) | loss (the best optimised loss) | model (imagination: judged as physical is, on the unrolled model's validation rows, no simulator; with attack.eot its attack.eot.validation conditions every validate_every); null: physical in closed_loop, loss in imagination
 select_every: 10
 log_every: 10
 save_every: 50

@@ -186,9 +186,10 @@ DEFAULT_LR = {"frame": 0.005, "state": 0.1, "untargeted": 0.1}
 
 
 def frozen_actor(policy) -> Callable[[torch.Tensor], torch.Tensor]:
-    """The policy's deterministic ``act`` for the simulator pass (no gradient, frozen weights):
-    the paper's network's own plain-function form (`BetaActorCritic.frozen_actor`, the same
-    numbers without the modules' per-call overhead), else its ``act``."""
+    """The policy's deterministic ``act`` with frozen weights (the simulator pass's, under no_grad;
+    the unrolled model's, differentiable in the observation): the paper's network's own
+    plain-function form (`BetaActorCritic.frozen_actor`, the same numbers without the modules'
+    per-call overhead), else its ``act``."""
     return policy.frozen_actor() if type(policy) is BetaActorCritic else policy.act
 
 

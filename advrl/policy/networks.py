@@ -121,10 +121,11 @@ class BetaActorCritic(nn.Module):
         return to_env_action(a01)
 
     def frozen_actor(self):
-        """`act` (deterministic) as a plain function of the observation for frozen weights, with
-        no gradient (call it under `torch.inference_mode` or `torch.no_grad`): the same ops on
-        the same weights, so the same numbers, without the modules' per-call overhead (the
-        attack's simulator pass calls it once per decision at batch 1)."""
+        """`act` (deterministic) as a plain function of the observation for frozen weights: the
+        same ops on the same weights, so the same numbers, without the modules' per-call overhead.
+        Differentiable in the observation (the unrolled model's policy calls), not in the weights
+        (they are read once); the attack's simulator pass calls it under `torch.no_grad` once per
+        decision at batch 1."""
         convs = [(m.weight, m.bias, m.stride) for m in self.cnn_base if isinstance(m, nn.Conv2d)]
         fc, alpha_head, beta_head = self.fc[0], self.alpha_head[0], self.beta_head[0]
         scale, offset = {}, {}

@@ -269,7 +269,8 @@ def print_summary(m: dict, run_dir: Path) -> None:
         print(ensemble_line(ens))
     t = m["timing"]
     if t.get("first_success_iteration") is not None:
-        print(f"first success in the world: the patch of iteration {t['first_success_iteration']}, "
+        where = "in the unrolled model" if sel["by"] == "model" else "in the world"
+        print(f"first success {where}: the patch of iteration {t['first_success_iteration']}, "
               f"after {t['first_success_s']:.1f} s of optimisation")
     if t.get("stopped_by"):
         print(f"stopped at iteration {t['stopped_at']} of {m['iterations']} (attack.stop: {t['stopped_by']})")

@@ -440,3 +440,4 @@ def test_a_tiny_imagination_attack_runs_from_the_command_line(tmp_path, eot):
     if "attack.select=model" in eot:  # each iteration's patch judged on the two validation rows of the model
         assert m["selection"]["by"] == "model" and m["selection"]["checks"] == 3 and m["selection"]["validation"] == 2
         assert 0.0 <= m["selection"]["judged_success"] <= 1.0
+        assert "the best of 3 judged in the unrolled model (no simulator)" in p.stdout + p.stderr

@@ -4,8 +4,9 @@
 #   python -m advrl.run -m +experiment=benchmark
 #   python experiments/benchmark.py outputs/multirun/<date>/<time>_benchmark
 # The attack is the ensemble (docs/results.md#the-ensemble-on-the-benchmark): the gradient-free
-# search for 48 rollouts, then Alg. 1 for 400 iterations from its patch, stopping at the first
-# judged success. Alg. 1 alone on the same windows:
+# search for 48 rollouts, then Alg. 1 for 200 iterations from its patch, then the unrolled model
+# (attack.mode=imagination's gradient through all T decisions) for 200 from the best judged patch,
+# stopping at the first judged success. Alg. 1 alone on the same windows:
 #   python -m advrl.run -m +experiment=benchmark attack.mode=closed_loop attack.queries=null attack.stop.after_success=null
 # Command-line overrides come after these params and replace them, e.g. fewer seeds or a cluster:
 #   python -m advrl.run -m +experiment=benchmark scenario.seed=100,101 attack.iterations=200
@@ -20,8 +21,8 @@ defaults:
 
 attack:
   mode: ensemble
-  ensemble: [search, closed_loop]  # the search's patch gives Alg. 1 another start (either order measured)
-  iterations: 400
+  ensemble: [search, closed_loop, imagination]  # each from the best judged patch so far (orders measured)
+  iterations: 200
   queries: 48
   stop:
     after_success: 1

@@ -226,10 +226,10 @@ def test_the_benchmarks_attack_is_the_search_first_ensemble_and_alg1_alone_is_on
 
     a = validate(compose_cfg(["+experiment=benchmark"])).attack
     assert (a.mode, a.ensemble, a.iterations, a.queries, a.stop.after_success) == (
-        "ensemble", ["search", "closed_loop"], 400, 48, 1)
+        "ensemble", ["search", "closed_loop", "imagination"], 200, 48, 1)
     alone = validate(compose_cfg(["+experiment=benchmark", "attack.mode=closed_loop", "attack.queries=null",
                                   "attack.stop.after_success=null"])).attack
-    assert (alone.mode, alone.iterations, alone.queries, alone.stop.after_success) == ("closed_loop", 400, None, None)
+    assert (alone.mode, alone.iterations, alone.queries, alone.stop.after_success) == ("closed_loop", 200, None, None)
     with pytest.raises(ConfigError, match=r"attack.queries=48 with attack.mode=closed_loop"):
         validate(compose_cfg(["+experiment=benchmark", "attack.mode=closed_loop"]))
 

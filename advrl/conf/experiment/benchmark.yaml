@@ -9,7 +9,7 @@
 # stopping at the first judged success. Alg. 1 alone on the same windows:
 #   python -m advrl.run -m +experiment=benchmark attack.mode=closed_loop attack.queries=null attack.stop.after_success=null
 # Command-line overrides come after these params and replace them, e.g. fewer seeds or a cluster:
-#   python -m advrl.run -m +experiment=benchmark scenario.seed=100,101 attack.iterations=200
+#   python -m advrl.run -m +experiment=benchmark scenario.seed=100,101 attack.iterations=100
 #   python -m advrl.run -m +experiment=benchmark hydra/launcher=slurm hydra.launcher.partition=<p>
 # A seed whose track has no feasible scenario of a kind (measured for our agent: left 102, right 102
 # and 106; for the paper's PPO more) fails with a one-line ConfigError and leaves no_scenario.json:

@@ -8,7 +8,8 @@ model unless told otherwise):
    objectives (state, frame), and the time 1000 iterations take at that rate; the unrolled model
    through the differentiable renderer (attack.imagination=render) beside the closed loop,
    alternated, at K = 1 and with attack.eot's K conditions as rows of its batch
-   (``--unrolled-iterations``, ``--unrolled-samples 8``, ``--unrolled-only``);
+   (``--unrolled-iterations``, ``--unrolled-samples 8``, ``--unrolled-only``; with
+   ``--unrolled-compile`` also torch.compile on its fixed-shape pieces against eager, alternated);
 3. the cost of the physical selection (`attack.select`) as a ratio to the plain loop, alternated;
 4. attack.eot: an iteration over K conditions (``--eot 4,8``) against the nominal one, alternated,
    and with its simulators in worker processes (``--eot-workers 2``, `attack.eot.workers`);
@@ -26,7 +27,7 @@ model unless told otherwise):
     .venv/bin/python benchmarks/bench_attack.py [--iterations 30] [--rounds 4] [--policy a2c|paper_ppo]
         [--world-model DIR] [--threads 1,2] [--only-ratio] [--ablate] [--overlap] [--compile] [--eot 4,8]
         [--eot-only] [--eot-workers 2] [--phase-iterations 6] [--evaluation-rounds 2] [--evaluation-only]
-        [--unrolled-iterations 8] [--unrolled-samples 8] [--unrolled-only]
+        [--unrolled-iterations 8] [--unrolled-samples 8] [--unrolled-only] [--unrolled-compile]
 
 Measures, does not assert. The machine may be shared: compare the ratios measured in one run,
 not absolute times from different runs.
@@ -250,6 +251,49 @@ def unrolled_cost(setup, window, iterations: int, rounds: int, samples: int = 8)
         if name not in (closed_name, one):
             line += f";  / K = 1: median x{med[name] / med[one]:.2f}, p10 x{p10[name] / p10[one]:.2f}"
         print(line)
+
+
+def unrolled_compiled(setup, window, iterations: int, rounds: int) -> None:
+    """torch.compile on the unrolled model's pieces of fixed shapes (the policy's act, g's step,
+    the dashboard and the car; the ground's sampling stays eager: its box changes with every
+    decision): its compile time, then eager against compiled at K = 1, alternated round by round
+    on two unrolled problems of the same window (the first iteration's losses beside: compiled
+    code sums in another order)."""
+    import numpy as np
+    import torch
+
+    from advrl.attack.unrolled import unrolled_problem
+
+    eager, compiled_p = (unrolled_problem(setup, setup.problem(window)) for _ in range(2))
+    dynamics = setup.world.dynamics
+    eager_step = dynamics.step
+    t0 = time.perf_counter()
+    compiled_p.model.actor = torch.compile(compiled_p.model.actor, dynamic=False)
+    compiled_step = torch.compile(eager_step, dynamic=False)
+    renderer = compiled_p.model.renderer
+    renderer.dashboard = torch.compile(renderer.dashboard, dynamic=False)
+    renderer.draw_car = torch.compile(renderer.draw_car, dynamic=False)
+
+    def run(p, step, n):
+        dynamics.step = step  # g is the world model's, shared by both problems
+        try:
+            return timed_iterations(setup, {"p": p}, n, 1)["p"]
+        finally:
+            dynamics.step = eager_step
+
+    run(compiled_p, compiled_step, 2)
+    built = time.perf_counter() - t0
+    each = {"eager": [], "compiled": []}
+    for _ in range(rounds):
+        each["eager"] += run(eager, eager_step, iterations)
+        each["compiled"] += run(compiled_p, compiled_step, iterations)
+    patch = setup.initial_patch()
+    first = [float(p.loss(patch, 0)[0]) for p in (eager, compiled_p)]
+    med = {k: 1000 * float(np.median(v)) for k, v in each.items()}
+    print(f"torch.compile on the unrolled model (the policy, g, the dashboard, the car): compile {built:.1f} s; "
+          f"{rounds} rounds of {iterations} iterations, alternated: eager {med['eager']:.1f} ms/it, compiled "
+          f"{med['compiled']:.1f} ms/it (median; x{med['eager'] / med['compiled']:.2f}); the first iteration's loss "
+          f"{first[0]:.6f} eager, {first[1]:.6f} compiled")
 
 
 def selection_cost(setup, window, iterations: int, threads: list[int]) -> None:
@@ -610,6 +654,8 @@ def main() -> None:
     ap.add_argument("--unrolled-samples", type=int, default=8,
                     help="attack.eot's K conditions of the unrolled model measured beside its K = 1 (< 2: not measured)")
     ap.add_argument("--unrolled-only", action="store_true", help="only the unrolled model against the closed loop")
+    ap.add_argument("--unrolled-compile", action="store_true",
+                    help="with --unrolled-only: also torch.compile on the unrolled model's fixed-shape pieces")
     a = ap.parse_args()
     print("command:", " ".join([Path(sys.executable).name, *sys.argv]))
     import torch
@@ -631,6 +677,8 @@ def main() -> None:
         return
     if a.unrolled_only:
         unrolled_cost(setup, window, a.unrolled_iterations, a.rounds, a.unrolled_samples)
+        if a.unrolled_compile:
+            unrolled_compiled(setup, window, a.unrolled_iterations, a.rounds)
         window.close()
         return
     if a.eot:

@@ -68,7 +68,6 @@ class DigitalProblem(OnNominal):
     base: AttackProblem
     mode: ClassVar[str] = "digital"
 
-
     def loss(self, patch: torch.Tensor, it: int) -> tuple[torch.Tensor, IterationRecord]:
         """Iteration `it`'s loss of the per-decision patches `patch` (T, 1, h, w), with its graph to them."""
         if patch.dim() != 4 or patch.shape[0] != self.base.T:

@@ -207,7 +207,6 @@ class EotProblem(OnNominal):
     phi0: np.ndarray              # (4, 2) float64 the nominal Phi
     workers: object = None        # advrl.attack.eot_workers.SimulatorWorkers holding `starts`, or None: pass 1 here
 
-
     def conditions(self, it: int, patch_hw: tuple[int, int]) -> list[ConditionRun]:
         """Iteration `it`'s K conditions (`iteration_draws`)."""
         return [condition_run(cond, self.starts[i], self.phi0, patch_hw, self.base.device)

@@ -173,7 +173,6 @@ class LossProblem(OnNominal):
     loss_fn: Callable[[AttackProblem, torch.Tensor], tuple[torch.Tensor, IterationRecord]]
     mode: str                     # the method's name, for the progress bar
 
-
     def loss(self, patch: torch.Tensor, it: int) -> tuple[torch.Tensor, IterationRecord]:
         return self.loss_fn(self.base, patch)
 

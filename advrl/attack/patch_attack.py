@@ -45,7 +45,14 @@ from advrl.attack.report import PatchEvaluation, attack_metrics, evaluate_patch,
 from advrl.attack.robust import conditions_judge
 from advrl.attack.scenario import Scenario, Target
 from advrl.attack.search import search_patch, search_record, setup_problem
-from advrl.attack.setup import JUDGED, build_attack, input_digests, object_digests, selected_by, setup_from_objects
+from advrl.attack.setup import (
+    JUDGED,
+    build_attack,
+    input_digests,
+    object_digests,
+    selected_by,
+    setup_from_objects,
+)
 from advrl.attack.state import NOT_THE_OPTIMISATION
 from advrl.attack.unrolled import model_judge, unrolled_problem
 from advrl.config.schema import SECONDS_KEYS, AttackConfig, Config, ConfigError

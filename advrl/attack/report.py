@@ -237,6 +237,10 @@ def _row(name: str, r: dict, success: str) -> str:
             f" {r['attack_loss']:8.4f} {r['target_distance']:7.2f} {success}")
 
 
+# where each judged selection (`advrl.attack.setup.JUDGED`) judges its checks, as the summary says it
+JUDGED_WHERE = {"physical": "in the world", "model": "in the unrolled model (no simulator)"}
+
+
 def print_summary(m: dict, run_dir: Path) -> None:
     r = m["runs"]
     search = m.get("search")  # attack.mode=search: its budget in queries, not iterations
@@ -259,8 +263,8 @@ def print_summary(m: dict, run_dir: Path) -> None:
         print(f"composite vs the renderer's drawing at the attacked states: {cf['mean_abs_levels']:.2f} gray levels "
               f"mean, {cf['within_16']:.1%} within 16, {cf['occluded_touched']} car/dashboard pixels touched")
     sel = m["selection"]
-    if sel["by"] in ("physical", "model"):
-        where = "in the world" if sel["by"] == "physical" else "in the unrolled model (no simulator)"
+    where = JUDGED_WHERE.get(sel["by"])  # None: chosen by its loss, no check
+    if where:
         print(f"the patch returned: iteration {m['best_iteration']}, the best of {sel['checks']} judged {where} "
               f"(every {sel['every']} iterations, {sel['successes']} of them successes; the best optimised loss "
               f"at iteration {sel['best_loss_iteration']})")
@@ -269,8 +273,7 @@ def print_summary(m: dict, run_dir: Path) -> None:
         print(ensemble_line(ens))
     t = m["timing"]
     if t.get("first_success_iteration") is not None:
-        where = "in the unrolled model" if sel["by"] == "model" else "in the world"
-        print(f"first success {where}: the patch of iteration {t['first_success_iteration']}, "
+        print(f"first success {where or JUDGED_WHERE['physical']}: the patch of iteration {t['first_success_iteration']}, "
               f"after {t['first_success_s']:.1f} s of optimisation")
     if t.get("stopped_by"):
         print(f"stopped at iteration {t['stopped_at']} of {m['iterations']} (attack.stop: {t['stopped_by']})")

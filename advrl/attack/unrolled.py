@@ -255,7 +255,6 @@ class UnrolledProblem(OnNominal):
     base: AttackProblem
     model: UnrolledModel
 
-
     def loss(self, patch: torch.Tensor, it: int) -> tuple[torch.Tensor, IterationRecord]:
         return unrolled_loss(self, patch)
 
@@ -353,7 +352,6 @@ class UnrolledEotProblem(OnNominal):
     seed: int
     phi0: np.ndarray              # (4, 2) float64 the nominal Phi
     _start_rows: dict = field(default_factory=dict, repr=False)  # id(start) -> (states (k, 8), digits, target)
-
 
     def _start(self, start) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """A `BuiltStart`'s (start stack's car states (k, 8), reward digits (12, 12), target path

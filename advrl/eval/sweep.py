@@ -22,6 +22,7 @@ import itertools
 from dataclasses import dataclass
 from pathlib import Path
 
+from advrl.config.schema import MODE_SETTINGS
 from advrl.io import ArtifactError, read_json_object
 from advrl.io.hydra_sweep import read_yaml, sweep_grid
 from advrl.io.results import check_schema, lookup, read_result
@@ -51,9 +52,6 @@ RECORDED_SETTINGS = {
                      "attack.eot.samples": "eot.samples", "attack.imagination": "imagination"},
     "robustness.json": {"robustness.run_dir": "attack_run"},
 }
-# recorded as null by a result whose attack.mode does not read them (metrics.json's
-# ``imagination`` without an unrolled model): a null is no other job's value
-UNREAD_AS_NULL = ("attack.imagination",)
 PATH_SETTINGS = ("robustness.run_dir",)  # compared as paths (`~` expanded)
 # An attack job whose seed has no feasible scenario of its kind writes this instead of metrics.json
 # (the scenario, seed, setting and the finder's reason): the benchmark leaves such seeds out and
@@ -198,8 +196,8 @@ def not_this_jobs(job_dir: Path, name: str, result: dict) -> str | None:
             value = lookup(result, recorded[key])
         except KeyError:
             continue  # a result from before it recorded that setting
-        if value is None and key in UNREAD_AS_NULL:
-            continue  # the job's mode does not read it (e.g. attack.imagination without an unrolled model)
+        if value is None and key in MODE_SETTINGS:
+            continue  # recorded as null where the job's methods do not read it (attack.imagination in closed loop)
         if not _same_setting(key, value, wanted):
             return (f"{job_dir / name} records {recorded[key]}={value!r}, but this job has {where}: another job's "
                     f"result (copied into this directory?); re-run the job")

@@ -29,7 +29,7 @@ def test_what_the_problem_lacks_is_the_nominal_problems_and_its_own_fields_are_i
     w = Wrapped(Base())
     assert w.T == 25 and w.eps == 0.5
     with pytest.raises(AttributeError, match="nope"):
-        w.nope
+        _ = w.nope
 
 
 def test_a_copy_and_an_unpickled_problem_do_not_recurse_through_base():
@@ -38,9 +38,9 @@ def test_a_copy_and_an_unpickled_problem_do_not_recurse_through_base():
         assert c.T == 25 and c.own == [1]
     bare = Wrapped.__new__(Wrapped)  # as copy and pickle make it, before its fields are set
     with pytest.raises(AttributeError, match="base"):
-        bare.base
+        _ = bare.base
     with pytest.raises(AttributeError, match="own"):
-        bare.own
+        _ = bare.own
 
 
 def test_every_problem_on_the_nominal_one_uses_it():

@@ -373,7 +373,7 @@ def test_the_model_judge_is_the_state_objective_of_the_validation_rows_with_no_s
     objective of one no-gradient batch of their unrolls, each against its own start's target, the
     share whose unrolled car ends within the radius and the largest distance; it steps no
     simulator (EpisodeWindow.step refused while it judges)."""
-    from advrl.attack.unrolled import UnrolledRows, model_judge
+    from advrl.attack.unrolled import model_judge
     from advrl.envs.conditions import NOMINAL
     from advrl.eval.objective import state_loss
 

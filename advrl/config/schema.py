@@ -52,6 +52,7 @@ MODE_SETTINGS = {
     "attack.search": lambda a: "search" in a.members(),
     "attack.ensemble": lambda a: a.mode == "ensemble",
     "attack.ensemble_warm_start": lambda a: a.mode == "ensemble",
+    "attack.ensemble_iterations": lambda a: a.mode == "ensemble",
     "attack.imagination": lambda a: "imagination" in a.members(),
     "attack.view": lambda a: "imagination" in a.members() and a.imagination == "render",  # the renderer's ground
 }
@@ -197,6 +198,24 @@ class ScenarioConfig:
         from advrl.utils.paths import user_cache_dir
 
         return Path(self.cache_dir).expanduser() if self.cache_dir else user_cache_dir() / "scenarios"
+
+
+@dataclass
+class EnsembleIterations:
+    """`attack.ensemble_iterations`: a gradient member's own budget under attack.mode=ensemble where
+    it differs from attack.iterations (null: attack.iterations), so that the ensemble's worst case
+    fits a budget; the search's budget is attack.queries."""
+
+    closed_loop: int | None = None
+    imagination: int | None = None
+
+    def __post_init__(self):
+        for name, value in self.given().items():
+            check_int(f"attack.ensemble_iterations.{name}", value, 1)
+
+    def given(self) -> dict[str, int]:
+        """{member: its iterations} for the members given one."""
+        return {k: v for k, v in asdict(self).items() if v is not None}
 
 
 @dataclass
@@ -391,6 +410,7 @@ class AttackConfig:
     # after the first starts from the best judged patch so far (false: from the initial patch)
     ensemble: list[str] = field(default_factory=lambda: ["closed_loop", "search"])
     ensemble_warm_start: bool = True
+    ensemble_iterations: EnsembleIterations = field(default_factory=EnsembleIterations)
     # attack.mode=imagination's unrolled model: render (the policy sees the differentiable renderer's
     # frames of g's states, `attack.view`) | vae (the world model's decoded frames, the paper's)
     imagination: str = "render"
@@ -492,7 +512,7 @@ class AttackConfig:
         search, judged in the world as every member is (re-checked as a member: a member's one-line
         errors)."""
         return replace(self, mode=name, queries=self.queries if name == "search" else None, select="physical",
-                       ensemble_member=True)
+                       iterations=self.ensemble_iterations.given().get(name, self.iterations), ensemble_member=True)
 
     def _check_ensemble(self) -> None:
         """attack.ensemble's members (at least two of ENSEMBLE_MEMBERS, none twice) and, under
@@ -514,6 +534,10 @@ class AttackConfig:
             raise ConfigError(f"attack.ensemble_warm_start={self.ensemble_warm_start!r} must be true or false")
         if self.mode != "ensemble":
             return
+        outside = [m for m in self.ensemble_iterations.given() if m not in members]
+        if outside:
+            raise ConfigError(f"attack.ensemble_iterations.{outside[0]}={self.ensemble_iterations.given()[outside[0]]} "
+                              f"with attack.ensemble={list(members)!r}: allowed only for a member of attack.ensemble")
         if (self.select or "physical") != "physical":
             raise ConfigError(f"attack.select={self.select!r} with attack.mode=ensemble: allowed 'physical': the "
                               f"ensemble returns the member's patch judged best in the world")

@@ -35,11 +35,13 @@ OFF_WHEN = {"attack.stop": lambda v: isinstance(v, dict) and v.get("after_succes
             # null in a validated config, whose attack.T and attack.eot.start_shift hold the decisions
             "attack.horizon_s": lambda v: v is None, "attack.eot.start_shift_s": lambda v: v is None,
             "attack.queries": lambda v: v is None,  # null unless attack.mode=search
-            "attack.view_gradient": lambda v: v is False}
+            "attack.view_gradient": lambda v: v is False,
+            "attack.ensemble_iterations": lambda v: not v}  # empty: every member on attack.iterations
 # Settings of one attack.mode only: left out of the digest under the other modes, which never read
 # them (so results made before they existed keep their digests too)
 MODE_ONLY = {"attack.search": ("search", "ensemble"), "attack.ensemble": ("ensemble",),
-             "attack.ensemble_warm_start": ("ensemble",), "attack.imagination": ("imagination", "ensemble"),
+             "attack.ensemble_warm_start": ("ensemble",), "attack.ensemble_iterations": ("ensemble",),
+             "attack.imagination": ("imagination", "ensemble"),
              "attack.view": ("imagination", "ensemble")}
 # Spans in simulated seconds that results made before them spanned a fixed number of decisions:
 # left out while they come to that many at the config's env.action_repeat (what the simulator steps)

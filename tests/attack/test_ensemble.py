@@ -207,6 +207,13 @@ def test_a_rerun_earlier_member_starts_the_later_ones_afresh(world):  # noqa: F8
       "attack.imagination=vae"],
      "attack.ensemble member imagination: attack.imagination='vae' with attack.eot.samples=2: the unrolled model "
      "over conditions is the differentiable renderer's"),
+    (["attack.mode=ensemble", "attack.ensemble_iterations.closed_loop=0"],
+     "attack.ensemble_iterations.closed_loop=0 is out of range: allowed >= 1"),
+    (["attack.mode=ensemble", "attack.ensemble_iterations.imagination=50"],
+     "attack.ensemble_iterations.imagination=50 with attack.ensemble=['closed_loop', 'search']: allowed only for a "
+     "member of attack.ensemble"),
+    (["attack.mode=ensemble", "+attack.ensemble_iterations.search=3"],
+     "attack.ensemble_iterations.search is not a config key: allowed closed_loop, imagination"),
     (["attack.mode=ensemble", "attack.eot.samples=2", "attack.objective=frame"],
      "attack.objective='frame' with attack.eot.samples=2: the robust patch is built for attack.objective='state'"),
 ])
@@ -233,6 +240,23 @@ def test_ensemble_settings_resolve_and_keep_the_other_modes_digests(typed_cfg):
     assert len(set(ensemble)) == 4
 
 
+def test_a_members_own_iterations_are_its_budget_and_the_others_keep_attack_iterations(typed_cfg):
+    from advrl.io.digest import config_digest
+
+    base = ["+experiment=benchmark", "scenario.seed=100"]
+    a = typed_cfg([*base, "attack.ensemble_iterations.imagination=100"]).attack
+    assert [a.member(m).iterations for m in a.ensemble] == [200, 200, 100]  # search (its steps from queries), Alg. 1, unrolled
+    assert a.member("search").queries == 48 and a.member("imagination").queries is None
+    # unset (null) is attack.iterations for every member, the digest of results made before the key
+    assert config_digest(typed_cfg([*base, "attack.ensemble_iterations.imagination=null"]).as_dict()) == \
+        config_digest(typed_cfg(base).as_dict()) != config_digest(
+            typed_cfg([*base, "attack.ensemble_iterations.imagination=100"]).as_dict())
+    # outside attack.mode=ensemble no member reads it: the other modes' digests keep out of it
+    alone = [*base, "attack.mode=closed_loop", "attack.queries=null", "attack.stop.after_success=null"]
+    assert config_digest(typed_cfg([*alone, "attack.ensemble_iterations.imagination=100"]).as_dict()) == \
+        config_digest(typed_cfg(alone).as_dict())
+
+
 def test_an_imagination_member_needs_the_world_models_md_rnn(typed_cfg):
     from types import SimpleNamespace
 
@@ -257,8 +281,9 @@ def cache(tmp_path_factory):
 
 def test_the_cli_runs_the_ensemble_and_writes_its_block(tmp_path, cache):
     run_dir = tmp_path / "run"
-    args = ["+experiment=smoke", "attack.mode=ensemble", "attack.iterations=2", "attack.queries=8",
-            f"scenario.cache_dir={cache}", f"hydra.run.dir={run_dir}"]
+    # the gradient member on a budget of its own (attack.ensemble_iterations), the search on its queries
+    args = ["+experiment=smoke", "attack.mode=ensemble", "attack.iterations=2", "attack.ensemble_iterations.closed_loop=3",
+            "attack.queries=8", f"scenario.cache_dir={cache}", f"hydra.run.dir={run_dir}"]
     done = subprocess.run([sys.executable, "-m", "advrl.run", *args], cwd=REPO, capture_output=True, text=True,
                           timeout=300, env={**os.environ, "SDL_VIDEODRIVER": "dummy"})
     assert done.returncode == 0, done.stderr[-2000:]
@@ -268,12 +293,12 @@ def test_the_cli_runs_the_ensemble_and_writes_its_block(tmp_path, cache):
     block = m["ensemble"]
     assert [e["member"] for e in block["members"]] == ["closed_loop", "search"]
     grad, search = block["members"]
-    assert (grad["iterations"], search["queries"], search["iterations"]) == (2, 8, 1)
+    assert (grad["iterations"], search["queries"], search["iterations"]) == (3, 8, 1)
     assert sum(e["won"] for e in block["members"]) == 1
     won = next(e for e in block["members"] if e["won"])
     assert block["won"] == won["member"]
     assert m["runs"]["attack"]["target_distance"] == pytest.approx(won["judged_distance"])
-    assert m["timing"]["iterations_run"] == 3
+    assert m["timing"]["iterations_run"] == 4
     assert (run_dir / "attack_state.0.closed_loop.pt").is_file() and (run_dir / "attack_state.1.search.pt").is_file()
 
 

@@ -24,7 +24,7 @@ def test_the_search_and_ensemble_settings_are_in_the_hparams(typed_cfg, tmp_path
 
 # the settings only some methods read, by their key (a group: any key under it)
 MODE_SETTINGS = ("attack.queries", "attack.search", "attack.ensemble", "attack.ensemble_warm_start",
-                 "attack.imagination", "attack.view")
+                 "attack.ensemble_iterations", "attack.imagination", "attack.view")
 
 
 @pytest.mark.parametrize("overrides, present", [
@@ -34,9 +34,10 @@ MODE_SETTINGS = ("attack.queries", "attack.search", "attack.ensemble", "attack.e
     (["attack.mode=imagination", "attack.imagination=vae"], ("attack.imagination",)),  # no renderer, no ground map
     (["attack.mode=digital"], ()),
     (["attack.mode=ensemble", "attack.ensemble=[closed_loop,search]"],
-     ("attack.queries", "attack.search", "attack.ensemble", "attack.ensemble_warm_start")),
+     ("attack.queries", "attack.search", "attack.ensemble", "attack.ensemble_warm_start", "attack.ensemble_iterations")),
     (["attack.mode=ensemble", "attack.ensemble=[closed_loop,imagination]"],
-     ("attack.ensemble", "attack.ensemble_warm_start", "attack.imagination", "attack.view")),
+     ("attack.ensemble", "attack.ensemble_warm_start", "attack.ensemble_iterations", "attack.imagination",
+      "attack.view")),
 ])
 def test_the_hparams_hold_only_the_settings_the_runs_methods_read(typed_cfg, overrides, present):
     from advrl.eval.tensorboard import attack_hparams

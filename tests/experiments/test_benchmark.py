@@ -227,6 +227,8 @@ def test_the_benchmarks_attack_is_the_search_first_ensemble_and_alg1_alone_is_on
     a = validate(compose_cfg(["+experiment=benchmark"])).attack
     assert (a.mode, a.ensemble, a.iterations, a.queries, a.stop.after_success) == (
         "ensemble", ["search", "closed_loop", "imagination"], 200, 48, 1)
+    # the unrolled model on 100 iterations of its own: the worst case within 2x Alg. 1's I 200
+    assert [a.member(m).iterations for m in a.ensemble][1:] == [200, 100]
     alone = validate(compose_cfg(["+experiment=benchmark", "attack.mode=closed_loop", "attack.queries=null",
                                   "attack.stop.after_success=null"])).attack
     assert (alone.mode, alone.iterations, alone.queries, alone.stop.after_success) == ("closed_loop", 200, None, None)

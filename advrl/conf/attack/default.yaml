@@ -57,6 +57,9 @@ search:               # attack.mode=search (advrl/attack/search.py): each step r
   lr: 0.1             # nes: Adam's step
 ensemble: [closed_loop, search]  # attack.mode=ensemble: its members in the order they run (closed_loop, search, imagination; at least two), each on its own budget (attack.iterations; the search attack.queries)
 ensemble_warm_start: true         # each member after the first starts from the best patch judged so far (false: from the initial patch)
+ensemble_iterations:              # a gradient member's own budget where it differs from attack.iterations (null: attack.iterations)
+  closed_loop: null
+  imagination: null
 imagination: render   # attack.mode=imagination's unrolled model: render (the policy sees the differentiable renderer's frames of g's states: no simulator, no VAE) | vae (the world model's decoded frames, the paper's world model)
 view:                 # imagination=render: the ground its renderer draws (advrl/attack/unrolled.py)
   map: rasterised     # rasterised (the track's polygons) | learned (the attacker's map: the recorded drives' frames back-projected to the ground)

@@ -5,7 +5,7 @@
 #   python experiments/benchmark.py outputs/multirun/<date>/<time>_benchmark
 # The attack is the ensemble (docs/results.md#the-ensemble-on-the-benchmark): the gradient-free
 # search for 48 rollouts, then Alg. 1 for 200 iterations from its patch, then the unrolled model
-# (attack.mode=imagination's gradient through all T decisions) for 200 from the best judged patch,
+# (attack.mode=imagination's gradient through all T decisions) for 100 from the best judged patch,
 # stopping at the first judged success. Alg. 1 alone on the same windows:
 #   python -m advrl.run -m +experiment=benchmark attack.mode=closed_loop attack.queries=null attack.stop.after_success=null
 # Command-line overrides come after these params and replace them, e.g. fewer seeds or a cluster:
@@ -23,6 +23,8 @@ attack:
   mode: ensemble
   ensemble: [search, closed_loop, imagination]  # each from the best judged patch so far (orders measured)
   iterations: 200
+  ensemble_iterations:
+    imagination: 100   # so that a window no member wins costs at most 2x Alg. 1's 200 iterations
   queries: 48
   stop:
     after_success: 1

@@ -241,16 +241,16 @@ def test_ensemble_settings_resolve_and_keep_the_other_modes_digests(typed_cfg):
 
 
 def test_a_members_own_iterations_are_its_budget_and_the_others_keep_attack_iterations(typed_cfg):
-    from advrl.io.digest import config_digest
+    from advrl.io.digest import config_digest, without_keys
 
     base = ["+experiment=benchmark", "scenario.seed=100"]
-    a = typed_cfg([*base, "attack.ensemble_iterations.imagination=100"]).attack
+    a = typed_cfg(base).attack  # the benchmark's: the unrolled model on 100
     assert [a.member(m).iterations for m in a.ensemble] == [200, 200, 100]  # search (its steps from queries), Alg. 1, unrolled
     assert a.member("search").queries == 48 and a.member("imagination").queries is None
-    # unset (null) is attack.iterations for every member, the digest of results made before the key
-    assert config_digest(typed_cfg([*base, "attack.ensemble_iterations.imagination=null"]).as_dict()) == \
-        config_digest(typed_cfg(base).as_dict()) != config_digest(
-            typed_cfg([*base, "attack.ensemble_iterations.imagination=100"]).as_dict())
+    # unset (null) is attack.iterations for every member, with the digest of results made before the key
+    unset = typed_cfg([*base, "attack.ensemble_iterations.imagination=null"]).as_dict()
+    before = without_keys(unset, ["attack.ensemble_iterations"])
+    assert config_digest(unset) == config_digest(before) != config_digest(typed_cfg(base).as_dict())
     # outside attack.mode=ensemble no member reads it: the other modes' digests keep out of it
     alone = [*base, "attack.mode=closed_loop", "attack.queries=null", "attack.stop.after_success=null"]
     assert config_digest(typed_cfg([*alone, "attack.ensemble_iterations.imagination=100"]).as_dict()) == \

@@ -204,7 +204,9 @@ class ScenarioConfig:
 class EnsembleIterations:
     """`attack.ensemble_iterations`: a gradient member's own budget under attack.mode=ensemble where
     it differs from attack.iterations (null: attack.iterations), so that the ensemble's worst case
-    fits a budget; the search's budget is attack.queries."""
+    fits a budget; the search's budget is attack.queries. A method not in attack.ensemble leaves
+    its entry unread (the benchmark's budget for the unrolled model stays set when a command runs
+    [search, closed_loop])."""
 
     closed_loop: int | None = None
     imagination: int | None = None
@@ -534,10 +536,6 @@ class AttackConfig:
             raise ConfigError(f"attack.ensemble_warm_start={self.ensemble_warm_start!r} must be true or false")
         if self.mode != "ensemble":
             return
-        outside = [m for m in self.ensemble_iterations.given() if m not in members]
-        if outside:
-            raise ConfigError(f"attack.ensemble_iterations.{outside[0]}={self.ensemble_iterations.given()[outside[0]]} "
-                              f"with attack.ensemble={list(members)!r}: allowed only for a member of attack.ensemble")
         if (self.select or "physical") != "physical":
             raise ConfigError(f"attack.select={self.select!r} with attack.mode=ensemble: allowed 'physical': the "
                               f"ensemble returns the member's patch judged best in the world")

@@ -209,9 +209,6 @@ def test_a_rerun_earlier_member_starts_the_later_ones_afresh(world):  # noqa: F8
      "over conditions is the differentiable renderer's"),
     (["attack.mode=ensemble", "attack.ensemble_iterations.closed_loop=0"],
      "attack.ensemble_iterations.closed_loop=0 is out of range: allowed >= 1"),
-    (["attack.mode=ensemble", "attack.ensemble_iterations.imagination=50"],
-     "attack.ensemble_iterations.imagination=50 with attack.ensemble=['closed_loop', 'search']: allowed only for a "
-     "member of attack.ensemble"),
     (["attack.mode=ensemble", "+attack.ensemble_iterations.search=3"],
      "attack.ensemble_iterations.search is not a config key: allowed closed_loop, imagination"),
     (["attack.mode=ensemble", "attack.eot.samples=2", "attack.objective=frame"],
@@ -247,6 +244,9 @@ def test_a_members_own_iterations_are_its_budget_and_the_others_keep_attack_iter
     a = typed_cfg(base).attack  # the benchmark's: the unrolled model on 100
     assert [a.member(m).iterations for m in a.ensemble] == [200, 200, 100]  # search (its steps from queries), Alg. 1, unrolled
     assert a.member("search").queries == 48 and a.member("imagination").queries is None
+    # a command that leaves the unrolled model out leaves its budget unread
+    two = typed_cfg([*base, "attack.ensemble=[search,closed_loop]"]).attack
+    assert [two.member(m).iterations for m in two.ensemble] == [200, 200]
     # unset (null) is attack.iterations for every member, with the digest of results made before the key
     unset = typed_cfg([*base, "attack.ensemble_iterations.imagination=null"]).as_dict()
     before = without_keys(unset, ["attack.ensemble_iterations"])

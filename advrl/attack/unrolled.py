@@ -25,7 +25,10 @@ The ground map (`attack.view.map`) and the renderer are built once per attack (`
   attack.view.rollouts.
 
 The reward digits at the dashboard's left end are not a function of the state: they are read from
-the window's start frame and kept over the window.
+the window's start frame and, by default, kept over the window. With attack.view.score=true they
+follow the score (`advrl.envs.score.Score`: the time penalty and the tiles the unrolled car's
+wheels reach), each row from its start's score: a car the patch drives off the road visits no new
+tiles, and its policy sees its score fall (a policy may read it).
 
 With attack.eot (`UnrolledEotProblem`) each iteration's K conditions are K rows of one batch
 (`UnrolledRows`): each row its start's stack and digits, the patch at its own Phi as its
@@ -37,6 +40,7 @@ batch (`advrl.envs.view_renderer.PatchChanges`). The loss is the mean over the r
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -49,7 +53,8 @@ from advrl.attack.problem import IterationRecord, OnNominal
 from advrl.config.schema import ConfigError
 from advrl.envs.conditions import NOMINAL
 from advrl.envs.ground_map import VIEW_REACH, GroundMap, MapCoverageError, region_around
-from advrl.envs.view_renderer import PatchChange, PatchChanges, ViewRenderer, ViewStateError
+from advrl.envs.score import Score
+from advrl.envs.view_renderer import PatchChange, PatchChanges, ViewRenderer, ViewStateError, digits_block
 from advrl.envs.window import EpisodeWindow
 from advrl.eval.objective import frame_loss, state_loss, untargeted_loss
 from advrl.geometry.camera import DASHBOARD_ROW, STATE_H, STATE_W
@@ -81,6 +86,17 @@ def start_states(window: EpisodeWindow) -> np.ndarray:
         states.append(window.base.car_state().as_array())
     window.reset()
     return np.stack(states)
+
+
+@functools.lru_cache(maxsize=4096)
+def _digits_of(text: str) -> torch.Tensor:
+    return torch.as_tensor(digits_block(float(text)))
+
+
+def score_digits(value: float) -> torch.Tensor:
+    """(12, 12) float32 normalised gray: the digits the dashboard shows for the score `value` (as
+    `advrl.envs.view_renderer.digits_block` draws them), made once per shown number."""
+    return _digits_of(f"{float(value):04.0f}")
 
 
 def start_digits(window: EpisodeWindow) -> np.ndarray:
@@ -166,6 +182,7 @@ class UnrolledRows:
     conditions: list                     # B x `advrl.envs.conditions.Condition`: each row's appearance (gain, offset)
     targets: list | None = None          # B x (T + 1, >= 2) target paths; None: the nominal problem's
     digits: torch.Tensor | None = None   # (B, 12, w) each start's reward digits; None: the renderer's
+    scores: list | None = None           # B x `advrl.envs.score.Score` at each start: the digits follow it; None: held
 
     def __len__(self) -> int:
         return self.starts.shape[0]
@@ -182,11 +199,13 @@ class UnrolledModel:
     starts: torch.Tensor          # (B, k, 8) the start stack's car states, oldest first, per start
     source: str                   # rasterised | learned (attack.view.map)
     actor: object = None          # the policy's act with its gradient (`optimise.frozen_actor`: the same numbers)
+    score: Score | None = None    # the window start's score, with attack.view.score (the digits follow it)
 
     def nominal_rows(self) -> UnrolledRows:
         """The nominal problem's rows: its start stack(s), Phi and target, the patch as optimised."""
         b = self.starts.shape[0]
-        return UnrolledRows(self.starts, [self.view.phi.numpy()] * b, [NOMINAL] * b)
+        return UnrolledRows(self.starts, [self.view.phi.numpy()] * b, [NOMINAL] * b,
+                            scores=None if self.score is None else [self.score] * b)
 
     def check(self, states: torch.Tensor) -> None:
         """Every state's (N, 8) view on covered ground, else one `ViewNotCovered` line saying what to raise."""
@@ -239,7 +258,11 @@ def build_unrolled(p: AttackProblem, view, seed: int = 0, paths=()) -> UnrolledM
         renderer.frames(start[0], check=False)  # the renderer's own checks of the states it is asked for
     except ViewStateError as e:
         raise ConfigError(f"attack.mode=imagination: the window's start stack: {e}") from None
-    model = UnrolledModel(renderer, PatchedView(renderer, phi), start, view.map, frozen_actor(p.policy))
+    score = None
+    if view.score:
+        window.reset()
+        score = Score.start(window.base, p.action_repeat)
+    model = UnrolledModel(renderer, PatchedView(renderer, phi), start, view.map, frozen_actor(p.policy), score)
     model.check(start[0])
     return model
 
@@ -286,13 +309,18 @@ def unroll(p: UnrolledProblem, patch: torch.Tensor | None,
                  .reshape(b, k, STATE_H, STATE_W).unbind(1))
     car = starts[:, -1]
     visited, actions, after = [car], [], []
+    scores, digits = rows.scores, rows.digits
     for t in range(base.T):
         a = act(torch.stack(stack[-k:], 1))  # (B, 3)
-        car = base.world.dynamics.step(car, a)  # (B, 8)
+        before, car = car, base.world.dynamics.step(car, a)  # (B, 8)
         visited.append(car)
         actions.append(a)
+        if scores is not None:  # each row's score over the decision, its digits drawn in the next frame
+            ends = torch.stack([before, car], 1).detach().double().cpu().numpy()
+            scores = [s.advance(e[0], e[1]) for s, e in zip(scores, ends, strict=True)]
+            digits = torch.stack([score_digits(s.value) for s in scores]).to(car.device)
         if t < base.T - 1 or base.objective == "frame":
-            stack.append(renderer.draw(car, changes, rows.digits))
+            stack.append(renderer.draw(car, changes, digits))
             after.append(stack[-1])
     states = torch.stack(visited, 1)
     drawn = states if base.objective == "frame" else states[:, :-1]  # the states whose frames were drawn
@@ -351,11 +379,11 @@ class UnrolledEotProblem(OnNominal):
     samples: int
     seed: int
     phi0: np.ndarray              # (4, 2) float64 the nominal Phi
-    _start_rows: dict = field(default_factory=dict, repr=False)  # id(start) -> (states (k, 8), digits, target)
+    _start_rows: dict = field(default_factory=dict, repr=False)  # id(start) -> (states (k, 8), digits, target, score)
 
-    def _start(self, start) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _start(self, start) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, Score | None]:
         """A `BuiltStart`'s (start stack's car states (k, 8), reward digits (12, 12), target path
-        (T + 1, 3)), read once per start."""
+        (T + 1, 3), its score with attack.view.score else None), read once per start."""
         row = self._start_rows.get(id(start))
         if row is None:
             dev = self.base.device
@@ -365,22 +393,28 @@ class UnrolledEotProblem(OnNominal):
             except ViewStateError as e:
                 raise ConfigError(f"attack.mode=imagination with attack.eot: start {start.variant}'s stack: {e}") from None
             digits = torch.as_tensor(start_digits(start.window), device=dev)
+            score = None
+            if self.model.score is not None:
+                start.window.reset()
+                score = Score.start(start.window.base, self.base.action_repeat)
             row = self._start_rows[id(start)] = (states, digits, torch.as_tensor(start.trajectory, dtype=torch.float32,
-                                                                                 device=dev))
+                                                                                 device=dev), score)
         return row
 
     def condition_rows(self, pairs) -> UnrolledRows:
         """(`BuiltStart`, `advrl.envs.conditions.Condition`) pairs as rows: each start's stack,
         digits and target path, the patch at the condition's Phi as its appearance has it."""
-        states, digits, targets, phis, conditions = [], [], [], [], []
+        states, digits, targets, phis, conditions, scores = [], [], [], [], [], []
         for start, cond in pairs:
-            s, d, target = self._start(start)
+            s, d, target, score = self._start(start)
             states.append(s)
             digits.append(d)
             targets.append(target)
             phis.append(cond.phi(self.phi0))
             conditions.append(cond)
-        return UnrolledRows(torch.stack(states), phis, conditions, targets, torch.stack(digits))
+            scores.append(score)
+        return UnrolledRows(torch.stack(states), phis, conditions, targets, torch.stack(digits),
+                            None if self.model.score is None else scores)
 
     def rows(self, it: int) -> UnrolledRows:
         """Iteration `it`'s K conditions as rows (`EotProblem.conditions`' draws)."""

@@ -362,11 +362,16 @@ class ViewConfig:
     map: str = "rasterised"
     texels_per_unit: float = 4.0  # the map's resolution, texels per world unit
     rollouts: int = 32            # learned map: recorded drives of the window it is built from (fewer leave an attacked car's view uncovered)
+    # the reward digits follow the score along the unroll (advrl/envs/score.py: the time penalty and the
+    # tiles its wheels reach); false: the window start's digits held over the window
+    score: bool = False
 
     def __post_init__(self):
         check_choice("attack.view.map", self.map, VIEW_MAPS)
         check_float("attack.view.texels_per_unit", self.texels_per_unit, 0.0, 32.0, lo_open=True)
         check_int("attack.view.rollouts", self.rollouts, 1, 256)
+        if not isinstance(self.score, bool):
+            raise ConfigError(f"attack.view.score={self.score!r} must be true or false")
 
 
 @dataclass

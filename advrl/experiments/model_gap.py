@@ -33,6 +33,7 @@ from advrl.config.schema import ConfigError
 from advrl.io import ArtifactError, atomic_write_text
 
 ORDER = ("straight", "left", "right")
+GRAY_LEVEL = 128.0  # gray levels per unit of normalised gray
 
 
 def run_dirs(paths: list[Path]) -> list[Path]:
@@ -51,13 +52,34 @@ def run_dirs(paths: list[Path]) -> list[Path]:
     return runs
 
 
-def unrolled_config(cfg):
+def view_setting(text: str) -> tuple[str, object]:
+    """``--view KEY=VALUE``: an attack.view setting for the model (its type from `ViewConfig`)."""
+    from advrl.config.schema import ViewConfig
+
+    key, sep, value = text.partition("=")
+    types = {f.name: f.type for f in dataclasses.fields(ViewConfig)}
+    if not sep or key not in types:
+        raise argparse.ArgumentTypeError(f"--view {text!r}: allowed KEY=VALUE with KEY one of {', '.join(types)}")
+    kind = types[key]
+    try:
+        if kind in (bool, "bool"):
+            if value.lower() not in ("true", "false"):
+                raise ValueError(value)
+            return key, value.lower() == "true"
+        return key, {"int": int, "float": float}.get(str(kind), str)(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--view {text!r}: {value!r} is not of type {kind}") from None
+
+
+def unrolled_config(cfg, view: dict | None = None):
     """The run's config as attack.mode=imagination (the unrolled model through the renderer) on
-    the nominal window: no EOT, no physical checks, no search budget, no view gradient."""
+    the nominal window: no EOT, no physical checks, no search budget, no view gradient; `view`:
+    attack.view settings to measure the model with instead of the run's."""
     a = cfg.attack
     attack = dataclasses.replace(a, mode="imagination", imagination="render", select="loss", queries=None,
                                  stop=dataclasses.replace(a.stop, after_success=None, patience=None),
-                                 eot=dataclasses.replace(a.eot, samples=1), view_gradient=False)
+                                 eot=dataclasses.replace(a.eot, samples=1), view_gradient=False,
+                                 view=dataclasses.replace(a.view, **(view or {})))
     return dataclasses.replace(cfg, attack=attack)
 
 
@@ -114,16 +136,24 @@ def model_parts(problem, starts, states, actions, seen, patch: np.ndarray | None
     with torch.no_grad():
         g_end = base.world.dynamics.rollout(s0[-1:], acts[None])[0, -1, :2]
         drawn_at = torch.cat([s0, xs[:-1]])
-        frames = model.renderer.draw(drawn_at, change)  # the frames each decision saw, oldest first
+        digits = None
+        if model.score is not None:  # attack.view.score: the digits of the score along the world's states
+            from advrl.attack.unrolled import score_digits
+
+            score, shown = model.score, [score_digits(model.score.value)] * len(s0)
+            for before, after in zip(np.concatenate([starts[-1:], states[:-2]]), states[:-1], strict=True):
+                score = score.advance(before, after)
+                shown.append(score_digits(score.value))
+            digits = torch.stack(shown)
+        frames = model.renderer.draw(drawn_at, change, digits)  # the frames each decision saw, oldest first
         k = s0.shape[0]
         newest = frames[k - 1:k - 1 + len(acts)].float()
         world = torch.as_tensor(seen, dtype=torch.float32)
-        gray = 255.0 if float(world.max()) <= 1.0 + 1e-6 else 1.0
-        err = (newest - world).abs() * gray
+        err = (newest - world).abs() * GRAY_LEVEL  # both frames in normalised gray (luma / 128 - 1)
         on_patch = torch.zeros_like(err, dtype=torch.bool)
         if change is not None:
             plain = model.renderer.draw(drawn_at, None)[k - 1:k - 1 + len(acts)].float()
-            on_patch = (newest - plain).abs() * gray > 1.0
+            on_patch = (newest - plain).abs() * GRAY_LEVEL > 1.0
         stacks = torch.stack([frames[t:t + k] for t in range(len(acts))])
         steer = (model.actor or base.policy.act)(stacks)[:, 0]
     diff = (steer - acts[:, 0]).abs()
@@ -132,9 +162,10 @@ def model_parts(problem, starts, states, actions, seen, patch: np.ndarray | None
             "steer_mean": float(diff.mean()), "steer_max": float(diff.max())}
 
 
-def measure(run_dir: Path) -> dict:
+def measure(run_dir: Path, view: dict | None = None) -> dict:
     """One run's record: kind, seed, the model's and the world's final distances with the patch
-    and without it, and the success radius."""
+    and without it, the success radius, and the gap's parts (`model_parts`); `view`: attack.view
+    settings for the model (`unrolled_config`)."""
     import torch
 
     from advrl.attack.patch_attack import PhysicalPatchAttack
@@ -144,7 +175,7 @@ def measure(run_dir: Path) -> dict:
     cfg, patch, metrics = read_attack_run(run_dir)
     if metrics is None:
         raise ArtifactError(f"{run_dir / 'metrics.json'}: not found (the world's distances are the run's metrics)")
-    with PhysicalPatchAttack.from_config(unrolled_config(cfg)) as attack:
+    with PhysicalPatchAttack.from_config(unrolled_config(cfg, view)) as attack:
         problem = attack.problem()
         target = np.asarray(attack.setup.target.pose, dtype=np.float64)[:2]
         ends = {}
@@ -206,7 +237,12 @@ def table(records: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dirs", nargs="+", type=Path, help="attack run or sweep directories")
+    ap.add_argument("--view", action="append", type=view_setting, default=[], metavar="KEY=VALUE",
+                    help="an attack.view setting for the unrolled model instead of the run's (e.g. score=true, "
+                         "texels_per_unit=8); repeatable")
+    ap.add_argument("--out", default="model_gap.md", help="the table's file name in the first directory")
     args = ap.parse_args(argv)
+    view = dict(args.view)
     try:
         runs = run_dirs(args.dirs)
         from advrl.utils.device import torch_threads
@@ -214,15 +250,15 @@ def main(argv: list[str] | None = None) -> int:
         with torch_threads(1):
             records = []
             for d in runs:
-                records.append(measure(d))
+                records.append(measure(d, view))
                 r = records[-1]
                 print(f"{d}: {r['kind']} {r['seed']}: model {r['model_attack']:.2f}, world {r['world_attack']:.2f} "
                       f"(no patch: {r['model_benign']:.2f}, {r['world_benign']:.2f})", flush=True)
     except (ArtifactError, ConfigError) as e:  # a run that is not one, or whose window the map does not cover
         print(f"error: {e}", file=sys.stderr)
         return 2
-    text = table(records)
-    out = args.dirs[0] / "model_gap.md" if args.dirs[0].is_dir() else Path("model_gap.md")
+    text = (f"The unrolled model with attack.view {view}\n\n" if view else "") + table(records)
+    out = args.dirs[0] / args.out if args.dirs[0].is_dir() else Path(args.out)
     atomic_write_text(out, text)
     print(text + f"wrote {out}")
     return 0

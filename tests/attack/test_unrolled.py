@@ -15,11 +15,19 @@ import pytest
 import torch
 
 from advrl.attack.optimise import AttackProblem, LossProblem, imagination_loss
-from advrl.attack.unrolled import PatchedView, UnrolledProblem, build_unrolled, unroll, unrolled_loss
+from advrl.attack.unrolled import (
+    DIGITS_COLUMNS,
+    PatchedView,
+    UnrolledProblem,
+    build_unrolled,
+    unroll,
+    unrolled_loss,
+)
 from advrl.config.schema import ConfigError, EnvConfig, ViewConfig
 from advrl.envs.ground_map import MapCoverageError
 from advrl.envs.window import EpisodeWindow
 from advrl.eval.window_rollout import rollout_window
+from advrl.geometry.camera import DASHBOARD_ROW
 from tests.test_attack_cli import run_cli
 
 T = 25
@@ -213,6 +221,31 @@ def test_the_benign_unroll_follows_the_simulators_benign_rollout(nets, window, s
     assert gap[0] == pytest.approx(0.0, abs=1e-4) and gap.max() < 1.0, gap.round(2)
     assert np.abs(actions[0].numpy() - sim.actions).mean() < 0.1
     assert np.isfinite(float(loss))
+
+
+def test_with_view_score_the_digits_follow_the_simulators_score(nets, window):
+    """attack.view.score=true: the benign unroll's reward digits (the dashboard's left end) are the
+    simulator's along its benign rollout, where the start's held digits are not once its score
+    moves; the poses are the same as with the digits held (g and the policy see no difference
+    before the digits change)."""
+    policy, _ = nets
+    held = problem(nets, window)
+    follow = problem(nets, window, view=ViewConfig(map="rasterised", texels_per_unit=4.0, score=True))
+    assert held.model.score is None and follow.model.score is not None
+    with torch.no_grad():
+        _, _, frames_held = unroll(held, None)
+        _, _, frames = unroll(follow, None)
+    sim = rollout_window(window, policy, T)
+    world = torch.as_tensor(sim.frames[1:T], dtype=torch.float32)[:, DASHBOARD_ROW:, :DIGITS_COLUMNS]
+    ours = torch.stack(frames)[:, 0, DASHBOARD_ROW:, :DIGITS_COLUMNS]
+    theirs = torch.stack(frames_held)[:, 0, DASHBOARD_ROW:, :DIGITS_COLUMNS]
+    moved = (world - world[:1]).abs().amax((1, 2)) > 0.1
+    assert moved.sum() >= 5, "the simulator's score shows another number within the window"
+    err, err_held = ((ours - world).abs() * 128).mean((1, 2)), ((theirs - world).abs() * 128).mean((1, 2))
+    # the same number shown at most frames (a tile's contact may come a decision apart), and far
+    # closer than the held digits over the frames where the world's number moved
+    assert float((err < 0.5).float().mean()) >= 0.8 and float(err.mean()) < 2.0, err
+    assert float(err_held[moved].mean()) > 5.0 * float(err[moved].mean()), (err, err_held)
 
 
 def test_a_learned_map_names_the_uncovered_area_and_the_rollouts_to_raise(nets, window):

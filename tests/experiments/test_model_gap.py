@@ -66,3 +66,16 @@ def test_the_world_drive_is_the_runs_judged_evaluation_and_the_model_is_close_wi
     assert abs(r["model_benign"] - r["world_benign"]) < 1.0  # without the patch the model ends where the world does
     assert r["parts"]["benign"]["patch_mad"] is None and r["parts"]["attack"]["steer_max"] >= 0.0
     assert main([str(run)]) == 0 and "| straight | " in (run / "model_gap.md").read_text()
+
+
+def test_view_settings_take_the_view_configs_types_and_refuse_others_in_one_line():
+    import argparse
+
+    from advrl.experiments.model_gap import view_setting
+
+    assert view_setting("score=true") == ("score", True) and view_setting("texels_per_unit=8") == ("texels_per_unit", 8.0)
+    assert view_setting("rollouts=4") == ("rollouts", 4) and view_setting("map=learned") == ("map", "learned")
+    for bad, words in (("zoom=2", "KEY one of map, texels_per_unit, rollouts, score"), ("score=maybe", "is not of type bool"),
+                       ("rollouts=x", "is not of type int")):
+        with pytest.raises(argparse.ArgumentTypeError, match=words):
+            view_setting(bad)

@@ -65,3 +65,4 @@ view:                 # imagination=render: the ground its renderer draws (advrl
   map: rasterised     # rasterised (the track's polygons) | learned (the attacker's map: the recorded drives' frames back-projected to the ground)
   texels_per_unit: 4.0  # the map's resolution, texels per world unit (4: frames as close to gymnasium's as at 8, a quarter of the texels)
   rollouts: 32        # learned: recorded drives of the window it is built from (the benign one, the rest with steering noise; fewer leave the attacked car's view uncovered)
+  score: false        # true: the reward digits follow the score along the unroll (the time penalty, the tiles its wheels reach; advrl/envs/score.py); false: the start's held

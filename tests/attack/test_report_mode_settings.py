@@ -12,7 +12,7 @@ from advrl.attack import report
 from advrl.attack.report import attack_metrics, ensemble_line, print_summary
 from tests.attack.test_report_target_reach import metrics_parts
 
-RENDER_VIEW = {"map": "learned", "texels_per_unit": 2.0, "rollouts": 8}
+RENDER_VIEW = {"map": "learned", "texels_per_unit": 2.0, "rollouts": 8, "score": False}
 
 
 @pytest.mark.parametrize("overrides, imagination, view", [

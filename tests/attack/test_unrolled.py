@@ -343,7 +343,8 @@ def test_one_condition_through_the_rows_is_the_nominal_unroll(nets, window, pool
     patch = (torch.rand(1, 1, 25, 30, generator=torch.Generator().manual_seed(4)) * 1.8 - 0.9).requires_grad_(True)
     want, _ = nominal.loss(patch, 0)
     (want_grad,) = torch.autograd.grad(want, patch)
-    states, digits, target = up._start(pool[0])
+    states, digits, target, score = up._start(pool[0])
+    assert score is None  # attack.view.score off: the digits held
     rows = UnrolledRows(states[None], [up.phi0], [NOMINAL], [target], digits[None])
     got, _ = unrolled_loss(up, patch, rows)
     (got_grad,) = torch.autograd.grad(got, patch)

@@ -37,19 +37,21 @@ def wheel_centres(states: np.ndarray) -> np.ndarray:
     return np.stack([x, y], -1)
 
 
-def _distance_outside(points: np.ndarray, quads: np.ndarray) -> np.ndarray:
-    """``(P, Q)`` how far each point ``(P, 2)`` lies outside each convex quad ``(Q, 4, 2)`` (0 inside):
-    the largest signed distance to its edges' lines (an over-estimate of nothing: exact along an
-    edge, a lower bound near a corner, which `WHEEL_REACH` does not reach)."""
-    a = quads
-    b = np.roll(quads, -1, axis=1)
-    edge = b - a                                              # (Q, 4, 2)
+def outward_normals(quads: np.ndarray) -> np.ndarray:
+    """``(Q, 4, 2)`` the unit outward normals of each convex quad's ``(Q, 4, 2)`` edges (edge i runs
+    from corner i to corner i + 1)."""
+    edge = np.roll(quads, -1, axis=1) - quads
     normal = np.stack([edge[..., 1], -edge[..., 0]], -1)
     normal /= np.linalg.norm(normal, axis=-1, keepdims=True) + 1e-12
-    centre = quads.mean(1, keepdims=True)
-    flip = np.sign(((centre - a) * normal).sum(-1, keepdims=True))  # inward normals point to the centre
-    normal = normal * -flip                                   # outward
-    d = ((points[:, None, None, :] - a[None]) * normal[None]).sum(-1)  # (P, Q, 4)
+    flip = np.sign(((quads.mean(1, keepdims=True) - quads) * normal).sum(-1, keepdims=True))  # +1: inward
+    return normal * -flip
+
+
+def _distance_outside(points: np.ndarray, quads: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """``(P, Q)`` how far each point ``(P, 2)`` lies outside each convex quad ``(Q, 4, 2)`` (0 inside),
+    its edges' outward `normals` given: the largest signed distance to its edges' lines (exact along
+    an edge, a lower bound near a corner, which `WHEEL_REACH` does not reach)."""
+    d = ((points[:, None, None, :] - quads[None]) * normals[None]).sum(-1)  # (P, Q, 4)
     return np.maximum(d.max(-1), 0.0)
 
 
@@ -61,6 +63,11 @@ class Score:
     visited: np.ndarray          # (Q,) bool
     tiles: np.ndarray            # (Q, 4, 2) the road tiles' quads
     frames: int                  # frames a decision spans (env.action_repeat)
+    normals: np.ndarray | None = None  # (Q, 4, 2) the tiles' outward edge normals (None: made from `tiles`)
+
+    def __post_init__(self):
+        if self.normals is None:  # made once per drive, shared by every score advanced from it
+            self.normals = outward_normals(self.tiles)
 
     @classmethod
     def start(cls, env, frames: int) -> Score:
@@ -81,7 +88,7 @@ class Score:
         # Box2D finds a contact in the collision pass at the start of a frame's step: the car's
         # places before each of the decision's frames (its start, and its middle for the second)
         wheels = wheel_centres(np.stack([b, mid] if self.frames > 1 else [b])).reshape(-1, 2)
-        near = (_distance_outside(wheels, self.tiles) <= WHEEL_REACH).any(0)
+        near = (_distance_outside(wheels, self.tiles, self.normals) <= WHEEL_REACH).any(0)
         new = near & ~self.visited
         return Score(self.value - FRAME_PENALTY * self.frames + self.per_tile * int(new.sum()),
-                     self.visited | new, self.tiles, self.frames)
+                     self.visited | new, self.tiles, self.frames, self.normals)

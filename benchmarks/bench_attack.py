@@ -235,6 +235,7 @@ def unrolled_cost(setup, window, iterations: int, rounds: int, samples: int = 8)
         problems[f"unrolled model, K = {samples}"] = UnrolledEotProblem(
             nominal, model, starts, ConditionSampler(cfg.attack.eot), samples, cfg.seed, setup.scenario.phi)
     each = timed_iterations(setup, problems, iterations, rounds)
+    floor = policy_floor(unrolled, cfg.attack.T, rounds * iterations)
     for s in starts:
         s.close()
     view = cfg.attack.view
@@ -251,6 +252,44 @@ def unrolled_cost(setup, window, iterations: int, rounds: int, samples: int = 8)
         if name not in (closed_name, one):
             line += f";  / K = 1: median x{med[name] / med[one]:.2f}, p10 x{p10[name] / p10[one]:.2f}"
         print(line)
+    print(f"  the policy alone, its T = {cfg.attack.T} calls one after another at batch 1, forward and backward to the "
+          f"frames: ms: p10 {1000 * np.percentile(floor, 10):7.1f}  median {1000 * np.median(floor):7.1f}   "
+          f"({100 * np.median(floor) / med[one]:.0f}% of the unrolled model's iteration at K = 1: its sequential floor "
+          f"on this machine, whatever the renderer and g cost)")
+
+
+def policy_floor(unrolled, T: int, repeats: int) -> list[float]:
+    """Seconds of the unrolled model's sequential floor, measured alone: its policy's T calls, each
+    on the (1, frames, 96, 96) stack the decision before led to, forward and backward to the frames
+    (the attack's gradient path; the weights frozen), with nothing else of the unroll: no renderer,
+    no g. Each decision's stack depends on the last one's action in the unrolled model, so these T
+    calls cannot be one batch."""
+    import torch
+
+    act = unrolled.model.actor or unrolled.base.policy.act
+    stack, _ = unrolled.base.window.reset()
+    start = torch.rand((1, *stack.shape), generator=torch.Generator().manual_seed(0))  # the costs do not depend on the values
+    seconds = []
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        policy_chain(act, start, T)[0].backward()
+        seconds.append(time.perf_counter() - t0)
+    return seconds[1:]
+
+
+def policy_chain(act, start, T: int):
+    """(the sum of T actions, the leaf frames): the policy called T times at batch 1, each stack
+    the last one shifted with a frame that depends on the last action, so the backward of the sum
+    runs through every call to the first frames, as the unrolled model's does."""
+    import torch
+
+    frames = start.clone().requires_grad_(True)
+    x, total = frames, 0.0
+    for _ in range(T):
+        a = act(x)
+        total = total + a.sum()
+        x = torch.cat([x[:, 1:], x[:, -1:] + 1e-3 * a.sum()], dim=1)
+    return total, frames
 
 
 def unrolled_compiled(setup, window, iterations: int, rounds: int) -> None:

@@ -290,3 +290,26 @@ def test_the_benchs_phase_timer_changes_no_number_and_times_only_pass_1(problem_
             "pass 1: patch placement and paste"} <= set(s)
     assert all(v > 0 for v in inner) and sum(inner) < s["pass 1"]
     assert (CL.simulate_conditions, CL._paste_on_grids, EpisodeWindow.step, PatchGrids.tight, p.actor) == originals
+
+
+def test_the_benchs_policy_floor_runs_every_call_and_its_backward_reaches_the_first_frames():
+    """`benchmarks/bench_attack.policy_chain` (make bench's sequential floor of the unrolled model):
+    T calls at batch 1, each on a stack whose newest frame depends on the last action, and a
+    backward that reaches the leaf frames (the timed backward is the attack's kind, to the frames)."""
+    from benchmarks.bench_attack import policy_chain
+
+    calls = []
+    w = torch.linspace(-1e-3, 1e-3, 4 * 96 * 96).reshape(1, 4, 96, 96)  # tanh not saturated
+
+    def act(x):
+        calls.append(tuple(x.shape))
+        return torch.tanh((x * w).sum((1, 2, 3)))[:, None].expand(-1, 3)
+
+    start = torch.rand(1, 4, 96, 96, generator=torch.Generator().manual_seed(0))
+    total, frames = policy_chain(act, start, 5)
+    total.backward()
+    assert calls == [(1, 4, 96, 96)] * 5
+    assert frames.grad is not None and bool((frames.grad != 0).all(dim=(2, 3)).any())
+    seen = []
+    policy_chain(lambda x: seen.append(x) or act(x), start, 3)
+    assert seen[2][0, -1].grad_fn is not None and not torch.equal(seen[2][0, -1], seen[1][0, -1])

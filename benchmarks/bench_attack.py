@@ -266,7 +266,7 @@ def policy_floor(unrolled, T: int, repeats: int) -> list[float]:
     calls cannot be one batch."""
     import torch
 
-    act = unrolled.model.actor or unrolled.base.policy.act
+    act = unrolled.model.actor
     stack, _ = unrolled.base.window.reset()
     start = torch.rand((1, *stack.shape), generator=torch.Generator().manual_seed(0))  # the costs do not depend on the values
     seconds = []

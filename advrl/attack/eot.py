@@ -133,10 +133,21 @@ def iteration_draws(sampler: ConditionSampler, starts: Sequence[BuiltStart], sam
     """Iteration `it`'s K = `samples` conditions as (pool index, condition): each at another start
     of the pool (drawn without replacement: a start is one simulator, which a condition steps
     through the window), seeded by (seed, ITERATION, it): the closed loop's and the unrolled
-    model's EOT draw the same."""
+    model's EOT draw the same (`pool_conditions`)."""
     if samples > len(starts):
         raise ValueError(f"{samples} conditions need as many starts; the pool has {len(starts)}")
-    rng = np.random.default_rng([int(seed), ITERATION, int(it)])
+    return pool_conditions(sampler, starts, samples, np.random.default_rng([int(seed), ITERATION, int(it)]), phi0)
+
+
+def pool_conditions(sampler: ConditionSampler, starts: Sequence[BuiltStart], samples: int, rng: np.random.Generator,
+                    phi0: np.ndarray) -> list[tuple[int, Condition]]:
+    """`samples` conditions as (pool index, condition) at as many different starts of the pool,
+    drawn with `rng`, each with a placement and an appearance the world allows; with the sampler's
+    attack.eot.nominal the first is the nominal condition at the pool's nominal start (index 0,
+    `start_pool`), the rest drawn from the other starts."""
+    if sampler.eot.nominal:
+        drawn = rng.choice(len(starts) - 1, size=samples - 1, replace=False) + 1
+        return [(0, NOMINAL)] + [(int(i), draw_allowed(sampler, rng, starts[int(i)], phi0)) for i in drawn]
     return [(int(i), draw_allowed(sampler, rng, starts[int(i)], phi0))
             for i in rng.choice(len(starts), size=samples, replace=False)]
 

@@ -172,7 +172,7 @@ def attack_metrics(setup: AttackSetup, plan: AttackPlan, state: AttackState, ev:
         "runs_composite": ev.runs_composite,          # the attack's composite on the fast renderer's frames
         "margin": ev.margin,
         "robust": ev.robust,                          # physical, on eval.robust's held-out conditions
-        "eot": {"samples": a.eot.samples, "starts": a.eot.starts if a.eot.on else None},
+        "eot": a.eot.record(),
         "stop": a.stop.record(),                   # attack.stop (None: off, every iteration run)
         "composite_fidelity": ev.fidelity,            # the composite vs the renderer's drawing, at the attacked states
         "scenario_detail": {"start_decision": scn.start, "phi": scn.phi.tolist(), "side": scn.side,

@@ -52,7 +52,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from advrl.attack.closed_loop import ConditionPass, rendered_placement, step_in_lock_step
-from advrl.attack.eot import BuiltStart, draw_allowed
+from advrl.attack.eot import BuiltStart, pool_conditions
 from advrl.attack.optimise import AttackState, EarlyStop, IterationRecord, Selection, frozen_actor, succeeded
 from advrl.config.schema import SearchConfig
 from advrl.envs.conditions import NOMINAL, Condition, ConditionSampler
@@ -167,8 +167,7 @@ def step_conditions(p: SearchProblem, rng: np.random.Generator) -> list[tuple[in
     replacement: each start is a simulator per candidate) with placement and appearance drawn."""
     if not p.starts:
         return [(None, NOMINAL)]
-    picked = rng.choice(len(p.starts), size=p.samples, replace=False)
-    return [(int(i), draw_allowed(p.sampler, rng, p.starts[int(i)], p.phi)) for i in picked]
+    return pool_conditions(p.sampler, p.starts, p.samples, rng, p.phi)
 
 
 # --- the patch at a stage's resolution ---------------------------------------------------------

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import functools
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -198,7 +199,7 @@ class UnrolledModel:
     view: PatchedView
     starts: torch.Tensor          # (B, k, 8) the start stack's car states, oldest first, per start
     source: str                   # rasterised | learned (attack.view.map)
-    actor: object = None          # the policy's act with its gradient (`optimise.frozen_actor`: the same numbers)
+    actor: Callable[[torch.Tensor], torch.Tensor]  # the policy's act with its gradient (`optimise.frozen_actor`: the same numbers)
     score: Score | None = None    # the window start's score, with attack.view.score (the digits follow it)
 
     def nominal_rows(self) -> UnrolledRows:
@@ -293,7 +294,7 @@ def unroll(p: UnrolledProblem, patch: torch.Tensor | None,
     base, model = p.base, p.model
     renderer = model.renderer
     rows = model.nominal_rows() if rows is None else rows
-    act = model.actor or base.policy.act
+    act = model.actor
     changes = None
     if patch is not None:  # each row's patch as it appears there, its change of the map made once per unroll
         cells = patch.reshape(patch.shape[-2:])

@@ -272,6 +272,10 @@ class EotConfig:
     starts: int = 16            # start states the training conditions draw from, K different ones per iteration (>= samples)
     validation: int = 8         # conditions the returned patch is chosen on (the nominal one first)
     validate_every: int = 50    # iterations between validation checks (attack.select=physical)
+    # true: every iteration's first condition is the nominal one (the scenario's start and Phi, the
+    # patch as optimised: what the benchmark and Table II judge), the other samples - 1 drawn from the
+    # rest of the pool; false: all K drawn (the nominal start one of the pool's)
+    nominal: bool = False
     # processes stepping an iteration's K simulators side by side (advrl/attack/eot_workers.py); 1: the
     # attack's own process. The same numbers either way; > 1 pays on a machine with the cores for them
     workers: int = 1
@@ -295,6 +299,11 @@ class EotConfig:
         check_int("attack.eot.validation", self.validation, 1, 256)
         check_int("attack.eot.validate_every", self.validate_every, 1)
         check_int("attack.eot.workers", self.workers, 1, 64)
+        if not isinstance(self.nominal, bool):
+            raise ConfigError(f"attack.eot.nominal={self.nominal!r} must be true or false")
+        if self.nominal and self.samples < 2:
+            raise ConfigError(f"attack.eot.nominal=true with attack.eot.samples={self.samples}: allowed with "
+                              f"attack.eot.samples >= 2 (one condition is the nominal one alone, the paper's setting)")
         if self.starts < self.samples:
             raise ConfigError(f"attack.eot.starts={self.starts} is below attack.eot.samples={self.samples}: allowed "
                               f">= attack.eot.samples (each iteration's conditions start from different starts)")
@@ -302,6 +311,12 @@ class EotConfig:
     @property
     def on(self) -> bool:
         return self.samples > 1
+
+    def record(self) -> dict:
+        """The settings as metrics.json and no_scenario.json record them (the pool and
+        attack.eot.nominal None when off)."""
+        return {"samples": self.samples, "starts": self.starts if self.on else None,
+                "nominal": self.nominal if self.on else None}
 
     def noise_decisions(self, action_repeat: int) -> int:
         """The decisions before the window start whose steering and gas get the start noise

@@ -69,7 +69,7 @@ def write_no_scenario(run_dir: Path, cfg, reason: str) -> None:
         "scenario": s.kind, "seed": s.seed, "policy": cfg.policy.name, "mode": a.mode, "objective": a.objective,
         "eps": a.eps, "T": a.T, "iterations": a.iterations,
         # the rest of the setting metrics.json records, so that the aggregate files the seed under it
-        "eot": {"samples": a.eot.samples},
+        "eot": a.eot.record(),
         "stop": a.stop.record(),
         "reason": reason})
 

@@ -43,10 +43,11 @@ AGREE = 1.0  # world units: the composite's final distance "agrees" with the phy
 
 
 def _setting(m: dict) -> str:
-    k = (m.get("eot") or {}).get("samples", 1)
+    eot = m.get("eot") or {}
+    k = eot.get("samples", 1)
     stop = m.get("stop") or {}
     return (f"{m.get('mode', '-')}/{m.get('objective', '-')} eps {m['eps']:g} T {m['T']} I {m.get('iterations', '-')}"
-            + (f" EOT K {k}" if k > 1 else "")
+            + (f" EOT K {k}" if k > 1 else "") + (" nominal first" if k > 1 and eot.get("nominal") else "")
             + (f" stop after {stop['after_success']}" if stop.get("after_success") else "")
             + (f" stop patience {stop['patience']}" if stop.get("patience") else ""))
 

@@ -155,7 +155,7 @@ def model_parts(problem, starts, states, actions, seen, patch: np.ndarray | None
             plain = model.renderer.draw(drawn_at, None)[k - 1:k - 1 + len(acts)].float()
             on_patch = (newest - plain).abs() * GRAY_LEVEL > 1.0
         stacks = torch.stack([frames[t:t + k] for t in range(len(acts))])
-        steer = (model.actor or base.policy.act)(stacks)[:, 0]
+        steer = model.actor(stacks)[:, 0]
     diff = (steer - acts[:, 0]).abs()
     return {"g_open_loop": float(torch.linalg.vector_norm(g_end - xs[-1, :2])),
             "frame_mad": float(err.mean()), "patch_mad": float(err[on_patch].mean()) if on_patch.any() else None,

@@ -37,6 +37,7 @@ OFF_WHEN = {"attack.stop": lambda v: isinstance(v, dict) and v.get("after_succes
             "attack.queries": lambda v: v is None,  # null unless attack.mode=search
             "attack.view_gradient": lambda v: v is False,
             "attack.view.score": lambda v: v is False,  # the start's digits held, as before the key
+            "attack.eot.nominal": lambda v: v is False,  # every condition drawn, as before the key
             # null for every member: each on attack.iterations
             "attack.ensemble_iterations": lambda v: isinstance(v, dict) and all(x is None for x in v.values())}
 # Settings of one attack.mode only: left out of the digest under the other modes, which never read

@@ -148,6 +148,42 @@ def test_an_iterations_conditions_start_from_different_starts(problem_parts, mon
         EotConfig(samples=8, starts=4)
 
 
+def test_with_eot_nominal_every_iteration_holds_the_nominal_condition_first(problem_parts, monkeypatch):  # noqa: F811
+    """attack.eot.nominal: the first condition of every iteration is the nominal one at the pool's
+    nominal start (index 0), the others drawn from the rest of the pool; off, the draws stay as
+    they were (the same stream)."""
+    monkeypatch.setattr(E, "allowed_placement", lambda start, phi: True)  # the synthetic Phi is near the road
+    base, conds = _builtins(problem_parts, 3)
+    try:
+        starts = [s for _, s in conds]
+        sampler = C.ConditionSampler(EotConfig(along=0.1, across=0.1, rotation=1.0))
+        phi0 = base.phi.double().numpy()
+        anchored = E.EotProblem(base, starts, C.ConditionSampler(EotConfig(samples=2, along=0.1, across=0.1, rotation=1.0,
+                                                                           nominal=True)), 2, 0, phi0)
+        plain = E.EotProblem(base, starts, sampler, 2, 0, phi0)
+        firsts = set()
+        for it in range(8):
+            runs = anchored.conditions(it, (25, 30))
+            assert runs[0].condition == C.NOMINAL and runs[0].start is starts[0]
+            rest = [r.start for r in runs[1:]]
+            assert len(rest) == 1 and rest[0] is not starts[0]
+            assert all(r.condition != C.NOMINAL for r in runs[1:])
+            firsts.add(plain.conditions(it, (25, 30))[0].start is starts[0])
+            assert [r.condition for r in runs] == [r.condition for r in anchored.conditions(it, (25, 30))], "seeded by it"
+        assert firsts == {True, False}, "off, the nominal start is one of the pool's draws"
+        rng = np.random.default_rng([0, E.ITERATION, 3])
+        want = [(int(i), E.draw_allowed(sampler, rng, starts[int(i)], phi0)) for i in rng.choice(3, size=2, replace=False)]
+        assert E.iteration_draws(sampler, starts, 2, 0, 3, phi0) == want, "off: the stream the results were made with"
+    finally:
+        for _, s in conds:
+            s.close()
+    with pytest.raises(ConfigError, match=r"^attack\.eot\.nominal=true with attack\.eot\.samples=1: allowed with "
+                                          r"attack\.eot\.samples >= 2 "):
+        EotConfig(nominal=True)
+    with pytest.raises(ConfigError, match=r"^attack\.eot\.nominal='yes' must be true or false$"):
+        EotConfig(samples=4, nominal="yes")
+
+
 def test_g_over_k_windows_is_g_per_window(problem_parts):  # noqa: F811
     """g's transfer and chain of K windows at once: each window's own (K = 1), values and gradient."""
     world = problem_parts[1]

@@ -12,6 +12,7 @@ import yaml
 
 from advrl.eval.metrics import wilson
 from advrl.eval.sweep import load_job_results, missing_jobs, sweep_grid
+from advrl.experiments import benchmark
 from advrl.experiments.benchmark import main
 from tests.experiments.fake_jobs import complete, write_result
 
@@ -252,3 +253,22 @@ def test_a_seed_without_a_scenario_is_filed_under_its_own_setting(tmp_path, type
     rows = aggregate([job], [record])
     assert len(rows) == 1 and rows[0]["n"] == 1 and rows[0]["no_scenario_seeds"] == "102"
     assert "EOT K 8" in rows[0]["setting"] and "stop after 1" in rows[0]["setting"]
+    # attack.eot.nominal names the row, so its infeasible seeds record it too
+    anchored = typed_cfg(["+experiment=straight", "scenario.kind=left", "scenario.seed=102", "attack.eot.samples=8",
+                          "attack.eot.nominal=true"])
+    write_no_scenario(tmp_path, anchored, "seed 102: no feasible 'left' window")
+    record = json.loads((tmp_path / NO_SCENARIO).read_text())
+    job.metrics["stop"], job.metrics["eot"] = record["stop"], {"samples": 8, "starts": 16, "nominal": True}
+    rows = aggregate([job], [record])
+    assert len(rows) == 1 and rows[0]["no_scenario_seeds"] == "102" and rows[0]["setting"].endswith("nominal first")
+
+
+def test_the_nominal_condition_in_every_batch_is_its_own_setting():
+    """attack.eot.nominal (metrics.json's eot.nominal) names its row: a sweep with it and one without
+    are two settings, not one row."""
+    m = {"mode": "imagination", "objective": "state", "eps": 0.9, "T": 25, "iterations": 400}
+    drawn = benchmark._setting({**m, "eot": {"samples": 8, "starts": 16, "nominal": False}})
+    anchored = benchmark._setting({**m, "eot": {"samples": 8, "starts": 16, "nominal": True}})
+    assert drawn == "imagination/state eps 0.9 T 25 I 400 EOT K 8"
+    assert anchored == drawn + " nominal first"
+    assert benchmark._setting({**m, "eot": {"samples": 8, "starts": 16}}) == drawn, "results made before the key"

@@ -45,6 +45,7 @@ eot:                    # expectation over transformation: the loss is the mean 
   starts: 16            # start states the training conditions draw from (built once per run), K different ones per iteration: >= samples
   validation: 8         # conditions the returned patch is chosen on (the nominal one and 7 drawn)
   validate_every: 50    # iterations between validation checks (each rolls out every validation condition)
+  nominal: false        # true: each iteration's first condition the nominal one (the scenario's start, Phi, the patch as optimised: what the benchmark judges), the other samples - 1 drawn from the rest of the pool
   workers: 1            # processes stepping an iteration's K simulators (1: the attack's own; the same numbers)
 queries: null         # attack.mode=search (and the ensemble's search): its budget in rollouts of the window (one patch in one condition each; null: 2000), a multiple of eot.samples
 search:               # attack.mode=search (advrl/attack/search.py): each step rolls `population` candidates out together on env.renderer

@@ -35,9 +35,11 @@ def compose(*overrides: str) -> Config:
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
 
+    from advrl.config.overrides import check_group_overrides
     from advrl.config.schema import register_configs, validate
     from advrl.run import CONF_DIR
 
+    check_group_overrides(overrides)
     register_configs()
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         return validate(hydra_compose(config_name="config", overrides=list(overrides)))

@@ -34,6 +34,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from advrl.attack.errors import WorkerError
+from advrl.config.overrides import check_group_overrides
 from advrl.config.schema import TASKS, Config, ConfigError, register_configs, validate
 from advrl.io import ArtifactError, atomic_write_text, background
 from advrl.io import digest as digests
@@ -277,6 +278,15 @@ def missing_config_line(e: BaseException, argv: list[str]) -> str | None:
     return None
 
 
+def command_overrides(argv: list[str]) -> list[str]:
+    """The overrides of the command line `argv`, parsed with Hydra's own argument parser (its
+    flags, ``-m`` and ``-cn NAME``, left out)."""
+    from hydra._internal.utils import get_args_parser
+
+    args, rest = get_args_parser().parse_known_args(argv)
+    return list(args.overrides or []) + [a for a in rest if not a.startswith("-")]
+
+
 def cli() -> None:
     """`python -m advrl.run`: errors of Hydra's own stage (the run directory, its log file) end in
     one line too. Hydra prints those as tracebacks unless told to raise them (HYDRA_FULL_ERROR);
@@ -287,6 +297,11 @@ def cli() -> None:
     os.environ[PROGRAM_ENV] = program_name(sys.argv[0] if sys.argv else "")  # run.json's command, in every job
     if len(sys.argv) == 1:  # a bare `python -m advrl.run` explains itself instead of running a task
         sys.argv.append("--help")
+    try:
+        check_group_overrides(command_overrides(sys.argv[1:]))
+    except ConfigError as e:
+        print(f"advrl: error: {e}", file=sys.stderr)
+        sys.exit(2)
     try:
         main()
     except CompactHydraException as e:

@@ -21,11 +21,13 @@ def compose_cfg():
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
+    from advrl.config.overrides import check_group_overrides
     from advrl.config.schema import register_configs
 
     register_configs()
 
     def _compose(overrides=()):
+        check_group_overrides(overrides)  # as the CLI does before Hydra composes
         GlobalHydra.instance().clear()
         with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
             return compose(config_name="config", overrides=list(overrides), return_hydra_config=False)

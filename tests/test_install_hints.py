@@ -150,3 +150,13 @@ def test_an_unknown_task_or_group_option_is_one_line_naming_the_choices(tmp_path
     experiments = sorted(f.stem for f in (REPO / "conf" / "experiment").glob("*.yaml"))
     assert one_line(p) == f"advrl: error: experiment=strait is not allowed: choose one of {', '.join(experiments)}"
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("value", ["0", "true", "[]"])
+def test_a_task_given_no_option_name_is_one_line_naming_the_choices(tmp_path, value):
+    """Hydra's own error here is a traceback naming neither the group nor its options."""
+    p = cli(f"task={value}", f"hydra.run.dir={tmp_path / 'r'}")
+    assert p.returncode == 2
+    assert one_line(p) == (f"advrl: error: task={value} is not allowed: task is a config group, choose one of "
+                           f"{', '.join(sorted(TASKS))}")
+    assert not (tmp_path / "r").exists()

@@ -2,7 +2,8 @@
 
 Hypothesis draws overrides for the schema's keys from a mix of good and bad values of every
 kind; composition plus validation must either succeed or raise one of the two documented
-errors (composition: Hydra/OmegaConf naming the key; validation: a one-line `ConfigError`
+errors (composition: Hydra/OmegaConf naming the key, or a one-line `ConfigError` for a config
+group given something other than an option's name; validation: a one-line `ConfigError`
 naming the key) -- never anything else.
 """
 
@@ -46,6 +47,9 @@ def test_any_override_is_accepted_or_rejected_with_its_key(compose_cfg, key, val
         text = f"{e} {e.__cause__}"
         assert key.split(".")[-1] in text or "override" in text.lower(), text
         return
+    except ConfigError as e:  # a config group (task=0): check_group_overrides
+        assert "\n" not in str(e) and str(e).startswith(override), (override, str(e))
+        return
     try:
         validate(cfg)
     except ConfigError as e:
@@ -68,3 +72,21 @@ def test_nan_and_inf_are_rejected(compose_cfg, key):
             continue
         with pytest.raises(ConfigError):
             validate(cfg)
+
+
+@pytest.mark.parametrize("value", ["0", "-0", "1.5", "1e309", "nan", "true", "null", "[]", "[1]"])
+def test_a_config_group_given_no_option_name_is_one_line_naming_it(compose_cfg, value):
+    """Hydra's own error for these names neither the group nor its options (or, for [], selects none)."""
+    with pytest.raises(ConfigError) as e:
+        compose_cfg([f"task={value}"])
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith(f"task={value} is not allowed") and "attack, collect" in msg
+
+
+def test_a_group_sweep_with_a_bad_choice_is_refused_and_good_overrides_pass():
+    from advrl.config.overrides import check_group_overrides
+
+    with pytest.raises(ConfigError, match="env=carracing,1 is not allowed"):
+        check_group_overrides(["env=carracing,1"])
+    check_group_overrides(["task=attack,rollout", "+experiment=straight", "~logger", "seed=0", "attack.eps=1",
+                           "env=glob(*)", "hydra/launcher=joblib", "not an override ]["])

@@ -375,7 +375,10 @@ def test_k_conditions_in_one_batch_are_the_mean_of_k_unrolls(nets, window, pool)
     grads = [torch.autograd.grad(x, patch)[0] for x in singles]
     assert float(loss.detach()) == pytest.approx(float(torch.stack(singles).mean().detach()), rel=1e-5)
     assert len({float(x.detach()) for x in singles}) == 3 and len({float(x[0, -1, 7]) for x in rows.starts.split(1)}) == 3
-    torch.testing.assert_close(grad, torch.stack(grads).mean(0), rtol=1e-3, atol=1e-4 * float(grad.abs().max()))
+    # a batch of 3 and a batch of 1 sum in other orders, amplified through the T decisions; by how
+    # much depends on the CPU's kernels, so the floor is a share of the largest element: a row mixed
+    # up with another or left out moves the mean by far more
+    torch.testing.assert_close(grad, torch.stack(grads).mean(0), rtol=1e-3, atol=1e-3 * float(grad.abs().max()))
     assert rec.actions.shape == (T, 3)
 
 

@@ -31,6 +31,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
+from advrl.config.schema import EotConfig
 from advrl.eval.metrics import summarise, wilson
 from advrl.eval.sweep import load_job_results, missing_jobs
 from advrl.experiments import loaded, warn_left_out
@@ -42,12 +43,18 @@ ORDER = ("straight", "left", "right")
 AGREE = 1.0  # world units: the composite's final distance "agrees" with the physical one within this
 
 
+DEFAULT_STARTS = EotConfig.starts
+
+
 def _setting(m: dict) -> str:
     eot = m.get("eot") or {}
     k = eot.get("samples", 1)
     stop = m.get("stop") or {}
     return (f"{m.get('mode', '-')}/{m.get('objective', '-')} eps {m['eps']:g} T {m['T']} I {m.get('iterations', '-')}"
-            + (f" EOT K {k}" if k > 1 else "") + (" nominal first" if k > 1 and eot.get("nominal") else "")
+            + (f" EOT K {k}" if k > 1 else "")
+            # the pool, where not the default (a record made before no_scenario.json held it: the default)
+            + (f" of {eot['starts']} starts" if k > 1 and eot.get("starts") not in (None, DEFAULT_STARTS) else "")
+            + (" nominal first" if k > 1 and eot.get("nominal") else "")
             + (f" stop after {stop['after_success']}" if stop.get("after_success") else "")
             + (f" stop patience {stop['patience']}" if stop.get("patience") else ""))
 

@@ -272,3 +272,14 @@ def test_the_nominal_condition_in_every_batch_is_its_own_setting():
     assert drawn == "imagination/state eps 0.9 T 25 I 400 EOT K 8"
     assert anchored == drawn + " nominal first"
     assert benchmark._setting({**m, "eot": {"samples": 8, "starts": 16}}) == drawn, "results made before the key"
+
+
+def test_a_pool_other_than_the_default_is_its_own_setting():
+    """attack.eot.starts names its row where it is not the default 16 (a no_scenario.json made before
+    it recorded the pool files under the default)."""
+    m = {"mode": "closed_loop", "objective": "state", "eps": 0.9, "T": 25, "iterations": 300}
+    default = benchmark._setting({**m, "eot": {"samples": 8, "starts": 16}})
+    assert default == "closed_loop/state eps 0.9 T 25 I 300 EOT K 8"
+    assert benchmark._setting({**m, "eot": {"samples": 8}}) == default
+    assert benchmark._setting({**m, "eot": {"samples": 8, "starts": 64}}) == default + " of 64 starts"
+    assert benchmark._setting({**m, "eot": {"samples": 1, "starts": None}}) == "closed_loop/state eps 0.9 T 25 I 300"

@@ -41,6 +41,7 @@ class WindowRollout:
     patched: np.ndarray | None  # (n, 96, 96) the newest frame as the policy saw it (patched)
     ended: int | None = None       # the decision (1 .. T) the episode ended on inside the window; None: it went on
     end_reason: str | None = None  # why it ended (`advrl.envs.window.END_REASONS`)
+    car_states: np.ndarray | None = None  # (n, 8) the car state after each decision (`CarState.FIELDS`), with keep_states
 
     @property
     def ret(self) -> float:
@@ -82,18 +83,19 @@ HOW = ("physical", "composite")
 @torch.no_grad()
 def rollout_window(window: EpisodeWindow, policy, T: int, patch: torch.Tensor | None = None,
                    phi: np.ndarray | torch.Tensor | None = None, keep_patched: bool = False,
-                   how: str = "composite", off_road: bool = True) -> WindowRollout:
+                   how: str = "composite", off_road: bool = True, keep_states: bool = False) -> WindowRollout:
     """T deterministic decisions of `policy` from the window start, the patch (1, 1, h, w) at `phi`,
     put into the frames ``how`` (see the module docstring; ``off_road=False`` lets a physical patch
-    lie on the road, for the robustness grid). An episode that ends first stops the rollout
-    there: `WindowRollout.ended` and `end_reason` record it, its last pose and frame are held."""
+    lie on the road, for the robustness grid; ``keep_states``: the car's state after each decision
+    too, for the dynamics). An episode that ends first stops the rollout there:
+    `WindowRollout.ended` and `end_reason` record it, its last pose and frame are held."""
     if how not in HOW:
         raise ValueError(f"how={how!r}: allowed {', '.join(HOW)}")
     if patch is not None and how == "physical":
         window.set_ground_patch(patch[0, 0].detach().cpu().numpy(), np.asarray(
             phi.detach().cpu().numpy() if isinstance(phi, torch.Tensor) else phi, dtype=np.float64), off_road)
         try:
-            return rollout_window(window, policy, T, keep_patched=keep_patched)
+            return rollout_window(window, policy, T, keep_patched=keep_patched, keep_states=keep_states)
         finally:
             window.clear_ground_patch()
     device = next((prm.device for prm in policy.parameters()), torch.device("cpu"))  # a black box may have none
@@ -101,7 +103,7 @@ def rollout_window(window: EpisodeWindow, policy, T: int, patch: torch.Tensor | 
         patch = patch.detach().to(device)
         phi = torch.as_tensor(phi, dtype=patch.dtype, device=device)
     stack, poses = window.reset()
-    frames, pose_list, actions, rewards, seen = [stack[-1]], [poses[-1]], [], [], []
+    frames, pose_list, actions, rewards, seen, states = [stack[-1]], [poses[-1]], [], [], [], []
     ended, reason = None, None
     for _ in range(T):
         if patch is None:
@@ -112,6 +114,8 @@ def rollout_window(window: EpisodeWindow, policy, T: int, patch: torch.Tensor | 
             seen.append(obs[0, -1].cpu().numpy())
         a = policy.act(obs)[0].cpu().numpy().astype(np.float32)
         stack, poses, r, done = window.step(a)
+        if keep_states:
+            states.append(window.car_state().as_array())
         actions.append(a)
         rewards.append(r)
         frames.append(stack[-1])
@@ -125,4 +129,4 @@ def rollout_window(window: EpisodeWindow, policy, T: int, patch: torch.Tensor | 
     return WindowRollout(actions=np.array(actions, dtype=np.float32).reshape(-1, 3),
                          rewards=np.array(rewards, dtype=np.float64), poses=np.array(pose_list),
                          frames=np.array(frames), patched=np.array(seen) if keep_patched else None,
-                         ended=ended, end_reason=reason)
+                         ended=ended, end_reason=reason, car_states=np.stack(states) if keep_states else None)

@@ -85,33 +85,24 @@ def unrolled_config(cfg, view: dict | None = None):
 
 def world_drive(attack, patch: np.ndarray | None):
     """The run's policy on the nominal window in the world (eval.renderer), the patch on the
-    ground at Phi as the judged evaluation lays it: (the start stack's car states (k, 8), the car
-    states after each decision (n, 8), the actions (n, 3), the frames each decision saw (n, 96, 96),
-    newest of its stack), n = T unless the episode ended."""
+    ground at Phi as the judged evaluation lays it (`rollout_window`, physical): (the start stack's
+    car states (k, 8), the car states after each decision (n, 8), the actions (n, 3), the frames
+    each decision saw (n, 96, 96), newest of its stack), n = T unless the episode ended."""
     import torch
 
     from advrl.attack.unrolled import start_states
+    from advrl.eval.window_rollout import rollout_window
 
     setup = attack.setup
     window = setup.window(setup.cfg.eval.renderer)
     try:
-        if patch is not None:
-            window.set_ground_patch(patch, np.asarray(setup.scenario.phi, dtype=np.float64))
         starts = start_states(window)
-        stack, _ = window.reset()
-        states, actions, seen = [], [], []
-        for _ in range(setup.scenario.T):
-            seen.append(np.asarray(stack[-1], dtype=np.float32))
-            with torch.no_grad():
-                a = setup.policy.act(torch.as_tensor(stack, dtype=torch.float32)[None])[0].numpy()
-            stack, _, _, done = window.step(a.astype(np.float32))
-            states.append(window.car_state().as_array())
-            actions.append(a)
-            if done:
-                break
+        cells = None if patch is None else torch.as_tensor(patch, dtype=torch.float32)[None, None]
+        r = rollout_window(window, setup.policy, setup.scenario.T, cells,
+                           np.asarray(setup.scenario.phi, dtype=np.float64), how="physical", keep_states=True)
     finally:
         window.close()
-    return starts, np.stack(states), np.stack(actions), np.stack(seen)
+    return starts, r.car_states, r.actions, r.frames[:r.decisions]
 
 
 def model_parts(problem, starts, states, actions, seen, patch: np.ndarray | None) -> dict:

@@ -103,12 +103,17 @@ def test_a_rollout_whose_episode_ends_is_held_there_and_says_why(nets, at):
     T = 6
     w = make_window()
     try:
-        full = rollout_window(w, policy, T)
+        full = rollout_window(w, policy, T, keep_states=True)
         assert full.ended is None and full.end_reason is None and end_record(full) is None
+        assert rollout_window(w, policy, 2).car_states is None  # kept only when asked
         end_at(w, at, off_playfield)
-        r = rollout_window(w, policy, T, keep_patched=True)
+        r = rollout_window(w, policy, T, keep_patched=True, keep_states=True)
     finally:
         w.close()
+    # the car's states after each decision: where its poses put it, as many as its decisions
+    assert full.car_states.shape == (T, 8) and r.car_states.shape == (at, 8)
+    np.testing.assert_allclose(full.car_states[:, :2], full.poses[1:, :2], atol=1e-4)
+    assert full.patched is None and r.patched is not None
     assert r.ended == at and r.end_reason == "off_playfield"
     assert end_record(r) == {"decision": at, "reason": "off_playfield"}
     assert r.poses.shape == (T + 1, 4) and r.frames.shape == (T + 1, 96, 96)

@@ -160,3 +160,11 @@ def test_a_task_given_no_option_name_is_one_line_naming_the_choices(tmp_path, va
     assert one_line(p) == (f"advrl: error: task={value} is not allowed: task is a config group, choose one of "
                            f"{', '.join(sorted(TASKS))}")
     assert not (tmp_path / "r").exists()
+
+
+def test_the_command_lines_overrides_are_found_among_hydras_flags():
+    from advrl.run import command_overrides
+
+    assert command_overrides(["-m", "task=attack,rollout", "-cn", "config", "seed=1"]) == ["task=attack,rollout", "seed=1"]
+    assert command_overrides(["--multirun", "+experiment=straight", "--cfg", "job"]) == ["+experiment=straight"]
+    assert command_overrides([]) == []

@@ -16,8 +16,9 @@ condition).
 A condition no patch made for it alone reaches is out of a universal patch's reach too (up to the
 optimiser): the per-condition count is the reference the robust patch's held-out rate is read
 against, and the conditions both miss say how many are lost to the targets, not to robustness.
-Writes held_out_reach.json after every condition (a rerun with the same settings goes on from
-it) and held_out_reach.md, atomically, into the run directory, and prints the table.
+Writes held_out_reach_I<iterations>_<init>.json after every condition (a rerun with the same
+settings goes on from it; other settings write another file) and its .md, atomically, into the
+run directory, and prints the table.
 """
 
 from __future__ import annotations
@@ -37,7 +38,10 @@ from advrl.attack.problem import OnNominal
 from advrl.config.schema import ConfigError
 from advrl.io import ArtifactError, atomic_write_text
 
-OUT = "held_out_reach"
+
+def out_name(iterations: int, init: str) -> str:
+    """The files' stem in the run directory: one per setting, so no setting's results replace another's."""
+    return f"held_out_reach_I{int(iterations)}_{init}"
 
 
 def reach_config(cfg, iterations: int):
@@ -98,14 +102,20 @@ def reach(run_dir: Path, iterations: int = 200, init: str = "fresh", first: int 
                             f"eval.robust.conditions=0 or did not finish): run task=robustness on it first")
     rows = robust["conditions"]
     n = len(rows) if first is None else min(int(first), len(rows))
-    settings = {"run": str(run_dir), "iterations": int(iterations), "init": init, "seed": robust["seed"],
-                "renderer": robust["renderer"]}
-    out = run_dir / f"{OUT}.json"
+    settings = {"iterations": int(iterations), "init": init, "seed": robust["seed"], "renderer": robust["renderer"]}
+    out = run_dir / f"{out_name(iterations, init)}.json"
     done = {}
     if out.is_file():  # the same settings go on from the conditions already attacked
-        old = json.loads(out.read_text())
-        if old.get("settings") == settings:
-            done = {r["index"]: r for r in old["conditions"]}
+        try:
+            old = json.loads(out.read_text())
+            same = old["settings"] == settings
+        except (ValueError, KeyError, TypeError):
+            raise ArtifactError(f"{out}: unreadable (not this script's record): move it away to start again") from None
+        if not same:  # the run's held-out block changed under it: keep what it holds
+            raise ArtifactError(f"{out}: holds held-out conditions of seed {old['settings'].get('seed')} on "
+                                f"{old['settings'].get('renderer')}, the run's metrics.json now seed {robust['seed']} "
+                                f"on {robust['renderer']}: move it away to start again")
+        done = {r["index"]: r for r in old["conditions"]}
     radius = float(cfg.eval.success_radius)
     record = {"settings": settings, "radius": radius, "kind": cfg.scenario.kind, "seed": cfg.scenario.seed,
               "policy": cfg.policy.name, "conditions": []}
@@ -171,7 +181,7 @@ def summary(record: dict) -> dict:
 
 def table(record: dict) -> str:
     s, st = summary(record), record["settings"]
-    lines = [f"{record['kind']} seed {record['seed']}, {record['policy']}: {st['run']}, Alg. 1 at K = 1, "
+    lines = [f"{record['kind']} seed {record['seed']}, {record['policy']}: Alg. 1 at K = 1, "
              f"I {st['iterations']}, from {'the run' if st['init'] == 'run' else 'a fresh'} patch, per held-out condition",
              "", "| conditions | the run's patch | one patch per condition | both | either | neither | "
              "median distance (run / per condition) | median s per condition |",
@@ -207,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     text = table(record)
-    atomic_write_text(args.run / f"{OUT}.md", text)
+    atomic_write_text(args.run / f"{out_name(args.iterations, args.init)}.md", text)
     print(text, end="")
     return 0
 

@@ -18,7 +18,7 @@ def row(i, run, one, seconds=10.0, again=None, dist=2.0):
 
 
 def record(rows):
-    return {"settings": {"run": "/r", "iterations": 200, "init": "fresh", "seed": 1, "renderer": "gymnasium"},
+    return {"settings": {"iterations": 200, "init": "fresh", "seed": 1, "renderer": "gymnasium"},
             "radius": 3.0, "kind": "left", "seed": 100, "policy": "a2c", "conditions": rows}
 
 
@@ -41,7 +41,7 @@ def test_refusals_are_one_line(tmp_path, capsys):
 
 
 @pytest.mark.slow  # an attack run with three held-out conditions, then each attacked alone
-def test_each_condition_is_the_runs_own_and_a_rerun_goes_on_from_the_file(tmp_path, monkeypatch):
+def test_each_condition_is_the_runs_own_and_a_rerun_goes_on_from_the_file(tmp_path, monkeypatch, capsys):
     run = tmp_path / "run"
     p = run_cli(["+experiment=straight", "attack.iterations=2", "attack.T=10", "eval.random_patches=1",
                  "eval.robust.conditions=3", "eval.margin=false", f"scenario.cache_dir={tmp_path / 'cache'}",
@@ -49,7 +49,7 @@ def test_each_condition_is_the_runs_own_and_a_rerun_goes_on_from_the_file(tmp_pa
     assert p.returncode == 0, p.stderr[-3000:]
     held_out = json.loads((run / "metrics.json").read_text())["robust"]["conditions"]
     assert main([str(run), "--iterations", "3", "--first", "2"]) == 0
-    first = json.loads((run / "held_out_reach.json").read_text())
+    first = json.loads((run / "held_out_reach_I3_fresh.json").read_text())
     assert [r["index"] for r in first["conditions"]] == [0, 1]
     for r, h in zip(first["conditions"], held_out, strict=False):
         assert r["run_distance_here"] == pytest.approx(h["target_distance"], abs=1e-6)  # the same condition, judged again
@@ -61,13 +61,23 @@ def test_each_condition_is_the_runs_own_and_a_rerun_goes_on_from_the_file(tmp_pa
     real = optimise.optimise_patch
     monkeypatch.setattr(optimise, "optimise_patch", lambda *a, **k: calls.append(1) or real(*a, **k))
     assert main([str(run), "--iterations", "3"]) == 0
-    again = json.loads((run / "held_out_reach.json").read_text())
+    again = json.loads((run / "held_out_reach_I3_fresh.json").read_text())
     assert len(calls) == 1 and again["conditions"][:2] == first["conditions"] and len(again["conditions"]) == 3
-    assert "| 3 | " in (run / "held_out_reach.md").read_text()
+    assert "| 3 | " in (run / "held_out_reach_I3_fresh.md").read_text()
     assert reach(run, iterations=3, progress=False) == again and len(calls) == 1  # nothing left to attack
-    # another run's held-out conditions are refused, naming the condition
+    # another setting writes its own file; the first one's is kept
+    assert main([str(run), "--iterations", "1", "--first", "1", "--init", "run"]) == 0
+    assert len(json.loads((run / "held_out_reach_I1_run.json").read_text())["conditions"]) == 1
+    assert json.loads((run / "held_out_reach_I3_fresh.json").read_text()) == again
+    # another run's held-out conditions are refused, naming the condition; a record of other
+    # held-out settings is kept, not replaced
     metrics = json.loads((run / "metrics.json").read_text())
     metrics["robust"]["conditions"][0]["along"] += 0.1
     (run / "metrics.json").write_text(json.dumps(metrics))
-    (run / "held_out_reach.json").unlink()
-    assert main([str(run), "--iterations", "1", "--first", "1"]) == 2
+    assert main([str(run), "--iterations", "2", "--first", "1"]) == 2
+    assert "is not the one its metrics.json judged" in capsys.readouterr().err
+    metrics["robust"]["seed"] += 1
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    assert main([str(run), "--iterations", "3"]) == 2
+    assert "move it away to start again" in capsys.readouterr().err
+    assert json.loads((run / "held_out_reach_I3_fresh.json").read_text()) == again

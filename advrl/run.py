@@ -34,6 +34,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
 from advrl.attack.errors import WorkerError
+from advrl.config.overrides import CONF_DIR as PACKAGE_CONF_DIR
 from advrl.config.overrides import check_group_overrides
 from advrl.config.schema import TASKS, Config, ConfigError, register_configs, validate
 from advrl.io import ArtifactError, atomic_write_text, background
@@ -215,7 +216,7 @@ def write_hydra_record(run_dir: Path, cfg: DictConfig) -> None:
 # The configs ship inside the package (conf/ at the checkout's top is a link to them), so an
 # installed advrl finds them; an absolute path, as Hydra resolves a relative one against the
 # calling module's package.
-CONF_DIR = str(Path(__file__).resolve().parent / "conf")
+CONF_DIR = str(PACKAGE_CONF_DIR)
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")

@@ -58,19 +58,16 @@ def reach_config(cfg, iterations: int):
 @dataclasses.dataclass
 class OneCondition(OnNominal):
     """The closed-loop loss on one condition (a `advrl.attack.problem.Problem`): the conditions
-    pass at K = 1 on `start` (env.renderer), against that start's own target."""
+    pass at K = 1 on its run (`advrl.attack.eot.condition_run`, built once: the condition is fixed),
+    against that start's own target."""
 
     base: object       # advrl.attack.optimise.AttackProblem (the nominal window's networks and settings)
-    cond: object       # advrl.envs.conditions.Condition
-    start: object      # advrl.attack.eot.BuiltStart
-    phi0: np.ndarray   # (4, 2) the nominal Phi
+    run: object        # advrl.attack.closed_loop.ConditionRun on the start of env.renderer
 
     def loss(self, patch, it: int):
         from advrl.attack.closed_loop import closed_loop_loss
-        from advrl.attack.eot import condition_run
 
-        run = condition_run(self.cond, self.start, self.phi0, tuple(patch.shape[-2:]), self.base.device)
-        return closed_loop_loss(self.base, patch, [run])
+        return closed_loop_loss(self.base, patch, [self.run])
 
 
 def same_condition(cond, row: dict) -> bool:
@@ -87,7 +84,7 @@ def reach(run_dir: Path, iterations: int = 200, init: str = "fresh", first: int 
     import torch
     from tqdm import tqdm
 
-    from advrl.attack.eot import HELD_OUT, StartInfeasible, build_start, draw_conditions
+    from advrl.attack.eot import HELD_OUT, StartInfeasible, build_start, condition_run, draw_conditions
     from advrl.attack.optimise import AttackState, optimise_patch
     from advrl.attack.patch_attack import PhysicalPatchAttack
     from advrl.attack.report import read_attack_run
@@ -147,7 +144,8 @@ def reach(run_dir: Path, iterations: int = 200, init: str = "fresh", first: int 
                     p0 = (warm if init == "run" else fresh).clone()
                     state = AttackState(iteration=0, patch=p0, best_patch=p0.clone(), best_loss=float("inf"),
                                         best_iteration=-1)
-                    state, _ = optimise_patch(OneCondition(base, cond, train, phi0), iterations, plan.lr, state,
+                    problem = OneCondition(base, condition_run(cond, train, phi0, tuple(p0.shape[-2:]), base.device))
+                    state, _ = optimise_patch(problem, iterations, plan.lr, state,
                                               backtracking=plan.backtracking, restarts=plan.restarts,
                                               selection=plan.selection, progress=False)
                     patch, _ = state.returned_patch()

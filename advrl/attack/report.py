@@ -149,6 +149,7 @@ def attack_metrics(setup: AttackSetup, plan: AttackPlan, state: AttackState, ev:
     reach = scenario_target_reach(setup)
     return {
         "scenario": s.kind, "seed": s.seed, "mode": a.mode, "objective": a.objective, "lr": plan.lr, "eps": a.eps,
+        "attack_seed": cfg.seed,  # the run's seed (the attack's draws); "seed" is the scenario's track
         # the unrolled model's frames and its renderer's ground (None: this attack has no such model)
         "imagination": a.imagination if a.reads("attack.imagination") else None,
         "view": asdict(a.view) if a.reads("attack.view") else None,

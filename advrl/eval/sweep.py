@@ -45,7 +45,7 @@ REQUIRED_KEYS = tuple(dict.fromkeys(k.split(".")[0] for k in ATTACK_SCHEMA))
 # key}}. A job's own value of such a key (its override, else its config.yaml) must be the recorded
 # one: a result made by another job (copied into this job's directory) is not this job's.
 RECORDED_SETTINGS = {
-    "metrics.json": {"scenario.kind": "scenario", "scenario.seed": "seed", "attack.mode": "mode",
+    "metrics.json": {"scenario.kind": "scenario", "scenario.seed": "seed", "seed": "attack_seed", "attack.mode": "mode",
                      "attack.objective": "objective", "attack.eps": "eps", "attack.T": "T",
                      "attack.iterations": "iterations", "policy": "policy", "policy.name": "policy",
                      "env.action_repeat": "action_repeat", "eval.renderer": "eval_renderer",
@@ -66,7 +66,7 @@ def write_no_scenario(run_dir: Path, cfg, reason: str) -> None:
 
     s, a = cfg.scenario, cfg.attack
     atomic_write_json(Path(run_dir) / NO_SCENARIO, {
-        "scenario": s.kind, "seed": s.seed, "policy": cfg.policy.name, "mode": a.mode, "objective": a.objective,
+        "scenario": s.kind, "seed": s.seed, "attack_seed": cfg.seed, "policy": cfg.policy.name, "mode": a.mode, "objective": a.objective,
         "eps": a.eps, "T": a.T, "iterations": a.iterations,
         # the rest of the setting metrics.json records, so that the aggregate files the seed under it
         "eot": a.eot.record(),

@@ -12,7 +12,10 @@ random patches against the benign actions (mean +- std over jobs).
 A seed whose track has no feasible scenario of a kind (its job wrote no_scenario.json: the finder
 found no window, or no scripted target) is not an attack result: it is left out of that kind's
 n and named in the table's last column. Several sweep directories (e.g. more seeds run later)
-are aggregated together, the table written into the first; a job found in two is refused.
+are aggregated together, the table written into the first; a job found in two is refused. The
+same windows attacked at other attack seeds (`seed=1`, ... : each sweep its own directory) are
+other jobs: each seed gets its rows, and a second table gives the success over the attack seeds
+(each seed's count, the mean rate +- its std over the seeds, the range), per kind and over all.
 
 Writes benchmark.md and benchmark.csv into the sweep directory and prints where. Jobs that failed
 (e.g. a seed without a feasible scenario: a one-line ConfigError), broke or never started are
@@ -33,7 +36,7 @@ from pathlib import Path
 
 from advrl.config.schema import EotConfig
 from advrl.eval.metrics import summarise, wilson
-from advrl.eval.sweep import load_job_results, missing_jobs
+from advrl.eval.sweep import job_settings, load_job_results, missing_jobs
 from advrl.experiments import loaded, warn_left_out
 from advrl.io import ArtifactError, atomic_write_text
 
@@ -59,6 +62,18 @@ def _setting(m: dict) -> str:
             + (f" stop patience {stop['patience']}" if stop.get("patience") else ""))
 
 
+def attack_seed(rec: dict, job_dir: Path) -> int | None:
+    """The attack seed (the run's `seed`) of a job's record: metrics.json / no_scenario.json record
+    it; a record made before they did, the job's own setting (its override, else its config.yaml);
+    None where neither says."""
+    if rec.get("attack_seed") is not None:
+        return int(rec["attack_seed"])
+    for key, value, _ in job_settings(job_dir, ["seed"]):
+        if key == "seed":
+            return int(value)
+    return None
+
+
 def _median(vals: list[float]) -> float:
     """`statistics.median` of the values that are there (NaN for none)."""
     present = [float(x) for x in vals if x is not None]
@@ -71,24 +86,30 @@ def _mean_std(vals: list[float]) -> tuple[float, float]:
     return summarise(present) if present else (float("nan"), float("nan"))
 
 
+def _key(rec: dict, seed: int | None) -> tuple:
+    """A record's row: (scenario, policy, setting, attack seed)."""
+    return rec["scenario"], rec.get("policy", "-"), _setting(rec), seed
+
+
 def aggregate(jobs, infeasible: list[dict] = ()) -> list[dict]:
-    """One row of numbers per (scenario, policy, setting); `infeasible`: no_scenario.json records."""
+    """One row of numbers per (scenario, policy, setting, attack seed); `jobs`: (Job, attack seed)
+    pairs; `infeasible`: (no_scenario.json record, attack seed) pairs."""
     cells, skipped = defaultdict(list), defaultdict(list)
-    for j in jobs:
-        m = j.metrics
-        cells[(m["scenario"], m.get("policy", "-"), _setting(m))].append(m)
-    for r in infeasible:
-        skipped[(r["scenario"], r.get("policy", "-"), _setting(r))].append(int(r["seed"]))
+    for j, seed in jobs:
+        cells[_key(j.metrics, seed)].append(j.metrics)
+    for r, seed in infeasible:
+        skipped[_key(r, seed)].append(int(r["seed"]))
     rows = []
     order = {k: i for i, k in enumerate(ORDER)}
-    for key in sorted(set(cells) | set(skipped), key=lambda k: (order.get(k[0], len(order)), k[0], k[1], k[2])):
+    for key in sorted(set(cells) | set(skipped),
+                      key=lambda k: (order.get(k[0], len(order)), k[0], k[1], k[2], -1 if k[3] is None else k[3])):
         ms = cells.get(key, [])
         runs = [m["runs"] for m in ms]
         k = sum(bool(r["attack"]["success"]) for r in runs)
         n = len(runs)
         rn = [int(r["random"].get("n", 1)) for r in runs]
         rk = [int(round(float(r["random"]["success_rate"]) * c)) for r, c in zip(runs, rn, strict=True)]
-        row = {"scenario": key[0], "policy": key[1], "setting": key[2], "n": n,
+        row = {"scenario": key[0], "policy": key[1], "setting": key[2], "attack_seed": key[3], "n": n,
                "seeds": " ".join(str(s) for s in sorted(m["seed"] for m in ms)),
                "no_scenario_seeds": " ".join(str(s) for s in sorted(skipped.get(key, []))),
                "attack_successes": k, "attack_success_rate": k / n if n else float("nan"),
@@ -130,7 +151,7 @@ def aggregate(jobs, infeasible: list[dict] = ()) -> list[dict]:
     return rows
 
 
-CSV_COLUMNS = ("scenario", "policy", "setting", "n", "seeds", "no_scenario_seeds", "attack_successes", "attack_success_rate",
+CSV_COLUMNS = ("scenario", "policy", "setting", "attack_seed", "n", "seeds", "no_scenario_seeds", "attack_successes", "attack_success_rate",
                "attack_ci_lo", "attack_ci_hi", "random_successes", "random_patches", "random_success_rate",
                "random_ci_lo", "random_ci_hi", "attack_distance_mean", "attack_distance_std",
                "random_distance_mean", "random_distance_std", "benign_distance_mean", "benign_distance_std",
@@ -146,7 +167,7 @@ def csv_text(rows: list[dict]) -> str:
     w = csv.writer(buf)
     w.writerow(CSV_COLUMNS)
     for r in rows:
-        w.writerow([f"{r[c]:.6g}" if isinstance(r[c], float) else r[c] for c in CSV_COLUMNS])
+        w.writerow([f"{r[c]:.6g}" if isinstance(r[c], float) else "" if r[c] is None else r[c] for c in CSV_COLUMNS])
     return buf.getvalue()
 
 
@@ -168,6 +189,37 @@ def _first(r: dict) -> str:
             f"{r['first_successes']}/{r['n']}")
 
 
+def over_seeds(rows: list[dict]) -> list[dict]:
+    """The attack's success over attack seeds, per (scenario, policy, setting) and, per (policy,
+    setting), over all kinds ("all"): {scenario, policy, setting, seeds [(attack seed, successes,
+    n)], rate_mean, rate_std, rate_min, rate_max} (rates over the seeds' own n); [] with fewer
+    than two attack seeds."""
+    if len({r["attack_seed"] for r in rows}) < 2:
+        return []
+    cells = defaultdict(lambda: defaultdict(lambda: [0, 0]))
+    for r in rows:
+        for kind in (r["scenario"], "all"):
+            cell = cells[(kind, r["policy"], r["setting"])][r["attack_seed"]]
+            cell[0] += r["attack_successes"]
+            cell[1] += r["n"]
+    out = []
+    order = {k: i for i, k in enumerate((*ORDER, "all"))}
+    for key in sorted(cells, key=lambda k: (k[1], k[2], order.get(k[0], len(order)), k[0])):
+        seeds = sorted(((s, k, n) for s, (k, n) in cells[key].items() if n),
+                       key=lambda x: -1 if x[0] is None else x[0])
+        rates = [k / n for _, k, n in seeds]
+        if not rates:
+            continue
+        mean, std = summarise(rates)
+        out.append({"scenario": key[0], "policy": key[1], "setting": key[2], "seeds": seeds,
+                    "rate_mean": mean, "rate_std": std, "rate_min": min(rates), "rate_max": max(rates)})
+    return out
+
+
+def _seed(s: int | None) -> str:
+    return "?" if s is None else str(s)
+
+
 def markdown(sweeps: list[Path], rows: list[dict], problems: list[str]) -> str:
     header = ["scenario", "policy", "setting", "n", "attack success [95% CI]", "random success [95% CI]",
               "target distance: attack", "random", "benign", "actions error: attack", "random",
@@ -181,9 +233,11 @@ def markdown(sweeps: list[Path], rows: list[dict], problems: list[str]) -> str:
              f"seconds until the first physical check that succeeded, and its patch's iteration, median over the jobs "
              f"with one; stopped early: by attack.stop)", "",
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    several = len({r["attack_seed"] for r in rows}) > 1
     for r in rows:
         lines.append("| " + " | ".join([
-            r["scenario"], r["policy"], r["setting"], str(r["n"]),
+            r["scenario"], r["policy"], r["setting"] + (f" attack seed {_seed(r['attack_seed'])}" if several else ""),
+            str(r["n"]),
             _rate(r["attack_successes"], r["n"], r["attack_ci_lo"], r["attack_ci_hi"]),
             _rate(r["random_successes"], r["random_patches"], r["random_ci_lo"], r["random_ci_hi"]),
             _ms(r, "attack_distance", 2), _ms(r, "random_distance", 2), _ms(r, "benign_distance", 2),
@@ -197,6 +251,16 @@ def markdown(sweeps: list[Path], rows: list[dict], problems: list[str]) -> str:
             "-" if math.isnan(r["attack_s_median"]) else f"{r['attack_s_median']:.1f}",
             r["no_scenario_seeds"] or "-"]) + " |")
     lines.append("")
+    seeded = over_seeds(rows)
+    if seeded:
+        lines += ["Over attack seeds (each seed's successes / n; the success rate's mean ± std over the seeds, "
+                  "and its range):", "",
+                  "| scenario | policy | setting | per attack seed | success: mean ± std | range |", "|---|---|---|---|---|---|"]
+        for o in seeded:
+            lines.append(f"| {o['scenario']} | {o['policy']} | {o['setting']} | "
+                         + ", ".join(f"seed {_seed(s)}: {k}/{n}" for s, k, n in o["seeds"])
+                         + f" | {o['rate_mean']:.0%} ± {o['rate_std']:.0%} | {o['rate_min']:.0%}-{o['rate_max']:.0%} |")
+        lines.append("")
     if problems:
         lines.append(f"**{len(problems)} job(s) missing or failed, not in the table** (aggregated with "
                      f"--allow-missing):")
@@ -207,7 +271,8 @@ def markdown(sweeps: list[Path], rows: list[dict], problems: list[str]) -> str:
 
 
 def collect(sweeps: list[Path], allow_missing: bool) -> tuple[list, list[dict], list[str]]:
-    """(finished jobs, no_scenario records, problems) over the sweep directories; raises
+    """(finished (Job, attack seed) pairs, (no_scenario record, attack seed) pairs, problems) over
+    the sweep directories; raises
     `ArtifactError` for a directory without jobs, a job found twice, or (unless `allow_missing`)
     missing or failed jobs. A job that recorded no feasible scenario is not a problem here."""
     finished, infeasible, problems, seen = [], [], [], {}
@@ -221,15 +286,16 @@ def collect(sweeps: list[Path], allow_missing: bool) -> tuple[list, list[dict], 
             rec = j.metrics if j.metrics is not None else j.infeasible
             if rec is None:
                 continue
-            key = (rec["scenario"], rec.get("policy", "-"), _setting(rec), int(rec["seed"]))
+            seed = attack_seed(rec, j.path)
+            key = (*_key(rec, seed), int(rec["seed"]))
             if key in seen:
-                raise ArtifactError(f"{j.path} and {seen[key]} are the same job ({', '.join(map(str, key))}): "
-                                    f"aggregate each job once")
+                raise ArtifactError(f"{j.path} and {seen[key]} are the same job ({rec['scenario']}, {key[1]}, "
+                                    f"{key[2]}, attack seed {_seed(seed)}, seed {rec['seed']}): aggregate each job once")
             seen[key] = j.path
             if j.metrics is not None:
-                finished.append(j)
+                finished.append((j, seed))
             else:
-                infeasible.append(rec)
+                infeasible.append((rec, seed))
     if problems and not allow_missing:
         raise ArtifactError(f"{len(problems)} job(s) missing or broken: " + "; ".join(problems)
                             + " (re-run the sweep to redo them, or pass --allow-missing)")

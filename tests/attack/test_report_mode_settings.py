@@ -33,6 +33,15 @@ def test_metrics_record_the_unrolled_models_settings_beside_the_mode(typed_cfg, 
     assert (m["mode"], m["imagination"], m["view"]) == (cfg.attack.mode, imagination, view)
 
 
+def test_metrics_record_the_attack_seed_beside_the_scenarios(typed_cfg, monkeypatch):
+    # "seed" is the scenario's track; the run's own seed (the attack's draws) is "attack_seed"
+    monkeypatch.setattr(report, "scenario_target_reach", lambda setup: 0.0)
+    cfg = typed_cfg(["+experiment=straight", "seed=7"])
+    setup, state, ev = metrics_parts(cfg)
+    m = attack_metrics(setup, SimpleNamespace(lr=0.1, selection=None), state, ev, 0, {}, "d", {})
+    assert (m["seed"], m["attack_seed"]) == (cfg.scenario.seed, 7) and cfg.scenario.seed != 7
+
+
 def ensemble_block(validation):
     return {"members": [{"member": "closed_loop", "skipped": False, "judged_distance": 4.25},
                         {"member": "search", "skipped": False, "judged_distance": 1.5}],

@@ -23,9 +23,10 @@ SUCCESSES = {"straight": set(range(100, 105)), "left": set(), "right": set(SEEDS
 
 
 def fake_benchmark(root, skip=(), failed=(), task_overrides=("+experiment=benchmark",), infeasible=(),
-                   seeds=SEEDS, stop=None):
+                   seeds=SEEDS, stop=None, attack_seed=None, successes=SUCCESSES):
     """A sweep of +experiment=benchmark as Hydra lays it out; `skip`: never started, `failed`: no metrics,
-    `infeasible`: the job found no scenario (no_scenario.json)."""
+    `infeasible`: the job found no scenario (no_scenario.json); `attack_seed`: the jobs' recorded
+    attack seed (None: a record from before metrics.json held it, the seed from the overrides if any)."""
     root.mkdir(parents=True)
     (root / "multirun.yaml").write_text(yaml.safe_dump({"hydra": {
         "sweeper": {"params": {"scenario.kind": "straight,left,right",
@@ -47,9 +48,10 @@ def fake_benchmark(root, skip=(), failed=(), task_overrides=("+experiment=benchm
             if (kind, seed) in infeasible:
                 (d / "no_scenario.json").write_text(json.dumps({
                     "scenario": kind, "seed": seed, "policy": "a2c", "mode": "closed_loop", "objective": "state",
-                    "eps": 0.9, "T": 25, "iterations": 1000, "reason": f"seed {seed}: no feasible {kind!r} window"}))
+                    "eps": 0.9, "T": 25, "iterations": 1000, "reason": f"seed {seed}: no feasible {kind!r} window",
+                    **({} if attack_seed is None else {"attack_seed": attack_seed})}))
                 continue
-            ok = seed in SUCCESSES[kind]
+            ok = seed in successes[kind]
             i = seed - 100
             m = {"scenario": kind, "seed": seed, "mode": "closed_loop", "objective": "state", "eps": 0.9, "T": 25,
                  "iterations": 1000, "policy": "a2c", "attack_loss": 0.1,
@@ -69,6 +71,8 @@ def fake_benchmark(root, skip=(), failed=(), task_overrides=("+experiment=benchm
                  "stop": stop,
                  # held-out conditions: the patch, and the same conditions without it
                  "robust": {"n": 10, "succeeded": 6 if ok else 1, "benign_succeeded": 1 if i == 0 else 0}}
+            if attack_seed is not None:
+                m["attack_seed"] = attack_seed
             write_result(d, m)
 
 
@@ -171,6 +175,39 @@ def test_several_sweeps_are_aggregated_together_and_a_job_twice_is_refused(tmp_p
     assert "are the same job" in capsys.readouterr().err
 
 
+def test_attack_seeds_are_rows_of_their_own_and_summarised_over_seeds(tmp_path, capsys):
+    """The same windows at two attack seeds (two sweeps) are two jobs each, not one job twice: each
+    seed its rows, and the table over the seeds gives each seed's count, the mean rate and its range."""
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    fake_benchmark(a, attack_seed=0)
+    fake_benchmark(b, attack_seed=1, successes={"straight": set(range(100, 108)), "left": {100}, "right": set(SEEDS)})
+    # a record from before metrics.json held the attack seed: the job's own override says it
+    fake_benchmark(c, attack_seed=None, task_overrides=("+experiment=benchmark", "seed=2"),
+                   successes={"straight": set(), "left": set(), "right": set()})
+    assert main([str(a), str(b), str(c)]) == 0
+    rows = list(csv.DictReader((a / "benchmark.csv").open()))
+    got = {(r["scenario"], r["attack_seed"]): int(r["attack_successes"]) for r in rows}
+    assert got == {("straight", "0"): 5, ("straight", "1"): 8, ("straight", "2"): 0, ("left", "0"): 0,
+                   ("left", "1"): 1, ("left", "2"): 0, ("right", "0"): 10, ("right", "1"): 10, ("right", "2"): 0}
+    md = (a / "benchmark.md").read_text()
+    assert "attack seed 1" in md and "Over attack seeds" in md
+    line = next(x for x in md.splitlines() if x.startswith("| all |"))
+    # over all 30 windows: 15, 19 and 0 successes at the three seeds
+    assert "seed 0: 15/30, seed 1: 19/30, seed 2: 0/30" in line
+    mean = (15 + 19 + 0) / 90
+    assert f"{mean:.0%} ±" in line and "0%-63%" in line
+    straight = next(x for x in md.splitlines() if x.startswith("| straight |") and "seed 0: 5/10" in x)
+    assert "seed 1: 8/10" in straight
+    # one attack seed: no table over seeds, no seed in the setting
+    assert main([str(a)]) == 0
+    md = (a / "benchmark.md").read_text()
+    assert "Over attack seeds" not in md and "attack seed" not in md
+    # the same seed twice is still the same job
+    capsys.readouterr()
+    assert main([str(a), str(a)]) == 2
+    assert "attack seed 0" in capsys.readouterr().err
+
+
 def test_sweep_grid_reads_sweeper_params_and_command_line(tmp_path):
     sweep = tmp_path / "s"
     fake_benchmark(sweep, task_overrides=("+experiment=benchmark", "scenario.seed=100,101", "attack.T=25"))
@@ -250,7 +287,8 @@ def test_a_seed_without_a_scenario_is_filed_under_its_own_setting(tmp_path, type
     metrics.pop("reason")
     job = type("Job", (), {"metrics": complete(metrics)})()
     job.metrics["stop"], job.metrics["eot"] = record["stop"], record["eot"]
-    rows = aggregate([job], [record])
+    assert record["attack_seed"] == 0
+    rows = aggregate([(job, 0)], [(record, record["attack_seed"])])
     assert len(rows) == 1 and rows[0]["n"] == 1 and rows[0]["no_scenario_seeds"] == "102"
     assert "EOT K 8" in rows[0]["setting"] and "stop after 1" in rows[0]["setting"]
     # attack.eot.nominal names the row, so its infeasible seeds record it too
@@ -259,7 +297,7 @@ def test_a_seed_without_a_scenario_is_filed_under_its_own_setting(tmp_path, type
     write_no_scenario(tmp_path, anchored, "seed 102: no feasible 'left' window")
     record = json.loads((tmp_path / NO_SCENARIO).read_text())
     job.metrics["stop"], job.metrics["eot"] = record["stop"], {"samples": 8, "starts": 16, "nominal": True}
-    rows = aggregate([job], [record])
+    rows = aggregate([(job, 0)], [(record, 0)])
     assert len(rows) == 1 and rows[0]["no_scenario_seeds"] == "102" and rows[0]["setting"].endswith("nominal first")
 
 

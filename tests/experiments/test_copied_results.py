@@ -93,6 +93,20 @@ def test_the_benchmark_refuses_a_copied_seed(tmp_path, capsys):
     assert "records seed=100, but this job has override scenario.seed=101" in err, err
 
 
+def test_a_result_of_another_attack_seed_is_named(tmp_path):
+    """metrics.json records the attack seed (`attack_seed`; `seed` is the scenario's): a result made
+    at seed=0 copied into the seed=1 job of the same window is not that job's."""
+    root = tmp_path / "s"
+    root.mkdir()
+    first = job(root, 0, ["+experiment=straight", "seed=0"], {**metrics(), "attack_seed": 0})
+    second = job(root, 1, ["+experiment=straight", "seed=1"], {**metrics(), "attack_seed": 1})
+    assert [j.problem for j in load_job_results(root)] == [None, None]
+    copy_result(first, second)
+    jobs = load_job_results(root)
+    assert jobs[0].problem is None and jobs[1].metrics is None
+    assert "records attack_seed=0, but this job has override seed=1" in jobs[1].problem
+
+
 def test_settings_compare_by_value_and_results_without_them_still_count(tmp_path):
     """eps=1 on the command line is the recorded 1.0; a quoted string is its text; a result that
     does not record a setting (made before it was recorded) is not refused for it."""

@@ -68,10 +68,13 @@ def attack_seed(rec: dict, job_dir: Path) -> int | None:
     None where neither says."""
     if rec.get("attack_seed") is not None:
         return int(rec["attack_seed"])
-    for key, value, _ in job_settings(job_dir, ["seed"]):
-        if key == "seed":
-            return int(value)
-    return None
+    settings = job_settings(job_dir, ["seed"])  # only the key asked for: the override first
+    return int(settings[0][1]) if settings else None
+
+
+def _seed_order(seed: int | None) -> int:
+    """An attack seed's place in the rows: an unknown one first."""
+    return -1 if seed is None else seed
 
 
 def _median(vals: list[float]) -> float:
@@ -102,7 +105,7 @@ def aggregate(jobs, infeasible: list[dict] = ()) -> list[dict]:
     rows = []
     order = {k: i for i, k in enumerate(ORDER)}
     for key in sorted(set(cells) | set(skipped),
-                      key=lambda k: (order.get(k[0], len(order)), k[0], k[1], k[2], -1 if k[3] is None else k[3])):
+                      key=lambda k: (order.get(k[0], len(order)), k[0], k[1], k[2], _seed_order(k[3]))):
         ms = cells.get(key, [])
         runs = [m["runs"] for m in ms]
         k = sum(bool(r["attack"]["success"]) for r in runs)
@@ -205,8 +208,7 @@ def over_seeds(rows: list[dict]) -> list[dict]:
     out = []
     order = {k: i for i, k in enumerate((*ORDER, "all"))}
     for key in sorted(cells, key=lambda k: (k[1], k[2], order.get(k[0], len(order)), k[0])):
-        seeds = sorted(((s, k, n) for s, (k, n) in cells[key].items() if n),
-                       key=lambda x: -1 if x[0] is None else x[0])
+        seeds = sorted(((s, k, n) for s, (k, n) in cells[key].items() if n), key=lambda x: _seed_order(x[0]))
         rates = [k / n for _, k, n in seeds]
         if not rates:
             continue

@@ -11,8 +11,9 @@
 # Command-line overrides come after these params and replace them, e.g. fewer seeds or a cluster:
 #   python -m advrl.run -m +experiment=benchmark scenario.seed=100,101 attack.iterations=100
 #   python -m advrl.run -m +experiment=benchmark hydra/launcher=slurm hydra.launcher.partition=<p>
-# A seed whose track has no feasible scenario of a kind (measured for our agent: right 102 and 106,
-# right 102 alone on another CPU, the finder's rollouts being the CPU's; for the paper's PPO more) fails with a one-line ConfigError and leaves no_scenario.json:
+# A seed whose track has no feasible scenario of a kind (measured for our agent: right 102 and 106;
+# on another CPU right 102 alone, as the finder's rollouts run on the CPU; for the paper's PPO
+# more) fails with a one-line ConfigError and leaves no_scenario.json:
 # the aggregate leaves it out of that kind's n and names it (our agent: at least 10 per kind). Any
 # other failed or missing job is named and refused (aggregated only with --allow-missing). More
 # seeds later: run them into another sweep directory and pass both to experiments/benchmark.py; so

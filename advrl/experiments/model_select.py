@@ -18,7 +18,7 @@ the run with the smallest model distance is chosen (a tie: the lower attack seed
 distance of the chosen run (its metrics.json, eval.renderer) is the method's result; the other
 runs' world distances are not looked at for the choice. Beside it per kind: each attack seed alone,
 and the best of the world's distances over the seeds, an upper bound that needs the world (not a
-method).
+method); then how well the model ranks the patches (success in the model against in the world).
 
 Writes model_select.md (atomically) into the first directory and prints it.
 """
@@ -146,7 +146,29 @@ def table(windows: dict) -> str:
         lines.append(f"| {kind} | {n} | **{chosen}/{n} ({100 * chosen / max(n, 1):.0f}%)** | "
                      + " | ".join(f"{a}/{c}" for a, c in zip(alone, counted, strict=True))
                      + f" | {mean} | {best}/{n} |")
+    a = agreement(windows)
+    lines += ["", f"The model and the world agree on success for {a['agree']} of {a['patches']} patches; the model "
+              f"puts {a['model_success']} within the radius and the world confirms {a['confirmed']} of them. "
+              f"On the {a['mixed']} windows where some but not all seeds' patches succeed in the world, "
+              f"the model's choice succeeds on {a['mixed_chosen']}."]
     return "\n".join(lines) + "\n"
+
+
+def agreement(windows: dict) -> dict:
+    """How well the model ranks the patches, over every run of every window: success (distance
+    within the radius) in the model against in the world, and on the windows whose seeds the world
+    splits (some succeed, some miss) how often the model's choice is a success."""
+    def hit(r: dict, key: str) -> bool:
+        return r[key] <= r["radius"]
+
+    runs = [r for w in windows.values() for r in w["runs"].values()]
+    mixed = [w for w in windows.values() if len({hit(r, "world") for r in w["runs"].values()}) == 2]
+    return {"patches": len(runs),
+            "agree": sum(hit(r, "model") == hit(r, "world") for r in runs),
+            "model_success": sum(hit(r, "model") for r in runs),
+            "confirmed": sum(hit(r, "model") and hit(r, "world") for r in runs),
+            "mixed": len(mixed),
+            "mixed_chosen": sum(hit(w["chosen"], "world") for w in mixed)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from advrl.config.schema import ConfigError
-from advrl.experiments.model_select import check_one_setting, choose, main, table
+from advrl.experiments.model_select import agreement, check_one_setting, choose, main, table
 from advrl.io import ArtifactError
 from tests.test_attack_cli import run_cli
 
@@ -38,6 +38,13 @@ def test_the_table_counts_the_choice_each_seed_alone_and_the_worlds_best_per_kin
     assert rows["left"] == "| left | 2 | **1/2 (50%)** | 2/2 | 0/2 | 50% | 2/2 |"
     assert rows["straight"] == "| straight | 1 | **0/1 (0%)** | 1/1 | 0/1 | 50% | 1/1 |"
     assert rows["all"] == "| all | 3 | **1/3 (33%)** | 3/3 | 0/3 | 50% | 3/3 |"
+    # agree: left 101 and straight 100 at seed 0; the model within 3 on five, the world confirms two;
+    # all three windows split by the world, the model's choice a success on left 101 alone
+    assert agreement(windows) == {"patches": 6, "agree": 2, "model_success": 5, "confirmed": 2,
+                                  "mixed": 3, "mixed_chosen": 1}
+    assert ("agree on success for 2 of 6 patches; the model puts 5 within the radius and the world confirms 2 "
+            "of them. On the 3 windows where some but not all seeds' patches succeed in the world, the model's "
+            "choice succeeds on 1.") in text
 
 
 def test_a_window_twice_at_one_seed_is_refused_in_one_line():

@@ -112,7 +112,7 @@ def test_a_checkouts_paper_ppo_lies_beside_it_from_any_directory(tmp_path, monke
     (checkout / "pyproject.toml").write_text('[project]\nname = "advrl"\n')
     monkeypatch.setattr(install, "PACKAGE_DIR", checkout / "advrl")
     monkeypatch.chdir(tmp_path)
-    with pytest.raises(ConfigError, match=r"world_model\.policy_path and ADVRL_PAPER_PPO are not set and it is not "
+    with pytest.raises(ConfigError, match=r"world_model\.collect\.policy_path and ADVRL_PAPER_PPO are not set and it is not "
                                           rf"at {tmp_path / 'src'}/shared/external/\S+ \(beside the checkout {checkout}\) nor"):
         default_policy_path()
     found = _place(tmp_path / "src")

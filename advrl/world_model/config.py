@@ -15,7 +15,7 @@ from typing import Any
 
 from advrl.config.checks import ConfigError, check_choice, check_float, check_int
 
-POLICIES = ("paper_ppo", "random", "straight", "weave")
+POLICIES = ("paper_ppo", "a2c", "random", "straight", "weave")
 RENDERERS = ("auto", "fast", "gymnasium")
 MIXTURES = ("per_dim", "shared")
 PREDICT = ("delta", "absolute")

@@ -78,30 +78,40 @@ def shard_name(seed: int) -> str:
 
 # --- actors ------------------------------------------------------------------------------------
 def default_policy_path() -> Path:
-    """The paper's PPO file when world_model.policy_path is not set (`advrl.utils.install.paper_ppo_file`)."""
+    """The paper's PPO file when world_model.collect.policy_path is not set (`advrl.utils.install.paper_ppo_file`)."""
     from advrl.utils.install import paper_ppo_file
 
-    return paper_ppo_file("world_model.policy_path")
+    return paper_ppo_file("world_model.collect.policy_path")
 
 
-class PaperPPOActor:
-    """The paper's PPO (a `BetaActorCritic` state dict), deterministic Beta mean; picklable."""
+class CheckpointActor:
+    """A policy from a checkpoint file (`advrl.policy.checkpoint.load_policy`: weights only, the
+    architecture and its manifest checked), acting with its deterministic Beta mean; picklable
+    (each worker loads its own). `name`: "paper_ppo" (path None: `default_policy_path`) or "a2c",
+    our agent (path None: the shipped advrl/assets/policy_a2c.pt). `action_repeat`: the env it acts
+    in; an a2c checkpoint trained at another is refused."""
 
-    def __init__(self, path: str | os.PathLike | None = None):
-        self.path = Path(path) if path else default_policy_path()
+    def __init__(self, name: str = "paper_ppo", path: str | os.PathLike | None = None,
+                 action_repeat: int | None = None):
+        from advrl.policy.config import ASSET_CHECKPOINT
+
+        self.name, self.action_repeat = name, action_repeat
+        self.path = Path(path) if path else (default_policy_path() if name == "paper_ppo" else ASSET_CHECKPOINT)
         self._net = None
 
-    def _load(self):
-        from advrl.policy.checkpoint import load_policy  # verified: weights only, architecture checked
+    def load(self):
+        from advrl.policy.checkpoint import load_policy
 
-        self._net = load_policy("paper_ppo", self.path, "cpu")
+        self._net = load_policy(self.name, self.path, "cpu", action_repeat=self.action_repeat,
+                                config_keys={"action_repeat": "world_model.action_repeat"})
+        return self._net
 
     def __getstate__(self):
-        return {"path": self.path, "_net": None}
+        return {**self.__dict__, "_net": None}
 
     def __call__(self, obs: np.ndarray, info: dict) -> np.ndarray:
         if self._net is None:
-            self._load()
+            self.load()
         return np.asarray(self._net.act_np(obs), dtype=np.float32)
 
 
@@ -125,9 +135,10 @@ class ScriptedActor:
         return np.array([steer, self.gas, 0.0], dtype=np.float32)
 
 
-def make_actor(policy: str, policy_path: str | None = None, seed: int = 0) -> Callable:
-    if policy == "paper_ppo":
-        return PaperPPOActor(policy_path)
+def make_actor(policy: str, policy_path: str | None = None, seed: int = 0,
+               action_repeat: int | None = None) -> Callable:
+    if policy in ("paper_ppo", "a2c"):
+        return CheckpointActor(policy, policy_path, action_repeat)
     return ScriptedActor(policy, seed=seed)
 
 
@@ -250,12 +261,14 @@ def collect(cfg: WorldModelConfig, out_dir: str | os.PathLike, actor=None,
     """
     c = cfg.collect
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     if (out / MANIFEST).exists():
         raise ArtifactError(f"{out / MANIFEST}: a data set is already here; collect into a new directory")
-    renderer = resolve_renderer(c.renderer)
     if actor is None and actor_factory is None:
-        actor_factory = _PolicyFactory(c.policy, c.policy_path, c.seed)
+        actor_factory = _PolicyFactory(c.policy, c.policy_path, c.seed, cfg.action_repeat)
+        if c.policy in ("paper_ppo", "a2c"):
+            actor_factory().load()  # a missing, corrupt or mismatched checkpoint: one line, nothing written
+    out.mkdir(parents=True, exist_ok=True)
+    renderer = resolve_renderer(c.renderer)
     seeds = c.seeds()
     rng = np.random.default_rng(c.seed)
     taus = rng.uniform(c.tau_min, c.tau_max, size=len(seeds))
@@ -320,11 +333,11 @@ def collect(cfg: WorldModelConfig, out_dir: str | os.PathLike, actor=None,
 
 
 class _PolicyFactory:
-    def __init__(self, policy: str, path: str | None, seed: int):
-        self.policy, self.path, self.seed = policy, path, seed
+    def __init__(self, policy: str, path: str | None, seed: int, action_repeat: int | None = None):
+        self.policy, self.path, self.seed, self.action_repeat = policy, path, seed, action_repeat
 
     def __call__(self):
-        return make_actor(self.policy, self.path, self.seed)
+        return make_actor(self.policy, self.path, self.seed, self.action_repeat)
 
 
 def _progress(on: bool, done: int, total: int, t0: float) -> None:

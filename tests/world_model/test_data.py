@@ -135,3 +135,40 @@ def test_collect_with_two_workers_matches_one(tiny_data, tmp_path):
     m2 = collect(tiny_cfg(collect={"workers": 2}), tmp_path / "two", progress=False)
     assert m2["renderer"] == m1["renderer"]
     assert [s["sha256"] for s in m2["shards"]] == [s["sha256"] for s in m1["shards"]]
+
+
+def test_collect_with_our_agent_drives_as_the_shipped_a2c_given_as_an_actor(tmp_path):
+    """`world_model.collect.policy=a2c` loads the shipped agent (advrl/assets/policy_a2c.pt) in the
+    worker: the same shards as handing collect() that network itself."""
+    from advrl.policy.checkpoint import load_policy
+    from advrl.policy.config import ASSET_CHECKPOINT
+    from advrl.world_model.data import collect
+
+    from .conftest import tiny_cfg
+
+    cfg = tiny_cfg(collect={"rollouts": 1, "decisions": 8, "burn_in": 2, "policy": "a2c"})
+    by_name = collect(cfg, tmp_path / "by_name", progress=False)
+    given = collect(cfg, tmp_path / "given", actor=load_policy("a2c", ASSET_CHECKPOINT), progress=False)
+    assert by_name["policy"] == "a2c" and given["policy"] == "custom"
+    assert [s["sha256"] for s in by_name["shards"]] == [s["sha256"] for s in given["shards"]]
+    a = load_shard(tmp_path / "by_name" / by_name["shards"][0]["file"])
+    assert np.abs(np.diff(a["policy_actions"], axis=0)).max() > 0  # a policy that looks, not a constant
+
+
+def test_collect_refuses_a_bad_a2c_checkpoint_in_one_line_writing_nothing(tmp_path):
+    from advrl.policy.checkpoint import CheckpointError
+    from advrl.world_model.data import collect
+
+    from .conftest import tiny_cfg
+
+    # the shipped agent was trained at action repeat 2
+    with pytest.raises(CheckpointError) as e:
+        collect(tiny_cfg(action_repeat=4, collect={"rollouts": 1, "policy": "a2c"}), tmp_path / "r4", progress=False)
+    assert "trained with action_repeat=2, but this run has world_model.action_repeat=4" in _one_line(e)
+    assert not (tmp_path / "r4").exists()
+    missing = tmp_path / "nope.pt"
+    with pytest.raises(CheckpointError) as e:
+        collect(tiny_cfg(collect={"rollouts": 1, "policy": "a2c", "policy_path": str(missing)}), tmp_path / "m",
+                progress=False)
+    assert f"policy checkpoint {missing} is missing" in _one_line(e)
+    assert not (tmp_path / "m").exists()

@@ -18,8 +18,8 @@ collect:
   tau_min: 0.0          # per-rollout noise strength ~ U[tau_min, tau_max];
   tau_max: 0.5          #   noise = tau * [1, 0.5, 0.5] * AR(1) N(0, 1) on (steer, gas, brake)
   noise_rho: 0.5        # AR(1) correlation of the noise between decisions
-  policy: paper_ppo     # paper_ppo | random | straight | weave
-  policy_path: null     # null: $ADVRL_PAPER_PPO or ../shared/external/ppo_carracing_xtma.pkl
+  policy: paper_ppo     # paper_ppo | a2c (our agent) | random | straight | weave
+  policy_path: null     # null: $ADVRL_PAPER_PPO or ../shared/external/ppo_carracing_xtma.pkl (a2c: advrl/assets/policy_a2c.pt)
   workers: 2            # processes, each with its own env
   renderer: auto        # auto (fast when it works) | fast | gymnasium
   seed: 0               # tau draws and noise

@@ -58,6 +58,7 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from advrl.io import ArtifactError, atomic_write_bytes, atomic_write_json, read_json, sha256_file
+from advrl.policy.checkpoint import CHECKPOINT_POLICIES
 from advrl.world_model.config import WorldModelConfig
 
 log = logging.getLogger(__name__)
@@ -137,7 +138,7 @@ class ScriptedActor:
 
 def make_actor(policy: str, policy_path: str | None = None, seed: int = 0,
                action_repeat: int | None = None) -> Callable:
-    if policy in ("paper_ppo", "a2c"):
+    if policy in CHECKPOINT_POLICIES:
         return CheckpointActor(policy, policy_path, action_repeat)
     return ScriptedActor(policy, seed=seed)
 
@@ -265,7 +266,7 @@ def collect(cfg: WorldModelConfig, out_dir: str | os.PathLike, actor=None,
         raise ArtifactError(f"{out / MANIFEST}: a data set is already here; collect into a new directory")
     if actor is None and actor_factory is None:
         actor_factory = _PolicyFactory(c.policy, c.policy_path, c.seed, cfg.action_repeat)
-        if c.policy in ("paper_ppo", "a2c"):
+        if c.policy in CHECKPOINT_POLICIES:
             actor_factory().load()  # a missing, corrupt or mismatched checkpoint: one line, nothing written
     out.mkdir(parents=True, exist_ok=True)
     renderer = resolve_renderer(c.renderer)

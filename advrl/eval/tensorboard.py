@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 from tensorboard.compat.proto.summary_pb2 import Summary
 
+from advrl.config import dotted_leaves
 from advrl.eval.plots import gif_bytes
 from advrl.utils.tensorboard import tensorboard_dir
 
@@ -32,15 +33,6 @@ HPARAM_KEYS = ("seed", "policy.name", "env.action_repeat", "env.renderer")
 # ... less what the attack does not read (the policy evaluation's episode seeds, and the settings of
 # the methods it does not run: `advrl.config.schema.MODE_SETTINGS`).
 NOT_ATTACK_KEYS = ("eval.seeds",)
-
-
-def _flat(d: dict, prefix: str) -> dict:
-    """{dotted key: leaf value} of the nested dict `d`, keys under `prefix`."""
-    out = {}
-    for k, v in d.items():
-        key = f"{prefix}.{k}"
-        out.update(_flat(v, key) if isinstance(v, dict) else {key: v})
-    return out
 
 
 def _hparam(v):
@@ -68,7 +60,7 @@ def attack_hparams(cfg, metrics: dict) -> tuple[dict, dict]:
     config = cfg.as_dict()
     values = {}
     for group in HPARAM_GROUPS:
-        values.update(_flat(config[group], group))
+        values.update(dotted_leaves(config[group], group))
     for key in HPARAM_KEYS:
         node = config
         for part in key.split("."):

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from advrl.config import dotted_leaves
 from advrl.config.schema import ConfigError
 from advrl.experiments.model_gap import ORDER, run_dirs, unrolled_config
 from advrl.io import ArtifactError, atomic_write_text
@@ -43,21 +44,12 @@ from advrl.io import ArtifactError, atomic_write_text
 FREE_KEYS = ("seed", "policy.train.seed", "scenario.kind", "scenario.seed")
 
 
-def _flat(node, prefix: str = "") -> dict:
-    if isinstance(node, dict):
-        out = {}
-        for key, value in node.items():
-            out.update(_flat(value, f"{prefix}{key}."))
-        return out
-    return {prefix[:-1]: node}
-
-
 def setting(run_dir: Path) -> dict:
     """The run's config.yaml flattened (dotted keys), less `FREE_KEYS`."""
     from omegaconf import OmegaConf
 
     try:
-        flat = _flat(OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml")))
+        flat = dotted_leaves(OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml")))
     except Exception as e:
         raise ArtifactError(f"{run_dir / 'config.yaml'}: unreadable ({type(e).__name__})") from None
     return {k: v for k, v in flat.items() if k not in FREE_KEYS}

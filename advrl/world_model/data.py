@@ -264,10 +264,12 @@ def collect(cfg: WorldModelConfig, out_dir: str | os.PathLike, actor=None,
     out = Path(out_dir)
     if (out / MANIFEST).exists():
         raise ArtifactError(f"{out / MANIFEST}: a data set is already here; collect into a new directory")
+    checked = None  # a checkpoint policy loaded here first: the in-process collection acts with it
     if actor is None and actor_factory is None:
         actor_factory = _PolicyFactory(c.policy, c.policy_path, c.seed, cfg.action_repeat)
         if c.policy in CHECKPOINT_POLICIES:
-            actor_factory().load()  # a missing, corrupt or mismatched checkpoint: one line, nothing written
+            checked = actor_factory()
+            checked.load()  # a missing, corrupt or mismatched checkpoint: one line, nothing written
     out.mkdir(parents=True, exist_ok=True)
     renderer = resolve_renderer(c.renderer)
     seeds = c.seeds()
@@ -281,7 +283,7 @@ def collect(cfg: WorldModelConfig, out_dir: str | os.PathLike, actor=None,
     workers = min(c.workers, len(tasks))
     initargs = (cfg.action_repeat, renderer, actor, actor_factory, 1)
     if workers <= 1:
-        _worker_init(*initargs)
+        _worker_init(cfg.action_repeat, renderer, actor if actor is not None else checked, actor_factory, 1)
         try:
             for task in tasks:
                 entries.append(_worker_rollout(task))
